@@ -1,0 +1,4 @@
+"""gtfp: game-theoretic joint forecasting and planning around people, on TorchRL."""
+from __future__ import annotations
+
+__version__ = "0.1.0"
