@@ -1,1 +1,30 @@
-"""gtfp.trainers."""
+"""gtfp.trainers: offline epoch trainers for the four models of the paper.
+
+:class:`SupervisedTrainer` fits the MLE-Forecaster and the Nom-Planner; :class:`GameTrainer` runs
+Algorithm 1 (alternating Safe-Planner / Adv-Forecaster steps). Both share the loop in
+:mod:`gtfp.trainers.base` (why it is not ``torchrl.trainers.Trainer`` is explained there): named
+hooks, torchrl loggers, val-based model selection, atomic per-epoch checkpoints with bitwise-exact
+resume, and a :class:`TrainingDiverged` stop on NaN/inf or exploding losses.
+"""
+from __future__ import annotations
+
+from gtfp.trainers.base import EpochTrainer, Player, TrainingDiverged, reduce_on_plateau
+from gtfp.trainers.checkpoint import load_checkpoint, save_atomic
+from gtfp.trainers.game import GameTrainer
+from gtfp.trainers.hooks import STAGES, HookRegistry
+from gtfp.trainers.selection import SelectionRule
+from gtfp.trainers.supervised import SupervisedTrainer
+
+__all__ = [
+    "EpochTrainer",
+    "GameTrainer",
+    "HookRegistry",
+    "Player",
+    "STAGES",
+    "SelectionRule",
+    "SupervisedTrainer",
+    "TrainingDiverged",
+    "load_checkpoint",
+    "reduce_on_plateau",
+    "save_atomic",
+]

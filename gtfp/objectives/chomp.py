@@ -1,0 +1,114 @@
+"""CHOMP obstacle cost between a robot trajectory and human trajectories (paper Eq. 7).
+
+The cost of a plan against a set of forecasts is the per-step CHOMP penalty on the clearance
+``d = ||plan_t - forecast_{h,t}|| - radius_sum``, summed over time and maxed over humans: the
+human the plan is most in conflict with sets the price. Unlike the released code, padded steps and
+padded humans are masked out, so the same cost works for 5 CrowdNav humans and for ETH-UCY scenes
+with any number of pedestrians.
+"""
+from __future__ import annotations
+
+import torch
+
+__all__ = ["chomp_penalty", "chomp_cost", "collisions"]
+
+
+def _check(plan: torch.Tensor, forecasts: torch.Tensor, mask: torch.Tensor | None) -> None:
+    if plan.ndim < 2 or plan.shape[-1] != 2:
+        raise ValueError(f"plan must be [*batch, T, 2], got shape {tuple(plan.shape)}")
+    if forecasts.ndim < 3 or forecasts.shape[-1] != 2:
+        raise ValueError(f"forecasts must be [*batch, H, T, 2], got shape {tuple(forecasts.shape)}")
+    if forecasts.shape[-2] != plan.shape[-2]:
+        raise ValueError(
+            f"plan has T={plan.shape[-2]} steps but forecasts have T={forecasts.shape[-2]}"
+        )
+    if mask is not None and mask.shape != forecasts.shape[:-1]:
+        raise ValueError(
+            f"mask must be [*batch, H, T] = {tuple(forecasts.shape[:-1])}, got {tuple(mask.shape)}"
+        )
+
+
+def _safe_norm(x: torch.Tensor) -> torch.Tensor:
+    """Euclidean norm over the last dim whose gradient at 0 is 0 instead of NaN."""
+    sq = x.pow(2).sum(-1)
+    positive = sq > 0
+    return torch.where(positive, torch.where(positive, sq, 1.0).sqrt(), 0.0)
+
+
+def chomp_penalty(d: torch.Tensor, epsilon: float = 0.2) -> torch.Tensor:
+    """CHOMP penalty of a clearance ``d`` (any shape): linear inside, quadratic within ``epsilon``.
+
+    ``c(d) = -d + eps/2`` for ``d < 0``, ``(d - eps)^2 / (2 eps)`` for ``0 <= d < eps``, else 0.
+    It is C^1 at both knots, so gradients stay smooth as a plan enters the margin.
+
+    >>> chomp_penalty(torch.tensor([-0.1, 0.0, 0.1, 0.3]), epsilon=0.2)
+    tensor([0.2000, 0.1000, 0.0250, 0.0000])
+    """
+    if epsilon <= 0:
+        raise ValueError(f"epsilon must be > 0, got {epsilon}")
+    inside = -d + 0.5 * epsilon
+    margin = (d - epsilon).pow(2) / (2.0 * epsilon)
+    return torch.where(d < 0, inside, torch.where(d < epsilon, margin, torch.zeros_like(d)))
+
+
+def chomp_cost(
+    plan: torch.Tensor,
+    forecasts: torch.Tensor,
+    *,
+    mask: torch.Tensor | None = None,
+    radius_sum: float = 0.6,
+    epsilon: float = 0.2,
+) -> torch.Tensor:
+    """Per-sample CHOMP cost ``max_h sum_t c(||plan_t - forecast_{h,t}|| - radius_sum)``.
+
+    Args:
+        plan: ``[*batch, T, 2]`` robot positions.
+        forecasts: ``[*batch, H, T, 2]`` human positions (batch dims broadcast against ``plan``'s).
+        mask: ``[*batch, H, T]``, True where the human step exists; masked steps add nothing and a
+            fully masked human costs 0 (costs are >= 0, so it never wins the max).
+        radius_sum: robot radius + human radius (m): the clearance is measured from here.
+        epsilon: width of the quadratic margin (m).
+
+    Returns:
+        ``[*batch]`` costs; 0 when there are no humans.
+
+    >>> plan = torch.zeros(1, 2, 2)
+    >>> humans = torch.tensor([[[[0.5, 0.0], [0.7, 0.0]], [[3.0, 0.0], [3.0, 0.0]]]])
+    >>> chomp_cost(plan, humans)  # d = -0.1 then 0.1 for the first human: 0.2 + 0.025
+    tensor([0.2250])
+    >>> chomp_cost(plan, humans, mask=torch.tensor([[[False, True], [True, True]]]))
+    tensor([0.0250])
+    """
+    _check(plan, forecasts, mask)
+    if radius_sum < 0:
+        raise ValueError(f"radius_sum must be >= 0, got {radius_sum}")
+    dist = _safe_norm(plan.unsqueeze(-3) - forecasts)
+    per_step = chomp_penalty(dist - radius_sum, epsilon)
+    if mask is not None:
+        per_step = torch.where(mask, per_step, torch.zeros_like(per_step))
+    per_human = per_step.sum(-1)
+    if per_human.shape[-1] == 0:
+        return per_human.sum(-1)
+    return per_human.amax(-1)
+
+
+def collisions(
+    plan: torch.Tensor,
+    forecasts: torch.Tensor,
+    *,
+    mask: torch.Tensor | None = None,
+    radius_sum: float = 0.6,
+) -> torch.Tensor:
+    """``[*batch]`` bool: whether any valid step has centre distance below ``radius_sum``.
+
+    Checked at the discrete steps only, as in the paper's evaluation (no swept check).
+
+    >>> plan = torch.zeros(2, 1, 2)
+    >>> collisions(plan, torch.tensor([[[[0.5, 0.0]]], [[[0.7, 0.0]]]]))
+    tensor([ True, False])
+    """
+    _check(plan, forecasts, mask)
+    hit = (plan.unsqueeze(-3) - forecasts).pow(2).sum(-1) < radius_sum**2
+    if mask is not None:
+        hit = hit & mask
+    return hit.flatten(-2).any(-1)

@@ -1,0 +1,86 @@
+"""Masked trajectory errors: MSE and Gaussian NLL (training signals) and ADE / FDE (metrics).
+
+Trajectories are ``[*batch, T, 2]`` with an optional ``[*batch, T]`` mask (True = the target
+step exists). Masked entries are selected away with ``torch.where``, so padded targets may hold
+anything, including NaN, and they never enter a denominator: every mean is over valid entries
+only (0 when there are none).
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = ["masked_mse", "gaussian_nll", "ade", "fde"]
+
+
+def _valid(target: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    if mask is None:
+        return torch.ones(target.shape[:-1], dtype=torch.bool, device=target.device)
+    if mask.shape != target.shape[:-1]:
+        raise ValueError(f"mask shape {tuple(mask.shape)} does not match trajectories {tuple(target.shape[:-1])}")
+    return mask
+
+
+def _masked_mean(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Mean of ``values`` over ``valid`` entries (``valid`` broadcasts over trailing dims)."""
+    valid = valid.reshape(valid.shape + (1,) * (values.ndim - valid.ndim)).expand_as(values)
+    total = torch.where(valid, values, 0.0).sum()
+    return total / valid.sum().clamp_min(1)
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean squared error per coordinate over valid steps (``nn.MSELoss`` when nothing is masked).
+
+    >>> pred, target = torch.zeros(1, 2, 2), torch.tensor([[[1.0, 1.0], [float("nan"), 5.0]]])
+    >>> masked_mse(pred, target, torch.tensor([[True, False]]))
+    tensor(1.)
+    """
+    valid = _valid(target, mask)
+    return _masked_mean((pred - torch.where(valid.unsqueeze(-1), target, pred)).pow(2), valid)
+
+
+def gaussian_nll(
+    loc: torch.Tensor, scale: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Negative log-likelihood of ``target`` under independent ``N(loc, scale^2)`` per coordinate.
+
+    Mean over valid coordinates: ``log(scale) + (target - loc)^2 / (2 scale^2) + log(2 pi) / 2``.
+
+    >>> gaussian_nll(torch.zeros(1, 2), torch.ones(1, 2), torch.zeros(1, 2))  # log(2 pi) / 2
+    tensor(0.9189)
+    """
+    valid = _valid(target, mask)
+    target = torch.where(valid.unsqueeze(-1), target, loc)
+    nll = scale.log() + 0.5 * ((target - loc) / scale).pow(2) + 0.5 * math.log(2 * math.pi)
+    return _masked_mean(nll, valid)
+
+
+def _distance(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    return (pred - torch.where(valid.unsqueeze(-1), target, pred)).norm(dim=-1)
+
+
+def ade(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Average displacement error: mean L2 distance over all valid steps of all tracks.
+
+    >>> ade(torch.zeros(1, 2, 2), torch.tensor([[[3.0, 4.0], [0.0, 1.0]]]))
+    tensor(3.)
+    """
+    valid = _valid(target, mask)
+    return _masked_mean(_distance(pred, target, valid), valid)
+
+
+def fde(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Final displacement error: L2 distance at each track's last valid step, mean over tracks.
+
+    A track's final step is its last valid one (T when unmasked), so a pedestrian leaving the
+    scene early is scored where it was last seen; tracks with no valid step are left out.
+
+    >>> fde(torch.zeros(1, 2, 2), torch.tensor([[[3.0, 4.0], [9.0, 9.0]]]), torch.tensor([[True, False]]))
+    tensor(5.)
+    """
+    valid = _valid(target, mask)
+    steps = torch.arange(1, valid.shape[-1] + 1, device=valid.device)
+    last = torch.where(valid, steps, 0).argmax(dim=-1, keepdim=True)
+    final = _distance(pred, target, valid).gather(-1, last).squeeze(-1)
+    return _masked_mean(final, valid.any(dim=-1))

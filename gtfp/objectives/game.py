@@ -1,0 +1,313 @@
+"""The two players of the forecasting / planning game (paper Eq. 5-7, Algorithm 1).
+
+With C the batch-mean CHOMP cost (:func:`~gtfp.objectives.chomp.chomp_cost`, humans' future
+mask applied), y the observed human futures, xi* the demonstrated robot future and pi_psi the
+planner:
+
+* Adv-Forecaster: ``mle_coeff * MSE(y_hat, y) + cost_coeff * [C(xi*, y_hat) - C(pi_psi(y_hat), y_hat)]``,
+  i.e. it maximises the planner's regret against the demonstrator while staying near the data.
+  The gradient flows through the planner's response pi_psi(y_hat) (the forecaster anticipates
+  the planner, as in the released code), but the planner's parameters are detached.
+  ``objective="released"`` flips the sign of the cost term, as the released code does.
+* Safe-Planner: ``mle_coeff * MSE(xi_hat, xi*) + cost_coeff * [C(xi_hat, y_adv) - C(xi*, y_adv)]``
+  against the adversarial forecasts, detached.
+
+The two losses are meant to be stepped alternately with one optimizer each, over the same
+modules (their parameters are shared objects).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+
+from gtfp.keys import (
+    HUMANS_FORECAST,
+    HUMANS_FORECAST_SCALE,
+    HUMANS_FUTURE,
+    HUMANS_FUTURE_MASK,
+    ROBOT_FUTURE,
+    ROBOT_PLAN,
+)
+from gtfp.objectives._base import ForecastPlanLoss
+from gtfp.objectives.chomp import chomp_cost
+from gtfp.objectives.errors import ade, fde, gaussian_nll, masked_mse
+
+__all__ = ["AdvForecasterLoss", "SafePlannerLoss"]
+
+
+class _GameLoss(ForecastPlanLoss):
+    """Coefficients and the cost shared by both players."""
+
+    _schedulable_buffers = frozenset({"cost_coeff", "mle_coeff"})
+
+    def _init_game(self, *, cost_coeff: float, mle_coeff: float, radius_sum: float, epsilon: float) -> None:
+        for name, value in (("cost_coeff", cost_coeff), ("mle_coeff", mle_coeff), ("radius_sum", radius_sum)):
+            if not value >= 0:
+                raise ValueError(f"{type(self).__name__}: {name} must be >= 0, got {value!r}")
+        if not epsilon > 0:
+            raise ValueError(f"{type(self).__name__}: epsilon must be > 0, got {epsilon!r}")
+        self.register_coeff_buffer("cost_coeff", cost_coeff)
+        self.register_coeff_buffer("mle_coeff", mle_coeff)
+        self.radius_sum = float(radius_sum)
+        self.epsilon = float(epsilon)
+
+    def _cost(self, plan: torch.Tensor, forecast: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """Batch mean of the CHOMP cost of ``plan`` against the existing forecast steps."""
+        return chomp_cost(plan, forecast, mask=mask, radius_sum=self.radius_sum, epsilon=self.epsilon).mean()
+
+
+class AdvForecasterLoss(_GameLoss):
+    """Adversarial forecaster loss (Adv-Forecaster, paper Eq. 6 with the released code's gradient path).
+
+    Writes ``loss_forecaster`` and the detached metrics ``cost_demo`` = C(xi*, y_hat),
+    ``cost_plan`` = C(pi(y_hat), y_hat), ``regret`` = cost_plan - cost_demo (what the paper's
+    forecaster maximises), ``mse`` (masked, as in :class:`~gtfp.objectives.mle.MLEForecasterLoss`),
+    ``ade``, ``fde``.
+
+    Args:
+        forecaster: writes ``forecast`` ``[*B, H, Tf, 2]`` (and ``forecast_scale`` for NLL).
+        planner: reads the forecasts, writes ``plan`` ``[*B, Tf, 2]``; its parameters get no gradient.
+
+    Keyword Args:
+        cost_coeff: lambda, weight of the cost difference (0.1 in the paper's code); schedulable.
+        mle_coeff: weight of the likelihood term; schedulable.
+        objective: ``"paper"`` (maximise regret) or ``"released"`` (the released code's sign: minimise it).
+        mle_loss: ``"mse"`` or ``"nll"`` (Gaussian NLL with ``forecast_scale``, paper Eq. 6's log-likelihood).
+        through_planner: differentiate through pi_psi(y_hat) (default). False treats the plan as data,
+            the literal reading of Algorithm 1 where xi_hat^i comes from the round's dataset.
+        radius_sum, epsilon: CHOMP clearance offset and margin (m).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from gtfp.modules.forecaster import Forecaster
+        >>> from gtfp.modules.planner import Planner
+        >>> data = TensorDict({
+        ...     "robot": {"history": torch.randn(16, 8, 2), "goal": torch.randn(16, 2),
+        ...               "future": torch.randn(16, 8, 2)},
+        ...     "humans": {"history": torch.randn(16, 5, 8, 2),
+        ...                "history_mask": torch.ones(16, 5, 8, dtype=torch.bool),
+        ...                "future": torch.randn(16, 5, 8, 2),
+        ...                "future_mask": torch.ones(16, 5, 8, dtype=torch.bool)}}, [16])
+        >>> forecaster, planner = Forecaster(), Planner()
+        >>> loss = AdvForecasterLoss(forecaster, planner, cost_coeff=0.1)
+        >>> out = loss(data)
+        >>> sorted(out.keys())
+        ['ade', 'cost_demo', 'cost_plan', 'fde', 'loss_forecaster', 'mse', 'regret']
+        >>> out["loss_forecaster"].backward()
+        >>> all(p.grad is None for p in planner.parameters())
+        True
+        >>> loss.cost_coeff = 0.05  # in-place schedule of the buffer
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable keys (``set_keys``).
+
+        Attributes:
+            forecast (NestedKey): where the forecaster writes (and the planner reads) the forecasts.
+            forecast_scale (NestedKey): the forecast std, read only with ``mle_loss="nll"``.
+            plan (NestedKey): where the planner writes its plan ``[*B, Tf, 2]``.
+            robot_future (NestedKey): the demonstration xi* ``[*B, Tf, 2]``.
+            human_future (NestedKey): observed human futures ``[*B, H, Tf, 2]``.
+            human_future_mask (NestedKey): ``[*B, H, Tf]``, True where the future step exists; masks
+                both the likelihood term and the costs.
+        """
+
+        forecast: NestedKey = HUMANS_FORECAST
+        forecast_scale: NestedKey = HUMANS_FORECAST_SCALE
+        plan: NestedKey = ROBOT_PLAN
+        robot_future: NestedKey = ROBOT_FUTURE
+        human_future: NestedKey = HUMANS_FUTURE
+        human_future_mask: NestedKey = HUMANS_FUTURE_MASK
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_forecaster", "cost_demo", "cost_plan", "regret", "mse", "ade", "fde"]
+
+    forecaster: TensorDictModule
+    forecaster_params: TensorDictParams
+    target_forecaster_params: TensorDictParams
+    planner: TensorDictModule
+    planner_params: TensorDictParams
+    target_planner_params: TensorDictParams
+
+    def __init__(
+        self,
+        forecaster: TensorDictModule,
+        planner: TensorDictModule,
+        *,
+        cost_coeff: float = 0.1,
+        mle_coeff: float = 1.0,
+        objective: str = "paper",
+        mle_loss: str = "mse",
+        through_planner: bool = True,
+        radius_sum: float = 0.6,
+        epsilon: float = 0.2,
+    ) -> None:
+        super().__init__()
+        name = type(self).__name__
+        if objective not in ("paper", "released"):
+            raise ValueError(f"{name}: objective must be 'paper' or 'released', got {objective!r}")
+        if mle_loss not in ("mse", "nll"):
+            raise ValueError(f"{name}: mle_loss must be 'mse' or 'nll', got {mle_loss!r}")
+        self._check_network(forecaster, "forecaster", name)
+        self._check_network(planner, "planner", name)
+        self._init_game(cost_coeff=cost_coeff, mle_coeff=mle_coeff, radius_sum=radius_sum, epsilon=epsilon)
+        self.objective = objective
+        self.mle_loss = mle_loss
+        self.through_planner = bool(through_planner)
+        self.convert_to_functional(forecaster, "forecaster")
+        self.convert_to_functional(planner, "planner")
+
+    def _read_keys(self) -> list[NestedKey]:
+        keys = self.tensor_keys
+        return [keys.robot_future, keys.human_future, keys.human_future_mask]
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        td = self._run("forecaster", self._prepare(tensordict), trainable=True)
+        forecast = self._output(td, "forecast", "forecaster")
+        if not self.through_planner:
+            td.set(self.tensor_keys.forecast, forecast.detach())
+        td = self._run("planner", td, trainable=False)
+        plan = self._output(td, "plan", "planner")
+        future = td.get(self.tensor_keys.human_future)
+        mask = td.get(self.tensor_keys.human_future_mask)
+        cost_demo = self._cost(td.get(self.tensor_keys.robot_future), forecast, mask)
+        cost_plan = self._cost(plan, forecast, mask)
+        regret = cost_plan - cost_demo
+        mse = masked_mse(forecast, future, mask)
+        if self.mle_loss == "nll":
+            likelihood = gaussian_nll(forecast, self._output(td, "forecast_scale", "forecaster"), future, mask)
+        else:
+            likelihood = mse
+        sign = -1.0 if self.objective == "paper" else 1.0
+        loss = self.mle_coeff * likelihood + sign * self.cost_coeff * regret
+        with torch.no_grad():
+            metrics = {
+                "cost_demo": cost_demo.detach(),
+                "cost_plan": cost_plan.detach(),
+                "regret": regret.detach(),
+                "mse": mse.detach(),
+                "ade": ade(forecast, future, mask),
+                "fde": fde(forecast, future, mask),
+            }
+        return TensorDict({"loss_forecaster": loss, **metrics}, batch_size=[])
+
+
+class SafePlannerLoss(_GameLoss):
+    """Safe planner loss (Safe-Planner, paper Eq. 7 plus the code's imitation term).
+
+    ``loss_planner = mle_coeff * MSE(xi_hat, xi*) + cost_coeff * [C(xi_hat, y_adv) - C(xi*, y_adv)]``.
+    The forecasts carry no gradient: the given ``forecaster`` runs with detached parameters
+    under ``no_grad``, or, with ``forecaster=None``, the forecasts already in the input
+    (``tensor_keys.forecast``, e.g. written by a forecaster earlier in the round) are detached.
+    Metrics (detached): ``cost_plan`` = C(xi_hat, y_adv), ``cost_demo`` = C(xi*, y_adv), ``mse``,
+    and the plan's ``ade`` / ``fde`` (final = step Tf).
+
+    Args:
+        planner: writes ``plan`` ``[*B, Tf, 2]``.
+        forecaster: the adversarial forecaster feeding the planner, or None.
+
+    Keyword Args:
+        cost_coeff, mle_coeff: weights (schedulable buffers). radius_sum, epsilon: CHOMP parameters (m).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from gtfp.modules.forecaster import Forecaster
+        >>> from gtfp.modules.planner import Planner
+        >>> data = TensorDict({
+        ...     "robot": {"history": torch.randn(16, 8, 2), "goal": torch.randn(16, 2),
+        ...               "future": torch.randn(16, 8, 2)},
+        ...     "humans": {"history": torch.randn(16, 5, 8, 2),
+        ...                "history_mask": torch.ones(16, 5, 8, dtype=torch.bool),
+        ...                "future_mask": torch.ones(16, 5, 8, dtype=torch.bool)}}, [16])
+        >>> forecaster, planner = Forecaster(), Planner()
+        >>> loss = SafePlannerLoss(planner, forecaster)
+        >>> out = loss(data)
+        >>> sorted(out.keys())
+        ['ade', 'cost_demo', 'cost_plan', 'fde', 'loss_planner', 'mse']
+        >>> out["loss_planner"].backward()
+        >>> all(p.grad is None for p in forecaster.parameters())
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable keys (``set_keys``).
+
+        Attributes:
+            forecast (NestedKey): the (adversarial) forecasts the planner reads ``[*B, H, Tf, 2]``.
+            plan (NestedKey): where the planner writes its plan ``[*B, Tf, 2]``.
+            robot_future (NestedKey): the demonstration xi* ``[*B, Tf, 2]``.
+            human_future_mask (NestedKey): ``[*B, H, Tf]``, True where the human future exists;
+                forecast steps beyond it are left out of the costs.
+        """
+
+        forecast: NestedKey = HUMANS_FORECAST
+        plan: NestedKey = ROBOT_PLAN
+        robot_future: NestedKey = ROBOT_FUTURE
+        human_future_mask: NestedKey = HUMANS_FUTURE_MASK
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    out_keys = ["loss_planner", "cost_plan", "cost_demo", "mse", "ade", "fde"]
+
+    planner: TensorDictModule
+    planner_params: TensorDictParams
+    target_planner_params: TensorDictParams
+    forecaster: TensorDictModule
+    forecaster_params: TensorDictParams
+    target_forecaster_params: TensorDictParams
+
+    def __init__(
+        self,
+        planner: TensorDictModule,
+        forecaster: TensorDictModule | None = None,
+        *,
+        cost_coeff: float = 0.1,
+        mle_coeff: float = 1.0,
+        radius_sum: float = 0.6,
+        epsilon: float = 0.2,
+    ) -> None:
+        super().__init__()
+        name = type(self).__name__
+        self._check_network(planner, "planner", name)
+        self._init_game(cost_coeff=cost_coeff, mle_coeff=mle_coeff, radius_sum=radius_sum, epsilon=epsilon)
+        self.convert_to_functional(planner, "planner")
+        if forecaster is None:
+            self.forecaster = None
+        else:
+            self._check_network(forecaster, "forecaster", name)
+            self.convert_to_functional(forecaster, "forecaster")
+
+    def _read_keys(self) -> list[NestedKey]:
+        keys = [self.tensor_keys.robot_future, self.tensor_keys.human_future_mask]
+        return keys if self.forecaster is not None else keys + [self.tensor_keys.forecast]
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        td = self._frozen_forecasts(self._prepare(tensordict))
+        td = self._run("planner", td, trainable=True)
+        plan = self._output(td, "plan", "planner")
+        forecast = td.get(self.tensor_keys.forecast)
+        demo = td.get(self.tensor_keys.robot_future)
+        mask = td.get(self.tensor_keys.human_future_mask)
+        cost_plan = self._cost(plan, forecast, mask)
+        cost_demo = self._cost(demo, forecast, mask)
+        mse = F.mse_loss(plan, demo)
+        loss = self.mle_coeff * mse + self.cost_coeff * (cost_plan - cost_demo)
+        with torch.no_grad():
+            metrics = {
+                "cost_plan": cost_plan.detach(),
+                "cost_demo": cost_demo.detach(),
+                "mse": mse.detach(),
+                "ade": ade(plan, demo),
+                "fde": fde(plan, demo),
+            }
+        return TensorDict({"loss_planner": loss, **metrics}, batch_size=[])

@@ -1,0 +1,396 @@
+"""The offline, epoch-based training loop shared by :class:`SupervisedTrainer` and :class:`GameTrainer`.
+
+Why not ``torchrl.trainers.Trainer``: it is built around a collector and counts progress in
+frames. Driving it from a fixed dataset needs an adapter posing as a collector; its ``num_epochs``
+means passes over one collected batch, not over a dataset; checkpoints and logs fire on frame
+intervals; and it has no validation pass, no model selection and no divergence check, all of which
+would have to be bolted on through hooks while its resume path (collector state, frame counters)
+would still have to be matched bitwise. TorchRL's own offline scripts (``td3_bc``, ``iql_offline``)
+use a plain loop for the same reason. So this is a thin loop of our own that keeps torchrl's
+vocabulary: ``register_op(stage, fn)`` hooks (:mod:`gtfp.trainers.hooks`), any
+``torchrl.record.loggers.Logger``, and losses that are ``LossModule``s returning ``loss_*`` entries.
+
+One epoch: a generator-seeded permutation of the windows is cut into minibatches; on each, every
+*player* (one for supervised training, planner then forecaster for the game) takes one step of its
+own optimizer on its own loss, recomputed after the previous player's step. Then both losses are
+evaluated on the validation set, schedulers step on the epoch's mean train (or val) loss, the
+:class:`SelectionRule` picks the best epoch so far, and the full state (modules, optimizers,
+schedulers, sampler generator, global RNG, history) is written atomically to ``run_dir/last.pt``,
+the selected weights to ``run_dir/best.pt`` and the history to ``run_dir/history.json``. Epoch 0 is
+the evaluation of the initial models, before any step. A resumed run restores every piece of that
+state, so it ends with bitwise the same parameters as an uninterrupted one.
+"""
+from __future__ import annotations
+
+import math
+import random
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterable, Literal, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torch.optim import Optimizer
+from torch.optim.lr_scheduler import ReduceLROnPlateau
+from tqdm.auto import tqdm
+
+from gtfp.trainers.checkpoint import (
+    capture_rng_state,
+    load_checkpoint,
+    restore_rng_state,
+    save_atomic,
+    save_json_atomic,
+)
+from gtfp.trainers.hooks import HookRegistry
+from gtfp.trainers.selection import SelectionRule
+
+__all__ = ["EpochTrainer", "Player", "TrainingDiverged", "reduce_on_plateau", "param_list"]
+
+CHECKPOINT_VERSION = 1
+OptimizerFactory = Callable[[list[torch.Tensor]], Optimizer]
+SchedulerFactory = Callable[[Optimizer], Any]
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss became NaN/inf or exceeded the divergence threshold; the run stopped before saving it.
+
+    The diverged step is never applied and never checkpointed: recover by building a new trainer
+    with ``resume=True`` (e.g. with a lower lr or ``max_grad_norm``), which starts from ``last.pt``.
+    """
+
+    def __init__(self, *, loss_key: str, value: float, epoch: int, step: int | None,
+                 threshold: float | None, last_good: Path | None, last_epoch: int) -> None:
+        self.loss_key, self.value, self.epoch, self.step = loss_key, value, epoch, step
+        where = f"train step {step}" if step is not None else "validation"
+        why = "is not finite" if not math.isfinite(value) else f"exceeds the divergence threshold {threshold:g}"
+        kept = (f"the last good checkpoint (epoch {last_epoch}) is intact at {last_good}"
+                if last_good is not None else "no checkpoint had been written yet")
+        super().__init__(f"training diverged: {loss_key} = {value} {why} at epoch {epoch}, {where}; {kept}")
+
+
+@dataclass
+class Player:
+    """One optimised network: its loss, the parameters its optimizer owns, and its schedule."""
+
+    name: str
+    loss_module: nn.Module
+    loss_key: str
+    params: list[torch.Tensor]
+    optimizer: Optimizer
+    scheduler: Any = None
+    prefix: str = ""
+
+
+def reduce_on_plateau(optimizer: Optimizer) -> ReduceLROnPlateau:
+    """The released code's schedule: halve the lr after 20 epochs without a 1 % improvement."""
+    return ReduceLROnPlateau(optimizer, mode="min", factor=0.5, patience=20, threshold=0.01, cooldown=20, min_lr=1e-5)
+
+
+def param_list(params: nn.Module | Iterable[torch.Tensor], what: str, loss_module: nn.Module) -> list[torch.Tensor]:
+    """``params`` as a list, checked to be trainable parameters of ``loss_module``.
+
+    A tensor the loss does not own would get no gradient from it and would not be restored by a
+    checkpoint (which stores the loss module's state), so it is rejected here.
+    """
+    if isinstance(params, nn.Module):
+        params = params.parameters()
+    params = list(params)
+    if not params:
+        raise ValueError(f"{what} is empty: the optimizer would own nothing")
+    for i, p in enumerate(params):
+        if not isinstance(p, torch.Tensor) or not p.requires_grad:
+            raise ValueError(f"{what}[{i}] is not a tensor with requires_grad=True")
+    owned = {id(p) for p in loss_module.parameters()}
+    foreign = sum(id(p) not in owned for p in params)
+    if foreign:
+        raise ValueError(
+            f"{what}: {foreign} of {len(params)} tensors are not parameters of {type(loss_module).__name__}; "
+            "the loss would not train them and its checkpoint would not restore them"
+        )
+    return params
+
+
+def _check_dataset(data: Any, name: str) -> TensorDictBase:
+    if not isinstance(data, TensorDictBase):
+        raise TypeError(f"{name} must be a TensorDict of windows, got {type(data).__name__}")
+    if data.batch_dims != 1 or data.shape[0] == 0:
+        raise ValueError(f"{name} must have one non-empty batch dim [num_windows], got batch_size {tuple(data.shape)}")
+    return data
+
+
+class EpochTrainer:
+    """Alternating per-minibatch optimisation of one or more players over a TensorDict dataset.
+
+    Subclasses build the :class:`Player` list; see :class:`~gtfp.trainers.SupervisedTrainer` and
+    :class:`~gtfp.trainers.GameTrainer` for the arguments. ``fit()`` returns the history: one dict
+    per epoch (0 = initial models) with ``train/<metric>``, ``val/<metric>``, ``lr/<player>``,
+    ``best_epoch``, ``step`` and ``time/epoch_s``. ``fit()`` seeds the global RNGs with ``seed`` on
+    a fresh run (and restores them on a resumed one) so dropout or sampling inside the losses is
+    reproducible too.
+    """
+
+    def __init__(
+        self,
+        players: Sequence[Player],
+        *,
+        train_data: TensorDictBase,
+        val_data: TensorDictBase,
+        run_dir: str | Path,
+        epochs: int,
+        batch_size: int,
+        val_batch_size: int,
+        drop_last: bool,
+        scheduler_on: Literal["train", "val"],
+        selection: SelectionRule,
+        logger: Any,
+        seed: int,
+        progress_bar: bool,
+        max_grad_norm: float | None,
+        divergence_threshold: float | None,
+        resume: bool,
+    ) -> None:
+        self.train_data = _check_dataset(train_data, "train_data")
+        self.val_data = _check_dataset(val_data, "val_data")
+        for name, value in (("epochs", epochs), ("batch_size", batch_size), ("val_batch_size", val_batch_size)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive int, got {value!r}")
+        if drop_last and batch_size > self.train_data.shape[0]:
+            raise ValueError(f"drop_last with batch_size {batch_size} > {self.train_data.shape[0]} windows leaves no minibatch")
+        if scheduler_on not in ("train", "val"):
+            raise ValueError(f"scheduler_on must be 'train' or 'val', got {scheduler_on!r}")
+        for name, value in (("max_grad_norm", max_grad_norm), ("divergence_threshold", divergence_threshold)):
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be None or > 0, got {value!r}")
+        if logger is not None and not callable(getattr(logger, "log_scalar", None)):
+            raise TypeError(f"logger must be a torchrl Logger (with log_scalar), got {type(logger).__name__}")
+        seen: dict[int, str] = {}
+        for player in players:
+            for p in player.params:
+                if id(p) in seen:
+                    raise ValueError(f"a parameter is owned by both the {seen[id(p)]} and the {player.name} optimizer")
+                seen[id(p)] = player.name
+
+        self.players = list(players)
+        self.epochs, self.batch_size, self.val_batch_size, self.drop_last = epochs, batch_size, val_batch_size, drop_last
+        self.scheduler_on, self.selection, self.logger, self.seed = scheduler_on, selection, logger, seed
+        self.progress_bar, self.max_grad_norm, self.divergence_threshold = progress_bar, max_grad_norm, divergence_threshold
+        self.run_dir = Path(run_dir)
+        self.last_path, self.best_path = self.run_dir / "last.pt", self.run_dir / "best.pt"
+        self.history: list[dict[str, Any]] = []
+        self.epoch = -1
+        self.step = 0
+        self._hooks = HookRegistry()
+        self._generator = torch.Generator().manual_seed(seed)
+        self._pending_rng: dict | None = None
+        self._stop = False
+        self._config = {
+            "players": [[p.name, p.loss_key, type(p.optimizer).__name__, type(p.scheduler).__name__] for p in players],
+            "num_train": int(self.train_data.shape[0]), "num_val": int(self.val_data.shape[0]),
+            "batch_size": batch_size, "val_batch_size": val_batch_size, "drop_last": drop_last, "seed": seed,
+            "scheduler_on": scheduler_on, "selection": asdict(selection), "max_grad_norm": max_grad_norm,
+        }
+        if self.last_path.exists():
+            if not resume:
+                raise FileExistsError(f"{self.last_path} exists; pass resume=True to continue that run or use a new run_dir")
+            self._load(load_checkpoint(self.last_path))
+
+    def register_op(self, stage: str, op: Callable, **kwargs: Any) -> None:
+        """Register ``op`` at a named hook point (see :mod:`gtfp.trainers.hooks`)."""
+        self._hooks.register_op(stage, op, **kwargs)
+
+    def request_stop(self) -> None:
+        """Stop after the current epoch's checkpoint (e.g. from a ``post_epoch`` hook)."""
+        self._stop = True
+
+    @property
+    def best_epoch(self) -> int | None:
+        """The epoch chosen by the selection rule so far (``None`` before ``fit``)."""
+        return self.history[-1]["best_epoch"] if self.history else None
+
+    def load_best(self) -> int:
+        """Load the selected epoch's weights into the loss modules; returns that epoch."""
+        state = load_checkpoint(self.best_path)
+        for player in self.players:
+            player.loss_module.load_state_dict(state["modules"][player.name])
+        return int(state["epoch"])
+
+    def fit(self) -> list[dict[str, Any]]:
+        """Train up to ``epochs`` (continuing a resumed run) and return the per-epoch history."""
+        self._stop = False
+        if self._pending_rng is not None:
+            restore_rng_state(self._pending_rng)
+            self._pending_rng = None
+        elif self.epoch < 0:
+            torch.manual_seed(self.seed)
+            random.seed(self.seed)
+            np.random.seed(self.seed)
+        if self.epoch < 0:
+            self._finish_epoch(0, {}, time.perf_counter())
+        with tqdm(total=self.epochs, initial=self.epoch, disable=not self.progress_bar, unit="epoch",
+                  desc=type(self).__name__, dynamic_ncols=True) as bar:
+            while self.epoch < self.epochs and not self._stop:
+                start = time.perf_counter()
+                epoch = self.epoch + 1
+                record = self._finish_epoch(epoch, self._train_epoch(epoch), start)
+                bar.update()
+                bar.set_postfix({k: f"{v:.4g}" for k, v in record.items()
+                                 if k.endswith("/" + self.players[0].loss_key) or k == "val/" + self.selection.metric})
+        return self.history
+
+    # -- one epoch ---------------------------------------------------------------------------------
+
+    def _train_epoch(self, epoch: int) -> dict[str, float]:
+        for player in self.players:
+            player.loss_module.train()
+        n = self.train_data.shape[0]
+        perm = torch.randperm(n, generator=self._generator)
+        if self.train_data.device is not None:
+            perm = perm.to(self.train_data.device)
+        end = n - n % self.batch_size if self.drop_last else n
+        sums: dict[str, torch.Tensor] = {}
+        seen = 0
+        for start in range(0, end, self.batch_size):
+            batch = self._hooks.process_batch(self.train_data[perm[start:start + self.batch_size]])
+            size = batch.shape[0]
+            self.step += 1
+            for player in self.players:
+                for name, value in self._scalars(self._optim_step(player, batch, epoch), player).items():
+                    sums[name] = sums.get(name, 0.0) + value * size
+            seen += size
+        return {f"train/{k}": (v / seen).item() for k, v in sums.items()}
+
+    def _optim_step(self, player: Player, batch: TensorDictBase, epoch: int) -> TensorDictBase:
+        player.optimizer.zero_grad(set_to_none=True)
+        out = player.loss_module(batch.copy())
+        loss = self._loss(out, player)
+        self._check(loss.detach(), player.loss_key, epoch, self.step, self.divergence_threshold)
+        loss.backward()
+        grad_norm = None
+        if self.max_grad_norm is not None:
+            grad_norm = torch.nn.utils.clip_grad_norm_(player.params, self.max_grad_norm)
+        player.optimizer.step()
+        out = out.detach()
+        if grad_norm is not None:
+            out.set("grad_norm", grad_norm)
+        self._hooks.notify("post_optim", player.name, out)
+        return out
+
+    def _evaluate(self, epoch: int) -> dict[str, float]:
+        modes = [p.loss_module.training for p in self.players]
+        for player in self.players:
+            player.loss_module.eval()
+        try:
+            sums: dict[str, torch.Tensor] = {}
+            with torch.no_grad():
+                for chunk in self.val_data.split(self.val_batch_size):
+                    for player in self.players:
+                        out = player.loss_module(chunk.copy())
+                        self._loss(out, player)
+                        for name, value in self._scalars(out, player).items():
+                            sums[name] = sums.get(name, 0.0) + value * chunk.shape[0]
+            val = {f"val/{k}": (v / self.val_data.shape[0]).item() for k, v in sums.items()}
+            for player in self.players:
+                key = player.prefix + player.loss_key
+                self._check(torch.tensor(val["val/" + key]), key, epoch, None, None)
+            val.update({f"val/{k}": v for k, v in self._hooks.collect("eval", epoch).items()})
+        finally:
+            for player, mode in zip(self.players, modes):
+                player.loss_module.train(mode)
+        return val
+
+    def _finish_epoch(self, epoch: int, train: dict[str, float], start: float) -> dict[str, Any]:
+        record: dict[str, Any] = {"epoch": epoch, "step": self.step, **train, **self._evaluate(epoch)}
+        record.update({f"lr/{p.name}": p.optimizer.param_groups[0]["lr"] for p in self.players})
+        if epoch == 0:
+            self.selection.check(record)
+        else:
+            for player in self.players:
+                if isinstance(player.scheduler, ReduceLROnPlateau):
+                    player.scheduler.step(record[f"{self.scheduler_on}/{player.prefix}{player.loss_key}"])
+                elif player.scheduler is not None:
+                    player.scheduler.step()
+        record["best_epoch"] = self.selection.best_epoch([*self.history, record])
+        record["time/epoch_s"] = time.perf_counter() - start
+        record.update(self._hooks.collect("log", epoch, record))
+        if self.logger is not None:
+            for name, value in record.items():
+                if name != "epoch" and value is not None:
+                    self.logger.log_scalar(name, float(value), step=epoch)
+        self._hooks.notify("post_epoch", epoch, record)
+        self.history.append(record)
+        self.epoch = epoch
+        if record["best_epoch"] == epoch:
+            save_atomic({"epoch": epoch, "metric": self.selection.metric, "value": record["val/" + self.selection.metric],
+                         "modules": self._module_states()}, self.best_path)
+        save_atomic(self._state_dict(), self.last_path)
+        save_json_atomic(self.history, self.run_dir / "history.json")
+        self._hooks.notify("checkpoint", self.last_path, epoch)
+        return record
+
+    # -- helpers -----------------------------------------------------------------------------------
+
+    @staticmethod
+    def _loss(out: Any, player: Player) -> torch.Tensor:
+        name = type(player.loss_module).__name__
+        if not isinstance(out, TensorDictBase):
+            raise TypeError(f"{name} must return a TensorDict, got {type(out).__name__}")
+        if player.loss_key not in out.keys():
+            raise KeyError(f"{name} returned {sorted(map(str, out.keys()))} but no {player.loss_key!r}")
+        loss = out.get(player.loss_key)
+        if loss.numel() != 1:
+            raise ValueError(f"{name}'s {player.loss_key!r} has shape {tuple(loss.shape)}; it must be a scalar")
+        return loss.reshape(())
+
+    @staticmethod
+    def _scalars(out: TensorDictBase, player: Player) -> dict[str, torch.Tensor]:
+        scalars = {}
+        for key, value in out.items(include_nested=True, leaves_only=True):
+            name = key if isinstance(key, str) else "/".join(key)
+            if not isinstance(value, torch.Tensor) or value.numel() != 1:
+                raise ValueError(f"{type(player.loss_module).__name__} returned {name!r} that is not a scalar tensor; "
+                                 "losses must return scalar entries only")
+            scalars[player.prefix + name] = value.detach().reshape(()).float()
+        return scalars
+
+    def _check(self, value: torch.Tensor, key: str, epoch: int, step: int | None, threshold: float | None) -> None:
+        ok = torch.isfinite(value) if threshold is None else value.abs() <= threshold
+        if not bool(ok):
+            last = self.last_path if self.last_path.exists() else None
+            raise TrainingDiverged(loss_key=key, value=value.item(), epoch=epoch, step=step,
+                                   threshold=threshold, last_good=last, last_epoch=self.epoch)
+
+    def _module_states(self) -> dict[str, dict]:
+        return {p.name: p.loss_module.state_dict() for p in self.players}
+
+    def _state_dict(self) -> dict[str, Any]:
+        return {
+            "version": CHECKPOINT_VERSION,
+            "config": self._config,
+            "epoch": self.epoch,
+            "step": self.step,
+            "history": self.history,
+            "modules": self._module_states(),
+            "optimizers": {p.name: p.optimizer.state_dict() for p in self.players},
+            "schedulers": {p.name: p.scheduler.state_dict() for p in self.players if p.scheduler is not None},
+            "generator": self._generator.get_state(),
+            "rng": capture_rng_state(),
+        }
+
+    def _load(self, state: dict[str, Any]) -> None:
+        if state.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"{self.last_path} has checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
+        saved = state["config"]
+        diff = {k: (saved.get(k), v) for k, v in self._config.items() if saved.get(k) != v}
+        if diff:
+            raise ValueError(f"cannot resume {self.last_path}: settings differ (saved, now): {diff}")
+        for player in self.players:
+            player.loss_module.load_state_dict(state["modules"][player.name])
+            player.optimizer.load_state_dict(state["optimizers"][player.name])
+            if player.scheduler is not None:
+                player.scheduler.load_state_dict(state["schedulers"][player.name])
+        self._generator.set_state(state["generator"])
+        self._pending_rng = state["rng"]
+        self.epoch, self.step, self.history = state["epoch"], state["step"], state["history"]

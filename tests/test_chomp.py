@@ -1,0 +1,116 @@
+"""CHOMP cost and collision flags: hand values, masking, a loop reference, gradients."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gtfp.objectives.chomp import chomp_cost, chomp_penalty, collisions
+
+EPS = 0.2
+R = 0.6
+
+
+def _reference_cost(plan, forecasts, mask, radius_sum=R, epsilon=EPS):
+    """Scalar loops straight from paper Eq. 7, masked; [B, T, 2], [B, H, T, 2], [B, H, T]."""
+    out = []
+    for b in range(plan.shape[0]):
+        best = 0.0
+        for h in range(forecasts.shape[1]):
+            total = 0.0
+            for t in range(plan.shape[1]):
+                if not mask[b, h, t]:
+                    continue
+                d = math.dist(plan[b, t].tolist(), forecasts[b, h, t].tolist()) - radius_sum
+                if d < 0:
+                    total += -d + epsilon / 2
+                elif d < epsilon:
+                    total += (d - epsilon) ** 2 / (2 * epsilon)
+            best = max(best, total)
+        out.append(best)
+    return torch.tensor(out, dtype=torch.float64)
+
+
+def test_penalty_on_each_branch():
+    d = torch.tensor([-0.3, -1e-9, 0.0, 0.05, 0.2, 0.5], dtype=torch.float64)
+    expected = torch.tensor([0.3 + 0.1, 0.1 + 1e-9, 0.1, 0.15**2 / 0.4, 0.0, 0.0], dtype=torch.float64)
+    torch.testing.assert_close(chomp_penalty(d, EPS), expected)
+
+
+def test_cost_sums_over_time_and_maxes_over_humans():
+    plan = torch.zeros(1, 3, 2, dtype=torch.float64)
+    # human 0: clearances -0.1, 0.1, 1.0 -> 0.2 + 0.025 + 0 ; human 1: clearance 0.0 three times -> 0.3
+    h0 = torch.tensor([[0.5, 0.0], [0.0, 0.7], [1.6, 0.0]], dtype=torch.float64)
+    h1 = torch.tensor([[0.6, 0.0], [-0.6, 0.0], [0.0, -0.6]], dtype=torch.float64)
+    forecasts = torch.stack([h0, h1]).unsqueeze(0)
+    torch.testing.assert_close(chomp_cost(plan, forecasts), torch.tensor([0.3], dtype=torch.float64))
+    mask = torch.tensor([[[True, True, True], [True, False, False]]])
+    torch.testing.assert_close(chomp_cost(plan, forecasts, mask=mask), torch.tensor([0.225], dtype=torch.float64))
+
+
+def test_masked_humans_and_empty_scenes_cost_nothing():
+    plan = torch.zeros(2, 4, 2)
+    forecasts = torch.full((2, 3, 4, 2), float("nan"))  # masked garbage must not leak
+    mask = torch.zeros(2, 3, 4, dtype=torch.bool)
+    forecasts[0, 1] = 0.0
+    mask[0, 1, 2] = True
+    cost = chomp_cost(plan, forecasts, mask=mask)
+    torch.testing.assert_close(cost, torch.tensor([R + EPS / 2, 0.0]))
+    assert collisions(plan, forecasts, mask=mask).tolist() == [True, False]
+    assert chomp_cost(plan, torch.zeros(2, 0, 4, 2)).tolist() == [0.0, 0.0]
+    assert collisions(plan, torch.zeros(2, 0, 4, 2)).tolist() == [False, False]
+
+
+def test_batch_dims_and_shape_errors():
+    plan, forecasts = torch.randn(2, 3, 5, 2), torch.randn(2, 3, 4, 5, 2)
+    assert chomp_cost(plan, forecasts).shape == (2, 3)
+    with pytest.raises(ValueError, match="T=5 steps"):
+        chomp_cost(plan, torch.randn(2, 3, 4, 6, 2))
+    with pytest.raises(ValueError, match="mask must be"):
+        chomp_cost(plan, forecasts, mask=torch.ones(2, 3, 4, dtype=torch.bool))
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    batch=st.integers(1, 3),
+    humans=st.integers(0, 4),
+    steps=st.integers(1, 5),
+    seed=st.integers(0, 2**31 - 1),
+)
+def test_matches_loop_reference(batch, humans, steps, seed):
+    g = torch.Generator().manual_seed(seed)
+    plan = torch.rand(batch, steps, 2, generator=g, dtype=torch.float64) * 2
+    forecasts = torch.rand(batch, humans, steps, 2, generator=g, dtype=torch.float64) * 2
+    mask = torch.rand(batch, humans, steps, generator=g) > 0.3
+    cost = chomp_cost(plan, forecasts, mask=mask)
+    torch.testing.assert_close(cost, _reference_cost(plan, forecasts, mask))
+    dist = (plan.unsqueeze(1) - forecasts).norm(dim=-1)
+    expected_hits = ((dist < R) & mask).flatten(1).any(-1)
+    assert torch.equal(collisions(plan, forecasts, mask=mask), expected_hits)
+    # a collision costs at least eps/2 (the penalty at zero clearance)
+    assert bool((cost[expected_hits] > EPS / 2).all())
+
+
+def test_gradcheck_float64():
+    g = torch.Generator().manual_seed(0)
+    plan = (torch.rand(3, 4, 2, generator=g, dtype=torch.float64) * 1.5).requires_grad_()
+    forecasts = (torch.rand(3, 2, 4, 2, generator=g, dtype=torch.float64) * 1.5).requires_grad_()
+    mask = torch.rand(3, 2, 4, generator=g) > 0.2
+    # the sampled clearances avoid both knots and ties, where the cost is only C^1 / not smooth
+    d = (plan.detach().unsqueeze(1) - forecasts.detach()).norm(dim=-1) - R
+    assert (d.abs() > 1e-3).all() and ((d - EPS).abs() > 1e-3).all()
+    assert torch.autograd.gradcheck(lambda p, f: chomp_cost(p, f, mask=mask), (plan, forecasts))
+
+
+def test_gradient_is_finite_at_coincident_points():
+    plan = torch.zeros(1, 2, 2, requires_grad=True)
+    forecasts = torch.zeros(1, 1, 2, 2, requires_grad=True)
+    chomp_cost(plan, forecasts).sum().backward()
+    assert torch.isfinite(plan.grad).all() and torch.isfinite(forecasts.grad).all()
+    # slightly apart, the cost pushes the plan away from the human (descent direction)
+    plan = torch.tensor([[[0.1, 0.0]]], requires_grad=True)
+    chomp_cost(plan, torch.zeros(1, 1, 1, 2)).sum().backward()
+    assert plan.grad[0, 0, 0] < 0

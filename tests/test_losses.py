@@ -1,0 +1,365 @@
+"""The four losses: values against hand-built references, where gradients go, keys, and a game
+played with foreign TorchRL modules whose keys are renamed through ``set_keys``."""
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from gtfp.keys import (
+    HUMANS_FORECAST,
+    HUMANS_FORECAST_SCALE,
+    HUMANS_FUTURE,
+    HUMANS_FUTURE_MASK,
+    HUMANS_HISTORY,
+    HUMANS_HISTORY_MASK,
+    ROBOT_FUTURE,
+    ROBOT_GOAL,
+    ROBOT_HISTORY,
+    ROBOT_PLAN,
+)
+from gtfp.modules.forecaster import Forecaster
+from gtfp.modules.planner import Planner
+from gtfp.objectives import (
+    AdvForecasterLoss,
+    MLEForecasterLoss,
+    NominalPlannerLoss,
+    SafePlannerLoss,
+    chomp_cost,
+)
+
+
+def crossing(batch=(8,), humans=4, th=8, tf=8, seed=0) -> TensorDict:
+    """A robot walking along +x with humans crossing within ~1 m of it, so the costs are non-zero."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.arange(-th + 1, tf + 1, dtype=torch.float32)
+    robot = torch.stack([0.25 * t, torch.zeros_like(t)], -1).expand(*batch, -1, -1)
+    robot = robot + 0.02 * torch.randn(*batch, th + tf, 2, generator=g)
+    meet = robot[..., th - 1 :, :].unsqueeze(-3)[..., :1, :] + torch.randn(*batch, humans, 1, 2, generator=g) * 0.6
+    vel = torch.randn(*batch, humans, 1, 2, generator=g) * 0.2
+    humans_xy = meet + vel * t.view(-1, 1)
+    history_mask = torch.rand(*batch, humans, th, generator=g) > 0.1
+    history_mask[..., -1] = True
+    future_mask = torch.rand(*batch, humans, tf, generator=g) > 0.2
+    future = humans_xy[..., th:, :].clone()
+    future[~future_mask] = float("nan")  # padding must never leak into a loss
+    return TensorDict(
+        {
+            ROBOT_HISTORY: robot[..., :th, :],
+            ROBOT_FUTURE: robot[..., th:, :],
+            ROBOT_GOAL: robot[..., -1, :] + 2.0,
+            HUMANS_HISTORY: humans_xy[..., :th, :],
+            HUMANS_HISTORY_MASK: history_mask,
+            HUMANS_FUTURE: future,
+            HUMANS_FUTURE_MASK: future_mask,
+        },
+        batch_size=batch,
+    )
+
+
+@pytest.fixture
+def nets():
+    torch.manual_seed(0)
+    return Forecaster(gaussian=True), Planner()
+
+
+def grads(module):
+    return [p.grad for p in module.parameters()]
+
+
+def flat_grad(module):
+    return torch.cat([(torch.zeros_like(p) if p.grad is None else p.grad).flatten() for p in module.parameters()])
+
+
+def test_mle_mse_and_metrics_match_reference(nets):
+    forecaster, _ = nets
+    td = crossing()
+    out = MLEForecasterLoss(forecaster)(td)
+    with torch.no_grad():
+        forecast = forecaster(td.clone())[HUMANS_FORECAST]
+    m, y = td[HUMANS_FUTURE_MASK], td[HUMANS_FUTURE].nan_to_num()
+    err = (forecast - y).pow(2)[m]
+    torch.testing.assert_close(out["loss_forecaster"], err.mean())
+    dist = (forecast - y).norm(dim=-1)
+    torch.testing.assert_close(out["ade"], dist[m].mean())
+    finals = [
+        dist[b, h, m[b, h].nonzero().max()] for b in range(m.shape[0]) for h in range(m.shape[1]) if m[b, h].any()
+    ]
+    torch.testing.assert_close(out["fde"], torch.stack(finals).mean())
+    assert not out["ade"].requires_grad and out["loss_forecaster"].requires_grad
+
+
+def test_mle_nll_matches_torch_normal(nets):
+    forecaster, _ = nets
+    td = crossing()
+    out = MLEForecasterLoss(forecaster, loss="nll")(td)
+    with torch.no_grad():
+        pred = forecaster(td.clone())
+    m = td[HUMANS_FUTURE_MASK]
+    normal = torch.distributions.Normal(pred[HUMANS_FORECAST], pred[HUMANS_FORECAST_SCALE])
+    torch.testing.assert_close(out["loss_forecaster"], -normal.log_prob(td[HUMANS_FUTURE].nan_to_num())[m].mean())
+    out["loss_forecaster"].backward()
+    assert all(torch.isfinite(g).all() for g in grads(forecaster))
+    with pytest.raises(KeyError, match="forecast_scale"):
+        MLEForecasterLoss(Forecaster(), loss="nll")(td)
+
+
+def test_nominal_planner_gets_detached_forecasts(nets):
+    forecaster, planner = nets
+    td = crossing()
+    out = NominalPlannerLoss(planner, forecaster)(td)
+    with torch.no_grad():
+        plan = planner(forecaster(td.clone()))[ROBOT_PLAN]
+    torch.testing.assert_close(out["loss_planner"], F.mse_loss(plan, td[ROBOT_FUTURE]))
+    torch.testing.assert_close(out["fde"], (plan - td[ROBOT_FUTURE])[:, -1].norm(dim=-1).mean())
+    out["loss_planner"].backward()
+    assert all(g is None for g in grads(forecaster)) and all(g is not None for g in grads(planner))
+    # forecasts already in the data: detached as well
+    forecast = (td[HUMANS_HISTORY][..., -1:, :] + torch.zeros(8, 4, 8, 2)).requires_grad_()
+    td[HUMANS_FORECAST] = forecast
+    loss = NominalPlannerLoss(planner)
+    assert HUMANS_FORECAST in loss.in_keys
+    loss(td)["loss_planner"].backward()
+    assert forecast.grad is None
+
+
+def _manual_game_terms(forecaster, planner, td, detach_plan=False):
+    td = forecaster(td.clone())
+    forecast = td[HUMANS_FORECAST]
+    if detach_plan:
+        td[HUMANS_FORECAST] = forecast.detach()
+    plan = planner(td)[ROBOT_PLAN]
+    m = td[HUMANS_FUTURE_MASK]
+    cost_demo = chomp_cost(td[ROBOT_FUTURE], forecast, mask=m).mean()
+    cost_plan = chomp_cost(plan, forecast, mask=m).mean()
+    mse = (forecast - td[HUMANS_FUTURE].nan_to_num()).pow(2)[m].mean()
+    return forecast, plan, cost_demo, cost_plan, mse
+
+
+def test_adv_forecaster_value_and_objective_sign(nets):
+    forecaster, planner = nets
+    td = crossing()
+    paper = AdvForecasterLoss(forecaster, planner, cost_coeff=0.3, mle_coeff=2.0)(td)
+    released = AdvForecasterLoss(forecaster, planner, cost_coeff=0.3, mle_coeff=2.0, objective="released")(td)
+    with torch.no_grad():
+        _, _, cost_demo, cost_plan, mse = _manual_game_terms(forecaster, planner, td)
+    assert cost_demo > 0 and cost_plan > 0  # the scene really exercises the cost
+    torch.testing.assert_close(paper["loss_forecaster"], 2.0 * mse + 0.3 * (cost_demo - cost_plan))
+    torch.testing.assert_close(released["loss_forecaster"], 2.0 * mse - 0.3 * (cost_demo - cost_plan))
+    nll = AdvForecasterLoss(forecaster, planner, cost_coeff=0.3, mle_coeff=2.0, mle_loss="nll")(td)
+    reference = MLEForecasterLoss(forecaster, loss="nll")(td)["loss_forecaster"]
+    torch.testing.assert_close(nll["loss_forecaster"], 2.0 * reference + 0.3 * (cost_demo - cost_plan))
+    expected = {"cost_demo": cost_demo, "cost_plan": cost_plan, "regret": cost_plan - cost_demo, "mse": mse}
+    for key, value in expected.items():
+        torch.testing.assert_close(paper[key], value)
+        assert not paper[key].requires_grad
+
+
+def test_adv_forecaster_gradient_flows_through_planner_but_not_into_it(nets):
+    forecaster, planner = nets
+    td = crossing()
+    AdvForecasterLoss(forecaster, planner, cost_coeff=1.0)(td)["loss_forecaster"].backward()
+    assert all(g is None for g in grads(planner))
+    through = flat_grad(forecaster)
+    assert through.abs().sum() > 0
+    forecaster.zero_grad(set_to_none=True)
+    AdvForecasterLoss(forecaster, planner, cost_coeff=1.0, through_planner=False)(td)["loss_forecaster"].backward()
+    as_data = flat_grad(forecaster)
+    assert all(g is None for g in grads(planner))
+    # the planner's response to the forecast contributes a sizeable part of the gradient ...
+    assert (through - as_data).norm() > 1e-2 * through.norm()
+    # ... and without it the gradient is exactly the one of the plan treated as data
+    forecaster.zero_grad(set_to_none=True)
+    _, _, cost_demo, cost_plan, mse = _manual_game_terms(forecaster, planner, td, detach_plan=True)
+    (mse + (cost_demo - cost_plan)).backward()
+    torch.testing.assert_close(as_data, flat_grad(forecaster))
+
+
+def test_safe_planner_value_and_gradients(nets):
+    forecaster, planner = nets
+    td = crossing()
+    out = SafePlannerLoss(planner, forecaster, cost_coeff=0.5, mle_coeff=1.5)(td)
+    with torch.no_grad():
+        _, plan, cost_demo, cost_plan, _ = _manual_game_terms(forecaster, planner, td)
+    mse = F.mse_loss(plan, td[ROBOT_FUTURE])
+    torch.testing.assert_close(out["loss_planner"], 1.5 * mse + 0.5 * (cost_plan - cost_demo))
+    torch.testing.assert_close(out["cost_plan"], cost_plan)
+    out["loss_planner"].backward()
+    assert all(g is None for g in grads(forecaster)) and all(g is not None for g in grads(planner))
+    # the same loss fed the forecasts already in the input (forecaster=None)
+    with torch.no_grad():
+        td_f = forecaster(td.clone())
+    td_f[HUMANS_FORECAST].requires_grad_()
+    no_fc = SafePlannerLoss(planner, cost_coeff=0.5, mle_coeff=1.5)
+    out2 = no_fc(td_f)
+    torch.testing.assert_close(out2["loss_planner"], out["loss_planner"])
+    out2["loss_planner"].backward()
+    assert td_f[HUMANS_FORECAST].grad is None
+
+
+def test_in_keys_set_keys_and_select_out_keys(nets):
+    forecaster, planner = nets
+    adv = AdvForecasterLoss(forecaster, planner)
+    expected = {ROBOT_HISTORY, ROBOT_GOAL, ROBOT_FUTURE, HUMANS_HISTORY, HUMANS_HISTORY_MASK}
+    expected |= {HUMANS_FUTURE, HUMANS_FUTURE_MASK}
+    assert set(adv.in_keys) == expected  # the forecast / plan are produced inside, not inputs
+    assert set(SafePlannerLoss(planner, forecaster).in_keys) == expected - {HUMANS_FUTURE}
+    assert set(SafePlannerLoss(planner).in_keys) == expected - {HUMANS_FUTURE} | {HUMANS_FORECAST}
+    adv.set_keys(robot_future=("robot", "demo"))
+    assert ("robot", "demo") in adv.in_keys and ROBOT_FUTURE not in adv.in_keys
+    td = crossing()
+    td["robot", "demo"] = td.pop(ROBOT_FUTURE)
+    adv.select_out_keys("loss_forecaster", "regret")
+    out = adv(td)
+    assert set(out.keys()) == {"loss_forecaster", "regret"}
+    with pytest.raises(ValueError, match="not an accepted"):
+        adv.set_keys(demo="x")
+    with pytest.raises(KeyError, match=r"missing \[\('robot', 'demo'\)\]"):
+        adv(crossing())
+    safe = SafePlannerLoss(planner, forecaster)
+    safe.set_keys(plan="elsewhere")
+    with pytest.raises(KeyError, match="set_keys\\(plan=...\\)"):
+        safe(crossing())
+
+
+def test_any_batch_shape_gives_the_pooled_loss(nets):
+    forecaster, planner = nets
+    td = crossing(batch=(6,))
+    td23 = td.reshape(2, 3)
+    for loss in (
+        MLEForecasterLoss(forecaster),
+        NominalPlannerLoss(planner, forecaster),
+        AdvForecasterLoss(forecaster, planner),
+        SafePlannerLoss(planner, forecaster),
+    ):
+        flat, nested = loss(td), loss(td23)
+        for key in flat.keys():
+            torch.testing.assert_close(nested[key], flat[key])
+    single = AdvForecasterLoss(forecaster, planner)(td[0])
+    assert single["loss_forecaster"].shape == ()
+
+
+def test_coefficients_are_schedulable_buffers(nets):
+    forecaster, planner = nets
+    loss = SafePlannerLoss(planner, forecaster, cost_coeff=0.1)
+    td = crossing()
+    before = loss(td)
+    loss.cost_coeff = 0.7
+    loss.mle_coeff = 0.0
+    assert isinstance(loss.cost_coeff, torch.Tensor) and loss.cost_coeff.item() == pytest.approx(0.7)
+    assert loss.state_dict()["cost_coeff"].item() == pytest.approx(0.7)
+    after = loss(td)
+    torch.testing.assert_close(after["loss_planner"], 0.7 * (before["cost_plan"] - before["cost_demo"]))
+
+
+def test_invalid_configurations_are_rejected(nets):
+    forecaster, planner = nets
+    with pytest.raises(ValueError, match="objective"):
+        AdvForecasterLoss(forecaster, planner, objective="minimax")
+    with pytest.raises(ValueError, match="mle_loss"):
+        AdvForecasterLoss(forecaster, planner, mle_loss="l1")
+    with pytest.raises(ValueError, match="cost_coeff"):
+        SafePlannerLoss(planner, forecaster, cost_coeff=-0.1)
+    with pytest.raises(ValueError, match="epsilon"):
+        SafePlannerLoss(planner, forecaster, epsilon=0.0)
+    with pytest.raises(ValueError, match="loss must be"):
+        MLEForecasterLoss(forecaster, loss="l2")
+    with pytest.raises(TypeError, match="planner must be a TensorDictModule"):
+        SafePlannerLoss(nn.Linear(2, 2))
+
+
+# -- a game played with foreign modules -----------------------------------------------------------
+H, TH, TF = 3, 4, 6
+
+
+class _EgoPlanner(nn.Module):
+    """Plain MLP: ego past + flattened pedestrian forecasts -> ego future displacements."""
+
+    def __init__(self):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(TH * 2 + H * TF * 2, 64), nn.Tanh(), nn.Linear(64, TF * 2))
+
+    def forward(self, ego_past, forecast):
+        rel = forecast - ego_past[..., None, -1:, :]
+        steps = self.net(torch.cat([(ego_past - ego_past[..., -1:, :]).flatten(-2), rel.flatten(-3)], -1))
+        return ego_past[..., -1:, :] + steps.unflatten(-1, (TF, 2)).cumsum(-2)
+
+
+def _foreign_data(n=64, seed=0):
+    """Ego walks along +x; pedestrians walk parallel to it at lateral offsets 0.5-1.1 m."""
+    g = torch.Generator().manual_seed(seed)
+    t = torch.arange(-TH + 1, TF + 1, dtype=torch.float32)
+    ego = torch.stack([0.3 * t, torch.zeros_like(t)], -1).expand(n, -1, -1)
+    side = torch.where(torch.rand(n, H, 1, generator=g) > 0.5, 1.0, -1.0)
+    offset = torch.cat([torch.zeros(n, H, 1), side * (0.5 + 0.6 * torch.rand(n, H, 1, generator=g))], -1)
+    peds = ego.unsqueeze(1) + offset.unsqueeze(-2) + 0.3 * torch.rand(n, H, 1, 2, generator=g)
+    return TensorDict(
+        {
+            ("ego", "past"): ego[:, :TH],
+            ("ego", "expert"): ego[:, TH:],
+            ("peds", "past"): peds[..., :TH, :],
+            ("peds", "next"): peds[..., TH:, :],
+            ("peds", "next_valid"): torch.ones(n, H, TF, dtype=torch.bool),
+        },
+        batch_size=[n],
+    )
+
+
+def _steps(loss, optimizer, td, n):
+    for _ in range(n):
+        optimizer.zero_grad()
+        loss(td)[next(k for k in loss.out_keys if k.startswith("loss_"))].backward()
+        optimizer.step()
+
+
+def _foreign_game(objective):
+    torch.manual_seed(0)
+    forecaster = TensorDictModule(
+        nn.Sequential(
+            nn.Flatten(-2), nn.Linear(TH * 2, 64), nn.Tanh(), nn.Linear(64, TF * 2), nn.Unflatten(-1, (TF, 2))
+        ),
+        in_keys=[("peds", "past")],
+        out_keys=["pred"],
+    )
+    planner = TensorDictModule(_EgoPlanner(), in_keys=[("ego", "past"), "pred"], out_keys=[("ego", "route")])
+    keys = dict(forecast="pred", human_future=("peds", "next"), human_future_mask=("peds", "next_valid"))
+    plan_keys = dict(plan=("ego", "route"), robot_future=("ego", "expert"))
+    mle = MLEForecasterLoss(forecaster)
+    mle.set_keys(**keys)
+    nominal = NominalPlannerLoss(planner, forecaster)
+    nominal.set_keys(forecast="pred", **plan_keys)
+    adv = AdvForecasterLoss(forecaster, planner, cost_coeff=1.0, mle_coeff=0.1, objective=objective)
+    adv.set_keys(**keys, **plan_keys)
+    safe = SafePlannerLoss(planner, forecaster, cost_coeff=1.0, mle_coeff=0.1)
+    safe.set_keys(forecast="pred", human_future_mask=("peds", "next_valid"), **plan_keys)
+    f_opt = torch.optim.Adam(list(adv.forecaster_params.flatten_keys().values()), lr=3e-3)
+    p_opt = torch.optim.Adam(list(safe.planner_params.flatten_keys().values()), lr=3e-3)
+    td = _foreign_data()
+    _steps(mle, f_opt, td, 100)  # Algorithm 1: start from the MLE forecaster and the nominal planner
+    _steps(nominal, p_opt, td, 100)
+    return td, adv, safe, f_opt, p_opt
+
+
+@pytest.mark.parametrize("objective", ["paper", "released"])
+def test_game_with_foreign_modules_moves_each_player_the_intended_way(objective):
+    td, adv, safe, f_opt, p_opt = _foreign_game(objective)
+    with torch.no_grad():
+        start = adv(td)
+    assert start["cost_demo"] > 0 and start["cost_plan"] > 0 and start["mse"] < 0.05
+    _steps(adv, f_opt, td, 15)
+    with torch.no_grad():
+        moved = adv(td)
+    if objective == "paper":  # the adversary makes the planner look worse than the demonstrator
+        assert moved["regret"] > start["regret"] + 0.05
+    else:
+        assert moved["regret"] < start["regret"] - 0.05
+    with torch.no_grad():
+        before = safe(td)
+    _steps(safe, p_opt, td, 15)
+    with torch.no_grad():
+        after = safe(td)
+    assert after["cost_plan"] < 0.8 * before["cost_plan"]
+    torch.testing.assert_close(after["cost_demo"], before["cost_demo"])  # forecasts untouched by the planner
