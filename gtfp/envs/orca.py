@@ -1,0 +1,394 @@
+"""Batched ORCA: RVO2 2.0.3's ``Agent::computeNewVelocity`` (no obstacles) for every agent of every
+crowd in one pass of tensor ops.
+
+CrowdNav calls RVO2 once per agent per step from Python; that loop is what makes it slow. Here the
+neighbour search, the ORCA half-planes and RVO2's three linear programs run vectorised over
+``[*batch, agents]``. Only the short loops over the (at most ``max_neighbors``) line index remain,
+because RVO2's incremental LP is sequential in that index.
+
+Fidelity: every arithmetic step uses RVO2's operation order (``v / s`` is ``v * (1 / s)``,
+``1 / time_horizon`` is rounded in the input dtype, ...), so on CPU float32 the result equals
+RVO2's float32 result up to a few ulps. RVO2's choices that matter beyond rounding are kept:
+
+* neighbours are the other active agents with ``dist² < neighbor_dist²`` (strict), the nearest
+  ``max_neighbors`` of them, ORCA lines in ascending ``dist²``; ties go to the lower agent index
+  (RVO2's kd-tree visits agents in index order when there are at most 10 of them, its leaf size;
+  with more agents its visiting order, hence only the order among exactly equidistant
+  neighbours, can differ);
+* a degenerate line (coincident agents with equal velocities, whose unit vector is 0/0 and NaN in
+  RVO2) is ignored, which is what RVO2's NaN comparisons amount to, so outputs stay finite;
+* ``linearProgram1`` treats lines with ``|det| <= 1e-5`` as parallel; ``linearProgram3`` runs only
+  where ``linearProgram2`` failed.
+
+Layout: agents ``[N, R]`` and lines ``[K, N, R]`` keep the big batch dim ``R`` innermost.
+LP1 on a line never depends on the running LP solution (it optimises towards the fixed
+preferred velocity, or a fixed direction in LP3), so the sequential passes only pick among
+candidates computed for all rows at once.
+"""
+from __future__ import annotations
+
+import functools
+
+import torch
+from torch import Tensor
+
+from gtfp._compile import maybe_compile
+
+__all__ = ["orca_velocities"]
+
+_EPSILON = 1e-5  # RVO_EPSILON
+_FLOAT32_INF_BITS = 0x7F800000
+
+
+def orca_velocities(
+    position: Tensor,
+    velocity: Tensor,
+    preferred_velocity: Tensor,
+    radius: Tensor,
+    max_speed: Tensor,
+    *,
+    time_step: float = 0.25,
+    neighbor_dist: float = 10.0,
+    max_neighbors: int = 10,
+    time_horizon: float = 5.0,
+    active: Tensor | None = None,
+) -> Tensor:
+    """New ORCA velocities of all agents, as one RVO2 ``doStep`` would compute them.
+
+    Args:
+        position, velocity, preferred_velocity: ``[*batch, agents, 2]``, float32 or float64
+            (computed in that dtype; RVO2 itself is float32).
+        radius, max_speed: ``[*batch, agents]`` (broadcastable to it).
+        time_step: RVO2's ``timeStep``; only used when two agents already overlap.
+        neighbor_dist, max_neighbors, time_horizon: RVO2's per-agent parameters.
+        active: optional bool ``[*batch, agents]``; inactive agents are nobody's neighbour and
+            their output velocity is exactly 0.
+
+    Returns:
+        ``[*batch, agents, 2]`` new velocities (speed ``<= max_speed`` up to rounding).
+
+    Example:
+        >>> p = torch.tensor([[-1.0, 0.0], [1.0, 0.0]])
+        >>> v = orca_velocities(p, torch.zeros(2, 2), -p, torch.full((2,), 0.3), torch.ones(2))
+        >>> v.shape, bool((v[:, 0].abs() < 1.0).all())
+        (torch.Size([2, 2]), True)
+    """
+    shape, dtype = _check_inputs(position, velocity, preferred_velocity)
+    batch, n = shape[:-2], shape[-2]
+    radius = _broadcast("radius", radius, shape[:-1], dtype, position.device)
+    max_speed = _broadcast("max_speed", max_speed, shape[:-1], dtype, position.device)
+    if active is None:
+        active = torch.ones(shape[:-1], dtype=torch.bool, device=position.device)
+    elif active.dtype != torch.bool:
+        raise ValueError(f"active must be a bool tensor, got {active.dtype}")
+    else:
+        active = _broadcast("active", active, shape[:-1], torch.bool, position.device)
+    if not time_step > 0 or not time_horizon > 0:
+        raise ValueError(f"time_step and time_horizon must be > 0, got {time_step}, {time_horizon}")
+    if not neighbor_dist >= 0:
+        raise ValueError(f"neighbor_dist must be >= 0, got {neighbor_dist}")
+    if int(max_neighbors) != max_neighbors or max_neighbors < 0:
+        raise ValueError(f"max_neighbors must be a non-negative int, got {max_neighbors}")
+
+    rows = batch.numel() if len(batch) else 1
+    if rows * n == 0:
+        return position.new_zeros(shape)
+    k = min(n - 1, int(max_neighbors))
+    inv_time_step, inv_time_horizon, range_sq = _constants(
+        float(time_step), float(time_horizon), float(neighbor_dist), dtype
+    )
+
+    # Agent-major layout [agents, rows]: the big batch dim is innermost, so broadcasting over
+    # lines and agents never runs on tiny inner dimensions.
+    def agent_major(t: Tensor, last: int) -> Tensor:
+        return t.reshape(rows, n, last).permute(2, 1, 0).contiguous()
+
+    px, py = agent_major(position, 2)
+    vx, vy = agent_major(velocity, 2)
+    pvx, pvy = agent_major(preferred_velocity, 2)
+    (r,) = agent_major(radius, 1)
+    (ms,) = agent_major(max_speed, 1)
+    (act,) = agent_major(active, 1)
+    nx, ny, fail_line, lines = _lines_and_lp2(
+        px, py, vx, vy, pvx, pvy, r, ms, act, k, inv_time_step, inv_time_horizon, range_sq
+    )
+    failed = (fail_line < k).reshape(-1)
+    if k > 0 and bool(failed.any()):
+        idx = failed.nonzero().squeeze(1)
+        sub = [t.reshape(k, -1).index_select(1, idx) for t in lines]
+        sub_x, sub_y = _lp3(
+            *sub, ms.reshape(-1).index_select(0, idx), nx.reshape(-1).index_select(0, idx),
+            ny.reshape(-1).index_select(0, idx), fail_line.reshape(-1).index_select(0, idx),
+        )
+        nx = nx.reshape(-1).index_copy(0, idx, sub_x).reshape(n, rows)
+        ny = ny.reshape(-1).index_copy(0, idx, sub_y).reshape(n, rows)
+    zero = torch.zeros((), dtype=dtype, device=position.device)
+    out = torch.stack((_select(act, nx, zero), _select(act, ny, zero)), dim=-1)
+    return out.transpose(0, 1).reshape(shape)
+
+
+def _check_inputs(position: Tensor, velocity: Tensor, preferred_velocity: Tensor):
+    """Shape/dtype of the three ``[*batch, agents, 2]`` inputs, or a ValueError naming the field."""
+    for name, t in (("position", position), ("velocity", velocity),
+                    ("preferred_velocity", preferred_velocity)):
+        if not isinstance(t, Tensor):
+            raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+        if t.dim() < 2 or t.shape[-1] != 2:
+            raise ValueError(f"{name} must have shape [*batch, agents, 2], got {tuple(t.shape)}")
+        if t.dtype not in (torch.float32, torch.float64):
+            raise ValueError(f"{name} must be float32 or float64, got {t.dtype}")
+        if t.shape != position.shape or t.dtype != position.dtype or t.device != position.device:
+            raise ValueError(
+                f"{name} {tuple(t.shape)} {t.dtype} {t.device} does not match position "
+                f"{tuple(position.shape)} {position.dtype} {position.device}"
+            )
+    return position.shape, position.dtype
+
+
+def _broadcast(name: str, t: Tensor, shape: torch.Size, dtype: torch.dtype, device) -> Tensor:
+    """``t`` broadcast to ``[*batch, agents]``, or a ValueError naming the field."""
+    if not isinstance(t, Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dtype != dtype or t.device != device:
+        raise ValueError(f"{name} must be {dtype} on {device}, got {t.dtype} on {t.device}")
+    try:
+        return t.expand(shape)
+    except RuntimeError:
+        raise ValueError(f"{name} of shape {tuple(t.shape)} does not broadcast to {tuple(shape)}")
+
+
+@functools.lru_cache(maxsize=64)
+def _constants(time_step: float, time_horizon: float, neighbor_dist: float, dtype: torch.dtype):
+    """RVO2's ``1/timeStep``, ``1/timeHorizon`` and ``neighborDist²``, rounded in ``dtype``."""
+    one = torch.ones((), dtype=dtype)
+    nd = torch.tensor(neighbor_dist, dtype=dtype)
+    return (
+        float(one / torch.tensor(time_step, dtype=dtype)),
+        float(one / torch.tensor(time_horizon, dtype=dtype)),
+        float(nd * nd),
+    )
+
+
+def _select(cond: Tensor, a: Tensor, b: Tensor) -> Tensor:
+    """``torch.where(cond, a, b)`` for float tensors of one dtype.
+
+    Eager CPU ``where`` is a scalar loop whose branch mispredicts on irregular masks (~8 ns an
+    element, 50x a multiply); there the bits are blended with integer ops instead.
+    """
+    if cond.device.type != "cpu" or torch.compiler.is_compiling():
+        return torch.where(cond, a, b)
+    bits = torch.int32 if a.dtype == torch.float32 else torch.int64
+    ai, bi = a.view(bits), b.view(bits)
+    return (((ai ^ bi) & cond.to(bits).neg_()) ^ bi).view(a.dtype)
+
+
+def _sqrt(x: Tensor) -> Tensor:
+    """Correctly rounded sqrt, as RVO2's ``std::sqrt``; torch's vectorised float32 CPU sqrt is
+    off by one ulp for ~1% of inputs, while the float64 root rounded to float32 is exact."""
+    if x.dtype == torch.float32 and x.device.type == "cpu":
+        return x.double().sqrt().float()
+    return x.sqrt()
+
+
+def _sorting_network(n: int) -> tuple[tuple[int, int], ...]:
+    """Batcher's odd-even merge sort comparators for ``n`` keys (arbitrary ``n``)."""
+    pairs = []
+    p = 1
+    while p < n:
+        k = p
+        while k >= 1:
+            for j in range(k % p, n - k, 2 * k):
+                for i in range(min(k, n - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return tuple(pairs)
+
+
+def _neighbours(px: Tensor, py: Tensor, active: Tensor, k: int, range_sq: float):
+    """RVO2's neighbour lists: index ``[k, N, R]`` of the ``k`` nearest other active agents with
+    ``dist² < range_sq``, ascending ``dist²``, ties to the lower index, and which slots are used.
+
+    A sorting network on ``(dist², index)`` pairs keeps this a fixed sequence of elementwise
+    ops (a ``torch.sort`` over 5 keys per agent costs more than the whole ORCA solve).
+    """
+    n = px.shape[0]
+    m = torch.arange(n - 1, device=px.device).unsqueeze(1)
+    agent = torch.arange(n, device=px.device)
+    other = m + (m >= agent).long()  # [n-1, n]: the others of agent i, in index order
+    ox = px[other] - px
+    oy = py[other] - py
+    dist_sq = ox * ox + oy * oy
+    cand = active[other] & active & (dist_sq < range_sq)
+    inf = torch.full((), float("inf"), dtype=px.dtype, device=px.device)
+    key = _select(cand, dist_sq, inf)
+    other = other.unsqueeze(-1).expand_as(key)
+    network = _sorting_network(n - 1)
+    if key.dtype == torch.float32:
+        # (dist², index) packed into one int64 whose order is lexicographic: the bits of a
+        # non-negative float32 order like the float, and the index fills the low bits.
+        shift = max(1, (n - 1).bit_length())
+        keys = list(((key.view(torch.int32).long() << shift) | other).unbind(0))
+        for a, b in network:
+            keys[a], keys[b] = torch.minimum(keys[a], keys[b]), torch.maximum(keys[a], keys[b])
+        packed = torch.stack(keys[:k])
+        return packed & ((1 << shift) - 1), packed < (_FLOAT32_INF_BITS << shift)
+    keys, idx = list(key.unbind(0)), list(other.unbind(0))
+    for a, b in network:
+        swap = (keys[b] < keys[a]) | ((keys[b] == keys[a]) & (idx[b] < idx[a]))
+        keys[a], keys[b] = torch.where(swap, keys[b], keys[a]), torch.where(swap, keys[a], keys[b])
+        idx[a], idx[b] = torch.where(swap, idx[b], idx[a]), torch.where(swap, idx[a], idx[b])
+    return torch.stack(idx[:k]), torch.stack(keys[:k]) < inf
+
+
+def _lp2(px, py, dx, dy, valid, radius, ox, oy, rx, ry, direction: bool):
+    """RVO2 ``linearProgram2`` from ``(rx, ry)`` over lines ``[L, *S]`` (line index first).
+
+    ``linearProgram1`` on line ``i`` (clipped to the speed circle and to the valid lines before
+    it) optimises towards ``(ox, oy)``: the closest point, or with ``direction`` the extreme
+    along it. Its interval only shrinks, so RVO2's fail-as-soon-as-empty loop is the test on the
+    final bounds. Returns ``(x, y, fail_line)``, ``fail_line = L`` where every line was met.
+    """
+    n_lines = px.shape[0]
+    radius_sq = radius * radius
+    inf = torch.full((), float("inf"), dtype=px.dtype, device=px.device)
+    fail_line = torch.zeros(rx.shape, dtype=torch.long, device=rx.device)
+    stopped = torch.zeros(rx.shape, dtype=torch.bool, device=rx.device)
+    for i in range(n_lines):
+        pxi, pyi, dxi, dyi = px[i], py[i], dx[i], dy[i]
+        dot = pxi * dxi + pyi * dyi
+        disc = (dot * dot + radius_sq) - (pxi * pxi + pyi * pyi)
+        root = _sqrt(disc)
+        t_left = -dot - root
+        t_right = -dot + root
+        fail = disc < 0
+        if i > 0:
+            den = dxi * dy[:i] - dyi * dx[:i]
+            num = dx[:i] * (pyi - py[:i]) - dy[:i] * (pxi - px[:i])
+            parallel = den.abs() <= _EPSILON
+            earlier = valid[:i]
+            fail = fail | (earlier & parallel & (num < 0)).any(0)
+            t = num / den
+            bounds = earlier & ~parallel
+            t_right = torch.minimum(t_right, _select(bounds & (den >= 0), t, inf).amin(0))
+            t_left = torch.maximum(t_left, _select(bounds & (den < 0), t, -inf).amax(0))
+            fail = fail | (t_left > t_right)
+        if direction:
+            t = _select(ox * dxi + oy * dyi > 0, t_right, t_left)
+        else:
+            t = dxi * (ox - pxi) + dyi * (oy - pyi)
+            t = _select(t < t_left, t_left, _select(t > t_right, t_right, t))
+        viol = valid[i] & ~stopped & (dxi * (pyi - ry) - dyi * (pxi - rx) > 0)
+        take = viol & ~fail
+        rx = _select(take, pxi + t * dxi, rx)
+        ry = _select(take, pyi + t * dyi, ry)
+        stopped = stopped | (viol & fail)
+        fail_line = fail_line + (~stopped).long()  # lines passed before the failing one
+    return rx, ry, fail_line
+
+
+def _lines_and_lp2(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k: int,
+                   inv_time_step: float, inv_time_horizon: float, range_sq: float):
+    """ORCA lines ``[k, N, R]`` of ``[N, R]`` agents and RVO2 ``linearProgram2``'s result.
+
+    Returns ``(x, y, fail_line, lines)``: ``fail_line`` ``[N, R]`` is the first line LP2 could not
+    satisfy (``k`` where it succeeded), ``lines = (point_x, point_y, dir_x, dir_y, valid)``.
+    """
+    pref_sq = pvx * pvx + pvy * pvy
+    inv_pref = 1.0 / _sqrt(pref_sq)
+    outside = pref_sq > max_speed * max_speed
+    rx = _select(outside, (pvx * inv_pref) * max_speed, pvx)
+    ry = _select(outside, (pvy * inv_pref) * max_speed, pvy)
+    if k == 0:
+        return rx, ry, torch.zeros_like(px, dtype=torch.long), ()
+
+    order, valid = _neighbours(px, py, active, k, range_sq)
+    n = px.shape[0]
+
+    def neighbour(t: Tensor) -> Tensor:
+        return t.unsqueeze(1).expand(-1, n, -1).gather(0, order)
+
+    rpx = neighbour(px) - px
+    rpy = neighbour(py) - py
+    dist_sq = rpx * rpx + rpy * rpy
+    rvx = vx - neighbour(vx)
+    rvy = vy - neighbour(vy)
+    comb = radius + neighbour(radius)
+    comb_sq = comb * comb
+
+    # Cut-off circle (time horizon) or, when already overlapping, the circle of one time step.
+    apart = dist_sq > comb_sq
+    inv_t = _select(apart, rvx.new_full((), inv_time_horizon), rvx.new_full((), inv_time_step))
+    wx = rvx - inv_t * rpx
+    wy = rvy - inv_t * rpy
+    w_sq = wx * wx + wy * wy
+    dot1 = wx * rpx + wy * rpy
+    circle = ~apart | ((dot1 < 0) & (dot1 * dot1 > comb_sq * w_sq))
+    w_len = _sqrt(w_sq)
+    inv_w = 1.0 / w_len
+    ux, uy = wx * inv_w, wy * inv_w
+    circ_u = comb * inv_t - w_len
+    valid = valid & (apart | (w_len > 0))  # 0/0 in RVO2: a NaN line its comparisons ignore
+
+    # Legs of the velocity-obstacle cone.
+    leg = _sqrt(dist_sq - comb_sq)
+    left = (rpx * wy - rpy * wx) > 0
+    side_r = _select(left, comb, -comb)
+    inv_d = 1.0 / dist_sq
+    lx = (rpx * leg - rpy * side_r) * inv_d
+    ly = (rpx * side_r + rpy * leg) * inv_d
+    lx, ly = _select(left, lx, -lx), _select(left, ly, -ly)
+    dot2 = rvx * lx + rvy * ly
+
+    dx = _select(circle, uy, lx)
+    dy = _select(circle, -ux, ly)
+    lpx = vx + 0.5 * _select(circle, circ_u * ux, dot2 * lx - rvx)
+    lpy = vy + 0.5 * _select(circle, circ_u * uy, dot2 * ly - rvy)
+    rx, ry, fail_line = _lp2(lpx, lpy, dx, dy, valid, max_speed, pvx, pvy, rx, ry, direction=False)
+    return rx, ry, fail_line, (lpx, lpy, dx, dy, valid)
+
+
+def _lp3(px, py, dx, dy, valid, max_speed, rx, ry, fail_line):
+    """RVO2 ``linearProgram3`` for ``[M]`` agents whose LP2 failed, lines ``[K, M]``.
+
+    For every line ``i`` the projected LP (lines ``j < i`` projected onto line ``i``, laid out
+    ``[j, i, M]``, optimising the direction perpendicular to line ``i``) is solved up front: it
+    does not depend on the running result. The pass over ``i`` then only takes those solutions
+    where line ``i`` is violated by more than the running distance.
+    """
+    k = px.shape[0]
+    dxi, dyi, dxj, dyj = dx.unsqueeze(0), dy.unsqueeze(0), dx.unsqueeze(1), dy.unsqueeze(1)
+    pxi, pyi, pxj, pyj = px.unsqueeze(0), py.unsqueeze(0), px.unsqueeze(1), py.unsqueeze(1)
+    den = dxi * dyj - dyi * dxj
+    parallel = den.abs() <= _EPSILON
+    t = (dxj * (pyi - pyj) - dyj * (pxi - pxj)) / den
+    qx = _select(parallel, 0.5 * (pxi + pxj), pxi + t * dxi)
+    qy = _select(parallel, 0.5 * (pyi + pyj), pyi + t * dyi)
+    ex, ey = dxj - dxi, dyj - dyi
+    inv_e = 1.0 / _sqrt(ex * ex + ey * ey)
+    ex, ey = ex * inv_e, ey * inv_e
+    lower = torch.ones(k, k, dtype=torch.bool, device=px.device).triu(1).unsqueeze(-1)  # j < i
+    qvalid = valid.unsqueeze(1) & lower & ~(parallel & ((dxi * dxj + dyi * dyj) > 0))
+
+    ox, oy = -dy, dx  # [i, M]
+    ms = max_speed.unsqueeze(0)
+    sx, sy, proj_fail = _lp2(
+        qx[:-1], qy[:-1], ex[:-1], ey[:-1], qvalid[:-1], ms, ox, oy, ox * ms, oy * ms,
+        direction=True,
+    )
+    broke = proj_fail < k - 1
+
+    distance = torch.zeros_like(rx)
+    for i in range(k):
+        pxi, pyi, dxi, dyi = px[i], py[i], dx[i], dy[i]
+        cond = valid[i] & (fail_line <= i) & ((dxi * (pyi - ry) - dyi * (pxi - rx)) > distance)
+        take = cond & ~broke[i]
+        rx = _select(take, sx[i], rx)
+        ry = _select(take, sy[i], ry)
+        distance = _select(cond, dxi * (pyi - ry) - dyi * (pxi - rx), distance)
+    return rx, ry
+
+
+_lines_and_lp2 = maybe_compile(_lines_and_lp2)
+_lp3 = maybe_compile(_lp3, dynamic=True)

@@ -1,0 +1,422 @@
+"""The batched CrowdNav env and the ORCA / linear robot baselines against CrowdNav's behaviour.
+
+References: the test vectors and ORCA-robot numbers measured on the unmodified CrowdNav code
+(``crowdnav.md`` §2.5, §5.3), and pyrvo (RVO2 2.0.3, bit-equal to Python-RVO2) driven the way
+CrowdNav drives it, one simulator per agent.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pyrvo
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from gtfp.envs import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
+from gtfp.envs.crowd_nav import sample_scenes
+from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
+
+FAR = [(10.0 + 2 * i, 10.0) for i in range(5)]
+"""Human spots beyond reach of the robot's course; a human whose goal is its start stands still."""
+
+
+def _cases(positions, goals=None, n_envs=1) -> TensorDict:
+    """A ``[n_envs]`` cases TensorDict with the same hand-placed humans in every row."""
+    pos = torch.tensor(positions, dtype=torch.float64).expand(n_envs, -1, 2)
+    goal = pos if goals is None else torch.tensor(goals, dtype=torch.float64).expand(n_envs, -1, 2)
+    return TensorDict({("humans", "position"): pos.clone(), ("humans", "goal"): goal.clone()}, [n_envs])
+
+
+def _act(td, action) -> TensorDict:
+    pos = td["robot", "position"]
+    td["robot", "action"] = torch.as_tensor(action, dtype=pos.dtype).expand_as(pos).clone()
+    return td
+
+
+# ----------------------------------------------------------------------------- pyrvo references
+
+
+def _rvo_step(agents, time_step=0.25):
+    """One RVO2 step; ``agents`` is a list of ``(pos, vel, pref, radius, max_speed)``; agent 0's velocity."""
+    sim = pyrvo.RVOSimulator(time_step, 10, 10, 5, 5, 0.3, 1)
+    for pos, vel, _, radius, max_speed in agents:
+        sim.add_agent(tuple(pos), 10, 10, 5, 5, radius, max_speed, tuple(vel))
+    for i, (_, _, pref, _, _) in enumerate(agents):
+        sim.set_agent_pref_velocity(i, tuple(pref))
+    sim.do_step()
+    return np.array(sim.get_agent_velocity(0).to_tuple())
+
+
+def _pref(pos, goal):
+    d = np.asarray(goal, float) - np.asarray(pos, float)
+    s = np.linalg.norm(d)
+    return d / s if s > 1 else d
+
+
+def _crowdnav_human_velocities(td, k, visible):
+    """CrowdNav's loop for scene ``k``: one RVO2 sim per human (self first, the others, the robot last if visible)."""
+    hp, hv, hg = (td["humans", key][k].double().numpy() for key in ("position", "velocity", "goal"))
+    hr, hs = td["humans", "radius"][k, :, 0].double().numpy(), td["humans", "v_pref"][k, :, 0].double().numpy()
+    rp, rv = (td["robot", key][k].double().numpy() for key in ("position", "velocity"))
+    rr = float(td["robot", "radius"][k])
+    out = []
+    for i in range(len(hp)):
+        agents = [(hp[i], hv[i], _pref(hp[i], hg[i]), hr[i] + 0.01, hs[i])]
+        agents += [(hp[j], hv[j], (0, 0), hr[j] + 0.01, 1.0) for j in range(len(hp)) if j != i]
+        if visible:
+            agents.append((rp, rv, (0, 0), rr + 0.01, 1.0))
+        out.append(_rvo_step(agents))
+    return np.stack(out)
+
+
+def _crowdnav_robot_velocity(td, k, safety):
+    """CrowdNav's ORCA robot for scene ``k``: self at index 0 with ``v_pref``, humans after it."""
+    get = lambda g, key: td[g, key][k].double().numpy()  # noqa: E731
+    agents = [(get("robot", "position"), get("robot", "velocity"), _pref(get("robot", "position"), get("robot", "goal")),
+               float(td["robot", "radius"][k]) + 0.01 + safety, float(td["robot", "v_pref"][k]))]
+    agents += [(p, v, (0, 0), float(r) + 0.01 + safety, 1.0) for p, v, r in
+               zip(get("humans", "position"), get("humans", "velocity"), get("humans", "radius")[:, 0])]
+    return _rvo_step(agents)
+
+
+# ----------------------------------------------------------------------------- fixed cases
+
+
+def test_crowdnav_cases_reproduce_the_reference_vectors():
+    test = crowdnav_cases("circle_crossing", "test", 2)
+    expected0 = [(-2.662556, -2.837985), (-3.602511, 0.158978), (3.767053, 0.745156),
+                 (1.887199, -3.111199), (-3.434023, 2.751288)]
+    np.testing.assert_allclose(test["humans", "position"][0].numpy(), expected0, atol=5e-7)
+    np.testing.assert_allclose(test["humans", "goal"][0].numpy(), -np.array(expected0), atol=5e-7)
+    np.testing.assert_allclose(test["humans", "position"][1, :2].numpy(),
+                               [(-1.618984, 3.448980), (-4.101756, 1.387031)], atol=5e-7)
+    assert test["seed"].tolist() == [1000, 1001]
+    for phase, first in (("val", (-3.598146, -1.104910)), ("train", (-3.549225, -1.726430))):
+        np.testing.assert_allclose(crowdnav_cases("circle_crossing", phase, 1)["humans", "position"][0, 0].numpy(), first, atol=5e-7)
+    assert crowdnav_cases(phase="test").batch_size == torch.Size([500])
+    assert crowdnav_cases(phase="val").batch_size == torch.Size([100])
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(phase="dev"), "phase"), (dict(scenario="mixed"), "scenario"), (dict(phase="val", count=101), "count"),
+    (dict(phase="train"), "count"),
+])
+def test_crowdnav_cases_rejects_bad_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        crowdnav_cases(**kwargs)
+
+
+# ----------------------------------------------------------------------------- config
+
+
+@pytest.mark.parametrize("field, value", [
+    ("time_step", 0.0), ("time_limit", 1.0), ("human_num", 0), ("human_num", 2.5), ("human_radius", -0.3),
+    ("robot_v_pref", float("nan")), ("scenario", "mixed"), ("circle_radius", 0), ("robot_start", (0.0,)),
+    ("robot_goal", "up"), ("discomfort_dist", -0.1), ("max_neighbors", 0), ("time_horizon", 0.0),
+    ("robot_visible", 1), ("collision_penalty", float("inf")),
+])
+def test_config_rejects_invalid_values_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=f"CrowdNavConfig.{field}"):
+        CrowdNavConfig(**{field: value})
+
+
+def test_config_from_dict_and_yaml(tmp_path):
+    assert CrowdNavConfig.from_dict({"human_num": 3}).human_num == 3
+    with pytest.raises(ValueError, match="humans_num"):
+        CrowdNavConfig.from_dict({"humans_num": 3})
+    path = tmp_path / "env.yaml"
+    path.write_text("scenario: square_crossing\nrobot_visible: true\n")
+    cfg = CrowdNavConfig.from_yaml(path)
+    assert (cfg.scenario, cfg.robot_visible) == ("square_crossing", True)
+    path.write_text("time_step: -1\n")
+    with pytest.raises(ValueError, match="env.yaml.*time_step"):
+        CrowdNavConfig.from_yaml(path)
+
+
+# ----------------------------------------------------------------------------- TorchRL contract
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("config", [CrowdNavConfig(),
+                                    CrowdNavConfig(scenario="square_crossing", robot_visible=True, human_num=3)])
+def test_check_env_specs(config, dtype):
+    env = CrowdNavEnv(config, num_envs=3, seed=0, dtype=dtype)
+    check_env_specs(env)
+    td = env.reset()
+    assert td["humans", "next_velocity"].shape == (3, config.human_num, 2)
+    assert td["humans", "position"].dtype == dtype and td["step_count"].dtype == torch.int64
+
+
+def test_env_rejects_bad_arguments():
+    with pytest.raises(ValueError, match="num_envs"):
+        CrowdNavEnv(num_envs=0)
+    with pytest.raises(ValueError, match="dtype"):
+        CrowdNavEnv(dtype=torch.float16)
+    env = CrowdNavEnv(num_envs=2, seed=0)
+    with pytest.raises(ValueError, match=r"batch \[2\]"):
+        env.reset(cases=crowdnav_cases(count=3))
+    with pytest.raises(ValueError, match="goal"):
+        env.reset(cases=crowdnav_cases(count=2).exclude(("humans", "goal")))
+
+
+def test_partial_reset_leaves_other_envs_untouched():
+    env = CrowdNavEnv(num_envs=4, seed=1)
+    td = env.reset()
+    for _ in range(3):
+        td = env.step(_act(td, [0.0, 1.0]))["next"]
+    before = td.clone()
+    td["_reset"] = torch.tensor([[False], [True], [False], [True]])
+    after = env.reset(td)
+    keep, redo = torch.tensor([0, 2]), torch.tensor([1, 3])
+    assert (after[keep] == before[keep].select(*after.keys(True, True))).all()
+    assert (after["step_count"][redo] == 0).all()
+    assert not torch.equal(after["humans", "position"][redo], before["humans", "position"][redo])
+    nxt = env.step(_act(after, [0.0, 1.0]))["next"]  # the state the env continues from is the merged one
+    assert nxt["step_count"].squeeze(-1).tolist() == [4, 1, 4, 1]
+    torch.testing.assert_close(nxt["robot", "position"][keep], before["robot", "position"][keep] + torch.tensor([0.0, 0.25]))
+
+
+def test_partial_reset_onto_cases_reads_only_the_rows_being_reset():
+    env = CrowdNavEnv(num_envs=3, seed=0, dtype=torch.float64)
+    td = env.reset()
+    cases = crowdnav_cases(count=3)
+    td["_reset"] = torch.tensor([[False], [True], [False]])
+    out = env.reset(td, cases=cases)
+    assert torch.equal(out["humans", "position"][1], cases["humans", "position"][1])
+    assert torch.equal(out["humans", "position"][[0, 2]], td["humans", "position"][[0, 2]])
+
+
+def test_terminal_observations_survive_auto_reset_in_rollouts():
+    env = CrowdNavEnv(num_envs=8, seed=3)
+    r = env.rollout(60, ORCARobotPolicy(), break_when_any_done=False)
+    done = r["next", "done"].squeeze(-1)
+    assert done.any()
+    assert (r["next", "event"].squeeze(-1)[done] != 0).all()  # the terminal step's own state, not the reset one
+    after = torch.zeros_like(done)
+    after[:, 1:] = done[:, :-1]
+    assert (r["step_count"].squeeze(-1)[after] == 0).all()  # and the next step starts a fresh episode
+
+
+# ----------------------------------------------------------------------------- seeding
+
+
+def test_same_seed_same_episodes_independent_of_other_envs_resets():
+    a, b = CrowdNavEnv(num_envs=3, seed=7), CrowdNavEnv(num_envs=3, seed=7)
+    first_a, first_b = a.reset(), b.reset()
+    assert torch.equal(first_a["humans", "position"], first_b["humans", "position"])
+    assert not torch.equal(first_a["humans", "position"][0], first_a["humans", "position"][1])
+    # env 0 of `a` is reset twice alone, env 0 of `b` twice together with the others: same episodes
+    only0 = first_a.clone().set("_reset", torch.tensor([[True], [False], [False]]))
+    a.reset(only0.clone())
+    second_a = a.reset(only0.clone())
+    b.reset()
+    second_b = b.reset()
+    assert torch.equal(second_a["humans", "position"][0], second_b["humans", "position"][0])
+    assert torch.equal(second_a["humans", "position"][1:], first_a["humans", "position"][1:])
+    assert not torch.equal(second_b["humans", "position"][1], first_b["humans", "position"][1])
+    c = CrowdNavEnv(num_envs=3, seed=8)
+    assert not torch.equal(c.reset()["humans", "position"], first_a["humans", "position"])
+    c.set_seed(7)
+    assert torch.equal(c.reset()["humans", "position"], first_a["humans", "position"])
+
+
+# ----------------------------------------------------------------------------- training scenes
+
+
+@settings(max_examples=15, deadline=None)
+@given(seed=st.integers(0, 2**63 - 1), episode=st.integers(0, 2**40), square=st.booleans(), randomize=st.booleans())
+def test_sampled_scenes_obey_crowdnav_rejection_rules(seed, episode, square, randomize):
+    cfg = CrowdNavConfig(scenario="square_crossing" if square else "circle_crossing", randomize_attributes=randomize)
+    m = 64
+    s = sample_scenes(cfg, seed, torch.arange(m), torch.full((m,), episode))
+    pos = torch.cat([torch.tensor(cfg.robot_start, dtype=torch.float64).expand(m, 1, 2), s["position"]], 1)
+    goal = torch.cat([torch.tensor(cfg.robot_goal, dtype=torch.float64).expand(m, 1, 2), s["goal"]], 1)
+    r = torch.cat([torch.full((m, 1), cfg.robot_radius, dtype=torch.float64), s["radius"][..., 0]], 1)
+    need = r[:, :, None] + r[:, None, :] + cfg.discomfort_dist
+    apart = ~torch.eye(6, dtype=torch.bool)
+    assert ((pos[:, :, None] - pos[:, None]).norm(dim=-1) >= need)[:, apart].all()
+    assert ((goal[:, :, None] - goal[:, None]).norm(dim=-1) >= need)[:, apart].all()
+    if square:
+        assert ((s["position"][..., 0] > 0) != (s["goal"][..., 0] > 0)).all()  # goal on the other side
+        assert (s["position"].abs() <= cfg.square_width / 2).all()
+    else:  # starts are also kept off every earlier agent's goal (with goal = -start, off every goal)
+        assert torch.equal(s["goal"], -s["position"])
+        assert ((pos[:, :, None] - goal[:, None]).norm(dim=-1) >= need)[:, apart].all()
+        off_ring = (s["position"].norm(dim=-1) - cfg.circle_radius).abs()  # noise is U(-0.5, 0.5) * v_pref per axis
+        assert (off_ring <= 0.5 * s["v_pref"][..., 0] * 2**0.5).all()
+    if randomize:
+        assert ((s["radius"] >= 0.3) & (s["radius"] < 0.5)).all() and ((s["v_pref"] >= 0.5) & (s["v_pref"] < 1.5)).all()
+    else:
+        assert (s["radius"] == cfg.human_radius).all() and (s["v_pref"] == cfg.human_v_pref).all()
+
+
+def _ks(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Two-sample Kolmogorov-Smirnov statistic."""
+    grid = torch.cat([a, b]).sort().values
+    cdf = lambda x: torch.searchsorted(x.sort().values, grid, right=True) / x.numel()  # noqa: E731
+    return float((cdf(a) - cdf(b)).abs().max())
+
+
+@pytest.mark.parametrize("scenario", ["circle_crossing", "square_crossing"])
+def test_sampled_scenes_follow_crowdnav_distribution(scenario):
+    """Torch training scenes vs CrowdNav's own generator: per-human start angle/x and the crowding."""
+    cfg = CrowdNavConfig(scenario=scenario)
+    ref = crowdnav_cases(scenario, "train", 1500, config=cfg)
+    ours = sample_scenes(cfg, 11, torch.arange(3000), torch.zeros(3000, dtype=torch.int64))
+    crit = 1.95 * ((1500 + 3000) / (1500 * 3000)) ** 0.5  # alpha = 0.001
+    for name, stat in [
+        ("angle", lambda p, g: torch.atan2(p[..., 1], p[..., 0])),
+        ("x", lambda p, g: p[..., 0]),
+        ("goal y", lambda p, g: g[..., 1]),
+        ("nearest start", lambda p, g: ((p[:, :, None] - p[:, None]).norm(dim=-1) + 1e9 * torch.eye(p.shape[1])).amin(-1)),
+    ]:
+        a, b = stat(ref["humans", "position"], ref["humans", "goal"]), stat(ours["position"], ours["goal"])
+        for h in (0, cfg.human_num - 1):  # the first human and the most constrained one
+            assert _ks(a[:, h], b[:, h]) < crit, (name, h)
+
+
+# ----------------------------------------------------------------------------- step semantics
+
+
+def test_collision_check_is_continuous_over_the_step():
+    """Both ends of the step are clear (0.603 m centre distance, 0.6 needed) but the path grazes the human."""
+    cfg = CrowdNavConfig(robot_start=(0.0, 0.0), robot_goal=(5.0, 5.0))
+    env = CrowdNavEnv(cfg, num_envs=2, dtype=torch.float64)
+    td = env.reset(cases=_cases([(0.125, 0.59)] + FAR[1:], n_envs=2))
+    td["robot", "action"] = torch.tensor([[1.0, 0.0], [-1.0, 0.0]], dtype=torch.float64)
+    out = env.step(td)["next"]
+    assert out["event"].squeeze(-1).tolist() == [2, 0]
+    assert out["reward"][0].item() == -0.25 and out["done"].squeeze(-1).tolist() == [True, False]
+    start_clearance = (0.125**2 + 0.59**2) ** 0.5 - 0.6
+    assert out["dmin"][1].item() == pytest.approx(start_clearance)  # moving away: closest at the start
+    assert out["reward"][1].item() == pytest.approx((start_clearance - 0.2) * 0.5 * 0.25)
+    torch.testing.assert_close(out["robot", "position"][0], torch.tensor([0.25, 0.0], dtype=torch.float64))  # moved anyway
+
+
+def test_standing_robot_times_out_after_97_steps_and_timeout_beats_goal():
+    cfg = CrowdNavConfig(robot_start=(0.0, 3.5), robot_goal=(0.0, 4.0))
+    env = CrowdNavEnv(cfg, num_envs=1)
+    td = env.reset(cases=_cases(FAR))
+    events = []
+    for t in range(97):
+        td = env.step(_act(td, [0.0, 1.0] if t == 96 else [0.0, 0.0]))  # step 97 would end inside the goal
+        events.append(int(td["next", "event"]))
+        td = td["next"]
+    assert events[:96] == [0] * 96 and events[96] == 3
+    assert td["truncated"].item() and td["done"].item() and not td["terminated"].item()
+    assert td["reward"].item() == 0 and td["step_count"].item() == 97
+
+
+def test_straight_run_reaches_the_goal_in_31_steps():
+    env = CrowdNavEnv(num_envs=2, dtype=torch.float64)
+    r = env.rollout(100, LinearRobotPolicy(), tensordict=env.reset(cases=_cases(FAR, n_envs=2)), auto_reset=False)
+    assert r.shape == (2, 31)
+    last = r[:, -1]["next"]
+    assert (last["event"] == 1).all() and (last["reward"] == 1).all() and last["terminated"].all()
+    assert (r["next", "reward"][:, :-1] == 0).all()
+
+
+def test_discomfort_penalty_and_dmin():
+    env = CrowdNavEnv(num_envs=1, dtype=torch.float64)
+    td = env.reset(cases=_cases([(0.7, -4.0)] + FAR[1:]))  # 0.1 m clearance, standing still
+    for _ in range(3):
+        td = env.step(_act(td, [0.0, 0.0]))["next"]
+        assert td["dmin"].item() == pytest.approx(0.1)
+        assert td["reward"].item() == pytest.approx((0.1 - 0.2) * 0.5 * 0.25)
+        assert td["event"].item() == 0
+
+
+def test_collision_beats_goal_on_the_same_step():
+    cfg = CrowdNavConfig(robot_start=(0.0, 3.8), robot_goal=(0.0, 4.0))
+    env = CrowdNavEnv(cfg, num_envs=1, dtype=torch.float64)
+    td = env.reset(cases=_cases([(0.0, 4.61)] + FAR[1:]))  # 0.81 apart; the step to the goal hits it
+    out = env.step(_act(td, [0.0, 1.0]))["next"]
+    assert out["event"].item() == 2
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 2**32), visible=st.booleans(), square=st.booleans())
+def test_dynamics_match_crowdnav_loop(seed, visible, square):
+    """Random actions on random scenes: humans move by the pre-step ORCA velocities (same for any robot
+    action), those equal CrowdNav's one-RVO2-sim-per-human loop, and dmin uses the humans' old velocity."""
+    cfg = CrowdNavConfig(robot_visible=visible, scenario="square_crossing" if square else "circle_crossing")
+    env = CrowdNavEnv(cfg, num_envs=4, seed=seed, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(seed)
+    td = env.reset()
+    for _ in range(6):
+        for k in range(4):
+            np.testing.assert_allclose(td["humans", "next_velocity"][k].numpy(),
+                                       _crowdnav_human_velocities(td, k, visible), atol=1e-5)
+        action = (torch.rand(4, 2, generator=gen, dtype=torch.float64) - 0.5) * 1.4
+        td["robot", "action"] = action
+        out = env.step(td)["next"]
+        torch.testing.assert_close(out["humans", "position"], td["humans", "position"] + 0.25 * td["humans", "next_velocity"])
+        torch.testing.assert_close(out["humans", "velocity"], td["humans", "next_velocity"])
+        torch.testing.assert_close(out["robot", "position"], td["robot", "position"] + 0.25 * action)
+        rel = (td["humans", "position"] - td["robot", "position"][:, None]).numpy()
+        vel = (td["humans", "velocity"] - action[:, None]).numpy()
+        for k in range(4):
+            clear = [_segment_origin_distance(p, p + v * 0.25) - 0.6 for p, v in zip(rel[k], vel[k])]
+            assert out["dmin"][k].item() == pytest.approx(min(clear), abs=1e-12)
+        td = out
+        if out["done"].any():
+            break
+
+
+def _segment_origin_distance(a, b):
+    d = b - a
+    if not d.any():
+        return float(np.linalg.norm(a))
+    u = min(max(-(a @ d) / (d @ d), 0.0), 1.0)
+    return float(np.linalg.norm(a + u * d))
+
+
+# ----------------------------------------------------------------------------- robot baselines
+
+
+@pytest.mark.parametrize("safety", [0.0, 0.15])
+def test_orca_robot_policy_matches_crowdnav_orca(safety):
+    env = CrowdNavEnv(num_envs=6, seed=4, dtype=torch.float64)
+    policy = ORCARobotPolicy(safety)
+    td = env.reset()
+    for _ in range(8):
+        td = policy(td)
+        for k in range(6):
+            np.testing.assert_allclose(td["robot", "action"][k].numpy(), _crowdnav_robot_velocity(td, k, safety), atol=1e-5)
+        td = env.step_and_maybe_reset(td)[1]
+
+
+def test_orca_policy_rejects_negative_safety_space():
+    with pytest.raises(ValueError, match="safety_space"):
+        ORCARobotPolicy(-0.1)
+
+
+def test_first_step_human_velocities_of_test_case_0():
+    env = CrowdNavEnv(num_envs=1)
+    td = env.reset(cases=crowdnav_cases(count=1))
+    expected = [(0.418247, 0.395376), (0.678502, 0.011577), (-0.673043, -0.080211),
+                (-0.331984, 0.570130), (0.644746, -0.240101)]
+    np.testing.assert_allclose(td["humans", "next_velocity"][0].numpy(), expected, atol=2e-6)
+    out = env.step(_act(td, [0.0, 0.0]))["next"]
+    np.testing.assert_allclose(out["humans", "velocity"][0].numpy(), expected, atol=2e-6)
+
+
+def test_orca_robot_parity_on_the_500_test_cases():
+    """CrowdNav's ORCA row (invisible, circle crossing, safety 0): 0.43 / 0.57 / 10.86 s, timeouts 118, 168, 224."""
+    cases = crowdnav_cases("circle_crossing", "test")
+    env = CrowdNavEnv(num_envs=500)
+    r = env.rollout(100, ORCARobotPolicy(), tensordict=env.reset(cases=cases), auto_reset=False,
+                    break_when_any_done=False, break_when_all_done=True)
+    done = r["next", "done"].squeeze(-1)
+    assert done.any(-1).all()
+    end = done.to(torch.int8).argmax(-1)
+    rows = torch.arange(500)
+    event = r["next", "event"].squeeze(-1)[rows, end]
+    nav_time = r["next", "step_count"].squeeze(-1)[rows, end][event == 1].double() * 0.25
+    assert round((event == 1).double().mean().item(), 2) == 0.43
+    assert round((event == 2).double().mean().item(), 2) == 0.57
+    assert (event == 3).nonzero().squeeze(-1).tolist() == [118, 168, 224]
+    assert round(nav_time.mean().item(), 2) == 10.86
