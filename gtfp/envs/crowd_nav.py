@@ -55,7 +55,15 @@ from gtfp._compile import compile_enabled
 from gtfp.envs.orca import orca_velocities
 from gtfp.envs.outcome import RUNNING, TIMEOUT, step_outcome
 
-__all__ = ["CrowdNavConfig", "CrowdNavEnv", "crowdnav_cases", "orca_inputs", "preferred_velocity", "sample_scenes"]
+__all__ = [
+    "CrowdNavConfig",
+    "CrowdNavEnv",
+    "crowdnav_cases",
+    "orca_inputs",
+    "preferred_velocity",
+    "robot_orca_action",
+    "sample_scenes",
+]
 
 SCENARIOS = ("circle_crossing", "square_crossing")
 PHASES = {"val": (0, 100), "test": (1000, 500), "train": (2000, 2**32 - 1 - 2000)}
@@ -179,6 +187,23 @@ def orca_inputs(position: Tensor, velocity: Tensor, goal: Tensor, radius: Tensor
     padded = radius.squeeze(-1).to(torch.float64) + ORCA_RADIUS_PAD + safety_space
     f32 = torch.float32
     return position.to(f32), velocity.to(f32), pref.to(f32), padded.to(f32), v_pref.squeeze(-1).to(f32)
+
+
+def robot_orca_action(tensordict: TensorDictBase, safety_space: float = 0.0, **orca: float) -> Tensor:
+    """CrowdNav's ORCA robot: agent 0 of one RVO2 step over ``[robot] + humans``, ``[*B, 2]``.
+
+    The robot sees the humans' positions and current velocities. Every radius is
+    ``r + 0.01 + safety_space``, the robot's maxSpeed is its ``v_pref`` and its preferred
+    velocity is ``g - p`` clipped to unit length; the humans' preferred velocities do not affect
+    agent 0, so they are set to zero. ``orca`` takes :func:`orca_velocities`' keyword arguments.
+    """
+    names = ("position", "velocity", "goal", "radius", "v_pref")
+    robot = {k: tensordict.get(("robot", k)).unsqueeze(-2) for k in names}
+    humans = {k: tensordict.get(("humans", k)) for k in names if k != "goal"}
+    humans["goal"] = humans["position"]
+    agents = [torch.cat([robot[k], humans[k]], dim=-2) for k in names]
+    velocity = orca_velocities(*orca_inputs(*agents, safety_space=safety_space), **orca)
+    return velocity[..., 0, :].to(robot["position"].dtype)
 
 
 def _human_next_velocity(robot: dict[str, Tensor], humans: dict[str, Tensor], *, robot_visible: bool,
@@ -664,9 +689,6 @@ class CrowdNavEnv(EnvBase):
 
 def _demo(argv: list[str] | None = None) -> None:
     """One episode of CrowdNav test case ``--case`` with the ORCA robot; optionally an animation."""
-    # The demo composes an env with a robot policy from the layer above; only this entry point does.
-    from gtfp.modules.robot_policies import ORCARobotPolicy
-
     parser = argparse.ArgumentParser(prog="python -m gtfp.envs.crowd_nav", description=_demo.__doc__)
     parser.add_argument("--render", type=Path, default=None, help="write the episode to this .gif/.mp4")
     parser.add_argument("--case", type=int, default=0, help="CrowdNav test case index (seed 1000 + case)")
@@ -675,7 +697,10 @@ def _demo(argv: list[str] | None = None) -> None:
     config = CrowdNavConfig()
     cases = crowdnav_cases(config.scenario, "test", args.case + 1, config=config)[args.case : args.case + 1]
     env = CrowdNavEnv(config, dtype=torch.float64)
-    policy = ORCARobotPolicy(args.safety_space, time_step=config.time_step)
+
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        return td.set(("robot", "action"), robot_orca_action(td, args.safety_space, **_orca_params(config)))
+
     rollout = env.rollout(100, policy, auto_reset=False, tensordict=env.reset(cases=cases))
     last = rollout[0, -1]["next"]
     names = {0: "running", 1: "success", 2: "collision", 3: "timeout"}

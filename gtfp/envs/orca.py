@@ -7,8 +7,9 @@ neighbour search, the ORCA half-planes and RVO2's three linear programs run vect
 because RVO2's incremental LP is sequential in that index.
 
 Fidelity: every arithmetic step uses RVO2's operation order (``v / s`` is ``v * (1 / s)``,
-``1 / time_horizon`` is rounded in the input dtype, ...), so on CPU float32 the result equals
-RVO2's float32 result up to a few ulps. RVO2's choices that matter beyond rounding are kept:
+``1 / time_horizon`` is rounded in the input dtype, sqrt correctly rounded, ...), so on CPU
+float32, eager or compiled, the result is bit-equal to RVO2's on all scenes tested. RVO2's
+choices that matter beyond rounding are kept:
 
 * neighbours are the other active agents with ``dist² < neighbor_dist²`` (strict), the nearest
   ``max_neighbors`` of them, ORCA lines in ascending ``dist²``; ties go to the lower agent index
@@ -65,7 +66,9 @@ def orca_velocities(
             their output velocity is exactly 0.
 
     Returns:
-        ``[*batch, agents, 2]`` new velocities (speed ``<= max_speed`` up to rounding).
+        ``[*batch, agents, 2]`` new velocities. Their speed is at most ``max_speed`` except
+        where RVO2 itself overshoots: its float32 LP1 loses precision on far-away points of
+        nearly parallel lines (seen in LP3 with coincident agents), reproduced here.
 
     Example:
         >>> p = torch.tensor([[-1.0, 0.0], [1.0, 0.0]])
@@ -79,10 +82,7 @@ def orca_velocities(
     max_speed = _broadcast("max_speed", max_speed, shape[:-1], dtype, position.device)
     if active is None:
         active = torch.ones(shape[:-1], dtype=torch.bool, device=position.device)
-    elif active.dtype != torch.bool:
-        raise ValueError(f"active must be a bool tensor, got {active.dtype}")
-    else:
-        active = _broadcast("active", active, shape[:-1], torch.bool, position.device)
+    active = _broadcast("active", active, shape[:-1], torch.bool, position.device)
     if not time_step > 0 or not time_horizon > 0:
         raise ValueError(f"time_step and time_horizon must be > 0, got {time_step}, {time_horizon}")
     if not neighbor_dist >= 0:
@@ -90,7 +90,7 @@ def orca_velocities(
     if int(max_neighbors) != max_neighbors or max_neighbors < 0:
         raise ValueError(f"max_neighbors must be a non-negative int, got {max_neighbors}")
 
-    rows = batch.numel() if len(batch) else 1
+    rows = batch.numel()
     if rows * n == 0:
         return position.new_zeros(shape)
     k = min(n - 1, int(max_neighbors))
@@ -98,33 +98,25 @@ def orca_velocities(
         float(time_step), float(time_horizon), float(neighbor_dist), dtype
     )
 
-    # Agent-major layout [agents, rows]: the big batch dim is innermost, so broadcasting over
-    # lines and agents never runs on tiny inner dimensions.
+    # Agent-major layout [agents, rows]: the big batch dim innermost, so broadcasting over lines
+    # and agents never runs along tiny inner dims (copied here: strided reads inside the
+    # compiled kernel would not vectorise).
     def agent_major(t: Tensor, last: int) -> Tensor:
         return t.reshape(rows, n, last).permute(2, 1, 0).contiguous()
 
-    px, py = agent_major(position, 2)
-    vx, vy = agent_major(velocity, 2)
-    pvx, pvy = agent_major(preferred_velocity, 2)
-    (r,) = agent_major(radius, 1)
-    (ms,) = agent_major(max_speed, 1)
-    (act,) = agent_major(active, 1)
-    nx, ny, fail_line, lines = _lines_and_lp2(
-        px, py, vx, vy, pvx, pvy, r, ms, act, k, inv_time_step, inv_time_horizon, range_sq
+    out, fail_line, lines = _lines_and_lp2(
+        *agent_major(position, 2), *agent_major(velocity, 2), *agent_major(preferred_velocity, 2),
+        *agent_major(radius, 1), *agent_major(max_speed, 1), *agent_major(active, 1),
+        k, inv_time_step, inv_time_horizon, range_sq,
     )
-    failed = (fail_line < k).reshape(-1)
-    if k > 0 and bool(failed.any()):
-        idx = failed.nonzero().squeeze(1)
-        sub = [t.reshape(k, -1).index_select(1, idx) for t in lines]
-        sub_x, sub_y = _lp3(
-            *sub, ms.reshape(-1).index_select(0, idx), nx.reshape(-1).index_select(0, idx),
-            ny.reshape(-1).index_select(0, idx), fail_line.reshape(-1).index_select(0, idx),
+    if k > 0 and bool(fail_line.amin() < k):
+        agent, row = (fail_line < k).nonzero(as_tuple=True)
+        x, y = _lp3(
+            *(line[:, agent, row] for line in lines), max_speed.reshape(rows, n)[row, agent],
+            out[row, agent, 0], out[row, agent, 1], fail_line[agent, row],
         )
-        nx = nx.reshape(-1).index_copy(0, idx, sub_x).reshape(n, rows)
-        ny = ny.reshape(-1).index_copy(0, idx, sub_y).reshape(n, rows)
-    zero = torch.zeros((), dtype=dtype, device=position.device)
-    out = torch.stack((_select(act, nx, zero), _select(act, ny, zero)), dim=-1)
-    return out.transpose(0, 1).reshape(shape)
+        out.index_put_((row, agent), torch.stack((x, y), dim=-1))
+    return out.reshape(shape)
 
 
 def _check_inputs(position: Tensor, velocity: Tensor, preferred_velocity: Tensor):
@@ -169,23 +161,31 @@ def _constants(time_step: float, time_horizon: float, neighbor_dist: float, dtyp
     )
 
 
+def _mask(cond: Tensor, dtype: torch.dtype) -> Tensor:
+    """``cond`` as :func:`_select` blends ``dtype`` floats with it; build once, select many."""
+    if cond.device.type != "cpu" or torch.compiler.is_compiling():
+        return cond
+    return cond.to(torch.int32 if dtype == torch.float32 else torch.int64).neg_()
+
+
 def _select(cond: Tensor, a: Tensor, b: Tensor) -> Tensor:
-    """``torch.where(cond, a, b)`` for float tensors of one dtype.
+    """``torch.where(cond, a, b)`` for float tensors of one dtype; ``cond`` bool or a :func:`_mask`.
 
     Eager CPU ``where`` is a scalar loop whose branch mispredicts on irregular masks (~8 ns an
     element, 50x a multiply); there the bits are blended with integer ops instead.
     """
-    if cond.device.type != "cpu" or torch.compiler.is_compiling():
+    if cond.dtype == torch.bool:
+        cond = _mask(cond, a.dtype)
+    if cond.dtype == torch.bool:
         return torch.where(cond, a, b)
-    bits = torch.int32 if a.dtype == torch.float32 else torch.int64
-    ai, bi = a.view(bits), b.view(bits)
-    return (((ai ^ bi) & cond.to(bits).neg_()) ^ bi).view(a.dtype)
+    ai, bi = a.view(cond.dtype), b.view(cond.dtype)
+    return (((ai ^ bi) & cond) ^ bi).view(a.dtype)
 
 
 def _sqrt(x: Tensor) -> Tensor:
-    """Correctly rounded sqrt, as RVO2's ``std::sqrt``; torch's vectorised float32 CPU sqrt is
-    off by one ulp for ~1% of inputs, while the float64 root rounded to float32 is exact."""
-    if x.dtype == torch.float32 and x.device.type == "cpu":
+    """Correctly rounded sqrt, as RVO2's ``std::sqrt``: eager float32 CPU sqrt is off by one ulp
+    for ~1% of inputs (inductor's is exact), the float64 root rounded to float32 is exact."""
+    if x.dtype == torch.float32 and x.device.type == "cpu" and not torch.compiler.is_compiling():
         return x.double().sqrt().float()
     return x.sqrt()
 
@@ -251,36 +251,34 @@ def _lp2(px, py, dx, dy, valid, radius, ox, oy, rx, ry, direction: bool):
     final bounds. Returns ``(x, y, fail_line)``, ``fail_line = L`` where every line was met.
     """
     n_lines = px.shape[0]
-    radius_sq = radius * radius
     inf = torch.full((), float("inf"), dtype=px.dtype, device=px.device)
+    dot = px * dx + py * dy  # the speed-circle chord of every line
+    disc = (dot * dot + radius * radius) - (px * px + py * py)
+    root = _sqrt(disc)
+    chord_left, chord_right, off_circle = -dot - root, -dot + root, disc < 0
     fail_line = torch.zeros(rx.shape, dtype=torch.long, device=rx.device)
     stopped = torch.zeros(rx.shape, dtype=torch.bool, device=rx.device)
     for i in range(n_lines):
         pxi, pyi, dxi, dyi = px[i], py[i], dx[i], dy[i]
-        dot = pxi * dxi + pyi * dyi
-        disc = (dot * dot + radius_sq) - (pxi * pxi + pyi * pyi)
-        root = _sqrt(disc)
-        t_left = -dot - root
-        t_right = -dot + root
-        fail = disc < 0
+        t_left, t_right, fail = chord_left[i], chord_right[i], off_circle[i]
         if i > 0:
             den = dxi * dy[:i] - dyi * dx[:i]
             num = dx[:i] * (pyi - py[:i]) - dy[:i] * (pxi - px[:i])
             parallel = den.abs() <= _EPSILON
             earlier = valid[:i]
-            fail = fail | (earlier & parallel & (num < 0)).any(0)
             t = num / den
             bounds = earlier & ~parallel
-            t_right = torch.minimum(t_right, _select(bounds & (den >= 0), t, inf).amin(0))
+            # A parallel earlier line facing away fails LP1 outright: an empty interval.
+            blocked = _select(earlier & parallel & (num < 0), -inf, inf)
+            t_right = torch.minimum(t_right, _select(bounds & (den >= 0), t, blocked).amin(0))
             t_left = torch.maximum(t_left, _select(bounds & (den < 0), t, -inf).amax(0))
             fail = fail | (t_left > t_right)
         if direction:
             t = _select(ox * dxi + oy * dyi > 0, t_right, t_left)
         else:
-            t = dxi * (ox - pxi) + dyi * (oy - pyi)
-            t = _select(t < t_left, t_left, _select(t > t_right, t_right, t))
+            t = (dxi * (ox - pxi) + dyi * (oy - pyi)).clamp(t_left, t_right)
         viol = valid[i] & ~stopped & (dxi * (pyi - ry) - dyi * (pxi - rx) > 0)
-        take = viol & ~fail
+        take = _mask(viol & ~fail, rx.dtype)
         rx = _select(take, pxi + t * dxi, rx)
         ry = _select(take, pyi + t * dyi, ry)
         stopped = stopped | (viol & fail)
@@ -290,18 +288,23 @@ def _lp2(px, py, dx, dy, valid, radius, ox, oy, rx, ry, direction: bool):
 
 def _lines_and_lp2(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k: int,
                    inv_time_step: float, inv_time_horizon: float, range_sq: float):
-    """ORCA lines ``[k, N, R]`` of ``[N, R]`` agents and RVO2 ``linearProgram2``'s result.
+    """ORCA lines of ``[N, R]`` agents and RVO2 ``linearProgram2``'s result.
 
-    Returns ``(x, y, fail_line, lines)``: ``fail_line`` ``[N, R]`` is the first line LP2 could not
-    satisfy (``k`` where it succeeded), ``lines = (point_x, point_y, dir_x, dir_y, valid)``.
+    Returns ``(velocity [R, N, 2], fail_line [N, R], lines)``: ``fail_line`` is the first line LP2
+    could not satisfy (``k`` where it succeeded), ``lines = (point_x, point_y, dir_x, dir_y,
+    valid)`` ``[k, N, R]``. Inactive agents have no lines and velocity 0.
     """
+
     pref_sq = pvx * pvx + pvy * pvy
     inv_pref = 1.0 / _sqrt(pref_sq)
-    outside = pref_sq > max_speed * max_speed
+    outside = _mask(pref_sq > max_speed * max_speed, px.dtype)
     rx = _select(outside, (pvx * inv_pref) * max_speed, pvx)
     ry = _select(outside, (pvy * inv_pref) * max_speed, pvy)
+    zero = torch.zeros((), dtype=px.dtype, device=px.device)
+    act = _mask(active, px.dtype)
     if k == 0:
-        return rx, ry, torch.zeros_like(px, dtype=torch.long), ()
+        out = torch.stack((_select(act, rx, zero).T, _select(act, ry, zero).T), dim=-1)
+        return out, torch.zeros_like(px, dtype=torch.long), ()
 
     order, valid = _neighbours(px, py, active, k, range_sq)
     n = px.shape[0]
@@ -324,20 +327,20 @@ def _lines_and_lp2(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k: int,
     wy = rvy - inv_t * rpy
     w_sq = wx * wx + wy * wy
     dot1 = wx * rpx + wy * rpy
-    circle = ~apart | ((dot1 < 0) & (dot1 * dot1 > comb_sq * w_sq))
-    w_len = _sqrt(w_sq)
-    inv_w = 1.0 / w_len
+    circle = _mask(~apart | ((dot1 < 0) & (dot1 * dot1 > comb_sq * w_sq)), px.dtype)
+    # One root serves both kinds of line: |w| on circle lines, the leg length on the others.
+    root = _sqrt(_select(circle, w_sq, dist_sq - comb_sq))
+    inv_w = 1.0 / root
     ux, uy = wx * inv_w, wy * inv_w
-    circ_u = comb * inv_t - w_len
-    valid = valid & (apart | (w_len > 0))  # 0/0 in RVO2: a NaN line its comparisons ignore
+    circ_u = comb * inv_t - root
+    valid = valid & (apart | (root > 0))  # |w| = 0: RVO2's 0/0 line, which its comparisons ignore
 
     # Legs of the velocity-obstacle cone.
-    leg = _sqrt(dist_sq - comb_sq)
-    left = (rpx * wy - rpy * wx) > 0
+    left = _mask((rpx * wy - rpy * wx) > 0, px.dtype)
     side_r = _select(left, comb, -comb)
     inv_d = 1.0 / dist_sq
-    lx = (rpx * leg - rpy * side_r) * inv_d
-    ly = (rpx * side_r + rpy * leg) * inv_d
+    lx = (rpx * root - rpy * side_r) * inv_d
+    ly = (rpx * side_r + rpy * root) * inv_d
     lx, ly = _select(left, lx, -lx), _select(left, ly, -ly)
     dot2 = rvx * lx + rvy * ly
 
@@ -346,7 +349,8 @@ def _lines_and_lp2(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k: int,
     lpx = vx + 0.5 * _select(circle, circ_u * ux, dot2 * lx - rvx)
     lpy = vy + 0.5 * _select(circle, circ_u * uy, dot2 * ly - rvy)
     rx, ry, fail_line = _lp2(lpx, lpy, dx, dy, valid, max_speed, pvx, pvy, rx, ry, direction=False)
-    return rx, ry, fail_line, (lpx, lpy, dx, dy, valid)
+    out = torch.stack((_select(act, rx, zero).T, _select(act, ry, zero).T), dim=-1)
+    return out, fail_line, (lpx, lpy, dx, dy, valid)
 
 
 def _lp3(px, py, dx, dy, valid, max_speed, rx, ry, fail_line):
@@ -383,7 +387,7 @@ def _lp3(px, py, dx, dy, valid, max_speed, rx, ry, fail_line):
     for i in range(k):
         pxi, pyi, dxi, dyi = px[i], py[i], dx[i], dy[i]
         cond = valid[i] & (fail_line <= i) & ((dxi * (pyi - ry) - dyi * (pxi - rx)) > distance)
-        take = cond & ~broke[i]
+        take = _mask(cond & ~broke[i], rx.dtype)
         rx = _select(take, sx[i], rx)
         ry = _select(take, sy[i], ry)
         distance = _select(cond, dxi * (pyi - ry) - dyi * (pxi - rx), distance)

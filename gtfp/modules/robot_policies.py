@@ -9,8 +9,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from gtfp.envs.crowd_nav import orca_inputs
-from gtfp.envs.orca import orca_velocities
+from gtfp.envs.crowd_nav import robot_orca_action
 
 __all__ = ["LinearRobotPolicy", "ORCARobotPolicy"]
 
@@ -54,12 +53,7 @@ class ORCARobotPolicy(TensorDictModuleBase):
                          time_horizon=time_horizon)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        robot = {k: tensordict.get(("robot", k)).unsqueeze(-2) for k in _ROBOT}  # [*B, 1, ...]
-        humans = {k: tensordict.get(("humans", k)) for k in _HUMANS}  # [*B, H, ...]
-        humans["goal"] = humans["position"]  # preferred velocity 0; irrelevant to agent 0 anyway
-        agents = [torch.cat([robot[k], humans[k]], dim=-2) for k in _ROBOT]
-        velocity = orca_velocities(*orca_inputs(*agents, safety_space=self.safety_space), **self.orca)
-        tensordict.set(("robot", "action"), velocity[..., 0, :].to(robot["position"].dtype))
+        tensordict.set(("robot", "action"), robot_orca_action(tensordict, self.safety_space, **self.orca))
         return tensordict
 
 
