@@ -153,7 +153,8 @@ def test_finite_within_max_speed_and_rvo2_on_arbitrary_inputs(n, grid, data, max
 
     RVO2 itself can leave the speed circle: LP1's discriminant loses float32 precision on the
     far-away points of nearly parallel lines (mostly LP3's projected lines), so the bound is
-    max_speed or RVO2's own speed, whichever is larger.
+    max_speed or RVO2's own speed, whichever is larger. Where RVO2 returns NaN (coincident agents
+    whose relative velocity is a float32 denormal), only the max_speed bound is checked.
     """
     def arr(shape, lo, hi, values=None):
         elements = st.sampled_from(values) if values else st.floats(lo, hi, width=32)
@@ -168,9 +169,11 @@ def test_finite_within_max_speed_and_rvo2_on_arbitrary_inputs(n, grid, data, max
     got = orca_velocities(*map(torch.from_numpy, (pos, vel, pref, radius, max_speed)), **params).numpy()
     ref = _rvo2(pos, vel, pref, radius, max_speed, **params)
     assert np.isfinite(got).all()
-    bound = np.maximum(max_speed * (1 + 1e-5) + 1e-6, np.linalg.norm(ref, axis=-1) + TOL)
+    rvo2_finite = np.isfinite(ref).all(axis=-1)
+    cap = max_speed * (1 + 1e-5) + 1e-6
+    bound = np.where(rvo2_finite, np.maximum(cap, np.linalg.norm(np.nan_to_num(ref), axis=-1) + TOL), cap)
     assert (np.linalg.norm(got, axis=-1) <= bound).all()
-    assert np.abs(got - ref).max() <= TOL
+    assert np.abs(got - ref)[rvo2_finite].max(initial=0.0) <= TOL
 
 
 @pytest.mark.parametrize("bad, match", [

@@ -1,0 +1,333 @@
+"""Expert demonstrations on CrowdNav: collected with a torchrl ``Collector``, cached on disk.
+
+The paper trains its forecaster and planner offline on frames of an expert (SARL) crossing a
+crowd of ORCA humans. :func:`collect_episodes` rolls any robot policy out in the batched
+:class:`~gtfp.envs.CrowdNavEnv` and packs the steps into padded episodes; :func:`load_demonstrations`
+caches that on disk as a TensorDict memmap keyed by a hash of everything that determines it, so a
+second run reuses it; :func:`make_windows` cuts episodes into the history/future windows of the
+key contract (:mod:`gtfp.keys`), and :func:`split_episodes` splits by episode, never through one.
+
+Episode layout (``E`` episodes, ``L`` = the longest episode's steps, ``H`` humans):
+
+=====================================  ==================  =====================================
+key                                    shape               meaning
+=====================================  ==================  =====================================
+``("robot", "position"|"velocity")``   ``[E, L+1, 2]``     state at steps 0..L (padded by the last)
+``("humans", "position"|"velocity")``  ``[E, L+1, H, 2]``  idem for every human
+``("robot", "goal")``                  ``[E, 2]``          the robot's goal
+``("humans", "goal")``                 ``[E, H, 2]``       each human's goal
+``("robot", "action")``                ``[E, L, 2]``       executed action (expert + noise)
+``("robot", "expert_action")``         ``[E, L, 2]``       clean expert action
+``"length"``                           ``[E]``             steps taken (states 0..length exist)
+``"event"``                            ``[E]``             1 success, 2 collision, 3 timeout
+=====================================  ==================  =====================================
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torchrl.collectors import Collector
+from tqdm.auto import tqdm
+
+from gtfp import keys
+from gtfp.envs.crowd_nav import CrowdNavConfig, CrowdNavEnv
+from gtfp.envs.outcome import SUCCESS
+
+_STATE_KEYS = [
+    ("robot", "position"),
+    ("robot", "velocity"),
+    ("humans", "position"),
+    ("humans", "velocity"),
+]
+_FORMAT_VERSION = 1
+
+
+class ExecutionNoise(TensorDictModuleBase):
+    """Adds uniform noise ``U(-scale, scale)`` per axis to the executed robot action.
+
+    The clean action is kept as ``("robot", "expert_action")``, as in the paper's released data:
+    targets follow the noisy executed motion while the recorded action stays the expert's.
+    """
+
+    in_keys = [("robot", "action")]
+    out_keys = [("robot", "action"), ("robot", "expert_action")]
+
+    def __init__(self, scale: float, generator: torch.Generator | None = None):
+        super().__init__()
+        if scale < 0:
+            raise ValueError(f"ExecutionNoise: scale must be >= 0, got {scale}")
+        self.scale = scale
+        self.generator = generator
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(("robot", "action"))
+        tensordict.set(("robot", "expert_action"), action)
+        if self.scale > 0:
+            noise = torch.rand(action.shape, generator=self.generator, dtype=action.dtype)
+            action = action + (2 * noise.to(action.device) - 1) * self.scale
+        tensordict.set(("robot", "action"), action)
+        return tensordict
+
+
+@dataclass
+class DemoConfig:
+    """What determines a demonstration set; its hash names the cache entry.
+
+    Attributes:
+        episodes: number of episodes to collect (the paper: 5000).
+        num_envs: parallel envs of the collector.
+        noise: execution noise per axis, m/s (the released data: 0.2); 0 disables it.
+        seed: env seed (episode ``k`` of env ``i`` is fixed by it) and noise seed.
+    """
+
+    episodes: int = 5000
+    num_envs: int = 500
+    noise: float = 0.2
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("episodes", "num_envs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.noise < 0:
+            raise ValueError(f"DemoConfig.noise must be >= 0, got {self.noise}")
+
+
+def collect_episodes(
+    policy: TensorDictModuleBase,
+    config: DemoConfig,
+    env_config: CrowdNavConfig | None = None,
+    *,
+    progress: bool = True,
+) -> TensorDict:
+    """Roll ``policy`` out with a torchrl ``Collector`` until ``config.episodes`` episodes end.
+
+    Episodes are the first ``episodes`` trajectories the collector *starts* (traj ids
+    ``0..episodes-1``), not the first to finish, so short episodes are not over-represented.
+    Returns the padded episode TensorDict described in the module docstring.
+    """
+    env_config = env_config or CrowdNavConfig()
+    num_envs = min(config.num_envs, config.episodes)
+    env = CrowdNavEnv(env_config, num_envs=num_envs, seed=config.seed)
+    max_steps = math.ceil((env_config.time_limit - 1) / env_config.time_step) + 1
+    generator = torch.Generator().manual_seed(config.seed)
+    actor = TensorDictSequential(policy, ExecutionNoise(config.noise, generator))
+    collector = Collector(
+        env,
+        actor,
+        frames_per_batch=num_envs * max_steps,
+        total_frames=-1,
+        auto_register_policy_transforms=False,
+    )
+    chunks = []
+    finished = torch.zeros(config.episodes, dtype=torch.bool)
+    bar = tqdm(total=config.episodes, desc="demonstrations", unit="ep", disable=not progress)
+    try:
+        for batch in collector:
+            flat = batch.reshape(-1)
+            traj = flat.get(("collector", "traj_ids"))
+            keep = traj < config.episodes
+            flat = flat[keep]
+            chunks.append(flat.select(*_STATE_KEYS, ("robot", "action"), ("robot", "expert_action"),
+                                      ("robot", "goal"), ("humans", "goal"), "step_count",
+                                      ("collector", "traj_ids"), *[("next", k) for k in _STATE_KEYS],
+                                      ("next", "event"), ("next", "done")))
+            done_ids = flat.get(("collector", "traj_ids"))[flat.get(("next", "done")).reshape(-1)]
+            newly = (~finished[done_ids]).sum().item()
+            finished[done_ids] = True
+            bar.update(newly)
+            if finished.all():
+                break
+    finally:
+        bar.close()
+        collector.shutdown()
+    steps = torch.cat(chunks)
+    return _pack_episodes(steps, config.episodes, max_steps)
+
+
+def _pack_episodes(steps: TensorDict, episodes: int, max_steps: int) -> TensorDict:
+    """Scatter flat collector steps ``[S]`` into padded episodes ``[E, L(+1)]``."""
+    traj = steps.get(("collector", "traj_ids"))
+    t = steps.get("step_count").reshape(-1)
+    done = steps.get(("next", "done")).reshape(-1)
+    length = torch.zeros(episodes, dtype=torch.long)
+    length.scatter_reduce_(0, traj, t + 1, reduce="amax")
+    event = torch.zeros(episodes, dtype=torch.long)
+    event[traj[done]] = steps.get(("next", "event")).reshape(-1)[done]
+    horizon = int(length.max())
+    out = TensorDict(batch_size=[episodes])
+    for key in _STATE_KEYS:
+        now, nxt = steps.get(key), steps.get(("next", key))
+        padded = torch.zeros(episodes, horizon + 1, *now.shape[1:], dtype=now.dtype)
+        padded[traj, t] = now
+        padded[traj, t + 1] = nxt
+        # Hold the final state past the end so gathers never read zeros.
+        idx = torch.minimum(torch.arange(horizon + 1).unsqueeze(0), length.unsqueeze(1))
+        padded = padded.gather(1, idx.view(*idx.shape, *([1] * (now.dim() - 1))).expand_as(padded))
+        out.set(key, padded)
+    for key in (("robot", "action"), ("robot", "expert_action")):
+        value = steps.get(key)
+        padded = torch.zeros(episodes, horizon, *value.shape[1:], dtype=value.dtype)
+        padded[traj, t] = value
+        out.set(key, padded)
+    first = torch.zeros(episodes, dtype=torch.long)
+    first.scatter_reduce_(0, traj, torch.arange(len(traj)), reduce="amin", include_self=False)
+    out.set(("robot", "goal"), steps.get(("robot", "goal"))[first])
+    out.set(("humans", "goal"), steps.get(("humans", "goal"))[first])
+    out.set("length", length)
+    out.set("event", event)
+    if (length > max_steps).any() or (event == 0).any():
+        raise RuntimeError("collect_episodes: an episode did not end within the env's time limit")
+    return out
+
+
+def _cache_key(policy_id: str, config: DemoConfig, env_config: CrowdNavConfig) -> str:
+    blob = json.dumps(
+        {"policy": policy_id, "demo": asdict(config), "env": asdict(env_config), "v": _FORMAT_VERSION},
+        sort_keys=True,
+        default=str,
+    )
+    return hashlib.sha1(blob.encode()).hexdigest()[:16]
+
+
+def load_demonstrations(
+    policy: TensorDictModuleBase,
+    policy_id: str,
+    config: DemoConfig,
+    env_config: CrowdNavConfig | None = None,
+    *,
+    cache_dir: str | os.PathLike,
+    progress: bool = True,
+) -> TensorDict:
+    """Episodes from the on-disk cache, collecting and writing them atomically on a miss.
+
+    Args:
+        policy_id: a string that identifies the policy's behaviour (e.g. the hash of its
+            checkpoint); it is part of the cache key with both configs.
+        cache_dir: where entries ``demos-<hash>`` live.
+    """
+    env_config = env_config or CrowdNavConfig()
+    root = Path(cache_dir)
+    final = root / f"demos-{_cache_key(policy_id, config, env_config)}"
+    if (final / "meta.json").exists():
+        return TensorDict.load_memmap(final).to_tensordict()
+    episodes = collect_episodes(policy, config, env_config, progress=progress)
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=root, prefix=".tmp-demos-"))
+    try:
+        episodes.memmap(tmp / "data")
+        (tmp / "data" / "gtfp.json").write_text(
+            json.dumps({"policy": policy_id, "demo": asdict(config), "env": asdict(env_config)}, default=str)
+        )
+        try:
+            os.replace(tmp / "data", final)
+        except OSError:
+            # Another process wrote the same entry first (renaming onto a non-empty directory
+            # fails); the entry is deterministic in its key, so keep theirs.
+            if not (final / "meta.json").exists():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return episodes
+
+
+def split_episodes(
+    num_episodes: int, fractions: tuple[float, float, float] = (0.4, 0.1, 0.5), *, seed: int = 0
+) -> dict[str, torch.Tensor]:
+    """Random train / val / test episode indices (the paper: half to train, half to evaluate)."""
+    if len(fractions) != 3 or any(f < 0 for f in fractions) or abs(sum(fractions) - 1) > 1e-6:
+        raise ValueError(f"split fractions must be three non-negative numbers summing to 1, got {fractions}")
+    perm = torch.randperm(num_episodes, generator=torch.Generator().manual_seed(seed))
+    n_train = round(fractions[0] * num_episodes)
+    n_val = round(fractions[1] * num_episodes)
+    return {
+        "train": perm[:n_train].sort().values,
+        "val": perm[n_train : n_train + n_val].sort().values,
+        "test": perm[n_train + n_val :].sort().values,
+    }
+
+
+def make_windows(
+    episodes: TensorDict,
+    episode_ids: torch.Tensor | None = None,
+    *,
+    history: int = 8,
+    horizon: int = 8,
+    keep_failed: bool = False,
+) -> TensorDict:
+    """History/future windows of every frame of the chosen episodes, in the key contract.
+
+    A window at frame ``t`` (``0 <= t < length``, a state where the expert acted) holds
+    positions ``t-history+1 .. t`` (earlier steps repeat the first position and are False in
+    ``history_mask``) and ``t+1 .. t+horizon``. Future steps past the episode's end are False in
+    ``("humans", "future_mask")`` and ``("robot", "future_mask")``; the robot's padded future
+    holds its final position (it stays where the episode left it).
+
+    Args:
+        keep_failed: keep frames of collided / timed-out episodes (the released code kept only
+            successful ones).
+
+    Returns:
+        TensorDict ``[W]`` with the :mod:`gtfp.keys` entries plus ``("robot", "velocity")``,
+        ``("robot", "future_mask")``, ``("humans", "velocity")`` (current, observed),
+        ``("robot", "expert_action")``, ``"episode"``, ``"t"`` and ``"event"``.
+    """
+    if episode_ids is None:
+        episode_ids = torch.arange(episodes.batch_size[0])
+    eps = episodes[episode_ids]
+    if not keep_failed:
+        ok = eps.get("event") == SUCCESS
+        eps, episode_ids = eps[ok], episode_ids[ok]
+    length = eps.get("length")
+    steps = eps.get(("robot", "action")).shape[1]
+    t_grid = torch.arange(steps).expand(len(eps), steps)
+    frame = t_grid < length.unsqueeze(1)
+    ep_idx, t = frame.nonzero(as_tuple=True)
+    last = length[ep_idx]
+
+    hist_t = t.unsqueeze(1) + torch.arange(-history + 1, 1)
+    hist_mask = hist_t >= 0
+    hist_t = hist_t.clamp_min(0)
+    fut_t = t.unsqueeze(1) + torch.arange(1, horizon + 1)
+    fut_mask = fut_t <= last.unsqueeze(1)
+    fut_t = torch.minimum(fut_t, last.unsqueeze(1))
+
+    def gather(key, times):
+        value = eps.get(key)
+        return value[ep_idx.unsqueeze(1), times]
+
+    robot_pos = ("robot", "position")
+    humans_pos = ("humans", "position")
+    num_humans = eps.get(humans_pos).shape[2]
+    human_hist = gather(humans_pos, hist_t).transpose(1, 2)
+    human_fut = gather(humans_pos, fut_t).transpose(1, 2)
+    out = TensorDict(
+        {
+            keys.ROBOT_HISTORY: gather(robot_pos, hist_t),
+            keys.ROBOT_FUTURE: gather(robot_pos, fut_t),
+            ("robot", "future_mask"): fut_mask,
+            keys.ROBOT_GOAL: eps.get(("robot", "goal"))[ep_idx],
+            ("robot", "velocity"): eps.get(("robot", "velocity"))[ep_idx, t],
+            ("robot", "expert_action"): eps.get(("robot", "expert_action"))[ep_idx, t],
+            keys.HUMANS_HISTORY: human_hist,
+            keys.HUMANS_HISTORY_MASK: hist_mask.unsqueeze(1).expand(-1, num_humans, -1).clone(),
+            keys.HUMANS_FUTURE: human_fut,
+            keys.HUMANS_FUTURE_MASK: fut_mask.unsqueeze(1).expand(-1, num_humans, -1).clone(),
+            ("humans", "velocity"): eps.get(("humans", "velocity"))[ep_idx, t],
+            "episode": episode_ids[ep_idx],
+            "t": t,
+            "event": eps.get("event")[ep_idx],
+        },
+        batch_size=[len(t)],
+    )
+    return out

@@ -1,0 +1,155 @@
+"""Closed-loop CrowdNav evaluation of any robot policy, with CrowdNav's metrics (``Explorer.run_k_episodes``).
+
+Every fixed case runs at once: one :class:`~gtfp.envs.CrowdNavEnv` with a sub-env per episode,
+stepped until all episodes have ended (at most 97 steps with CrowdNav's time limit). Ended
+sub-envs keep being stepped with the others but no longer count.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import Transform, TransformedEnv
+from torchrl.envs.utils import step_mdp
+
+from gtfp.envs.crowd_nav import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
+from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
+
+__all__ = ["CrowdNavMetrics", "crowdnav_metrics", "evaluate_cases", "evaluate_policy", "max_episode_steps"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CrowdNavMetrics:
+    """CrowdNav's test metrics over ``episodes`` episodes.
+
+    Attributes:
+        success_rate, collision_rate, timeout_rate: fractions of episodes by how they ended.
+        nav_time: mean time (s) of the successful episodes (``time_limit`` when there are none).
+        discomfort_freq: "frequency of being in danger": non-terminal steps with clearance below
+            ``discomfort_dist`` over the total episode time in steps (a timeout counts ``time_limit``).
+        min_dist: mean clearance over those danger steps (NaN when there are none).
+        reward: mean total discounted reward ``sum_t gamma^(t dt v_pref) r_t``.
+        episodes: number of episodes.
+    """
+
+    success_rate: float
+    collision_rate: float
+    timeout_rate: float
+    nav_time: float
+    discomfort_freq: float
+    min_dist: float
+    reward: float
+    episodes: int
+
+    def to_json(self) -> dict[str, Any]:
+        """The metrics as JSON-ready values (NaN becomes ``None``)."""
+        return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in dataclasses.asdict(self).items()}
+
+    def summary(self, phase: str = "TEST") -> str:
+        """CrowdNav's two log lines."""
+        return (f"{phase} has success rate: {self.success_rate:.2f}, collision rate: {self.collision_rate:.2f}, "
+                f"timeout rate: {self.timeout_rate:.2f}, nav time: {self.nav_time:.2f}, "
+                f"total reward: {self.reward:.4f}\n"
+                f"Frequency of being in danger: {self.discomfort_freq:.2f} and average min separate distance "
+                f"in danger: {self.min_dist:.2f}")
+
+
+def max_episode_steps(config: CrowdNavConfig) -> int:
+    """Steps after which every episode has ended: the timeout fires at ``t >= time_limit - 1``."""
+    return math.ceil((config.time_limit - 1) / config.time_step - 1e-9) + 1
+
+
+def crowdnav_metrics(outcomes: TensorDictBase, config: CrowdNavConfig) -> CrowdNavMetrics:
+    """CrowdNav's metrics from per-episode outcomes ``[E]``: ``event``, ``steps``, ``reward``
+    (discounted return), ``danger_steps`` and ``danger_dist`` (sum of clearances over danger steps)."""
+    event, steps = outcomes["event"], outcomes["steps"]
+    n = event.shape[0]
+    if n == 0:
+        raise ValueError("crowdnav_metrics: no episodes")
+    if bool((event == RUNNING).any()):
+        raise ValueError(f"crowdnav_metrics: {int((event == RUNNING).sum())} episodes did not end")
+    success = event == SUCCESS
+    time = torch.where(event == TIMEOUT, config.time_limit / config.time_step, steps.double())
+    danger = outcomes["danger_steps"].sum().item()
+    return CrowdNavMetrics(
+        success_rate=success.double().mean().item(),
+        collision_rate=(event == COLLISION).double().mean().item(),
+        timeout_rate=(event == TIMEOUT).double().mean().item(),
+        nav_time=(steps[success].double().mean().item() * config.time_step) if bool(success.any()) else config.time_limit,
+        discomfort_freq=danger / time.sum().item(),
+        min_dist=outcomes["danger_dist"].sum().item() / danger if danger else float("nan"),
+        reward=outcomes["reward"].double().mean().item(),
+        episodes=n,
+    )
+
+
+def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, config: CrowdNavConfig | None = None,
+                   gamma: float = 0.9, transform: Transform | None = None, dtype: torch.dtype = torch.float32,
+                   device: Any = "cpu", record: bool = False) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
+    """Run ``policy`` once on each scene of ``cases [E]`` (e.g. :func:`~gtfp.envs.crowdnav_cases`), all at once.
+
+    Args:
+        policy: any module reading the env's observation keys (plus those ``transform`` adds) and
+            writing ``("robot", "action")``.
+        cases: the scenes, one per episode.
+        config: the env config (CrowdNav's defaults when None).
+        gamma: discount per second of the reported total reward (CrowdNav: 0.9).
+        transform: applied to the env (e.g. :class:`~gtfp.envs.transforms.PositionHistory` for a
+            planner that reads histories).
+        record: also return the stacked rollout ``[E, T]`` (for rendering).
+
+    Returns:
+        ``(metrics, outcomes [E], rollout or None)``.
+    """
+    config = CrowdNavConfig() if config is None else config
+    n = cases.batch_size[0] if cases.batch_dims == 1 else None
+    if n is None or n < 1:
+        raise ValueError(f"evaluate_cases: cases must have batch [E] with E >= 1, got {list(cases.batch_size)}")
+    env = CrowdNavEnv(config, num_envs=n, device=device, seed=0, dtype=dtype)
+    env = TransformedEnv(env, transform) if transform is not None else env
+    f64 = dict(dtype=torch.float64, device=env.device)
+    event = torch.zeros(n, dtype=torch.int64, device=env.device)
+    steps = torch.zeros(n, dtype=torch.int64, device=env.device)
+    total = torch.zeros(n, **f64)
+    danger_steps = torch.zeros(n, dtype=torch.int64, device=env.device)
+    danger_dist = torch.zeros(n, **f64)
+    frames = []
+    td = env.reset(cases=cases.to(env.device))
+    discount = torch.pow(torch.tensor(gamma, **f64), config.time_step * td["robot", "v_pref"].squeeze(-1).double())
+    with torch.no_grad():
+        for t in range(max_episode_steps(config)):
+            td = env.step(policy(td))
+            nxt = td["next"]
+            running = event == RUNNING
+            now = nxt["event"].squeeze(-1)
+            total += torch.where(running, discount**t * nxt["reward"].squeeze(-1).double(), 0.0)
+            dmin = nxt["dmin"].squeeze(-1)
+            danger = running & (now == RUNNING) & (dmin < config.discomfort_dist)
+            danger_steps += danger.to(torch.int64)
+            danger_dist += torch.where(danger, dmin.double(), 0.0)
+            ended = running & (now != RUNNING)
+            event = torch.where(ended, now, event)
+            steps = torch.where(ended, nxt["step_count"].squeeze(-1), steps)
+            if record:
+                frames.append(td.clone())
+            if not bool((event == RUNNING).any()):
+                break
+            td = step_mdp(td)
+    outcomes = TensorDict({"event": event, "steps": steps, "reward": total, "danger_steps": danger_steps,
+                           "danger_dist": danger_dist}, batch_size=[n])
+    rollout = torch.stack(frames, dim=1) if record else None
+    return crowdnav_metrics(outcomes, config), outcomes, rollout
+
+
+def evaluate_policy(policy: TensorDictModuleBase, *, scenario: str = "circle_crossing", phase: str = "test",
+                    episodes: int | None = None, robot_visible: bool = False, config: CrowdNavConfig | None = None,
+                    **kwargs) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
+    """:func:`evaluate_cases` on CrowdNav's fixed ``phase`` cases of ``scenario`` (the first ``episodes``,
+    all when None: 500 test, 100 val), with the robot visible to the humans or not."""
+    config = dataclasses.replace(config or CrowdNavConfig(), scenario=scenario, robot_visible=robot_visible)
+    cases = crowdnav_cases(scenario, phase, episodes, config=config)
+    return evaluate_cases(policy, cases, config=config, **kwargs)

@@ -1,0 +1,392 @@
+"""Open-loop evaluation of the four models on recorded windows: the paper's plan x forecast matrix and ADE / FDE.
+
+Each planner is fed its own forecaster, as in the paper: ``nom`` = Nom-Planner on MLE forecasts,
+``safe`` = Safe-Planner on adversarial forecasts, ``demo`` = the demonstrated robot future. Every
+plan is scored against every forecast set, ``gt`` (the observed human futures), ``mle`` and
+``adv``, with the CHOMP cost (Eq. 7: summed over time, max over humans) and a collision flag (any
+step closer than ``radius_sum``), both per window; rates are over windows (frames), not episodes.
+The humans' future mask (and the robot's, when the windows carry one) applies to every pair, so
+padded steps and padded humans never count.
+
+Nothing here is CrowdNav-specific: any forecaster / planner ``TensorDictModule`` speaking the
+:mod:`gtfp.keys` contract works, on any number of humans and any horizon (ETH-UCY: 12 steps).
+
+Example:
+    >>> from gtfp.modules.forecaster import Forecaster
+    >>> from gtfp.modules.planner import Planner
+    >>> from tensordict import TensorDict
+    >>> w = TensorDict({
+    ...     "robot": {"history": torch.randn(6, 8, 2), "goal": torch.randn(6, 2), "future": torch.randn(6, 8, 2)},
+    ...     "humans": {"history": torch.randn(6, 3, 8, 2), "history_mask": torch.ones(6, 3, 8, dtype=torch.bool),
+    ...                "future": torch.randn(6, 3, 8, 2), "future_mask": torch.ones(6, 3, 8, dtype=torch.bool)}}, [6])
+    >>> result, per_window = evaluate_open_loop(w, mle_forecaster=Forecaster(), adv_forecaster=Forecaster(),
+    ...                                         nom_planner=Planner(), safe_planner=Planner())
+    >>> sorted(result.cost), sorted(result.cost["demo"]), sorted(result.ade)[:4]
+    (['demo', 'nom', 'safe'], ['adv', 'gt', 'mle'], ['adv_forecaster', 'cv_forecaster', 'cv_planner', 'mle_forecaster'])
+    >>> per_window["cost", "nom", "gt"].shape
+    torch.Size([6])
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+from typing import Iterator, Mapping
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+
+from gtfp.keys import (
+    HUMANS_FORECAST,
+    HUMANS_FUTURE,
+    HUMANS_FUTURE_MASK,
+    HUMANS_HISTORY,
+    HUMANS_HISTORY_MASK,
+    ROBOT_FUTURE,
+    ROBOT_GOAL,
+    ROBOT_HISTORY,
+    ROBOT_PLAN,
+)
+from gtfp.modules.constant_velocity import constant_velocity_forecast
+from gtfp.objectives.chomp import chomp_cost, collisions
+from gtfp.objectives.errors import ade, fde
+
+__all__ = [
+    "FORECASTS",
+    "MODELS",
+    "PLANS",
+    "ROBOT_FUTURE_MASK",
+    "OpenLoopResult",
+    "evaluate_open_loop",
+    "paper_observations",
+    "performance_gap",
+    "plan_forecast_matrix",
+    "predict",
+    "straight_to_goal",
+    "trajectory_errors",
+]
+
+PLANS = ("demo", "nom", "safe")
+FORECASTS = ("gt", "mle", "adv")
+MODELS = ("mle_forecaster", "adv_forecaster", "nom_planner", "safe_planner")
+ROBOT_FUTURE_MASK = ("robot", "future_mask")
+"""Optional ``[B, Tf]`` mask of the demonstrated robot future (CrowdNav windows past an episode's end)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class OpenLoopResult:
+    """Means over ``windows`` windows.
+
+    Attributes:
+        cost: ``cost[plan][forecast]``, mean CHOMP cost.
+        collision_rate: ``collision_rate[plan][forecast]``, fraction of windows with a collision.
+        ade, fde: ``ade[model]`` in metres for :data:`MODELS` and the baselines ``cv_forecaster``
+            (constant velocity), ``cv_planner`` (the robot at constant velocity) and, when a step
+            length is given, ``goal_planner`` (straight to the goal).
+        windows: number of windows.
+    """
+
+    cost: dict[str, dict[str, float]]
+    collision_rate: dict[str, dict[str, float]]
+    ade: dict[str, float]
+    fde: dict[str, float]
+    windows: int
+
+    def to_json(self) -> dict:
+        """Plain nested dicts of floats."""
+        return dataclasses.asdict(self)
+
+
+@contextlib.contextmanager
+def _eval_mode(*modules: nn.Module) -> Iterator[None]:
+    """Eval mode (no dropout, frozen norms) for the duration, then each module's own mode back."""
+    modes = [m.training for m in modules]
+    try:
+        for m in modules:
+            m.eval()
+        yield
+    finally:
+        for m, mode in zip(modules, modes):
+            m.train(mode)
+
+
+def _check_module(module, name: str) -> None:
+    if not isinstance(module, TensorDictModuleBase):
+        raise TypeError(f"{name} must be a TensorDictModule(Base), got {type(module).__name__}")
+
+
+@torch.no_grad()
+def predict(
+    windows: TensorDictBase,
+    *,
+    mle_forecaster: TensorDictModuleBase,
+    adv_forecaster: TensorDictModuleBase,
+    nom_planner: TensorDictModuleBase,
+    safe_planner: TensorDictModuleBase,
+    batch_size: int = 4096,
+    forecast_key: NestedKey = HUMANS_FORECAST,
+    plan_key: NestedKey = ROBOT_PLAN,
+) -> TensorDict:
+    """Forecasts and plans of the four models on ``windows [W]``, ``batch_size`` windows at a time.
+
+    The forecasters write ``forecast_key`` (which the planners read) and the planners ``plan_key``.
+    Returns ``[W]`` with ``("forecast", "mle" | "adv")`` ``[W, H, Tf, 2]`` and ``("plan", "nom" |
+    "safe")`` ``[W, Tf, 2]``. The modules run in eval mode; the windows are not modified.
+    """
+    for name, module in (("mle_forecaster", mle_forecaster), ("adv_forecaster", adv_forecaster),
+                         ("nom_planner", nom_planner), ("safe_planner", safe_planner)):
+        _check_module(module, name)
+    if windows.batch_dims != 1:
+        raise ValueError(f"windows must have batch [W], got {list(windows.batch_size)}")
+    if not isinstance(batch_size, int) or batch_size < 1:
+        raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+    out = []
+    with _eval_mode(mle_forecaster, adv_forecaster, nom_planner, safe_planner):
+        for chunk in windows.split(batch_size):
+            nominal = nom_planner(mle_forecaster(chunk.copy()))
+            safe = safe_planner(adv_forecaster(chunk.copy()))
+            out.append(TensorDict({
+                ("forecast", "mle"): nominal.get(forecast_key), ("forecast", "adv"): safe.get(forecast_key),
+                ("plan", "nom"): nominal.get(plan_key), ("plan", "safe"): safe.get(plan_key),
+            }, batch_size=chunk.batch_size))
+    return torch.cat(out)
+
+
+def _step_mask(windows: TensorDictBase, human_mask_key: NestedKey, robot_mask_key: NestedKey) -> Tensor:
+    """``[W, H, Tf]``: the human step exists and (when the windows have a robot future mask) so does the robot's."""
+    mask = windows.get(human_mask_key)
+    robot = windows.get(robot_mask_key, None)
+    return mask if robot is None else mask & robot.unsqueeze(-2)
+
+
+def plan_forecast_matrix(
+    plans: Mapping[str, Tensor],
+    forecasts: Mapping[str, Tensor],
+    mask: Tensor,
+    *,
+    radius_sum: float = 0.6,
+    epsilon: float = 0.2,
+) -> TensorDict:
+    """Per-window CHOMP cost and collision flag of every plan against every forecast set.
+
+    Args:
+        plans: ``name -> [W, Tf, 2]``.
+        forecasts: ``name -> [W, H, Tf, 2]``.
+        mask: ``[W, H, Tf]``, True where the step counts.
+
+    Returns:
+        ``[W]`` with ``("cost", plan, forecast)`` (float) and ``("collision", plan, forecast)`` (bool).
+    """
+    out = TensorDict(batch_size=mask.shape[:1])
+    for p, plan in plans.items():  # 3 x 3 named pairs
+        for f, forecast in forecasts.items():
+            out.set(("cost", p, f), chomp_cost(plan, forecast, mask=mask, radius_sum=radius_sum, epsilon=epsilon))
+            out.set(("collision", p, f), collisions(plan, forecast, mask=mask, radius_sum=radius_sum))
+    return out
+
+
+def straight_to_goal(robot_history: Tensor, goal: Tensor, horizon: int, step: float) -> Tensor:
+    """The robot walking straight at its goal, ``step`` metres per step, stopping on it; ``[*B, horizon, 2]``.
+
+    >>> straight_to_goal(torch.zeros(1, 2, 2), torch.tensor([[0.0, 0.6]]), 3, 0.25)
+    tensor([[[0.0000, 0.2500],
+             [0.0000, 0.5000],
+             [0.0000, 0.6000]]])
+    """
+    if not step > 0:
+        raise ValueError(f"straight_to_goal: step must be > 0, got {step!r}")
+    position = robot_history[..., -1, :]
+    offset = goal - position
+    distance = offset.norm(dim=-1, keepdim=True)
+    direction = torch.where(distance > 0, offset / distance.clamp_min(1e-12), 0.0)
+    travelled = (step * torch.arange(1, horizon + 1, dtype=position.dtype, device=position.device)).unsqueeze(-1)
+    travelled = torch.minimum(travelled, distance.unsqueeze(-2))  # [*B, horizon, 1]
+    return position.unsqueeze(-2) + travelled * direction.unsqueeze(-2)
+
+
+def _window_ade(pred: Tensor, target: Tensor, mask: Tensor | None) -> Tensor:
+    """``[W]`` mean L2 error over each window's valid steps (``pred, target [W, ..., T, 2]``, ``mask [W, ..., T]``)."""
+    dist = (pred - target).norm(dim=-1).flatten(1)
+    if mask is None:
+        return dist.mean(-1)
+    valid = mask.flatten(1)
+    return torch.where(valid, dist, 0.0).sum(-1) / valid.sum(-1).clamp_min(1)
+
+
+def trajectory_errors(
+    windows: TensorDictBase,
+    predictions: TensorDictBase,
+    *,
+    goal_step: float | None = None,
+    robot_mask_key: NestedKey = ROBOT_FUTURE_MASK,
+) -> tuple[dict[str, float], dict[str, float]]:
+    """ADE and FDE (metres) of the four models and of the baselines against the recorded futures.
+
+    Forecasters are scored on the valid steps of the humans' futures (FDE at each human's last
+    valid step), planners on the demonstrated robot future (its mask when the windows have one).
+    ``goal_step`` (metres per step, e.g. ``v_pref * dt``) enables the straight-to-goal baseline.
+    """
+    human_future, human_mask = windows.get(HUMANS_FUTURE), windows.get(HUMANS_FUTURE_MASK)
+    robot_future = windows.get(ROBOT_FUTURE)
+    robot_mask = windows.get(robot_mask_key, None)
+    horizon = robot_future.shape[-2]
+    robot_history = windows.get(ROBOT_HISTORY)
+    forecasts = {
+        "mle_forecaster": predictions.get(("forecast", "mle")),
+        "adv_forecaster": predictions.get(("forecast", "adv")),
+        "cv_forecaster": constant_velocity_forecast(windows.get(HUMANS_HISTORY), horizon,
+                                                    windows.get(HUMANS_HISTORY_MASK)),
+    }
+    plans = {
+        "nom_planner": predictions.get(("plan", "nom")),
+        "safe_planner": predictions.get(("plan", "safe")),
+        "cv_planner": constant_velocity_forecast(robot_history, horizon),
+    }
+    if goal_step is not None:
+        plans["goal_planner"] = straight_to_goal(robot_history, windows.get(ROBOT_GOAL), horizon, goal_step)
+    errors_ade, errors_fde = {}, {}
+    for name, forecast in forecasts.items():
+        errors_ade[name] = ade(forecast, human_future, human_mask).item()
+        errors_fde[name] = fde(forecast, human_future, human_mask).item()
+    for name, plan in plans.items():
+        errors_ade[name] = ade(plan, robot_future, robot_mask).item()
+        errors_fde[name] = fde(plan, robot_future, robot_mask).item()
+    return errors_ade, errors_fde
+
+
+@torch.no_grad()
+def performance_gap(
+    windows: TensorDictBase,
+    forecaster: TensorDictModuleBase,
+    planner: TensorDictModuleBase,
+    *,
+    cost_coeff: float,
+    mle_coeff: float = 1.0,
+    radius_sum: float = 0.6,
+    epsilon: float = 0.2,
+    batch_size: int = 4096,
+    plan_key: NestedKey = ROBOT_PLAN,
+    robot_mask_key: NestedKey = ROBOT_FUTURE_MASK,
+) -> dict[str, float]:
+    """The planner (fed ``forecaster``) against the demonstrator on what the humans really did (paper Eq. 1).
+
+    The game's losses score plans against forecasts, which move as the forecaster trains, so their
+    values are not comparable across epochs; this is, so it can select a game epoch on val. Means
+    over ``windows``: ``gt_cost`` = C(plan, y), ``gt_regret`` = C(plan, y) - C(xi*, y), ``mse`` =
+    MSE(plan, xi*), and ``gt_loss = mle_coeff * mse + cost_coeff * gt_regret``: the Safe-Planner
+    loss with the true futures y in place of the forecasts.
+
+    >>> from gtfp.modules.forecaster import Forecaster
+    >>> from gtfp.modules.planner import Planner
+    >>> from tensordict import TensorDict
+    >>> w = TensorDict({
+    ...     "robot": {"history": torch.randn(4, 8, 2), "goal": torch.randn(4, 2), "future": torch.randn(4, 8, 2)},
+    ...     "humans": {"history": torch.randn(4, 3, 8, 2), "history_mask": torch.ones(4, 3, 8, dtype=torch.bool),
+    ...                "future": torch.randn(4, 3, 8, 2), "future_mask": torch.ones(4, 3, 8, dtype=torch.bool)}}, [4])
+    >>> sorted(performance_gap(w, Forecaster(), Planner(), cost_coeff=0.1))
+    ['gt_cost', 'gt_loss', 'gt_regret', 'mse']
+    """
+    _check_module(forecaster, "forecaster")
+    _check_module(planner, "planner")
+    sums = {"gt_cost": 0.0, "gt_regret": 0.0, "mse": 0.0}
+    with _eval_mode(forecaster, planner):
+        for chunk in windows.split(batch_size):
+            plan = planner(forecaster(chunk.copy())).get(plan_key)
+            demo, future = chunk.get(ROBOT_FUTURE), chunk.get(HUMANS_FUTURE)
+            mask = _step_mask(chunk, HUMANS_FUTURE_MASK, robot_mask_key)
+            cost_plan = chomp_cost(plan, future, mask=mask, radius_sum=radius_sum, epsilon=epsilon)
+            cost_demo = chomp_cost(demo, future, mask=mask, radius_sum=radius_sum, epsilon=epsilon)
+            sums["gt_cost"] += cost_plan.double().sum().item()
+            sums["gt_regret"] += (cost_plan - cost_demo).double().sum().item()
+            sums["mse"] += (plan - demo).pow(2).double().mean(dim=(-2, -1)).sum().item()
+    out = {k: v / windows.shape[0] for k, v in sums.items()}
+    out["gt_loss"] = mle_coeff * out["mse"] + cost_coeff * out["gt_regret"]
+    return out
+
+
+def evaluate_open_loop(
+    windows: TensorDictBase,
+    *,
+    mle_forecaster: TensorDictModuleBase,
+    adv_forecaster: TensorDictModuleBase,
+    nom_planner: TensorDictModuleBase,
+    safe_planner: TensorDictModuleBase,
+    radius_sum: float = 0.6,
+    epsilon: float = 0.2,
+    goal_step: float | None = None,
+    batch_size: int = 4096,
+    robot_mask_key: NestedKey = ROBOT_FUTURE_MASK,
+) -> tuple[OpenLoopResult, TensorDict]:
+    """The plan x forecast matrix and the trajectory errors of the four models on ``windows [W]``.
+
+    Args:
+        windows: the :mod:`gtfp.keys` entries, with the observed futures.
+        mle_forecaster, adv_forecaster, nom_planner, safe_planner: the four models.
+        radius_sum, epsilon: CHOMP clearance offset and margin (m); collisions are centre
+            distances below ``radius_sum``.
+        goal_step: metres per step of the straight-to-goal baseline (omitted when None).
+        batch_size: windows per forward pass.
+        robot_mask_key: the robot future mask, used when the windows have it.
+
+    Returns:
+        ``(result, per_window)``: the means, and ``[W]`` with the predictions of :func:`predict`,
+        the entries of :func:`plan_forecast_matrix` and each window's ADE ``("ade", model)`` of the
+        four models (for picking scenes to plot).
+    """
+    predictions = predict(windows, mle_forecaster=mle_forecaster, adv_forecaster=adv_forecaster,
+                          nom_planner=nom_planner, safe_planner=safe_planner, batch_size=batch_size)
+    plans = {"demo": windows.get(ROBOT_FUTURE), "nom": predictions.get(("plan", "nom")),
+             "safe": predictions.get(("plan", "safe"))}
+    forecasts = {"gt": windows.get(HUMANS_FUTURE), "mle": predictions.get(("forecast", "mle")),
+                 "adv": predictions.get(("forecast", "adv"))}
+    matrix = plan_forecast_matrix(plans, forecasts, _step_mask(windows, HUMANS_FUTURE_MASK, robot_mask_key),
+                                  radius_sum=radius_sum, epsilon=epsilon)
+    errors_ade, errors_fde = trajectory_errors(windows, predictions, goal_step=goal_step, robot_mask_key=robot_mask_key)
+    robot_mask = windows.get(robot_mask_key, None)
+    for model, pred, target, mask in (
+        ("mle_forecaster", forecasts["mle"], forecasts["gt"], windows.get(HUMANS_FUTURE_MASK)),
+        ("adv_forecaster", forecasts["adv"], forecasts["gt"], windows.get(HUMANS_FUTURE_MASK)),
+        ("nom_planner", plans["nom"], plans["demo"], robot_mask),
+        ("safe_planner", plans["safe"], plans["demo"], robot_mask),
+    ):
+        matrix.set(("ade", model), _window_ade(pred, target, mask))
+    result = OpenLoopResult(
+        cost={p: {f: matrix.get(("cost", p, f)).double().mean().item() for f in FORECASTS} for p in PLANS},
+        collision_rate={p: {f: matrix.get(("collision", p, f)).double().mean().item() for f in FORECASTS}
+                        for p in PLANS},
+        ade=errors_ade,
+        fde=errors_fde,
+        windows=int(windows.shape[0]),
+    )
+    return result, predictions.update(matrix)
+
+
+def _ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else (1.0 if a == b else float("inf"))
+
+
+def paper_observations(result: OpenLoopResult, tolerance: float = 0.1) -> dict[str, float | bool]:
+    """The paper's observations O1-O3 on one open-loop result, as ratios and verdicts.
+
+    * ``O1``: the adversarial forecasts are costlier for the Nom plan than the MLE ones
+      (``O1_cost_ratio`` = C(nom, adv) / C(nom, mle) > 1);
+    * ``O2``: the Safe plan is cheaper than the Nom plan against the true futures and against the
+      adversarial forecasts, and collides no more often against either (``O2_gt``, ``O2_adv``,
+      ``O2_collisions``);
+    * ``O3``: the Adv-Forecaster's ADE is within ``tolerance`` of the MLE-Forecaster's and the
+      Safe-Planner's within ``tolerance`` of the Nom-Planner's (``O3_adv_ade_ratio``,
+      ``O3_safe_ade_ratio``).
+    """
+    cost, col, err = result.cost, result.collision_rate, result.ade
+    out: dict[str, float | bool] = {"O1_cost_ratio": _ratio(cost["nom"]["adv"], cost["nom"]["mle"])}
+    out["O1"] = out["O1_cost_ratio"] > 1
+    out["O2_gt"] = cost["safe"]["gt"] < cost["nom"]["gt"]
+    out["O2_adv"] = cost["safe"]["adv"] < cost["nom"]["adv"]
+    out["O2_collisions"] = col["safe"]["gt"] <= col["nom"]["gt"] and col["safe"]["adv"] <= col["nom"]["adv"]
+    out["O2"] = out["O2_gt"] and out["O2_adv"] and out["O2_collisions"]
+    out["O3_adv_ade_ratio"] = _ratio(err["adv_forecaster"], err["mle_forecaster"])
+    out["O3_safe_ade_ratio"] = _ratio(err["safe_planner"], err["nom_planner"])
+    out["O3"] = out["O3_adv_ade_ratio"] <= 1 + tolerance and out["O3_safe_ade_ratio"] <= 1 + tolerance
+    return out

@@ -1,0 +1,203 @@
+"""The paper's figures from evaluation results: Fig. 3 (cost and collision bars) and Fig. 4-6 (scenes).
+
+Figures are drawn on the Agg canvas directly (no pyplot, no display) and written atomically.
+Scenes are drawn with :func:`gtfp.envs.render.plot_scene`, so collisions are red rings as in the
+GIFs; :func:`select_scenes` picks the windows that illustrate each observation of the paper from
+the per-window output of :func:`gtfp.eval.open_loop.evaluate_open_loop`.
+"""
+from __future__ import annotations
+
+import math
+import os
+import uuid
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from tensordict import TensorDictBase
+from torch import Tensor
+
+from gtfp.envs.outcome import COLLISION, SUCCESS
+from gtfp.envs.render import plot_scene
+from gtfp.eval.open_loop import FORECASTS, PLANS
+from gtfp.keys import (
+    HUMANS_FUTURE,
+    HUMANS_FUTURE_MASK,
+    HUMANS_HISTORY,
+    HUMANS_HISTORY_MASK,
+    ROBOT_FUTURE,
+    ROBOT_GOAL,
+    ROBOT_HISTORY,
+)
+
+__all__ = ["SCENE_KINDS", "pick_contrast_case", "plot_matrix", "plot_scenes", "save_figure", "select_scenes"]
+
+FORECAST_COLORS = {"gt": "tab:blue", "mle": "tab:purple", "adv": "tab:pink"}
+PLAN_COLORS = {"demo": "tab:gray", "nom": "tab:orange", "safe": "tab:green"}
+PLAN_LABELS = {"demo": "Demonstration", "nom": "Nom-Planner", "safe": "Safe-Planner"}
+FORECAST_LABELS = {"gt": "ground truth", "mle": "MLE-Forecaster", "adv": "Adv-Forecaster"}
+
+SCENE_KINDS = {
+    "o1": dict(plans=("nom",), forecasts=("mle", "adv"), gt=False,
+               title="O1: Nom-Planner avoids the MLE forecasts, not the adversarial ones"),
+    "o2": dict(plans=("nom", "safe"), forecasts=("adv",), gt=False,
+               title="O2: Safe-Planner guards against the adversarial forecasts"),
+    "o3": dict(plans=("demo", "safe"), forecasts=("adv",), gt=True,
+               title="O3: plausible counterfactual forecasts and plans"),
+}
+"""What each scene figure shows (paper Fig. 4, 5, 6): plans, forecast sets, whether the true future is drawn."""
+
+
+def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 120) -> Path:
+    """Write ``fig`` to ``path`` (format from the suffix) through a temporary sibling, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}{path.suffix}")
+    try:
+        FigureCanvasAgg(fig)
+        fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _grid(values: Mapping[str, Mapping[str, float]], name: str) -> np.ndarray:
+    """``values[plan][forecast]`` as a ``[plans, forecasts]`` array in :data:`PLANS` x :data:`FORECASTS` order."""
+    try:
+        return np.array([[float(values[p][f]) for f in FORECASTS] for p in PLANS])
+    except KeyError as err:
+        raise KeyError(f"{name}: missing entry {err}; need every plan {PLANS} x forecast {FORECASTS}") from None
+
+
+def plot_matrix(
+    cost: Mapping[str, Mapping[str, float]],
+    collision_rate: Mapping[str, Mapping[str, float]],
+    path: str | os.PathLike,
+    *,
+    cost_ci: Mapping[str, Mapping[str, float]] | None = None,
+    collision_ci: Mapping[str, Mapping[str, float]] | None = None,
+    title: str | None = None,
+) -> Path:
+    """Fig. 3: CHOMP cost (left) and collision rate (right) per plan, one bar per forecast set.
+
+    ``cost[plan][forecast]`` and ``collision_rate[plan][forecast]`` as in ``results.json``; the
+    optional ``*_ci`` trees of the same shape (95 % half-widths) become error bars.
+    """
+    fig = Figure(figsize=(9.0, 3.4))
+    width = 0.8 / len(FORECASTS)
+    x = np.arange(len(PLANS))
+    panels = (("CHOMP cost", cost, cost_ci), ("collision rate", collision_rate, collision_ci))
+    for k, (label, values, ci) in enumerate(panels):
+        ax = fig.add_subplot(1, 2, k + 1)
+        grid = _grid(values, label)
+        err = None if ci is None else np.nan_to_num(_grid(ci, label + " ci"))
+        for j, forecast in enumerate(FORECASTS):
+            ax.bar(x + (j - (len(FORECASTS) - 1) / 2) * width, grid[:, j], width,
+                   yerr=None if err is None else err[:, j], capsize=3,
+                   color=FORECAST_COLORS[forecast], label=f"vs {FORECAST_LABELS[forecast]}")
+        ax.set_xticks(x, [PLAN_LABELS[p] for p in PLANS])
+        ax.set_ylabel(label)
+        ax.grid(axis="y", alpha=0.3)
+        if k == 0:
+            ax.legend(fontsize="small")
+    if title is not None:
+        fig.suptitle(title)
+    return save_figure(fig, path)
+
+
+def select_scenes(per_window: TensorDictBase, kind: str, count: int, *, episode: Tensor | None = None,
+                  eligible: Tensor | None = None) -> Tensor:
+    """Indices of ``count`` windows that best illustrate observation ``kind`` (see :data:`SCENE_KINDS`).
+
+    * ``"o1"``: the Nom plan collides with the adversarial forecasts but neither with the MLE ones
+      nor with what happened (a counterfactual hazard), ranked by ``C(nom, adv) - C(nom, mle)``;
+    * ``"o2"``: the Nom plan collides with the adversarial forecasts but not with what happened,
+      and the Safe plan does not, ranked by ``C(nom, adv) - C(safe, adv)``;
+    * ``"o3"``: the Safe plan is collision-free against the true futures, ranked by how far the
+      adversarial forecasts and the Safe plan deviate from what happened.
+
+    Windows meeting the condition (and ``eligible [W]``, e.g. a fully observed history) come first;
+    when too few do, the best-ranked others fill in. With ``episode [W]`` at most one window per
+    episode is picked, so the scenes differ.
+    """
+    if kind not in SCENE_KINDS:
+        raise ValueError(f"select_scenes: kind must be one of {sorted(SCENE_KINDS)}, got {kind!r}")
+    cost = lambda p, f: per_window.get(("cost", p, f))  # noqa: E731
+    hit = lambda p, f: per_window.get(("collision", p, f))  # noqa: E731
+    if kind == "o1":
+        keep = hit("nom", "adv") & ~hit("nom", "mle") & ~hit("nom", "gt")
+        score = cost("nom", "adv") - cost("nom", "mle")
+    elif kind == "o2":
+        keep = hit("nom", "adv") & ~hit("safe", "adv") & ~hit("nom", "gt")
+        score = cost("nom", "adv") - cost("safe", "adv")
+    else:
+        keep = ~hit("safe", "gt")
+        score = per_window.get(("ade", "adv_forecaster")) + per_window.get(("ade", "safe_planner"))
+    if eligible is not None:
+        keep = keep & eligible
+    score = score.double()
+    rank = torch.where(keep, score + (score.abs().max() * 2 + 1), score)
+    order = rank.argsort(descending=True)
+    if episode is not None:
+        sorted_episode = episode[order]
+        _, inverse = torch.unique(sorted_episode, return_inverse=True)
+        first = torch.full((int(inverse.max()) + 1,), len(order), dtype=torch.long)
+        first.scatter_reduce_(0, inverse, torch.arange(len(order)), reduce="amin")
+        order = order[first.sort().values]
+    return order[:count]
+
+
+def plot_scenes(
+    windows: TensorDictBase,
+    per_window: TensorDictBase,
+    indices: Sequence[int] | Tensor,
+    path: str | os.PathLike,
+    kind: str,
+    *,
+    radius_sum: float = 0.6,
+) -> Path:
+    """One panel per window of ``indices``: what :data:`SCENE_KINDS` ``[kind]`` lists, collisions in red."""
+    if kind not in SCENE_KINDS:
+        raise ValueError(f"plot_scenes: kind must be one of {sorted(SCENE_KINDS)}, got {kind!r}")
+    spec = SCENE_KINDS[kind]
+    colors = {**{PLAN_LABELS[n]: c for n, c in PLAN_COLORS.items()},
+              **{FORECAST_LABELS[n]: c for n, c in FORECAST_COLORS.items() if n != "gt"}}
+    indices = [int(i) for i in indices]
+    if not indices:
+        raise ValueError("plot_scenes: no windows to draw")
+    cols = min(3, len(indices))
+    rows = math.ceil(len(indices) / cols)
+    fig = Figure(figsize=(4.2 * cols, 4.2 * rows))
+    for k, i in enumerate(indices):
+        w, p = windows[i], per_window[i]
+        plans = {PLAN_LABELS[n]: (w.get(ROBOT_FUTURE) if n == "demo" else p.get(("plan", n))) for n in spec["plans"]}
+        forecasts = {FORECAST_LABELS[n]: p.get(("forecast", n)) for n in spec["forecasts"]}
+        ax = fig.add_subplot(rows, cols, k + 1)
+        plot_scene(ax, w.get(ROBOT_HISTORY), plans, w.get(HUMANS_HISTORY),
+                   w.get(HUMANS_FUTURE) if spec["gt"] else None, forecasts,
+                   history_mask=w.get(HUMANS_HISTORY_MASK),
+                   future_mask=w.get(HUMANS_FUTURE_MASK) if spec["gt"] else None,
+                   robot_goal=w.get(ROBOT_GOAL), radius_sum=radius_sum, legend=False, title=f"window {i}",
+                   colors=colors)
+    handles = {}
+    for ax in fig.axes:  # one legend for the figure, with every entry any panel drew
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, handle)
+    fig.legend(list(handles.values()), list(handles), loc="upper center", bbox_to_anchor=(0.5, 0.0),
+               ncol=len(handles), fontsize="small")
+    fig.suptitle(spec["title"])
+    return save_figure(fig, path)
+
+
+def pick_contrast_case(event_a: Tensor, event_b: Tensor) -> int:
+    """A closed-loop case where policy A collides and policy B succeeds (e.g. Nom vs Safe), else
+    where B succeeds, else case 0: the episode worth animating. ``event_* [E]`` CrowdNav event codes."""
+    for candidates in ((event_a == COLLISION) & (event_b == SUCCESS), event_b == SUCCESS):
+        if bool(candidates.any()):
+            return int(candidates.nonzero()[0, 0])
+    return 0

@@ -1,0 +1,95 @@
+"""A forecaster and a planner driving the robot in closed loop: forecast, plan, take the plan's first step.
+
+The paper's models are trained and scored open loop, on windows of recorded episodes; this module
+runs them in :class:`~gtfp.envs.CrowdNavEnv` (with a :class:`~gtfp.envs.transforms.PositionHistory`
+transform for the histories) and replans at every step, receding-horizon style. The history mask is
+rebuilt from ``step_count`` exactly as the demonstration windows mark it: after a reset the window
+repeats the first position and only the steps since the reset are observed.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+
+from gtfp.keys import HUMANS_FORECAST, HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_GOAL, ROBOT_HISTORY, ROBOT_PLAN
+
+__all__ = ["PlanningPolicy"]
+
+
+class PlanningPolicy(TensorDictModuleBase):
+    """Robot policy ``action = clip((plan[0] - position) / dt, v_pref)`` with ``plan = planner(forecaster(obs))``.
+
+    Reads ``("robot", "history")`` ``[*B, Th, 2]`` (ending at the current position),
+    ``("robot", "goal")`` ``[*B, 2]``, ``("robot", "v_pref")`` ``[*B, 1]``, ``("humans", "history")``
+    ``[*B, H, Th, 2]`` and ``"step_count"`` ``[*B, 1]``. Writes ``("humans", "history_mask")``
+    ``[*B, H, Th]``, the forecaster's ``("humans", "forecast")`` ``[*B, H, Tf, 2]``, the planner's
+    ``("robot", "plan")`` ``[*B, Tf, 2]`` and ``("robot", "action")`` ``[*B, 2]``, so a recorded
+    rollout carries the forecasts and plans made at every step. Runs without gradients.
+
+    Args:
+        forecaster: writes ``("humans", "forecast")`` from the human histories and mask.
+        planner: writes ``("robot", "plan")`` from the histories, goal and forecasts.
+
+    Keyword Args:
+        time_step: seconds per env step (CrowdNav: 0.25); turns the first plan step into a velocity.
+
+    Example:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from gtfp.envs import CrowdNavEnv
+        >>> from gtfp.envs.transforms import PositionHistory
+        >>> from gtfp.modules.forecaster import Forecaster
+        >>> from gtfp.modules.planner import Planner
+        >>> env = TransformedEnv(CrowdNavEnv(num_envs=3, seed=0), PositionHistory(window=8))
+        >>> td = PlanningPolicy(Forecaster(), Planner())(env.reset())
+        >>> td["robot", "action"].shape, td["robot", "plan"].shape, td["humans", "history_mask"][0, 0].tolist()
+        (torch.Size([3, 2]), torch.Size([3, 8, 2]), [False, False, False, False, False, False, False, True])
+        >>> bool((td["robot", "action"].norm(dim=-1) <= 1 + 1e-6).all())
+        True
+    """
+
+    def __init__(
+        self,
+        forecaster: TensorDictModuleBase,
+        planner: TensorDictModuleBase,
+        *,
+        time_step: float = 0.25,
+        robot_history_key: NestedKey = ROBOT_HISTORY,
+        goal_key: NestedKey = ROBOT_GOAL,
+        v_pref_key: NestedKey = ("robot", "v_pref"),
+        history_key: NestedKey = HUMANS_HISTORY,
+        mask_key: NestedKey = HUMANS_HISTORY_MASK,
+        step_count_key: NestedKey = "step_count",
+        forecast_key: NestedKey = HUMANS_FORECAST,
+        plan_key: NestedKey = ROBOT_PLAN,
+        action_key: NestedKey = ("robot", "action"),
+    ) -> None:
+        super().__init__()
+        for name, module in (("forecaster", forecaster), ("planner", planner)):
+            if not isinstance(module, TensorDictModuleBase):
+                raise TypeError(f"PlanningPolicy: {name} must be a TensorDictModule(Base), got {type(module).__name__}")
+        if not time_step > 0:
+            raise ValueError(f"PlanningPolicy: time_step must be > 0, got {time_step!r}")
+        self.forecaster, self.planner, self.time_step = forecaster, planner, float(time_step)
+        self.robot_history_key, self.v_pref_key, self.history_key = robot_history_key, v_pref_key, history_key
+        self.mask_key, self.step_count_key = mask_key, step_count_key
+        self.plan_key, self.action_key = plan_key, action_key
+        self.in_keys = [robot_history_key, goal_key, v_pref_key, history_key, step_count_key]
+        self.out_keys = [mask_key, forecast_key, plan_key, action_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        history = tensordict.get(self.history_key)  # [*B, H, Th, 2]
+        window = history.shape[-2]
+        steps = tensordict.get(self.step_count_key)  # [*B, 1]
+        observed = torch.arange(window, device=history.device) >= (window - 1 - steps)  # [*B, Th]
+        tensordict.set(self.mask_key, observed.unsqueeze(-2).expand(history.shape[:-1]))
+        with torch.no_grad():
+            tensordict = self.planner(self.forecaster(tensordict))
+        first = tensordict.get(self.plan_key)[..., 0, :]
+        velocity = (first - tensordict.get(self.robot_history_key)[..., -1, :]) / self.time_step
+        v_pref = tensordict.get(self.v_pref_key).to(velocity.dtype)
+        speed = velocity.norm(dim=-1, keepdim=True)
+        clipped = velocity * (v_pref / speed.clamp_min(1e-12))
+        tensordict.set(self.action_key, torch.where(speed > v_pref, clipped, velocity))
+        return tensordict

@@ -1,0 +1,78 @@
+# The paper's CrowdNav pipeline (Kedia, Dan & Choudhury, IROS 2023), sized to run in about 30 min on 2 CPU cores.
+# Every field can be overridden on the command line: `python recipes/crowdnav_game.py game.cost_coeff=0.2`.
+seeds: [0]                   # one pipeline per seed (model init, minibatch order); --seed / --seeds override
+out: runs/crowdnav_game      # run folder: demos cache, per-seed checkpoints, results, plots, offline wandb
+num_threads: 1               # torch intra-op threads (1 is fastest on a shared 2-core machine)
+compile: false               # torch.compile the env's ORCA hot path (eager is faster at this scale)
+progress_bar: true           # tqdm bars for collection and every training stage
+ablations: []                # extra games from the same Nom/MLE init; "released" = the released code's sign
+
+env:                         # CrowdNavConfig fields; the defaults are the paper's (invisible robot, 5 humans)
+  scenario: circle_crossing
+  human_num: 5
+  robot_visible: false
+
+expert:
+  policy: sarl               # sarl (gtfp/assets/sarl_expert.pt), orca, or the path of a SARL checkpoint
+  orca_safety_space: 0.15    # extra radius of the ORCA expert (CrowdNav's invisible-robot demonstrator)
+  low_precision: false       # bfloat16 SARL look-ahead while collecting (faster, near-ties may flip)
+
+demo:
+  episodes: 5000             # demonstration episodes (paper: 5000)
+  num_envs: 500              # parallel envs of the collector
+  noise: 0.2                 # uniform execution noise per axis, m/s (released data: 0.2)
+  seed: 0                    # scene and noise stream; fixed across --seeds so every seed sees the same data
+  split: [0.4, 0.1, 0.5]     # train / val / test fractions of episodes (paper: half to train, half to test)
+  split_seed: 0
+  keep_failed: false         # keep frames of collided / timed-out episodes (released code: successes only)
+
+model:
+  history: 8                 # Th: observed steps, ending now (2 s)
+  horizon: 8                 # Tf: forecast and plan steps (2 s)
+  hidden: 64                 # LSTM / attention width of forecaster and planner
+
+cost:                        # CHOMP cost (Eq. 7) and collision test, in training and evaluation
+  radius_sum: 0.6            # robot radius + human radius (m)
+  epsilon: 0.2               # width of the quadratic margin (m)
+
+mle:                         # MLE-Forecaster (Eq. 2)
+  epochs: 10                 # paper: 200; 10 x ~35 s (2 busy cores) keeps the whole run near 30 min
+  batch_size: 128
+  lr: 0.001
+  scheduler: plateau         # plateau (the released ReduceLROnPlateau) or none
+
+nom:                         # Nom-Planner (Eq. 3) on the frozen MLE-Forecaster
+  epochs: 8                  # paper: 200 (its evaluation used epoch 40); ~30 s each
+  batch_size: 128
+  lr: 0.001
+  scheduler: plateau
+
+game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forecaster steps
+  epochs: 4                  # paper: 200 (its evaluation used game epoch 10); ~70 s each
+  batch_size: 128
+  lr: 0.001
+  scheduler: plateau
+  cost_coeff: 0.1            # lambda, weight of the cost difference (both players)
+  mle_coeff: 1.0             # weight of the likelihood / imitation terms
+  objective: paper           # paper (forecaster maximises the planner's regret) or released (opposite sign)
+  selection_metric: planner/gt_loss  # val metric picking the epoch (min); gt_loss = Safe-Planner loss vs true futures
+  constraint_tolerance: 0.1  # only epochs whose Adv-Forecaster val ADE is within 10 % of the MLE one
+
+eval:
+  closed_loop_episodes: 500  # CrowdNav's fixed test cases (500 = all)
+  batch_size: 4096           # windows per forward pass in the open-loop matrix
+  scenes: 3                  # panels per scene figure (Fig. 4-6)
+  gif: true                  # animate one closed-loop episode of each planner
+
+logger:
+  wandb: true                # offline wandb runs under <out>/seed_<n>/<stage>
+  project: gtfp
+
+quick:                       # applied by --quick before command-line overrides: a minute-scale smoke run
+  demo.episodes: 60
+  demo.num_envs: 60
+  mle.epochs: 2
+  nom.epochs: 2
+  game.epochs: 2
+  eval.closed_loop_episodes: 16
+  eval.scenes: 2

@@ -1,0 +1,69 @@
+# The paper's ETH-UCY experiment (Kedia, Dan & Choudhury, IROS 2023), leave one scene out, sized for ~40 min on
+# 2 shared CPU cores for all five scenes. Every field can be overridden: `python recipes/eth_ucy_game.py --data D mle.epochs=8`.
+data: ""                     # the ETH-UCY folder (--data), with <scene>/{train,val,test}/*.txt
+scenes: [eth, hotel, univ, zara1, zara2]  # held-out scenes, one pipeline each (--scene picks one)
+seed: 0                      # model init, minibatch order and augmentation (--seed)
+out: runs/eth_ucy_game       # run folder: per-scene checkpoints and results, plots, offline wandb (--out)
+num_threads: 1               # torch intra-op threads (1 is fastest on a shared 2-core machine)
+progress_bar: true           # tqdm bars for every training stage
+
+windows:
+  max_neighbors: 16          # humans per val / test window, nearest to the robot first
+  train_max_neighbors: 4     # in training windows: every human of a window is forecast, so this sets the cost
+  rotation: true             # a random rotation per training window and minibatch (Trajectron++ augmentation)
+  jitter: 0.05               # training histories get N(0, s^2) noise per position, s ~ U(0, jitter) per window (m)
+  max_windows: 0             # keep this many random windows per split (0 = all)
+
+model:                       # TrajectronConfig (history 8, horizon 12, dt 0.4 are the benchmark's)
+  history_hidden: 32         # Trajectron++ enc_rnn_dim_history
+  edge_hidden: 32            # Trajectron++ enc_rnn_dim_edge
+  decoder_hidden: 128        # Trajectron++ dec_rnn_dim
+  attention_radius: 3.0      # Trajectron++ PEDESTRIAN-PEDESTRIAN radius (m)
+
+cost:                        # CHOMP cost (Eq. 7) and collision test, in training and evaluation
+  radius_sum: 0.6            # two pedestrian radii (m), as the robot + human of CrowdNav
+  epsilon: 0.2               # width of the quadratic margin (m)
+
+mle:                         # MLE-Forecaster (Eq. 2)
+  epochs: 5                  # ~450 steps of 64 windows (x 5 forecast agents) each; see the recipe's timing notes
+  batch_size: 64             # windows (Trajectron++: 256 nodes); more, smaller steps learn faster per CPU second
+  lr: 0.002
+  scheduler: exponential     # plateau (the released ReduceLROnPlateau), exponential (lr *= lr_decay per epoch) or none
+  lr_decay: 0.7              # Trajectron++ decays its lr too (0.9999 per step); ends on a quieter model
+  loss: mse                  # mse (fixed-variance Gaussian, the ADE's own geometry) or nll (the learned std)
+
+nom:                         # Nom-Planner (Eq. 3) on the frozen MLE-Forecaster
+  epochs: 3
+  batch_size: 64
+  lr: 0.001
+  scheduler: exponential
+  lr_decay: 0.7
+
+game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forecaster steps
+  epochs: 2
+  batch_size: 64
+  lr: 0.001
+  scheduler: none
+  lr_decay: 1.0
+  cost_coeff: 0.1            # lambda, weight of the cost difference (both players; the paper's code: 0.1)
+  mle_coeff: 1.0             # weight of the likelihood / imitation terms
+  mle_loss: mse              # the Adv-Forecaster's likelihood term: mse anchors the mean the planner reads
+  objective: paper           # paper (forecaster maximises the planner's regret) or released (opposite sign)
+  selection_metric: planner/gt_loss  # val metric picking the epoch (min): Safe-Planner loss vs the true futures
+  constraint_tolerance: 0.1  # only epochs whose Adv-Forecaster val ADE is within 10 % of the MLE one
+
+eval:
+  batch_size: 1024           # windows per forward pass (validation and test)
+
+logger:
+  wandb: true                # one offline wandb run under <out>, metrics as <scene>/<stage>/<name>
+  project: gtfp
+
+quick:                       # applied by --quick before command-line overrides: a seconds-scale smoke run
+  windows.max_windows: 160
+  mle.epochs: 1
+  nom.epochs: 1
+  game.epochs: 1
+  mle.batch_size: 32
+  nom.batch_size: 32
+  game.batch_size: 32

@@ -1,0 +1,98 @@
+"""CrowdNav's closed-loop metrics and ``python -m gtfp.eval``."""
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from gtfp.envs import CrowdNavConfig, crowdnav_cases
+from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
+from gtfp.eval.__main__ import main
+from gtfp.eval.closed_loop import crowdnav_metrics, evaluate_cases, max_episode_steps
+from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
+
+KEYS = {"success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_freq", "min_dist", "reward"}
+
+
+def test_metrics_by_hand():
+    cfg = CrowdNavConfig()
+    outcomes = TensorDict({
+        "event": torch.tensor([SUCCESS, SUCCESS, COLLISION, TIMEOUT]),
+        "steps": torch.tensor([40, 44, 10, 97]),
+        "reward": torch.tensor([0.4, 0.3, -0.2, 0.0], dtype=torch.float64),
+        "danger_steps": torch.tensor([2, 0, 3, 1]),
+        "danger_dist": torch.tensor([0.2, 0.0, 0.15, 0.05], dtype=torch.float64),
+    }, batch_size=[4])
+    m = crowdnav_metrics(outcomes, cfg)
+    assert (m.success_rate, m.collision_rate, m.timeout_rate) == (0.5, 0.25, 0.25)
+    assert m.nav_time == pytest.approx(42 * 0.25)
+    # a timeout counts as time_limit = 100 steps, not its 97
+    assert m.discomfort_freq == pytest.approx(6 / (40 + 44 + 10 + 100))
+    assert m.min_dist == pytest.approx(0.4 / 6)
+    assert m.reward == pytest.approx(0.125)
+    none = outcomes[2:].clone()
+    none["danger_steps"].zero_()
+    none = crowdnav_metrics(none, cfg)
+    assert none.nav_time == cfg.time_limit and math.isnan(none.min_dist) and none.to_json()["min_dist"] is None
+    assert max_episode_steps(cfg) == 97
+
+
+def test_closed_loop_matches_single_episode_rollouts():
+    """The one-batch evaluation equals stepping each case alone until it ends."""
+    cfg = CrowdNavConfig()
+    cases = crowdnav_cases("circle_crossing", "test", 4)
+    metrics, outcomes, rollout = evaluate_cases(LinearRobotPolicy(), cases, config=cfg, record=True)
+    from gtfp.envs import CrowdNavEnv
+
+    for k in range(4):
+        env = CrowdNavEnv(cfg, num_envs=1, seed=0, compile=False)
+        td = env.rollout(100, LinearRobotPolicy(), auto_reset=False, tensordict=env.reset(cases=cases[k : k + 1]))
+        last = td[0, -1]["next"]
+        assert outcomes["event"][k] == last["event"].item() and outcomes["steps"][k] == last["step_count"].item()
+        rewards = td["next", "reward"][0, :, 0].double()
+        total = sum(0.9 ** (t * 0.25) * r for t, r in enumerate(rewards.tolist()))
+        assert outcomes["reward"][k].item() == pytest.approx(total, abs=1e-9)
+    assert rollout.shape[0] == 4 and metrics.episodes == 4
+
+
+def test_cli_writes_json(tmp_path, capsys):
+    out = tmp_path / "m.json"
+    result = main(["--policy", "orca", "--episodes", "6", "--json", str(out)])
+    data = json.loads(out.read_text())
+    assert KEYS <= set(data) and data == result
+    assert data["success_rate"] + data["collision_rate"] + data["timeout_rate"] == pytest.approx(1.0)
+    assert "TEST has success rate" in capsys.readouterr().out
+    # the CLI evaluates the same episodes as the library call
+    from gtfp.eval.closed_loop import evaluate_policy
+
+    metrics, _, _ = evaluate_policy(ORCARobotPolicy(), episodes=6)
+    assert metrics.to_json() == data
+
+
+def test_cli_sarl_and_render(tmp_path, monkeypatch):
+    """``--render`` hands each of the first episodes' rollout to :func:`gtfp.envs.render.render_episode`."""
+    import gtfp.envs.render as render
+
+    calls = []
+
+    def fake_render(rollout, path, *, batch_index, time_step):
+        frames = render.episode_frames(rollout, batch_index)  # the real frame extraction must accept it
+        calls.append((path.name, batch_index, len(frames), int(frames["event"][-1])))
+        return path
+
+    monkeypatch.setattr(render, "render_episode", fake_render)
+    result = main(["--policy", "sarl", "--episodes", "3", "--scenario", "square_crossing", "--cases", "val",
+                   "--render", str(tmp_path), "--render-count", "2"])
+    assert KEYS <= set(result)
+    assert [c[:2] for c in calls] == [("square_crossing_val_000.gif", 0), ("square_crossing_val_001.gif", 1)]
+    assert all(c[2] >= 2 and c[3] != 0 for c in calls)  # each episode shown up to its terminal state
+
+
+def test_cli_rejects_bad_arguments(tmp_path):
+    with pytest.raises(SystemExit, match="neither"):
+        main(["--policy", str(tmp_path / "missing.pt"), "--episodes", "1"])
+    with pytest.raises(SystemExit):
+        main(["--episodes", "501"])

@@ -1,0 +1,239 @@
+"""Open-loop matrix and errors on hand-made windows, the closed-loop PlanningPolicy, stats and plot helpers."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from gtfp import keys
+from gtfp.envs.crowd_nav import crowdnav_cases
+from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
+from gtfp.envs.transforms import PositionHistory
+from gtfp.eval.closed_loop import evaluate_cases
+from gtfp.eval.open_loop import (
+    FORECASTS,
+    MODELS,
+    PLANS,
+    evaluate_open_loop,
+    paper_observations,
+    performance_gap,
+    predict,
+    straight_to_goal,
+)
+from gtfp.eval.plots import pick_contrast_case, plot_matrix, select_scenes
+from gtfp.eval.stats import mean_ci, summarize
+from gtfp.modules.forecaster import Forecaster
+from gtfp.modules.plan_policy import PlanningPolicy
+from gtfp.modules.planner import Planner
+from gtfp.modules.robot_policies import LinearRobotPolicy
+from gtfp.objectives import chomp_cost, collisions
+
+W, H, TH, TF = 7, 3, 4, 5
+OFFSET = torch.tensor([0.3, -0.4])  # |OFFSET| = 0.5
+
+
+def _windows() -> TensorDict:
+    """Humans at constant velocity, the robot straight at its goal at 0.25 m/step; some future steps missing."""
+    g = torch.Generator().manual_seed(0)
+    steps = torch.arange(-TH + 1, TF + 1, dtype=torch.float32)  # [Th + Tf]
+    h0 = torch.randn(W, H, 1, 2, generator=g)
+    hv = 0.3 * torch.randn(W, H, 1, 2, generator=g)
+    humans = h0 + hv * steps[:, None]
+    r0 = torch.randn(W, 2, generator=g)
+    goal = r0 + torch.tensor([0.0, 3.0])
+    robot_hist = r0.unsqueeze(1) + torch.tensor([0.0, 0.25]) * steps[:TH, None]
+    robot_fut = straight_to_goal(robot_hist, goal, TF, 0.25)
+    future_mask = torch.ones(W, H, TF, dtype=torch.bool)
+    future_mask[0, :, 3:] = False  # window 0's episode ends after 3 steps: every human masked
+    future_mask[1, 2] = False  # human 2 of window 1 has no future at all
+    human_fut = torch.where(future_mask.unsqueeze(-1), humans[:, :, TH:], torch.nan)  # padding may hold anything
+    return TensorDict({
+        keys.ROBOT_HISTORY: robot_hist, keys.ROBOT_FUTURE: robot_fut, keys.ROBOT_GOAL: goal,
+        keys.HUMANS_HISTORY: humans[:, :, :TH], keys.HUMANS_HISTORY_MASK: torch.ones(W, H, TH, dtype=torch.bool),
+        keys.HUMANS_FUTURE: human_fut, keys.HUMANS_FUTURE_MASK: future_mask,
+        ("robot", "future_mask"): future_mask[:, 0],
+        "episode": torch.tensor([0, 0, 1, 1, 2, 3, 3]),
+    }, batch_size=[W])
+
+
+def _copy(src, dst, shift=None) -> TensorDictModule:
+    """A module writing ``src`` (optionally shifted by a constant) to ``dst``: an oracle forecaster or planner."""
+    return TensorDictModule(lambda x: x if shift is None else x + shift, in_keys=[src], out_keys=[dst])
+
+
+def _oracles():
+    return dict(mle_forecaster=_copy(keys.HUMANS_FUTURE, keys.HUMANS_FORECAST),
+                adv_forecaster=_copy(keys.HUMANS_FUTURE, keys.HUMANS_FORECAST, OFFSET),
+                nom_planner=_copy(keys.ROBOT_FUTURE, keys.ROBOT_PLAN),
+                safe_planner=_copy(keys.ROBOT_FUTURE, keys.ROBOT_PLAN, -OFFSET))
+
+
+def test_matrix_against_chomp_on_the_same_tensors():
+    w = _windows()
+    result, per_window = evaluate_open_loop(w, **_oracles(), goal_step=0.25, radius_sum=0.6, epsilon=0.2)
+    mask = w[keys.HUMANS_FUTURE_MASK]
+    demo, gt = w[keys.ROBOT_FUTURE], w[keys.HUMANS_FUTURE]
+    plans = {"demo": demo, "nom": demo, "safe": demo - OFFSET}
+    forecasts = {"gt": gt, "mle": gt, "adv": gt + OFFSET}
+    for p in PLANS:
+        for f in FORECASTS:
+            cost = chomp_cost(plans[p], torch.nan_to_num(forecasts[f]), mask=mask)
+            hit = collisions(plans[p], torch.nan_to_num(forecasts[f]), mask=mask)
+            torch.testing.assert_close(per_window["cost", p, f], cost)
+            assert torch.equal(per_window["collision", p, f], hit)
+            assert result.cost[p][f] == pytest.approx(cost.double().mean().item(), rel=1e-6)
+            assert result.collision_rate[p][f] == pytest.approx(hit.double().mean().item())
+    # The safe plan against the adversary is the demo against the truth shifted twice.
+    assert result.cost["safe"]["adv"] == pytest.approx(
+        chomp_cost(demo - 2 * OFFSET, torch.nan_to_num(gt), mask=mask).double().mean().item(), rel=1e-6)
+    assert all(math.isfinite(result.cost[p][f]) for p in PLANS for f in FORECASTS)
+    assert result.windows == W
+
+
+def test_errors_of_oracles_and_baselines():
+    result, per_window = evaluate_open_loop(_windows(), **_oracles(), goal_step=0.25)
+    assert result.ade["mle_forecaster"] == 0 and result.fde["mle_forecaster"] == 0
+    assert result.ade["nom_planner"] == 0 and result.fde["nom_planner"] == 0
+    for model in ("adv_forecaster", "safe_planner"):  # a constant 0.5 m offset everywhere valid
+        assert result.ade[model] == pytest.approx(0.5, abs=1e-6)
+        assert result.fde[model] == pytest.approx(0.5, abs=1e-6)
+        torch.testing.assert_close(per_window["ade", model], torch.full((W,), 0.5))
+    # The humans move at constant velocity and the robot straight at its goal: both baselines are exact.
+    assert result.ade["cv_forecaster"] == pytest.approx(0, abs=1e-5)
+    assert result.ade["goal_planner"] == pytest.approx(0, abs=1e-6)
+    assert result.fde["goal_planner"] == pytest.approx(0, abs=1e-6)
+    assert result.ade["cv_planner"] > 0  # the robot stops at its goal, so constant velocity overshoots
+    assert set(MODELS) <= set(result.ade)
+
+
+def test_masked_humans_and_steps_never_count():
+    w = _windows()
+    # Put human 2 of window 1 (no future) and window 0's missing steps right on the demonstrated plan.
+    future = w[keys.HUMANS_FUTURE].clone()
+    future[1, 2] = w[keys.ROBOT_FUTURE][1]
+    future[0, :, 3:] = w[keys.ROBOT_FUTURE][0, 3:]
+    w[keys.HUMANS_FUTURE] = future
+    far = w.clone()
+    far[keys.HUMANS_FUTURE] = torch.where(w[keys.HUMANS_FUTURE_MASK].unsqueeze(-1), future, 1e3)
+    a, _ = evaluate_open_loop(w, **_oracles())
+    b, _ = evaluate_open_loop(far, **_oracles())
+    assert a.cost == b.cost and a.collision_rate == b.collision_rate and a.ade == b.ade and a.fde == b.fde
+
+
+def test_predict_is_batch_size_invariant_and_leaves_the_windows_alone():
+    torch.manual_seed(0)
+    w = _windows()
+    w[keys.HUMANS_FUTURE] = torch.nan_to_num(w[keys.HUMANS_FUTURE])
+    models = dict(mle_forecaster=Forecaster(history_len=TH, horizon=TF),
+                  adv_forecaster=Forecaster(history_len=TH, horizon=TF),
+                  nom_planner=Planner(history_len=TH, horizon=TF), safe_planner=Planner(history_len=TH, horizon=TF))
+    before = w.clone()
+    whole = predict(w, **models, batch_size=4096)
+    parts = predict(w, **models, batch_size=3)
+    torch.testing.assert_close(whole, parts)
+    assert (w == before).all() and keys.HUMANS_FORECAST not in w.keys(include_nested=True)
+    assert whole["forecast", "mle"].shape == (W, H, TF, 2) and whole["plan", "safe"].shape == (W, TF, 2)
+    with pytest.raises(TypeError, match="nom_planner must be a TensorDictModule"):
+        predict(w, **{**models, "nom_planner": torch.nn.Linear(2, 2)})
+
+
+def test_performance_gap_of_the_demonstrator_is_zero():
+    w = _windows()
+    oracle = _oracles()
+    gap = performance_gap(w, oracle["mle_forecaster"], oracle["nom_planner"], cost_coeff=0.1)
+    assert gap["gt_regret"] == 0 and gap["mse"] == 0 and gap["gt_loss"] == 0
+    shifted = performance_gap(w, oracle["mle_forecaster"], oracle["safe_planner"], cost_coeff=0.1, mle_coeff=2.0)
+    assert shifted["mse"] == pytest.approx(0.125)  # (0.3^2 + 0.4^2) / 2 per coordinate
+    assert shifted["gt_loss"] == pytest.approx(2.0 * 0.125 + 0.1 * shifted["gt_regret"])
+
+
+def test_paper_observations_verdicts():
+    result, _ = evaluate_open_loop(_windows(), **_oracles())
+    obs = paper_observations(result, tolerance=0.1)
+    assert obs["O3_adv_ade_ratio"] == math.inf and obs["O3"] is False  # 0.5 m against a perfect MLE forecaster
+    assert obs["O1_cost_ratio"] == pytest.approx(result.cost["nom"]["adv"] / result.cost["nom"]["mle"])
+    assert obs["O2_gt"] == (result.cost["safe"]["gt"] < result.cost["nom"]["gt"])
+
+
+# ----------------------------------------------------------------------------- closed loop
+
+
+def _straight_to_goal_modules(horizon: int = 8):
+    forecaster = TensorDictModule(lambda h: h[..., -1:, :].expand(*h.shape[:-2], horizon, 2),
+                                  in_keys=[keys.HUMANS_HISTORY], out_keys=[keys.HUMANS_FORECAST])
+    planner = TensorDictModule(lambda h, g: straight_to_goal(h, g, horizon, 0.25),
+                               in_keys=[keys.ROBOT_HISTORY, keys.ROBOT_GOAL], out_keys=[keys.ROBOT_PLAN])
+    return forecaster, planner
+
+
+def test_planning_policy_with_a_straight_planner_is_crowdnavs_linear_policy():
+    """Replanning straight at the goal at v_pref and taking the first step is CrowdNav's Linear robot."""
+    cases = crowdnav_cases("circle_crossing", "test", 40)
+    policy = PlanningPolicy(*_straight_to_goal_modules(), time_step=0.25)
+    ours, ours_out, rollout = evaluate_cases(policy, cases, transform=PositionHistory(window=8), record=True)
+    ref, ref_out, ref_rollout = evaluate_cases(LinearRobotPolicy(), cases, record=True)
+    assert torch.equal(ours_out["event"], ref_out["event"]) and torch.equal(ours_out["steps"], ref_out["steps"])
+    assert ours.collision_rate == ref.collision_rate and len(set(ref_out["steps"].tolist())) > 5
+    running = torch.arange(rollout.shape[1]) < ours_out["steps"].unsqueeze(1)  # [E, T]
+    torch.testing.assert_close(rollout["next", "robot", "position"][running],
+                               ref_rollout["next", "robot", "position"][running], atol=1e-5, rtol=0)
+    assert rollout["robot", "plan"].shape[:2] == rollout.shape and rollout["humans", "forecast"].shape[-2:] == (8, 2)
+
+
+def test_planning_policy_clips_and_masks():
+    forecaster, _ = _straight_to_goal_modules(horizon=2)
+    fast = TensorDictModule(lambda h: h[..., -1:, :] + torch.tensor([[0.5, 0.0], [1.0, 0.0]]),  # 2 m/s, then more
+                            in_keys=[keys.ROBOT_HISTORY], out_keys=[keys.ROBOT_PLAN])
+    td = TensorDict({keys.ROBOT_HISTORY: torch.zeros(3, 4, 2), keys.ROBOT_GOAL: torch.ones(3, 2),
+                     ("robot", "v_pref"): torch.tensor([[1.0], [1.0], [3.0]]),
+                     keys.HUMANS_HISTORY: torch.zeros(3, 2, 4, 2), "step_count": torch.tensor([[0], [2], [9]])}, [3])
+    out = PlanningPolicy(forecaster, fast, time_step=0.25)(td)
+    torch.testing.assert_close(out["robot", "action"], torch.tensor([[1.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))
+    expected = torch.tensor([[False, False, False, True], [False, True, True, True], [True, True, True, True]])
+    assert torch.equal(out[keys.HUMANS_HISTORY_MASK], expected.unsqueeze(1).expand(3, 2, 4))
+
+
+# ----------------------------------------------------------------------------- stats and plots
+
+
+def test_mean_ci_is_the_student_t_interval():
+    values = [0.2, 0.25, 0.31, 0.22, 0.27]
+    mean, half = mean_ci(values)
+    std = torch.tensor(values, dtype=torch.float64).std().item()
+    assert mean == pytest.approx(0.25) and half == pytest.approx(2.7764451051977987 * std / math.sqrt(5))
+    out = summarize([{"a": {"x": 1.0, "ok": True, "name": "n"}}, {"a": {"x": 3.0, "ok": False, "name": "n"}}])
+    assert out["a"]["x"]["mean"] == 2.0 and out["a"]["ok"]["mean"] == 0.5 and out["a"]["name"] == "n"
+    assert out["a"]["x"]["ci95"] == pytest.approx(12.706204736174707 * math.sqrt(2) / math.sqrt(2))
+    with pytest.raises(ValueError, match="a.name differs"):
+        summarize([{"a": {"name": "n"}}, {"a": {"name": "m"}}])
+    with pytest.raises(ValueError, match="run 1 has keys"):
+        summarize([{"a": 1.0}, {"b": 1.0}])
+
+
+def test_select_scenes_prefers_the_condition_and_distinct_episodes():
+    w = _windows()
+    result, per_window = evaluate_open_loop(w, **_oracles())
+    per_window["collision", "nom", "adv"] = torch.tensor([True, True, False, True, True, False, True])
+    per_window["collision", "safe", "adv"] = torch.tensor([False, False, False, True, False, False, False])
+    per_window["collision", "nom", "gt"] = torch.tensor([False, False, False, False, False, False, True])
+    per_window["cost", "nom", "adv"] = torch.tensor([1.0, 2.0, 9.0, 8.0, 0.5, 0.0, 3.0])
+    per_window["cost", "safe", "adv"] = torch.zeros(W)
+    # Qualifying (Nom hits the adversary but not the truth, Safe avoids it): windows 0, 1, 4, ranked 1, 0, 4;
+    # then the rest by score. One window per episode: window 1 stands for episode 0, window 2 for episode 1.
+    assert select_scenes(per_window, "o2", 3, episode=w["episode"]).tolist() == [1, 4, 2]
+    assert select_scenes(per_window, "o2", 7).tolist() == [1, 0, 4, 2, 3, 6, 5]
+    eligible = torch.tensor([True, False, True, True, True, True, True])  # e.g. window 1's history is partial
+    assert select_scenes(per_window, "o2", 3, episode=w["episode"], eligible=eligible).tolist() == [0, 4, 2]
+
+
+def test_plot_matrix_and_contrast_case(tmp_path):
+    grid = {p: {f: float(i + j) for j, f in enumerate(FORECASTS)} for i, p in enumerate(PLANS)}
+    path = plot_matrix(grid, grid, tmp_path / "fig3.png", cost_ci=grid, collision_ci=grid)
+    assert path.is_file() and path.stat().st_size > 10_000
+    with pytest.raises(KeyError, match="missing entry"):
+        plot_matrix({"demo": {}}, grid, tmp_path / "bad.png")
+    a, b = torch.tensor([SUCCESS, COLLISION, COLLISION]), torch.tensor([SUCCESS, TIMEOUT, SUCCESS])
+    assert pick_contrast_case(a, b) == 2 and pick_contrast_case(b, a) == 0
