@@ -624,6 +624,7 @@ def results_markdown(report: dict, cfg: PipelineConfig) -> str:
         lines += ["| model | ADE | FDE |", "|---|---|---|"]
         lines += [f"| {m} | {_fmt(entry['ade'][m])} | {_fmt(entry['fde'][m])} |" for m in MODELS] + [""]
         lines += _closed_md({k: v for k, v in entry["closed_loop"].items() if k != "expert"}, cfg.expert.policy)
+        lines += ["| check | value |", "|---|---|"]
         lines += [f"| {k} | {_fmt(v)} |" for k, v in entry["observations"].items()] + [""]
     return "\n".join(lines)
 

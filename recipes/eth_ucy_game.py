@@ -19,9 +19,10 @@ on their val part, tested on the held-out one), every stage resumable (re-runnin
    Gaussian noise of a per-window std in ``[0, windows.jitter]`` m: the biwi scenes (eth, hotel)
    are raw detections with centimetre jitter, the UCY ones spline-interpolated tracks, so a model
    trained on one kind must not over-trust the last displacement of the other.
-2. **MLE-Forecaster** (Eq. 2, Gaussian NLL of :class:`~gtfp.modules.trajectron.TrajectronForecaster`),
-   then the **Nom-Planner** (Eq. 3, :class:`~gtfp.modules.trajectron.TrajectronPlanner`) on its
-   frozen forecasts; each keeps its best val epoch.
+2. **MLE-Forecaster** (Eq. 2: ``mle.loss`` = ``mse``, a fixed-variance Gaussian, or ``nll`` with
+   the learned std, of :class:`~gtfp.modules.trajectron.TrajectronForecaster`), then the
+   **Nom-Planner** (Eq. 3, :class:`~gtfp.modules.trajectron.TrajectronPlanner`) on its frozen
+   forecasts; each keeps its best val-loss epoch.
 3. **Game** (Algorithm 1) from copies of both: Adv-Forecaster and Safe-Planner, the epoch chosen
    on val by ``game.selection_metric`` among those whose Adv-Forecaster ADE stays within
    ``game.constraint_tolerance`` of the MLE one.
@@ -36,6 +37,13 @@ Outputs in ``--out``: ``results.json`` (``ade[model][scene]``, ``fde[model][scen
 ``observations[scene]``, ``open_loop[scene]`` (the full open-loop result, human-slot errors included),
 ``selected_epoch``, ``num_windows``, ``timing_s``), ``results.md``, ``plots/<scene>_matrix.png``,
 ``<scene>/`` (checkpoints, histories, per-scene results), one offline wandb run and ``config.yaml``.
+
+Timing: the shipped YAML (MLE 5, Nom 3, game 2 epochs of 64-window minibatches, 4 humans per
+training window) runs all five scenes in ~30 min on 2 shared CPU cores with one torch thread
+(measured 30.1 min at load ~3; per scene ~6.5 min, univ ~5 min of which 2.5 min is its 24k test
+windows). Each window forecasts every one of its humans, so a window epoch is several passes over
+the pedestrians; the epoch counts are what that budget affords, not convergence (Trajectron++
+trains ~10k steps of 256).
 """
 from __future__ import annotations
 

@@ -16,7 +16,7 @@ key                                    shape               meaning
 ``("humans", "position"|"velocity")``  ``[E, L+1, H, 2]``  idem for every human
 ``("robot", "goal")``                  ``[E, 2]``          the robot's goal
 ``("humans", "goal")``                 ``[E, H, 2]``       each human's goal
-``("robot", "action")``                ``[E, L, 2]``       executed action (expert + noise)
+``("robot", "action")``                ``[E, L, 2]``       commanded action (expert + noise; the env clips it to v_pref)
 ``("robot", "expert_action")``         ``[E, L, 2]``       clean expert action
 ``"length"``                           ``[E]``             steps taken (states 0..length exist)
 ``"event"``                            ``[E]``             1 success, 2 collision, 3 timeout
