@@ -35,7 +35,8 @@ on their val part, tested on the held-out one), every stage resumable (re-runnin
 Outputs in ``--out``: ``results.json`` (``ade[model][scene]``, ``fde[model][scene]`` with
 ``average`` = scene mean, ``cost[scene][plan][forecast]``, ``collision_rate[scene][plan][forecast]``,
 ``observations[scene]``, ``open_loop[scene]`` (the full open-loop result, human-slot errors included),
-``selected_epoch``, ``num_windows``, ``timing_s``), ``results.md``, ``plots/<scene>_matrix.png``,
+``selected_epoch``, ``num_windows``, ``timing_s`` per scene and stage, ``pipeline_time_s`` their sum,
+``wall_time_s`` of this invocation), ``results.md``, ``plots/<scene>_matrix.png``,
 ``<scene>/`` (checkpoints, histories, per-scene results), one offline wandb run and ``config.yaml``.
 
 Timing: the shipped YAML (MLE 5, Nom 3, game 2 epochs of 64-window minibatches, 4 humans per
@@ -564,9 +565,10 @@ def results_markdown(report: dict, cfg: PipelineConfig) -> str:
     scenes = list(report["cost"])
     lines = ["# ETH-UCY game pipeline (leave one scene out)", "",
              f"Seed {cfg.seed}; Trajectron++-style unimodal base; lambda = {cfg.game.cost_coeff}; epochs MLE "
-             f"{cfg.mle.epochs}, Nom {cfg.nom.epochs}, game {cfg.game.epochs}; wall time "
-             f"{report['wall_time_s'] / 60:.1f} min. ADE / FDE (m) by the standard protocol (every fully observed "
-             "pedestrian once, causal derivatives, no future leak).", "",
+             f"{cfg.mle.epochs}, Nom {cfg.nom.epochs}, game {cfg.game.epochs}; training + test time "
+             f"{report['pipeline_time_s'] / 60:.1f} min (this invocation {report['wall_time_s'] / 60:.1f} min). "
+             "ADE / FDE (m) by the standard protocol (every fully observed pedestrian once, causal derivatives, "
+             "no future leak).", "",
              "## ADE / FDE (m) on the held-out scenes", "",
              "| model | " + " | ".join(scenes) + " | average | paper average |",
              "|---|" + "---|" * (len(scenes) + 2)]
@@ -627,6 +629,7 @@ def main(argv: list[str] | None = None) -> dict:
         if logger is not None:
             logger.experiment.finish()
     report = {"seed": cfg.seed, **combine(per_scene), "wall_time_s": time.perf_counter() - start}
+    report["pipeline_time_s"] = sum(sum(t.values()) for t in report["timing_s"].values())
     report["plots"] = [str(plot_matrix(report["cost"][s], report["collision_rate"][s], out / "plots" / f"{s}_matrix.png",
                                        title=f"ETH-UCY {s} (held out), test windows")) for s in cfg.scenes]
     save_json_atomic(report, out / "results.json")
