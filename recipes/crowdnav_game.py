@@ -46,8 +46,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 
+from gtfp.config import check_run_folder as _check_run_folder
+from gtfp.config import digest, load_config
 from gtfp.data.demonstrations import DemoConfig, load_demonstrations, make_windows, split_episodes
 from gtfp.envs.crowd_nav import CrowdNavConfig, crowdnav_cases
 from gtfp.envs.outcome import SUCCESS
@@ -226,102 +227,15 @@ class PipelineConfig:
         return CrowdNavConfig.from_dict(self.env)
 
 
-_SCALARS = {int: (int,), float: (int, float), bool: (bool,), str: (str,)}
-
-
-def _typed(kind, value: Any, key: str):
-    """``value`` checked against the annotation ``kind`` (scalars, ``list[scalar]``, ``dict``, dataclasses)."""
-    if dataclasses.is_dataclass(kind):
-        return _build(kind, value, key)
-    origin = typing.get_origin(kind)
-    if origin is list:
-        if not isinstance(value, list):
-            raise ValueError(f"{key} must be a list, got {value!r}")
-        (item,) = typing.get_args(kind)
-        return [_typed(item, v, f"{key}[{i}]") for i, v in enumerate(value)]
-    if kind is dict:
-        if not isinstance(value, dict):
-            raise ValueError(f"{key} must be a mapping, got {value!r}")
-        return dict(value)
-    if not isinstance(value, _SCALARS[kind]) or (kind is not bool and isinstance(value, bool)):
-        raise ValueError(f"{key} must be a {kind.__name__}, got {value!r}")
-    return kind(value)
-
-
-def _build(cls, values: Any, where: str):
-    """``cls`` from a mapping with every field given, none unknown, each of its annotated type."""
-    if not isinstance(values, dict):
-        raise ValueError(f"{where or 'config'}: expected a mapping, got {type(values).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(values) - set(names))
-    missing = [n for n in names if n not in values]
-    if unknown or missing:
-        raise ValueError(f"{where or 'config'}: unknown field(s) {unknown}, missing field(s) {missing}")
-    return cls(**{n: _typed(hints[n], values[n], f"{where}.{n}" if where else n) for n in names})
-
-
-def _override(values: dict, item: str) -> None:
-    """Apply one ``section.field=value`` (value parsed as YAML) to the raw mapping."""
-    key, sep, raw = item.partition("=")
-    if not sep or not key:
-        raise ValueError(f"override {item!r}: expected section.field=value")
-    *parents, leaf = key.split(".")
-    node = values
-    for part in parents:
-        if not isinstance(node.get(part), dict):
-            raise ValueError(f"override {item!r}: {part!r} is not a section")
-        node = node[part]
-    if leaf not in node and parents != ["env"]:  # env is a free CrowdNavConfig mapping, checked later
-        raise ValueError(f"override {item!r}: unknown field {key!r}")
-    node[leaf] = yaml.safe_load(raw)
-
-
 def get_from_yaml(path: str | Path = DEFAULT_CONFIG, overrides: typing.Sequence[str] = (), *,
                   quick: bool = False) -> PipelineConfig:
     """The config at ``path``, with its ``quick:`` overrides when ``quick``, then ``overrides``; validated."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"--config: no such file {path}")
-    values = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(values, dict):
-        raise ValueError(f"{path}: expected a mapping at the top level")
-    quick_overrides = values.pop("quick", {}) or {}
-    try:
-        for key, value in (quick_overrides.items() if quick else ()):
-            _override(values, f"{key}={json.dumps(value)}")
-        for item in overrides:
-            _override(values, item)
-        return _build(PipelineConfig, values, "")
-    except ValueError as err:
-        raise ValueError(f"{path}: {err}") from None
-
-
-def _trained_part(values: dict) -> dict:
-    """The fields (of a config as a dict) that every trained artefact in a run folder depends on."""
-    return {k: v for k, v in values.items() if k not in RUN_LOCAL}
-
-
-def _digest(obj: Any) -> str:
-    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return load_config(PipelineConfig, path, overrides, quick=quick, free_sections=("env",))
 
 
 def check_run_folder(cfg: PipelineConfig) -> Path:
     """Create ``cfg.out`` or check it holds a run of the same trained config; write ``config.yaml``."""
-    out = Path(cfg.out)
-    saved_path = out / "config.yaml"
-    if saved_path.is_file():
-        saved = _trained_part(yaml.safe_load(saved_path.read_text()))
-        now = _trained_part(dataclasses.asdict(cfg))
-        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-        if diff:
-            raise ValueError(f"{out} holds a run with a different config in {diff} (see {saved_path}); "
-                             "use a new --out or the same settings")
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = saved_path.with_name(f".config.{os.getpid()}.yaml")
-    tmp.write_text(yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False))
-    os.replace(tmp, saved_path)
-    return out
+    return _check_run_folder(cfg, cfg.out, RUN_LOCAL)
 
 
 # ============================================================================ Expert and data
@@ -527,7 +441,7 @@ def run_seed(cfg: PipelineConfig, seed: int, data: dict, cases, env_config: Crow
     results_path = seed_dir / "results.json"
     settings = {k: v for k, v in dataclasses.asdict(cfg).items()
                 if k not in ("seeds", "out", "num_threads", "compile", "progress_bar", "logger")}
-    eval_key = _digest({"config": settings, "seed": seed, "expert": expert_metrics})
+    eval_key = digest({"config": settings, "seed": seed, "expert": expert_metrics})
     if results_path.is_file():
         saved = json.loads(results_path.read_text())
         if saved.get("eval_key") == eval_key:

@@ -51,7 +51,6 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import hashlib
 import json
 import os
 import sys
@@ -61,9 +60,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 from tensordict import TensorDictBase
 
+from gtfp.config import check_run_folder as _check_run_folder
+from gtfp.config import digest, load_config
 from gtfp.data.eth_ucy import eth_ucy_files, load_eth_ucy, random_rotation
 from gtfp.eval.open_loop import evaluate_open_loop, paper_observations, performance_gap
 from gtfp.eval.plots import plot_matrix
@@ -233,96 +233,15 @@ class PipelineConfig:
         _check("config", "num_threads", self.num_threads >= 1, ">= 1", self.num_threads)
 
 
-_SCALARS = {int: (int,), float: (int, float), bool: (bool,), str: (str,)}
-
-
-def _typed(kind, value: Any, key: str):
-    """``value`` checked against the annotation ``kind`` (scalars, ``list[scalar]``, dataclasses)."""
-    if dataclasses.is_dataclass(kind):
-        return _build(kind, value, key)
-    if typing.get_origin(kind) is list:
-        if not isinstance(value, list):
-            raise ValueError(f"{key} must be a list, got {value!r}")
-        (item,) = typing.get_args(kind)
-        return [_typed(item, v, f"{key}[{i}]") for i, v in enumerate(value)]
-    if not isinstance(value, _SCALARS[kind]) or (kind is not bool and isinstance(value, bool)):
-        raise ValueError(f"{key} must be a {kind.__name__}, got {value!r}")
-    return kind(value)
-
-
-def _build(cls, values: Any, where: str):
-    """``cls`` from a mapping with every field given, none unknown, each of its annotated type."""
-    if not isinstance(values, dict):
-        raise ValueError(f"{where or 'config'}: expected a mapping, got {type(values).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(values) - set(names))
-    missing = [n for n in names if n not in values]
-    if unknown or missing:
-        raise ValueError(f"{where or 'config'}: unknown field(s) {unknown}, missing field(s) {missing}")
-    return cls(**{n: _typed(hints[n], values[n], f"{where}.{n}" if where else n) for n in names})
-
-
-def _override(values: dict, item: str) -> None:
-    """Apply one ``section.field=value`` (value parsed as YAML) to the raw mapping."""
-    key, sep, raw = item.partition("=")
-    if not sep or not key:
-        raise ValueError(f"override {item!r}: expected section.field=value")
-    *parents, leaf = key.split(".")
-    node = values
-    for part in parents:
-        if not isinstance(node.get(part), dict):
-            raise ValueError(f"override {item!r}: {part!r} is not a section")
-        node = node[part]
-    if leaf not in node:
-        raise ValueError(f"override {item!r}: unknown field {key!r}")
-    node[leaf] = yaml.safe_load(raw)
-
-
 def get_from_yaml(path: str | Path = DEFAULT_CONFIG, overrides: typing.Sequence[str] = (), *,
                   quick: bool = False) -> PipelineConfig:
     """The config at ``path``, with its ``quick:`` overrides when ``quick``, then ``overrides``; validated."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"--config: no such file {path}")
-    values = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(values, dict):
-        raise ValueError(f"{path}: expected a mapping at the top level")
-    quick_overrides = values.pop("quick", {}) or {}
-    try:
-        for key, value in (quick_overrides.items() if quick else ()):
-            _override(values, f"{key}={json.dumps(value)}")
-        for item in overrides:
-            _override(values, item)
-        return _build(PipelineConfig, values, "")
-    except ValueError as err:
-        raise ValueError(f"{path}: {err}") from None
-
-
-def _trained_part(values: dict) -> dict:
-    return {k: v for k, v in values.items() if k not in RUN_LOCAL}
-
-
-def _digest(obj: Any) -> str:
-    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    return load_config(PipelineConfig, path, overrides, quick=quick, free_sections=())
 
 
 def check_run_folder(cfg: PipelineConfig) -> Path:
     """Create ``cfg.out`` or check it holds a run of the same trained config; write ``config.yaml``."""
-    out = Path(cfg.out)
-    saved_path = out / "config.yaml"
-    if saved_path.is_file():
-        saved = _trained_part(yaml.safe_load(saved_path.read_text()))
-        now = _trained_part(dataclasses.asdict(cfg))
-        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-        if diff:
-            raise ValueError(f"{out} holds a run with a different config in {diff} (see {saved_path}); "
-                             "use a new --out or the same settings")
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = saved_path.with_name(f".config.{os.getpid()}.yaml")
-    tmp.write_text(yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False))
-    os.replace(tmp, saved_path)
-    return out
+    return _check_run_folder(cfg, cfg.out, RUN_LOCAL)
 
 
 # ============================================================================ Data
@@ -495,7 +414,7 @@ def scene_key(cfg: PipelineConfig, scene: str) -> str:
     """What a scene's results depend on: the trained config and the scene's files."""
     settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in RUN_LOCAL}
     files = [p.name for split in ("train", "val", "test") for p in eth_ucy_files(cfg.data, scene, split)]
-    return _digest({"config": settings, "scene": scene, "files": files})
+    return digest({"config": settings, "scene": scene, "files": files})
 
 
 def finished_results(cfg: PipelineConfig, scene: str, out: Path) -> dict | None:

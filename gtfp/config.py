@@ -1,0 +1,123 @@
+"""Typed recipe configs from YAML (BenchMARL's ``get_from_yaml`` style) and run-folder checks.
+
+Every recipe describes its config as nested dataclasses; :func:`load_config` builds one from a
+YAML file, applies the file's ``quick:`` overrides when asked and then ``section.field=value``
+overrides from the command line, and rejects unknown, missing or mistyped fields with the path of
+the field, before any work starts. :func:`check_run_folder` keeps a run folder tied to one config.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import typing
+from pathlib import Path
+from typing import Any, Sequence, TypeVar
+
+import yaml
+
+T = TypeVar("T")
+
+_SCALARS = {int: (int,), float: (int, float), str: (str,), bool: (bool,)}
+
+
+def _typed(kind, value: Any, key: str):
+    """``value`` checked against the annotation ``kind`` (scalars, ``list[scalar]``, ``dict``, dataclasses)."""
+    if dataclasses.is_dataclass(kind):
+        return build(kind, value, key)
+    if typing.get_origin(kind) is list:
+        if not isinstance(value, list):
+            raise ValueError(f"{key} must be a list, got {value!r}")
+        (item,) = typing.get_args(kind)
+        return [_typed(item, v, f"{key}[{i}]") for i, v in enumerate(value)]
+    if kind is dict:
+        if not isinstance(value, dict):
+            raise ValueError(f"{key} must be a mapping, got {value!r}")
+        return dict(value)
+    if not isinstance(value, _SCALARS[kind]) or (kind is not bool and isinstance(value, bool)):
+        raise ValueError(f"{key} must be a {kind.__name__}, got {value!r}")
+    return kind(value)
+
+
+def build(cls: type[T], values: Any, where: str = "") -> T:
+    """``cls`` from a mapping with every field given, none unknown, each of its annotated type."""
+    if not isinstance(values, dict):
+        raise ValueError(f"{where or 'config'}: expected a mapping, got {type(values).__name__}")
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(values) - set(names))
+    missing = [n for n in names if n not in values]
+    if unknown or missing:
+        raise ValueError(f"{where or 'config'}: unknown field(s) {unknown}, missing field(s) {missing}")
+    return cls(**{n: _typed(hints[n], values[n], f"{where}.{n}" if where else n) for n in names})
+
+
+def apply_override(values: dict, item: str, free_sections: Sequence[str] = ()) -> None:
+    """Apply one ``section.field=value`` (value parsed as YAML) to the raw mapping.
+
+    Fields of ``free_sections`` (free-form mappings checked later, e.g. a ``CrowdNavConfig``) may be
+    new; everywhere else an unknown field is an error.
+    """
+    key, sep, raw = item.partition("=")
+    if not sep or not key:
+        raise ValueError(f"override {item!r}: expected section.field=value")
+    *parents, leaf = key.split(".")
+    node = values
+    for part in parents:
+        if not isinstance(node.get(part), dict):
+            raise ValueError(f"override {item!r}: {part!r} is not a section")
+        node = node[part]
+    if leaf not in node and ".".join(parents) not in free_sections:
+        raise ValueError(f"override {item!r}: unknown field {key!r}")
+    node[leaf] = yaml.safe_load(raw)
+
+
+def load_config(cls: type[T], path: str | Path, overrides: Sequence[str] = (), *, quick: bool = False,
+                free_sections: Sequence[str] = ()) -> T:
+    """The ``cls`` config at ``path``, with its ``quick:`` overrides when ``quick``, then ``overrides``."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"--config: no such file {path}")
+    values = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(values, dict):
+        raise ValueError(f"{path}: expected a mapping at the top level")
+    quick_overrides = values.pop("quick", {}) or {}
+    try:
+        for key, value in (quick_overrides.items() if quick else ()):
+            apply_override(values, f"{key}={json.dumps(value)}", free_sections)
+        for item in overrides:
+            apply_override(values, item, free_sections)
+        return build(cls, values)
+    except ValueError as err:
+        raise ValueError(f"{path}: {err}") from None
+
+
+def digest(obj: Any) -> str:
+    """A short stable hash of a JSON-able object (cache and run keys)."""
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def check_run_folder(cfg: Any, out: str | Path, run_local: Sequence[str]) -> Path:
+    """Create ``out`` or check it holds a run of the same config; write ``config.yaml`` atomically.
+
+    Fields named in ``run_local`` may differ between runs into one folder (nothing trained
+    depends on them); any other difference is an error naming the fields.
+    """
+    out = Path(out)
+    saved_path = out / "config.yaml"
+
+    def trained(values: dict) -> dict:
+        return {k: v for k, v in values.items() if k not in run_local}
+
+    if saved_path.is_file():
+        saved, now = trained(yaml.safe_load(saved_path.read_text())), trained(dataclasses.asdict(cfg))
+        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+        if diff:
+            raise ValueError(f"{out} holds a run with a different config in {diff} (see {saved_path}); "
+                             "use a new --out or the same settings")
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = saved_path.with_name(f".config.{os.getpid()}.yaml")
+    tmp.write_text(yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False))
+    os.replace(tmp, saved_path)
+    return out
