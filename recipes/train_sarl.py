@@ -38,7 +38,6 @@ import argparse
 import dataclasses
 import functools
 import json
-import math
 import os
 import sys
 import time
@@ -486,7 +485,9 @@ class SARLTraining:
             self.state["credit"] += rl.batches_per_episode * events.numel()
             steps = int(self.state["credit"])
             self.state["credit"] -= steps
-            losses = [sgd_step(self.loss, self.optimizer, self.memory.sample(rl.batch_size)) for _ in range(steps)] if len(self.memory) else []
+            if not len(self.memory):
+                steps = 0
+            losses = [sgd_step(self.loss, self.optimizer, self.memory.sample(rl.batch_size)) for _ in range(steps)]
             if episodes // rl.target_update_interval > self.state["last_sync"] // rl.target_update_interval:
                 self.loss.sync_target()
                 self.state["last_sync"] = episodes

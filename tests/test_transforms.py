@@ -87,7 +87,8 @@ def test_joint_state_transform_in_env():
     keys = [("robot", k) for k in ("position", "velocity", "goal", "radius", "v_pref")] + [
         ("humans", k) for k in ("position", "velocity", "radius")]
     torch.testing.assert_close(nxt["humans", "joint_state"], robot_centric_features(*[nxt[k] for k in keys]))
-    assert nxt["humans", "joint_state"][:, :, 0].sub(nxt["robot", "goal"].sub(nxt["robot", "position"]).norm(dim=-1, keepdim=True)).abs().max() < 1e-6
+    goal_dist = (nxt["robot", "goal"] - nxt["robot", "position"]).norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(nxt["humans", "joint_state"][..., 0], goal_dist.expand(3, 5))
 
 
 def test_position_history_window_and_partial_reset():

@@ -89,7 +89,8 @@ def crowdnav_metrics(outcomes: TensorDictBase, config: CrowdNavConfig) -> CrowdN
 
 def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, config: CrowdNavConfig | None = None,
                    gamma: float = 0.9, transform: Transform | None = None, dtype: torch.dtype = torch.float32,
-                   device: Any = "cpu", record: bool = False) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
+                   device: Any = "cpu", record: bool = False,
+                   compile: bool = False) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
     """Run ``policy`` once on each scene of ``cases [E]`` (e.g. :func:`~gtfp.envs.crowdnav_cases`), all at once.
 
     Args:
@@ -101,6 +102,8 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
         transform: applied to the env (e.g. :class:`~gtfp.envs.transforms.PositionHistory` for a
             planner that reads histories).
         record: also return the stacked rollout ``[E, T]`` (for rendering).
+        compile: compile the env step (off by default: one 97-step evaluation does not pay back
+            the compile time).
 
     Returns:
         ``(metrics, outcomes [E], rollout or None)``.
@@ -109,7 +112,7 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
     n = cases.batch_size[0] if cases.batch_dims == 1 else None
     if n is None or n < 1:
         raise ValueError(f"evaluate_cases: cases must have batch [E] with E >= 1, got {list(cases.batch_size)}")
-    env = CrowdNavEnv(config, num_envs=n, device=device, seed=0, dtype=dtype)
+    env = CrowdNavEnv(config, num_envs=n, device=device, seed=0, dtype=dtype, compile=compile)
     env = TransformedEnv(env, transform) if transform is not None else env
     f64 = dict(dtype=torch.float64, device=env.device)
     event = torch.zeros(n, dtype=torch.int64, device=env.device)

@@ -22,7 +22,8 @@ from gtfp.envs.crowd_nav import CrowdNavConfig
 from gtfp.envs.outcome import step_outcome
 from gtfp.envs.transforms import JOINT_STATE_DIM, robot_centric_features
 
-__all__ = ["CHECKPOINT_FORMAT", "EXPERT_WEIGHTS", "SARLPolicy", "SARLValueNet", "holonomic_action_space", "sarl_checkpoint"]
+__all__ = ["CHECKPOINT_FORMAT", "EXPERT_WEIGHTS", "SARLPolicy", "SARLValueNet", "holonomic_action_space",
+           "sarl_checkpoint"]
 
 SELF_STATE_DIM = 6
 CHECKPOINT_FORMAT = "gtfp.sarl/1"
