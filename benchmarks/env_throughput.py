@@ -1,12 +1,19 @@
 """Env-steps/s of the batched CrowdNavEnv against a CrowdNav-style Python loop, in one run.
 
-Both run CrowdNav's test scenes (circle crossing, robot invisible) with the ORCA robot (safety 0).
-The loop is how CrowdNav steps: one Python scene object at a time, one pyrvo simulator per human
-(plus one for the robot) each holding its agent first and the others after it, numpy/Python glue
-for the preferred velocities, collision check and goal (it is leaner than CrowdNav itself, which
-also builds state objects: the unmodified code runs about 2,500 env-steps/s on 2 cores); it ends the
-500 test episodes exactly as CrowdNav does. The batched env runs ``num_envs`` scenes per tensor op
-(each env slot replays its own test case when it ends); a row is an env step of one scene.
+All run CrowdNav's test scenes (circle crossing, robot invisible) with the ORCA robot (safety 0)
+and end the 500 test episodes exactly as CrowdNav does. Two Python references, one scene at a time:
+
+* the CrowdNav-style loop (the ratio the goal is stated against) is structured as CrowdNav's code:
+  agents build ``FullState`` / ``ObservableState`` / ``JointState`` objects to act, each agent's
+  ORCA policy keeps its own pyrvo simulator (its agent first, the others after it) and returns an
+  ``ActionXY``, ``CrowdSim.step`` checks the human-human distances and records the states, the
+  explorer keeps the actions and rewards. It is the reference notes' "CrowdNav-style loop, one sim
+  per human" (about 3,100 env-steps/s on 2 cores; unmodified CrowdNav about 2,500);
+* the lean pyrvo loop does the same pyrvo calls and arithmetic with all of that stripped out, a
+  stricter floor for what Python stepping can reach.
+
+The batched env runs ``num_envs`` scenes per tensor op (each env slot replays its own test case
+when it ends); a row is an env step of one scene.
 
 On a CPU shared with other jobs use ``--threads 1``: torch's 2-thread OpenMP/MKL kernels stall when
 the second core is busy (a 15k-element sqrt then takes ~15 ms instead of ~10 us).
@@ -18,6 +25,7 @@ the second core is busy (a 15k-element sqrt then takes ~15 ms instead of ~10 us)
 from __future__ import annotations
 
 import argparse
+import collections
 import os
 import platform
 import time
@@ -30,6 +38,7 @@ from gtfp.envs import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
 from gtfp.modules.robot_policies import ORCARobotPolicy
 
 RVO = dict(neighbor_dist=10.0, max_neighbors=10, time_horizon=5.0)
+ActionXY = collections.namedtuple("ActionXY", ["vx", "vy"])
 
 
 class _LoopORCA:
@@ -79,11 +88,11 @@ class _LoopAgent:
         self.px, self.py, self.vx, self.vy = self.px + vx * dt, self.py + vy * dt, vx, vy
 
 
-class _LoopScene:
-    """One CrowdNav scene stepped in Python (invisible robot, holonomic), CrowdSim.step's order."""
+class _LeanScene:
+    """One scene in CrowdSim.step's order with the state objects and bookkeeping stripped out."""
 
-    def __init__(self, config: CrowdNavConfig, robot_policy: _LoopORCA):
-        self.cfg, self.robot_policy = config, robot_policy
+    def __init__(self, config: CrowdNavConfig):
+        self.cfg, self.robot_policy = config, _LoopORCA(config.time_step)
 
     def reset(self, starts: np.ndarray, goals: np.ndarray):
         c = self.cfg
@@ -116,10 +125,153 @@ class _LoopScene:
         return event
 
 
-def loop_rate(cases, config: CrowdNavConfig, seconds: float) -> float:
-    """Env-steps/s of the CrowdNav-style loop over the test cases, for about ``seconds``."""
+class _Obs:
+    """CrowdNav's ``ObservableState``: what one agent shows the others."""
+
+    def __init__(self, px, py, vx, vy, radius):
+        self.px, self.py, self.vx, self.vy, self.radius = px, py, vx, vy, radius
+        self.position, self.velocity = (px, py), (vx, vy)
+
+
+class _Full:
+    """CrowdNav's ``FullState``: an agent's own state, goal included."""
+
+    def __init__(self, px, py, vx, vy, radius, gx, gy, v_pref, theta):
+        self.px, self.py, self.vx, self.vy, self.radius = px, py, vx, vy, radius
+        self.gx, self.gy, self.v_pref, self.theta = gx, gy, v_pref, theta
+        self.position, self.goal_position, self.velocity = (px, py), (gx, gy), (vx, vy)
+
+
+class _Joint:
+    """CrowdNav's ``JointState``: the acting agent's full state and the others' observable ones."""
+
+    def __init__(self, self_state: _Full, human_states: list[_Obs]):
+        self.self_state, self.human_states = self_state, human_states
+
+
+class _CrowdNavORCA:
+    """CrowdNav's ``ORCA.predict``: one RVO2 simulator per agent, reused across steps."""
+
+    def __init__(self, time_step: float, safety_space: float = 0.0):
+        self.time_step, self.safety_space, self.sim, self.last_state = time_step, safety_space, None, None
+
+    def predict(self, state: _Joint) -> tuple[float, float]:
+        me, nd, mn, th = state.self_state, RVO["neighbor_dist"], RVO["max_neighbors"], RVO["time_horizon"]
+        if self.sim is not None and self.sim.get_num_agents() != len(state.human_states) + 1:
+            self.sim = None
+        if self.sim is None:
+            self.sim = pyrvo.RVOSimulator(self.time_step, nd, mn, th, th, 0.3, 1.0)
+            self.sim.add_agent(me.position, nd, mn, th, th, me.radius + 0.01 + self.safety_space, me.v_pref,
+                               me.velocity)
+            for other in state.human_states:
+                self.sim.add_agent(other.position, nd, mn, th, th, other.radius + 0.01 + self.safety_space, 1.0,
+                                   other.velocity)
+        else:
+            self.sim.set_agent_position(0, me.position)
+            self.sim.set_agent_velocity(0, me.velocity)
+            for i, other in enumerate(state.human_states):
+                self.sim.set_agent_position(i + 1, other.position)
+                self.sim.set_agent_velocity(i + 1, other.velocity)
+        velocity = np.array((me.gx - me.px, me.gy - me.py))
+        speed = np.linalg.norm(velocity)
+        self.sim.set_agent_pref_velocity(0, tuple(velocity / speed if speed > 1 else velocity))
+        for i in range(len(state.human_states)):
+            self.sim.set_agent_pref_velocity(i + 1, (0.0, 0.0))
+        self.sim.do_step()
+        self.last_state = state
+        return ActionXY(*self.sim.get_agent_velocity(0).to_tuple())
+
+
+class _CrowdNavAgent:
+    """CrowdNav's ``Agent`` (holonomic): states built on demand, ``act`` through a ``JointState``."""
+
+    def __init__(self, px, py, gx, gy, radius, v_pref, policy):
+        self.px, self.py, self.gx, self.gy, self.vx, self.vy, self.theta = px, py, gx, gy, 0.0, 0.0, np.pi / 2
+        self.radius, self.v_pref, self.policy = radius, v_pref, policy
+
+    def get_observable_state(self) -> _Obs:
+        return _Obs(self.px, self.py, self.vx, self.vy, self.radius)
+
+    def get_full_state(self) -> _Full:
+        return _Full(self.px, self.py, self.vx, self.vy, self.radius, self.gx, self.gy, self.v_pref, self.theta)
+
+    def act(self, ob: list[_Obs]) -> tuple[float, float]:
+        return self.policy.predict(_Joint(self.get_full_state(), ob))
+
+    def compute_position(self, action, dt):
+        return self.px + action[0] * dt, self.py + action[1] * dt
+
+    def step(self, action, dt):
+        self.px, self.py = self.compute_position(action, dt)
+        self.vx, self.vy = action
+
+    def reached_destination(self) -> bool:
+        return np.linalg.norm(np.array((self.px, self.py)) - np.array((self.gx, self.gy))) < self.radius
+
+
+class _CrowdNavScene:
+    """``CrowdSim.step`` and the explorer's bookkeeping, structured as CrowdNav's code (invisible robot)."""
+
+    def __init__(self, config: CrowdNavConfig):
+        self.cfg = config
+        self.robot_policy = _CrowdNavORCA(config.time_step)
+
+    def reset(self, starts: np.ndarray, goals: np.ndarray):
+        c = self.cfg
+        self.robot = _CrowdNavAgent(*c.robot_start, *c.robot_goal, c.robot_radius, c.robot_v_pref, self.robot_policy)
+        self.humans = [_CrowdNavAgent(p[0], p[1], g[0], g[1], c.human_radius, c.human_v_pref,
+                                      _CrowdNavORCA(c.time_step)) for p, g in zip(starts.tolist(), goals.tolist())]
+        self.global_time, self.states, self.rewards, self.actions = 0.0, [], [], []
+        self.human_times = [0.0] * len(self.humans)
+        self.ob = [h.get_observable_state() for h in self.humans]
+
+    def step(self) -> int:
+        """The explorer's ``action = robot.act(ob); env.step(action)``; the event it ends in."""
+        c, dt, robot = self.cfg, self.cfg.time_step, self.robot
+        action = robot.act(self.ob)
+        human_actions = [h.act([o.get_observable_state() for o in self.humans if o is not h]) for h in self.humans]
+        dmin, collision = float("inf"), False
+        for h in self.humans:
+            px, py = h.px - robot.px, h.py - robot.py
+            ex, ey = px + (h.vx - action[0]) * dt, py + (h.vy - action[1]) * dt
+            closest = _segment_origin_distance(px, py, ex, ey) - h.radius - robot.radius
+            if closest < 0:
+                collision = True
+                break
+            dmin = min(dmin, closest)
+        for i in range(len(self.humans)):  # human-human overlaps: computed, only logged by CrowdNav
+            for j in range(i + 1, len(self.humans)):
+                a, b = self.humans[i], self.humans[j]
+                _ = ((a.px - b.px) ** 2 + (a.py - b.py) ** 2) ** 0.5 - a.radius - b.radius
+        end = np.array(robot.compute_position(action, dt))
+        reached = np.linalg.norm(end - np.array((robot.gx, robot.gy))) < robot.radius
+        if self.global_time >= c.time_limit - 1:
+            event, reward = 3, 0.0
+        elif collision:
+            event, reward = 2, c.collision_penalty
+        elif reached:
+            event, reward = 1, c.success_reward
+        elif dmin < c.discomfort_dist:
+            event, reward = 0, (dmin - c.discomfort_dist) * c.discomfort_penalty_factor * dt
+        else:
+            event, reward = 0, 0.0
+        self.states.append([robot.get_full_state(), [h.get_full_state() for h in self.humans]])
+        robot.step(action, dt)
+        for h, human_action in zip(self.humans, human_actions):
+            h.step(human_action, dt)
+        self.global_time += dt
+        for i, h in enumerate(self.humans):
+            if self.human_times[i] == 0 and h.reached_destination():
+                self.human_times[i] = self.global_time
+        self.ob = [h.get_observable_state() for h in self.humans]
+        self.actions.append(action)
+        self.rewards.append(reward)
+        return event
+
+
+def loop_rate(scene, cases, seconds: float) -> float:
+    """Env-steps/s of a Python loop ``scene`` replaying the test cases, for about ``seconds``."""
     starts, goals = cases["humans", "position"].numpy(), cases["humans", "goal"].numpy()
-    scene = _LoopScene(config, _LoopORCA(config.time_step))
     steps, k = 0, 0
     scene.reset(starts[0], goals[0])
     t0 = time.perf_counter()
@@ -174,9 +326,11 @@ def main(argv=None) -> None:
     cases = crowdnav_cases("circle_crossing", "test", config=config)
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
           f"{torch.get_num_threads()} threads")
-    loop = loop_rate(cases, config, args.loop_seconds)
-    print(f"{'impl':<22}{'device':<8}{'num_envs':>9}{'env-steps/s':>14}{'x loop':>9}")
-    print(f"{'crowdnav-style loop':<22}{'cpu':<8}{1:>9}{loop:>14,.0f}{1.0:>9.1f}", flush=True)
+    loop = loop_rate(_CrowdNavScene(config), cases, args.loop_seconds)
+    lean = loop_rate(_LeanScene(config), cases, args.loop_seconds)
+    print(f"{'impl':<22}{'device':<8}{'num_envs':>9}{'env-steps/s':>14}{'x loop':>9}{'x lean':>9}")
+    print(f"{'crowdnav-style loop':<22}{'cpu':<8}{1:>9}{loop:>14,.0f}{1.0:>9.1f}{loop / lean:>9.2f}")
+    print(f"{'lean pyrvo loop':<22}{'cpu':<8}{1:>9}{lean:>14,.0f}{lean / loop:>9.1f}{1.0:>9.2f}", flush=True)
     devices = ["cpu"] + (["cuda"] if args.cuda and torch.cuda.is_available() else [])
     if args.cuda and not torch.cuda.is_available():
         print("# --cuda: no GPU here, CUDA rows skipped")
@@ -185,7 +339,8 @@ def main(argv=None) -> None:
             os.environ["GTFP_COMPILE"] = "1" if mode == "compiled" else "0"
             for n in args.envs:
                 rate = env_rate(cases, config, n, device, args.seconds, args.warmup)
-                print(f"{'CrowdNavEnv ' + mode:<22}{device:<8}{n:>9}{rate:>14,.0f}{rate / loop:>9.1f}", flush=True)
+                print(f"{'CrowdNavEnv ' + mode:<22}{device:<8}{n:>9}{rate:>14,.0f}{rate / loop:>9.1f}"
+                      f"{rate / lean:>9.1f}", flush=True)
 
 
 if __name__ == "__main__":

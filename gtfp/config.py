@@ -15,7 +15,10 @@ import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
+import torch
 import yaml
+
+from gtfp.trainers import reduce_on_plateau
 
 T = TypeVar("T")
 
@@ -50,7 +53,11 @@ def build(cls: type[T], values: Any, where: str = "") -> T:
     missing = [n for n in names if n not in values]
     if unknown or missing:
         raise ValueError(f"{where or 'config'}: unknown field(s) {unknown}, missing field(s) {missing}")
-    return cls(**{n: _typed(hints[n], values[n], f"{where}.{n}" if where else n) for n in names})
+    fields = {n: _typed(hints[n], values[n], f"{where}.{n}" if where else n) for n in names}
+    try:
+        return cls(**fields)
+    except ValueError as err:  # a section's own checks name the field; the path comes from here
+        raise ValueError(f"{where}.{err}" if where else str(err)) from None
 
 
 def apply_override(values: dict, item: str, free_sections: Sequence[str] = ()) -> None:
@@ -121,3 +128,90 @@ def check_run_folder(cfg: Any, out: str | Path, run_local: Sequence[str]) -> Pat
     tmp.write_text(yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False))
     os.replace(tmp, saved_path)
     return out
+
+
+# ----------------------------------------------------------------------------- shared recipe sections
+
+
+def check_field(name: str, ok: bool, rule: str, value: Any) -> None:
+    """Raise ``ValueError("name must be rule, got value")`` unless ``ok``; :func:`build` prefixes the section."""
+    if not ok:
+        raise ValueError(f"{name} must be {rule}, got {value!r}")
+
+
+@dataclasses.dataclass
+class CostSection:
+    """The CHOMP cost (Eq. 7) and collision test, in training and evaluation."""
+
+    radius_sum: float
+    epsilon: float
+
+    def __post_init__(self):
+        check_field("radius_sum", self.radius_sum >= 0, ">= 0", self.radius_sum)
+        check_field("epsilon", self.epsilon > 0, "> 0", self.epsilon)
+
+
+SCHEDULERS = ("plateau", "exponential", "none")
+
+
+@dataclasses.dataclass
+class TrainSection:
+    """One training stage: epochs, minibatch, Adam learning rate and its per-epoch schedule."""
+
+    epochs: int
+    batch_size: int
+    lr: float
+    scheduler: str
+    lr_decay: float
+
+    def __post_init__(self):
+        check_field("epochs", self.epochs >= 1, ">= 1", self.epochs)
+        check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
+        check_field("lr", self.lr > 0, "> 0", self.lr)
+        check_field("scheduler", self.scheduler in SCHEDULERS, f"one of {SCHEDULERS}", self.scheduler)
+        check_field("lr_decay", 0 < self.lr_decay <= 1, "in (0, 1]", self.lr_decay)
+
+    def make_scheduler(self):
+        """The per-epoch schedule: the released plateau rule, ``lr *= lr_decay`` every epoch, or none."""
+        if self.scheduler == "plateau":
+            return reduce_on_plateau
+        if self.scheduler == "exponential":
+            return lambda optimizer: torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.lr_decay)
+        return None
+
+
+@dataclasses.dataclass
+class GameSection(TrainSection):
+    """Algorithm 1: the weights of both players' losses and the rule that picks the epoch."""
+
+    cost_coeff: float
+    forecaster_cost_coeff: float
+    mle_coeff: float
+    mle_loss: str
+    objective: str
+    selection_metric: str
+    constraint_tolerance: float
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name in ("cost_coeff", "forecaster_cost_coeff", "mle_coeff", "constraint_tolerance"):
+            check_field(name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
+        check_field("mle_loss", self.mle_loss in ("nll", "mse"), "'nll' or 'mse'", self.mle_loss)
+        check_field("objective", self.objective in ("paper", "released"), "'paper' or 'released'",
+                    self.objective)
+        check_field("selection_metric", self.selection_metric.split("/")[0] in ("planner", "forecaster"),
+                    "'planner/<metric>' or 'forecaster/<metric>'", self.selection_metric)
+
+    def weights(self, cost: CostSection) -> tuple[dict, dict]:
+        """``(planner, forecaster)`` keyword arguments of ``SafePlannerLoss`` / ``AdvForecasterLoss``."""
+        planner = dict(cost_coeff=self.cost_coeff, mle_coeff=self.mle_coeff, radius_sum=cost.radius_sum,
+                       epsilon=cost.epsilon)
+        return planner, {**planner, "cost_coeff": self.forecaster_cost_coeff}
+
+
+@dataclasses.dataclass
+class LoggerSection:
+    """Offline wandb logging."""
+
+    wandb: bool
+    project: str

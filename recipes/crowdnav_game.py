@@ -27,8 +27,11 @@ training from its last checkpoint and reuses whatever is finished):
 Outputs in ``--out``: ``results.json`` (``cost[plan][forecast]``, ``collision_rate[plan][forecast]``,
 ``ade[model]``, ``fde[model]``, ``closed_loop[policy]``, ``observations``, ``ablations``; with
 several seeds every number is ``{mean, ci95, std, n, values}``), ``results.md``, ``plots/`` (Fig. 3
-bars, Fig. 4-6 scenes, a GIF per planner of one closed-loop test case), ``seed_<n>/`` (checkpoints,
-histories, per-seed results and offline wandb runs) and ``config.yaml``.
+bars over the seeds), ``seed_<n>/`` (checkpoints, histories, per-seed results, offline wandb runs
+and, for the first seed of an invocation, ``plots/`` with the Fig. 4-6 scenes and a GIF per
+planner of one closed-loop test case) and ``config.yaml``. Seeds may run as separate processes
+into one ``--out`` (``--seed 1`` and ``--seed 2`` side by side) once the demonstrations are
+cached; ``--seeds ...`` then only gathers them.
 """
 from __future__ import annotations
 
@@ -48,7 +51,7 @@ from typing import Any
 import torch
 
 from gtfp.config import check_run_folder as _check_run_folder
-from gtfp.config import digest, load_config
+from gtfp.config import CostSection, GameSection, LoggerSection, TrainSection, check_field, digest, load_config
 from gtfp.data.demonstrations import DemoConfig, load_demonstrations, make_windows, split_episodes
 from gtfp.envs.crowd_nav import CrowdNavConfig, crowdnav_cases
 from gtfp.envs.outcome import SUCCESS
@@ -64,7 +67,7 @@ from gtfp.modules.planner import Planner
 from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
-from gtfp.trainers import GameTrainer, SupervisedTrainer, reduce_on_plateau
+from gtfp.trainers import GameTrainer, SupervisedTrainer
 from gtfp.trainers.checkpoint import save_json_atomic
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
@@ -80,11 +83,6 @@ RUN_LOCAL = ("seeds", "out", "num_threads", "progress_bar", "ablations", "eval",
 # ============================================================================ Config
 
 
-def _check(owner: str, name: str, ok: bool, rule: str, value: Any) -> None:
-    if not ok:
-        raise ValueError(f"{owner}.{name} must be {rule}, got {value!r}")
-
-
 @dataclasses.dataclass
 class ExpertSection:
     policy: str
@@ -92,9 +90,9 @@ class ExpertSection:
     low_precision: bool
 
     def __post_init__(self):
-        _check("expert", "policy", self.policy in ("sarl", "orca") or self.policy.endswith(".pt"),
-               "'sarl', 'orca' or the path of a SARL checkpoint (.pt)", self.policy)
-        _check("expert", "orca_safety_space", self.orca_safety_space >= 0, ">= 0", self.orca_safety_space)
+        check_field("policy", self.policy in ("sarl", "orca") or self.policy.endswith(".pt"),
+                    "'sarl', 'orca' or the path of a SARL checkpoint (.pt)", self.policy)
+        check_field("orca_safety_space", self.orca_safety_space >= 0, ">= 0", self.orca_safety_space)
 
 
 @dataclasses.dataclass
@@ -109,12 +107,12 @@ class DemoSection:
 
     def __post_init__(self):
         for name in ("episodes", "num_envs"):
-            _check("demo", name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
-        _check("demo", "noise", self.noise >= 0, ">= 0", self.noise)
+            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+        check_field("noise", self.noise >= 0, ">= 0", self.noise)
         for name in ("seed", "split_seed"):
-            _check("demo", name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
-        _check("demo", "split", len(self.split) == 3 and min(self.split) > 0 and abs(sum(self.split) - 1) < 1e-6,
-               "three fractions > 0 summing to 1 (train, val, test)", self.split)
+            check_field(name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
+        check_field("split", len(self.split) == 3 and min(self.split) > 0 and abs(sum(self.split) - 1) < 1e-6,
+                    "three fractions > 0 summing to 1 (train, val, test)", self.split)
 
 
 @dataclasses.dataclass
@@ -124,51 +122,12 @@ class ModelSection:
     hidden: int
 
     def __post_init__(self):
-        _check("model", "history", self.history >= 2, ">= 2", self.history)
+        check_field("history", self.history >= 2, ">= 2", self.history)
         for name in ("horizon", "hidden"):
-            _check("model", name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
 
 
-@dataclasses.dataclass
-class CostSection:
-    radius_sum: float
-    epsilon: float
 
-    def __post_init__(self):
-        _check("cost", "radius_sum", self.radius_sum >= 0, ">= 0", self.radius_sum)
-        _check("cost", "epsilon", self.epsilon > 0, "> 0", self.epsilon)
-
-
-@dataclasses.dataclass
-class TrainSection:
-    epochs: int
-    batch_size: int
-    lr: float
-    scheduler: str
-
-    def __post_init__(self):
-        owner = type(self).__name__.removesuffix("Section").lower() or "train"
-        _check(owner, "epochs", self.epochs >= 1, ">= 1", self.epochs)
-        _check(owner, "batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
-        _check(owner, "lr", self.lr > 0, "> 0", self.lr)
-        _check(owner, "scheduler", self.scheduler in ("plateau", "none"), "'plateau' or 'none'", self.scheduler)
-
-
-@dataclasses.dataclass
-class GameSection(TrainSection):
-    cost_coeff: float
-    mle_coeff: float
-    objective: str
-    selection_metric: str
-    constraint_tolerance: float
-
-    def __post_init__(self):
-        super().__post_init__()
-        for name in ("cost_coeff", "mle_coeff", "constraint_tolerance"):
-            _check("game", name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
-        _check("game", "objective", self.objective in ("paper", "released"), "'paper' or 'released'", self.objective)
-        _check("game", "selection_metric", self.selection_metric.split("/")[0] in ("planner", "forecaster"),
-               "'planner/<metric>' or 'forecaster/<metric>'", self.selection_metric)
 
 
 @dataclasses.dataclass
@@ -179,16 +138,11 @@ class EvalSection:
     gif: bool
 
     def __post_init__(self):
-        _check("eval", "closed_loop_episodes", 1 <= self.closed_loop_episodes <= 500, "in [1, 500]",
-               self.closed_loop_episodes)
-        _check("eval", "batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
-        _check("eval", "scenes", self.scenes >= 0, ">= 0", self.scenes)
+        check_field("closed_loop_episodes", 1 <= self.closed_loop_episodes <= 500, "in [1, 500]",
+                    self.closed_loop_episodes)
+        check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
+        check_field("scenes", self.scenes >= 0, ">= 0", self.scenes)
 
-
-@dataclasses.dataclass
-class LoggerSection:
-    wandb: bool
-    project: str
 
 
 @dataclasses.dataclass
@@ -212,12 +166,12 @@ class PipelineConfig:
 
     def __post_init__(self):
         distinct = len(set(self.seeds)) == len(self.seeds)
-        _check("config", "seeds", len(self.seeds) >= 1 and min(self.seeds) >= 0 and distinct,
-               "a non-empty list of distinct ints >= 0", self.seeds)
-        _check("config", "out", bool(self.out), "a non-empty path", self.out)
-        _check("config", "num_threads", self.num_threads >= 1, ">= 1", self.num_threads)
+        check_field("seeds", len(self.seeds) >= 1 and min(self.seeds) >= 0 and distinct,
+                    "a non-empty list of distinct ints >= 0", self.seeds)
+        check_field("out", bool(self.out), "a non-empty path", self.out)
+        check_field("num_threads", self.num_threads >= 1, ">= 1", self.num_threads)
         unknown = sorted(set(self.ablations) - set(ABLATIONS))
-        _check("config", "ablations", not unknown, f"a list of {sorted(ABLATIONS)}", self.ablations)
+        check_field("ablations", not unknown, f"a list of {sorted(ABLATIONS)}", self.ablations)
         try:
             CrowdNavConfig.from_dict(self.env)
         except (ValueError, TypeError) as err:
@@ -304,7 +258,7 @@ def _close(logger) -> None:
 def _trainer_kwargs(cfg: PipelineConfig, section: TrainSection, data: dict, run_dir: Path, seed: int) -> dict:
     return dict(train_data=data["train"], val_data=data["val"], run_dir=run_dir, epochs=section.epochs,
                 batch_size=section.batch_size, lr=section.lr,
-                scheduler=reduce_on_plateau if section.scheduler == "plateau" else None,
+                scheduler=section.make_scheduler(),
                 seed=seed, progress_bar=cfg.progress_bar, resume=True)
 
 
@@ -345,8 +299,7 @@ def train_game(cfg: PipelineConfig, data: dict, forecaster: Forecaster, planner:
     """Algorithm 1 from copies of the MLE-Forecaster and Nom-Planner; the val-selected epoch."""
     adv, safe = copy.deepcopy(forecaster), copy.deepcopy(planner)
     game = cfg.game
-    weights = dict(cost_coeff=game.cost_coeff, mle_coeff=game.mle_coeff, radius_sum=cfg.cost.radius_sum,
-                   epsilon=cfg.cost.epsilon)
+    weights, adv_weights = game.weights(cfg.cost)
 
     def val_gap(epoch: int) -> dict[str, float]:
         gap = performance_gap(data["val"], adv, safe, batch_size=cfg.eval.batch_size, **weights)
@@ -354,7 +307,7 @@ def train_game(cfg: PipelineConfig, data: dict, forecaster: Forecaster, planner:
 
     def make_trainer(logger):
         trainer = GameTrainer(
-            AdvForecasterLoss(adv, safe, objective=objective, **weights), SafePlannerLoss(safe, adv, **weights),
+            AdvForecasterLoss(adv, safe, objective=objective, mle_loss=game.mle_loss, **adv_weights), SafePlannerLoss(safe, adv, **weights),
             forecaster_params=adv, planner_params=safe, selection_metric=game.selection_metric,
             constraint_metric="forecaster/ade", constraint_tolerance=game.constraint_tolerance, logger=logger,
             **_trainer_kwargs(cfg, game, data, run_dir, seed))
@@ -468,7 +421,7 @@ def run_seed(cfg: PipelineConfig, seed: int, data: dict, cases, env_config: Crow
         if name == "paper":
             results.update(entry)
             if make_plots:
-                plots = out / "plots"
+                plots = seed_dir / "plots"
                 results["plots"] = write_scene_plots(cfg, data, per_window, plots)
                 if cfg.eval.gif:
                     results["plots"] += write_gifs(cfg, policies, events, cases, env_config, plots)

@@ -39,21 +39,26 @@ mle:                         # MLE-Forecaster (Eq. 2)
   epochs: 10                 # paper: 200; 10 x ~35 s (2 busy cores) keeps the whole run near 30 min
   batch_size: 128
   lr: 0.001
-  scheduler: plateau         # plateau (the released ReduceLROnPlateau) or none
+  scheduler: plateau         # plateau (the released ReduceLROnPlateau), exponential (lr *= lr_decay) or none
+  lr_decay: 1.0              # per-epoch factor of the exponential schedule
 
 nom:                         # Nom-Planner (Eq. 3) on the frozen MLE-Forecaster
   epochs: 8                  # paper: 200 (its evaluation used epoch 40); ~30 s each
   batch_size: 128
   lr: 0.001
   scheduler: plateau
+  lr_decay: 1.0
 
 game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forecaster steps
   epochs: 4                  # paper: 200 (its evaluation used game epoch 10); ~70 s each
   batch_size: 128
   lr: 0.001
   scheduler: plateau
-  cost_coeff: 0.1            # lambda, weight of the cost difference (both players)
+  lr_decay: 1.0
+  cost_coeff: 0.1            # lambda, weight of the Safe-Planner's cost difference
+  forecaster_cost_coeff: 0.1 # lambda of the Adv-Forecaster's regret term (the paper uses one lambda for both)
   mle_coeff: 1.0             # weight of the likelihood / imitation terms
+  mle_loss: mse              # the Adv-Forecaster's likelihood term: mse (the released code) or nll
   objective: paper           # paper (forecaster maximises the planner's regret) or released (opposite sign)
   selection_metric: planner/gt_loss  # val metric picking the epoch (min); gt_loss = Safe-Planner loss vs true futures
   constraint_tolerance: 0.1  # only epochs whose Adv-Forecaster val ADE is within 10 % of the MLE one

@@ -63,7 +63,7 @@ import torch
 from tensordict import TensorDictBase
 
 from gtfp.config import check_run_folder as _check_run_folder
-from gtfp.config import digest, load_config
+from gtfp.config import CostSection, GameSection, LoggerSection, TrainSection, check_field, digest, load_config
 from gtfp.data.eth_ucy import eth_ucy_files, load_eth_ucy, random_rotation
 from gtfp.eval.open_loop import evaluate_open_loop, paper_observations, performance_gap
 from gtfp.eval.plots import plot_matrix
@@ -71,7 +71,7 @@ from gtfp.keys import HUMANS_FUTURE_MASK, HUMANS_HISTORY, HUMANS_HISTORY_MASK, R
 from gtfp.modules.constant_velocity import constant_velocity_forecast
 from gtfp.modules.trajectron import TrajectronConfig, TrajectronForecaster, TrajectronPlanner
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss, ade, fde
-from gtfp.trainers import GameTrainer, SupervisedTrainer, reduce_on_plateau
+from gtfp.trainers import GameTrainer, SupervisedTrainer
 from gtfp.trainers.checkpoint import save_json_atomic
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
@@ -89,11 +89,6 @@ RUN_LOCAL = ("scenes", "out", "num_threads", "progress_bar", "eval", "logger")
 # ============================================================================ Config
 
 
-def _check(owner: str, name: str, ok: bool, rule: str, value: Any) -> None:
-    if not ok:
-        raise ValueError(f"{owner}.{name} must be {rule}, got {value!r}")
-
-
 @dataclasses.dataclass
 class WindowsSection:
     max_neighbors: int
@@ -104,9 +99,9 @@ class WindowsSection:
 
     def __post_init__(self):
         for name in ("max_neighbors", "train_max_neighbors"):
-            _check("windows", name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
-        _check("windows", "jitter", self.jitter >= 0, ">= 0", self.jitter)
-        _check("windows", "max_windows", self.max_windows >= 0, ">= 0 (0 keeps every window)", self.max_windows)
+            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+        check_field("jitter", self.jitter >= 0, ">= 0", self.jitter)
+        check_field("max_windows", self.max_windows >= 0, ">= 0 (0 keeps every window)", self.max_windows)
 
 
 @dataclasses.dataclass
@@ -120,48 +115,10 @@ class ModelSection:
         return TrajectronConfig(history_len=HISTORY, horizon=HORIZON, dt=DT, **dataclasses.asdict(self))
 
     def __post_init__(self):
-        try:
-            self.trajectron()
-        except ValueError as err:
-            raise ValueError(f"model: {err}") from None
+        self.trajectron()  # TrajectronConfig's own checks
 
 
-@dataclasses.dataclass
-class CostSection:
-    radius_sum: float
-    epsilon: float
 
-    def __post_init__(self):
-        _check("cost", "radius_sum", self.radius_sum >= 0, ">= 0", self.radius_sum)
-        _check("cost", "epsilon", self.epsilon > 0, "> 0", self.epsilon)
-
-
-SCHEDULERS = ("plateau", "exponential", "none")
-
-
-@dataclasses.dataclass
-class TrainSection:
-    epochs: int
-    batch_size: int
-    lr: float
-    scheduler: str
-    lr_decay: float
-
-    def __post_init__(self):
-        owner = type(self).__name__.removesuffix("Section").lower() or "train"
-        _check(owner, "epochs", self.epochs >= 1, ">= 1", self.epochs)
-        _check(owner, "batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
-        _check(owner, "lr", self.lr > 0, "> 0", self.lr)
-        _check(owner, "scheduler", self.scheduler in SCHEDULERS, f"one of {SCHEDULERS}", self.scheduler)
-        _check(owner, "lr_decay", 0 < self.lr_decay <= 1, "in (0, 1]", self.lr_decay)
-
-    def make_scheduler(self):
-        """The per-epoch schedule: the released plateau rule, ``lr *= lr_decay`` every epoch, or none."""
-        if self.scheduler == "plateau":
-            return reduce_on_plateau
-        if self.scheduler == "exponential":
-            return lambda optimizer: torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.lr_decay)
-        return None
 
 
 @dataclasses.dataclass
@@ -170,26 +127,8 @@ class MLESection(TrainSection):
 
     def __post_init__(self):
         super().__post_init__()
-        _check("mle", "loss", self.loss in ("nll", "mse"), "'nll' or 'mse'", self.loss)
+        check_field("loss", self.loss in ("nll", "mse"), "'nll' or 'mse'", self.loss)
 
-
-@dataclasses.dataclass
-class GameSection(TrainSection):
-    cost_coeff: float
-    mle_coeff: float
-    mle_loss: str
-    objective: str
-    selection_metric: str
-    constraint_tolerance: float
-
-    def __post_init__(self):
-        super().__post_init__()
-        for name in ("cost_coeff", "mle_coeff", "constraint_tolerance"):
-            _check("game", name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
-        _check("game", "mle_loss", self.mle_loss in ("nll", "mse"), "'nll' or 'mse'", self.mle_loss)
-        _check("game", "objective", self.objective in ("paper", "released"), "'paper' or 'released'", self.objective)
-        _check("game", "selection_metric", self.selection_metric.split("/")[0] in ("planner", "forecaster"),
-               "'planner/<metric>' or 'forecaster/<metric>'", self.selection_metric)
 
 
 @dataclasses.dataclass
@@ -197,13 +136,8 @@ class EvalSection:
     batch_size: int
 
     def __post_init__(self):
-        _check("eval", "batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
+        check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
 
-
-@dataclasses.dataclass
-class LoggerSection:
-    wandb: bool
-    project: str
 
 
 @dataclasses.dataclass
@@ -224,13 +158,13 @@ class PipelineConfig:
     logger: LoggerSection
 
     def __post_init__(self):
-        _check("config", "data", bool(self.data), "the ETH-UCY folder (--data)", self.data)
+        check_field("data", bool(self.data), "the ETH-UCY folder (--data)", self.data)
         unknown = [s for s in self.scenes if s not in SCENES]
-        _check("config", "scenes", bool(self.scenes) and not unknown and len(set(self.scenes)) == len(self.scenes),
-               f"a non-empty list of distinct scenes from {SCENES}", self.scenes)
-        _check("config", "seed", self.seed >= 0, ">= 0", self.seed)
-        _check("config", "out", bool(self.out), "a non-empty path", self.out)
-        _check("config", "num_threads", self.num_threads >= 1, ">= 1", self.num_threads)
+        check_field("scenes", bool(self.scenes) and not unknown and len(set(self.scenes)) == len(self.scenes),
+                    f"a non-empty list of distinct scenes from {SCENES}", self.scenes)
+        check_field("seed", self.seed >= 0, ">= 0", self.seed)
+        check_field("out", bool(self.out), "a non-empty path", self.out)
+        check_field("num_threads", self.num_threads >= 1, ">= 1", self.num_threads)
 
 
 def get_from_yaml(path: str | Path = DEFAULT_CONFIG, overrides: typing.Sequence[str] = (), *,
@@ -346,15 +280,14 @@ def train_game(cfg: PipelineConfig, data: dict, forecaster, planner, run_dir: Pa
     """Algorithm 1 from copies of the MLE-Forecaster and Nom-Planner; the val-selected epoch."""
     adv, safe = copy.deepcopy(forecaster), copy.deepcopy(planner)
     game = cfg.game
-    weights = dict(cost_coeff=game.cost_coeff, mle_coeff=game.mle_coeff, radius_sum=cfg.cost.radius_sum,
-                   epsilon=cfg.cost.epsilon)
+    weights, adv_weights = game.weights(cfg.cost)
 
     def val_gap(epoch: int) -> dict[str, float]:
         gap = performance_gap(data["val"], adv, safe, batch_size=cfg.eval.batch_size, **weights)
         return {f"planner/{k}": v for k, v in gap.items()}
 
     trainer = GameTrainer(
-        AdvForecasterLoss(adv, safe, objective=game.objective, mle_loss=game.mle_loss, **weights),
+        AdvForecasterLoss(adv, safe, objective=game.objective, mle_loss=game.mle_loss, **adv_weights),
         SafePlannerLoss(safe, adv, **weights), forecaster_params=adv, planner_params=safe,
         selection_metric=game.selection_metric, constraint_metric="forecaster/ade",
         constraint_tolerance=game.constraint_tolerance, logger=_stage_logger(logger, scene, "game"),

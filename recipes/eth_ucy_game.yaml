@@ -46,6 +46,7 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   scheduler: none
   lr_decay: 1.0
   cost_coeff: 0.1            # lambda, weight of the cost difference (both players; the paper's code: 0.1)
+  forecaster_cost_coeff: 0.1 # lambda of the Adv-Forecaster's regret term (the paper uses one lambda for both)
   mle_coeff: 1.0             # weight of the likelihood / imitation terms
   mle_loss: mse              # the Adv-Forecaster's likelihood term: mse anchors the mean the planner reads
   objective: paper           # paper (forecaster maximises the planner's regret) or released (opposite sign)

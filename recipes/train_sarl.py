@@ -25,7 +25,7 @@ next collection (fractions carry over). The update-to-episode ratio is therefore
 configured one; the policy acting lags by at most ``frames_per_env`` steps instead of one
 episode, and epsilon and target syncs advance per batch from the completed-episode count.
 CrowdNav's 100 batches per episode (1M SGD steps) take hours on 2 cores, so the shipped YAML
-keeps every other number and sets ``batches_per_episode: 20``.
+keeps every other number and sets ``batches_per_episode: 15``.
 
 Checkpoints (``run_dir/checkpoint.pt``, written atomically) hold the network, target network,
 optimizer, memory, RNG state and counters: after IL collection, after every IL epoch and every
@@ -41,12 +41,10 @@ import json
 import os
 import sys
 import time
-import typing
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import torch
-import yaml
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
@@ -55,6 +53,8 @@ from torchrl.data.replay_buffers import RandomSampler, SamplerWithoutReplacement
 from torchrl.envs import TransformedEnv
 from tqdm import tqdm
 
+from gtfp.config import check_field
+from gtfp.config import load_config as _load_config
 from gtfp.envs.crowd_nav import SCENARIOS, CrowdNavConfig, CrowdNavEnv
 from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
 from gtfp.envs.transforms import JointStateTransform
@@ -70,11 +70,6 @@ STATE_KEY = ("humans", "joint_state")
 # ============================================================================ Config
 
 
-def _check(owner: str, name: str, ok: bool, rule: str, value: Any) -> None:
-    if not ok:
-        raise ValueError(f"{owner}.{name} must be {rule}, got {value!r}")
-
-
 @dataclasses.dataclass
 class EnvSection:
     num_envs: int = 64
@@ -86,8 +81,8 @@ class EnvSection:
 
     def __post_init__(self):
         for name in ("num_envs", "frames_per_env", "num_collectors", "human_num"):
-            _check("env", name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
-        _check("env", "scenario", self.scenario in SCENARIOS, f"one of {SCENARIOS}", self.scenario)
+            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+        check_field("scenario", self.scenario in SCENARIOS, f"one of {SCENARIOS}", self.scenario)
 
 
 @dataclasses.dataclass
@@ -100,10 +95,10 @@ class ILSection:
 
     def __post_init__(self):
         for name in ("episodes", "epochs"):
-            _check("il", name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
-        _check("il", "safety_space", self.safety_space >= 0, ">= 0", self.safety_space)
-        _check("il", "lr", self.lr > 0, "> 0", self.lr)
-        _check("il", "batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
+            check_field(name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
+        check_field("safety_space", self.safety_space >= 0, ">= 0", self.safety_space)
+        check_field("lr", self.lr > 0, "> 0", self.lr)
+        check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
 
 
 @dataclasses.dataclass
@@ -111,7 +106,7 @@ class RLSection:
     episodes: int = 10000
     lr: float = 0.001
     batch_size: int = 100
-    batches_per_episode: float = 20.0
+    batches_per_episode: float = 15.0
     epsilon_start: float = 0.5
     epsilon_end: float = 0.1
     epsilon_decay: int = 4000
@@ -119,14 +114,14 @@ class RLSection:
     low_precision_collection: bool = True
 
     def __post_init__(self):
-        _check("rl", "episodes", self.episodes >= 0, ">= 0", self.episodes)
-        _check("rl", "lr", self.lr > 0, "> 0", self.lr)
-        _check("rl", "batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
-        _check("rl", "batches_per_episode", self.batches_per_episode >= 0, ">= 0", self.batches_per_episode)
+        check_field("episodes", self.episodes >= 0, ">= 0", self.episodes)
+        check_field("lr", self.lr > 0, "> 0", self.lr)
+        check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
+        check_field("batches_per_episode", self.batches_per_episode >= 0, ">= 0", self.batches_per_episode)
         for name in ("epsilon_start", "epsilon_end"):
-            _check("rl", name, 0 <= getattr(self, name) <= 1, "in [0, 1]", getattr(self, name))
+            check_field(name, 0 <= getattr(self, name) <= 1, "in [0, 1]", getattr(self, name))
         for name in ("epsilon_decay", "target_update_interval"):
-            _check("rl", name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
 
 
 @dataclasses.dataclass
@@ -150,69 +145,24 @@ class TrainSARLConfig:
     rl: RLSection = dataclasses.field(default_factory=RLSection)
 
     def __post_init__(self):
-        _check("config", "seed", self.seed >= 0, ">= 0", self.seed)
-        _check("config", "run_dir", bool(self.run_dir), "a non-empty path", self.run_dir)
-        _check("config", "num_threads", self.num_threads >= 1, ">= 1", self.num_threads)
-        _check("config", "gamma", 0 < self.gamma <= 1, "in (0, 1]", self.gamma)
-        _check("config", "momentum", 0 <= self.momentum < 1, "in [0, 1)", self.momentum)
+        check_field("seed", self.seed >= 0, ">= 0", self.seed)
+        check_field("run_dir", bool(self.run_dir), "a non-empty path", self.run_dir)
+        check_field("num_threads", self.num_threads >= 1, ">= 1", self.num_threads)
+        check_field("gamma", 0 < self.gamma <= 1, "in (0, 1]", self.gamma)
+        check_field("momentum", 0 <= self.momentum < 1, "in [0, 1)", self.momentum)
         for name in ("memory_capacity", "checkpoint_interval", "val_interval"):
-            _check("config", name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
-        _check("config", "val_episodes", 0 <= self.val_episodes <= 100, "in [0, 100]", self.val_episodes)
-        _check("config", "test_episodes", 0 <= self.test_episodes <= 500, "in [0, 500]", self.test_episodes)
+            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+        check_field("val_episodes", 0 <= self.val_episodes <= 100, "in [0, 100]", self.val_episodes)
+        check_field("test_episodes", 0 <= self.test_episodes <= 500, "in [0, 500]", self.test_episodes)
 
     def env_config(self) -> CrowdNavConfig:
         return CrowdNavConfig(scenario=self.env.scenario, human_num=self.env.human_num,
                               robot_visible=self.env.robot_visible)
 
 
-_SCALARS = {int: (int,), float: (int, float), bool: (bool,), str: (str,)}
-
-
-def _build(cls, values: Any, where: str):
-    """``cls`` from a mapping, rejecting unknown fields and wrongly typed values by their dotted name."""
-    if not isinstance(values, dict):
-        raise ValueError(f"{where or 'config'}: expected a mapping, got {type(values).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f"{where or 'config'}: unknown field(s) {unknown}; known: {sorted(names)}")
-    kwargs = {}
-    for name, value in values.items():
-        key, kind = f"{where}.{name}" if where else name, hints[name]
-        if dataclasses.is_dataclass(kind):
-            kwargs[name] = _build(kind, value, key)
-            continue
-        ok = isinstance(value, _SCALARS[kind]) and not (kind is not bool and isinstance(value, bool))
-        if not ok:
-            raise ValueError(f"{key} must be a {kind.__name__}, got {value!r}")
-        kwargs[name] = kind(value)
-    return cls(**kwargs)
-
-
-def load_config(path: str | Path = DEFAULT_CONFIG, overrides: list[str] = ()) -> TrainSARLConfig:
+def load_config(path: str | Path = DEFAULT_CONFIG, overrides: Sequence[str] = ()) -> TrainSARLConfig:
     """The YAML at ``path`` with ``section.field=value`` overrides (values parsed as YAML), validated."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"--config: no such file {path}")
-    values = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(values, dict):
-        raise ValueError(f"{path}: expected a mapping at the top level")
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"override {item!r}: expected section.field=value")
-        *parents, leaf = key.split(".")
-        node = values
-        for part in parents:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                raise ValueError(f"override {item!r}: {part} is not a section")
-        node[leaf] = yaml.safe_load(raw)
-    try:
-        return _build(TrainSARLConfig, values, "")
-    except ValueError as err:
-        raise ValueError(f"{path}: {err}") from None
+    return _load_config(TrainSARLConfig, path, overrides)
 
 
 # ============================================================================ Environment and collector

@@ -34,7 +34,7 @@ rl:
   episodes: 10000            # train_episodes
   lr: 0.001
   batch_size: 100
-  batches_per_episode: 20    # CrowdNav: 100 per episode; scaled to 1/5 to fit 30 min on 2 cores
+  batches_per_episode: 15    # CrowdNav: 100 per episode; 15 keeps the whole recipe under 30 min on 2 cores
   epsilon_start: 0.5
   epsilon_end: 0.1
   epsilon_decay: 4000        # episodes of linear decay

@@ -86,7 +86,9 @@ def test_bad_configs_are_rejected_before_any_work(recipe, tmp_path, capsys):
     out = tmp_path / "never"
     for override, field in (("game.cost_coeff=-1", "game.cost_coeff"), ("mle.epochs=two", "mle.epochs"),
                             ("game.nope=1", "game.nope"), ("env.human_num=0", "human_num"),
-                            ("demo.split=[0.5,0.5]", "demo.split")):
+                            ("demo.split=[0.5,0.5]", "demo.split"),
+                            ("game.forecaster_cost_coeff=-0.1", "game.forecaster_cost_coeff"),
+                            ("nom.scheduler=cosine", "nom.scheduler")):
         with pytest.raises(SystemExit):
             recipe.main(["--quick", "--out", str(out), override])
         assert field in capsys.readouterr().err
@@ -101,3 +103,10 @@ def test_changed_training_config_refuses_the_old_run_folder(recipe, tmp_path):
     cfg.game.cost_coeff = 0.5
     with pytest.raises(ValueError, match=r"different config in \['game'\]"):
         recipe.check_run_folder(cfg)
+
+
+def test_each_player_gets_its_own_lambda(recipe):
+    cfg = recipe.get_from_yaml(overrides=["game.cost_coeff=0.1", "game.forecaster_cost_coeff=0.3", "cost.epsilon=0.25"])
+    planner, forecaster = cfg.game.weights(cfg.cost)
+    assert planner == dict(cost_coeff=0.1, mle_coeff=1.0, radius_sum=0.6, epsilon=0.25)
+    assert forecaster == dict(planner, cost_coeff=0.3)

@@ -84,6 +84,10 @@ def test_matches_rvo2_on_random_scenes(monkeypatch):
     for current in FAMILIES:
         scene, params = _family(rng, current, 500)
         got = orca_velocities(*map(torch.from_numpy, scene), **params).numpy()
+        n = got.shape[1]
+        for first in (1, n // 2):  # the leading agents alone: the same bits as in the full step
+            part = orca_velocities(*map(torch.from_numpy, scene), **params, first=first).numpy()
+            assert part.shape[1] == first and np.array_equal(part, got[:, :first]), (current, first)
         ref = np.stack([_rvo2(*(a[s] for a in scene), **params) for s in range(len(scene[0]))])
         err = np.abs(got - ref).max(axis=(1, 2))
         assert np.isfinite(got).all()
@@ -185,6 +189,8 @@ def test_finite_within_max_speed_and_rvo2_on_arbitrary_inputs(n, grid, data, max
     (dict(active=torch.ones(3)), "active"),
     (dict(max_neighbors=-1), "max_neighbors"),
     (dict(time_step=0.0), "time_step"),
+    (dict(first=0), "first"),
+    (dict(first=4), "first"),
 ])
 def test_bad_input_names_the_field(bad, match):
     args = dict(position=torch.zeros(3, 2), velocity=torch.zeros(3, 2), preferred_velocity=torch.zeros(3, 2),

@@ -151,7 +151,7 @@ TINY = ["il.episodes=12", "il.epochs=6", "rl.episodes=8", "rl.batches_per_episod
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match=r"rl\.lr"):
         recipe.load_config(recipe.DEFAULT_CONFIG, ["rl.lr=-1"])
-    with pytest.raises(ValueError, match=r"unknown field.*'foo'"):
+    with pytest.raises(ValueError, match=r"unknown field 'rl.foo'"):
         recipe.load_config(recipe.DEFAULT_CONFIG, ["rl.foo=1"])
     with pytest.raises(ValueError, match=r"env\.num_envs must be a int"):
         recipe.load_config(recipe.DEFAULT_CONFIG, ["env.num_envs=many"])

@@ -51,7 +51,6 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from gtfp._compile import compile_enabled
 from gtfp.envs.orca import orca_velocities
 from gtfp.envs.outcome import RUNNING, TIMEOUT, step_outcome
 
@@ -202,7 +201,7 @@ def robot_orca_action(tensordict: TensorDictBase, safety_space: float = 0.0, **o
     humans = {k: tensordict.get(("humans", k)) for k in names if k != "goal"}
     humans["goal"] = humans["position"]
     agents = [torch.cat([robot[k], humans[k]], dim=-2) for k in names]
-    velocity = orca_velocities(*orca_inputs(*agents, safety_space=safety_space), **orca)
+    velocity = orca_velocities(*orca_inputs(*agents, safety_space=safety_space), **orca, first=1)
     return velocity[..., 0, :].to(robot["position"].dtype)
 
 
@@ -590,31 +589,24 @@ class CrowdNavEnv(EnvBase):
             mask = torch.ones(n, dtype=torch.bool, device=self.device)
         mask = mask.reshape(n)
         idx = mask.nonzero().squeeze(-1)
-        # Compiled ORCA wants static shapes: a partial reset then runs it on every row and keeps
-        # the fresh ones, instead of on the (variable-size) subset.
-        full_orca = compile_enabled() and idx.numel() < n
-        fresh = self._fresh_rows(idx, cases, orca=not full_orca)
+        fresh = self._fresh_rows(idx, cases)
         self._episodes[idx] += 1
         if idx.numel() == n:
             state = fresh
         else:
             state = self._state.clone()
             state[idx] = fresh
-        if full_orca:
-            robot, humans = self._split(state)
-            new = _human_next_velocity(robot, humans, robot_visible=self.config.robot_visible,
-                                       orca=_orca_params(self.config))
-            state["humans", "next_velocity"] = torch.where(mask[:, None, None], new, humans["next_velocity"])
         self._state = state
         out = state.clone(recurse=False)
         for key in ("done", "terminated", "truncated"):
             out.set(key, torch.zeros(n, 1, dtype=torch.bool, device=self.device))
         return out
 
-    def _fresh_rows(self, idx: Tensor, cases: TensorDictBase | None, *, orca: bool) -> TensorDict:
+    def _fresh_rows(self, idx: Tensor, cases: TensorDictBase | None) -> TensorDict:
         """Start states of the envs ``idx [M]``: robot at start, humans from ``cases`` or sampled.
 
-        The humans' next velocities are computed when ``orca``, else left 0 for the caller.
+        The humans' first ORCA velocities run on these ``M`` rows only; compiled, the ORCA kernel
+        then turns dynamic in the row count after its first partial reset (one recompile).
         """
         cfg, m, dt, dev = self.config, idx.shape[0], self.dtype, self.device
         if cases is not None:
@@ -630,10 +622,8 @@ class CrowdNavEnv(EnvBase):
             radius=torch.full((m, 1), cfg.robot_radius, dtype=dt, device=dev),
             v_pref=torch.full((m, 1), cfg.robot_v_pref, dtype=dt, device=dev),
         )
-        humans["next_velocity"] = (
-            _human_next_velocity(robot, humans, robot_visible=cfg.robot_visible, orca=_orca_params(cfg))
-            if orca else torch.zeros_like(humans["velocity"])
-        )
+        humans["next_velocity"] = _human_next_velocity(robot, humans, robot_visible=cfg.robot_visible,
+                                                       orca=_orca_params(cfg))
         zeros = torch.zeros(m, 1, dtype=torch.int64, device=dev)
         return TensorDict(
             {"robot": TensorDict(robot, batch_size=[m]),

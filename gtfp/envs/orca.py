@@ -53,6 +53,7 @@ def orca_velocities(
     max_neighbors: int = 10,
     time_horizon: float = 5.0,
     active: Tensor | None = None,
+    first: int | None = None,
 ) -> Tensor:
     """New ORCA velocities of all agents, as one RVO2 ``doStep`` would compute them.
 
@@ -64,9 +65,11 @@ def orca_velocities(
         neighbor_dist, max_neighbors, time_horizon: RVO2's per-agent parameters.
         active: optional bool ``[*batch, agents]``; inactive agents are nobody's neighbour and
             their output velocity is exactly 0.
+        first: compute only agents ``[:first]`` (all agents still act as their neighbours): an
+            ORCA-driven robot needs agent 0 alone, at a fraction of the cost.
 
     Returns:
-        ``[*batch, agents, 2]`` new velocities. Their speed is at most ``max_speed`` except
+        ``[*batch, agents, 2]`` new velocities (``[*batch, first, 2]`` with ``first``). Their speed is at most ``max_speed`` except
         where RVO2 itself overshoots: its float32 LP1 loses precision on far-away points of
         nearly parallel lines (seen in LP3 with coincident agents), reproduced here.
 
@@ -89,10 +92,14 @@ def orca_velocities(
         raise ValueError(f"neighbor_dist must be >= 0, got {neighbor_dist}")
     if int(max_neighbors) != max_neighbors or max_neighbors < 0:
         raise ValueError(f"max_neighbors must be a non-negative int, got {max_neighbors}")
+    if first is not None and (isinstance(first, bool) or not isinstance(first, int) or not 1 <= first <= n):
+        raise ValueError(f"first must be an int in [1, agents={n}], got {first!r}")
+    q = n if first is None else first
+    out_shape = (*batch, q, 2)
 
     rows = batch.numel()
     if rows * n == 0:
-        return position.new_zeros(shape)
+        return position.new_zeros(out_shape)
     k = min(n - 1, int(max_neighbors))
     inv_time_step, inv_time_horizon, range_sq = _constants(
         float(time_step), float(time_horizon), float(neighbor_dist), dtype
@@ -107,7 +114,7 @@ def orca_velocities(
     out, fail_line, lines = _lines_and_lp2(
         *agent_major(position, 2), *agent_major(velocity, 2), *agent_major(preferred_velocity, 2),
         *agent_major(radius, 1), *agent_major(max_speed, 1), *agent_major(active, 1),
-        k, inv_time_step, inv_time_horizon, range_sq,
+        k, q, inv_time_step, inv_time_horizon, range_sq,
     )
     if k > 0 and bool(fail_line.amin() < k):
         agent, row = (fail_line < k).nonzero(as_tuple=True)
@@ -116,7 +123,7 @@ def orca_velocities(
             out[row, agent, 0], out[row, agent, 1], fail_line[agent, row],
         )
         out.index_put_((row, agent), torch.stack((x, y), dim=-1))
-    return out.reshape(shape)
+    return out.reshape(out_shape)
 
 
 def _check_inputs(position: Tensor, velocity: Tensor, preferred_velocity: Tensor):
@@ -206,21 +213,22 @@ def _sorting_network(n: int) -> tuple[tuple[int, int], ...]:
     return tuple(pairs)
 
 
-def _neighbours(px: Tensor, py: Tensor, active: Tensor, k: int, range_sq: float):
-    """RVO2's neighbour lists: index ``[k, N, R]`` of the ``k`` nearest other active agents with
-    ``dist² < range_sq``, ascending ``dist²``, ties to the lower index, and which slots are used.
+def _neighbours(px: Tensor, py: Tensor, active: Tensor, k: int, q: int, range_sq: float):
+    """RVO2's neighbour lists of agents ``[:q]``: index ``[k, q, R]`` of the ``k`` nearest other
+    active agents with ``dist² < range_sq``, ascending ``dist²``, ties to the lower index, and which
+    slots are used.
 
     A sorting network on ``(dist², index)`` pairs keeps this a fixed sequence of elementwise
     ops (a ``torch.sort`` over 5 keys per agent costs more than the whole ORCA solve).
     """
     n = px.shape[0]
     m = torch.arange(n - 1, device=px.device).unsqueeze(1)
-    agent = torch.arange(n, device=px.device)
-    other = m + (m >= agent).long()  # [n-1, n]: the others of agent i, in index order
-    ox = px[other] - px
-    oy = py[other] - py
+    agent = torch.arange(q, device=px.device)
+    other = m + (m >= agent).long()  # [n-1, q]: the others of agent i, in index order
+    ox = px[other] - px[:q]
+    oy = py[other] - py[:q]
     dist_sq = ox * ox + oy * oy
-    cand = active[other] & active & (dist_sq < range_sq)
+    cand = active[other] & active[:q] & (dist_sq < range_sq)
     inf = torch.full((), float("inf"), dtype=px.dtype, device=px.device)
     key = _select(cand, dist_sq, inf)
     other = other.unsqueeze(-1).expand_as(key)
@@ -286,14 +294,17 @@ def _lp2(px, py, dx, dy, valid, radius, ox, oy, rx, ry, direction: bool):
     return rx, ry, fail_line
 
 
-def _lines_and_lp2(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k: int,
+def _lines_and_lp2(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k: int, q: int,
                    inv_time_step: float, inv_time_horizon: float, range_sq: float):
-    """ORCA lines of ``[N, R]`` agents and RVO2 ``linearProgram2``'s result.
+    """ORCA lines of the first ``q`` of ``[N, R]`` agents and RVO2 ``linearProgram2``'s result.
 
-    Returns ``(velocity [R, N, 2], fail_line [N, R], lines)``: ``fail_line`` is the first line LP2
+    Returns ``(velocity [R, q, 2], fail_line [q, R], lines)``: ``fail_line`` is the first line LP2
     could not satisfy (``k`` where it succeeded), ``lines = (point_x, point_y, dir_x, dir_y,
-    valid)`` ``[k, N, R]``. Inactive agents have no lines and velocity 0.
+    valid)`` ``[k, q, R]``. Inactive agents have no lines and velocity 0.
     """
+    all_px, all_py, all_vx, all_vy, all_radius, all_active = px, py, vx, vy, radius, active
+    px, py, vx, vy, radius, active = (t[:q] for t in (px, py, vx, vy, radius, active))
+    pvx, pvy, max_speed = pvx[:q], pvy[:q], max_speed[:q]
 
     pref_sq = pvx * pvx + pvy * pvy
     inv_pref = 1.0 / _sqrt(pref_sq)
@@ -306,18 +317,17 @@ def _lines_and_lp2(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k: int,
         out = torch.stack((_select(act, rx, zero).T, _select(act, ry, zero).T), dim=-1)
         return out, torch.zeros_like(px, dtype=torch.long), ()
 
-    order, valid = _neighbours(px, py, active, k, range_sq)
-    n = px.shape[0]
+    order, valid = _neighbours(all_px, all_py, all_active, k, q, range_sq)
 
     def neighbour(t: Tensor) -> Tensor:
-        return t.unsqueeze(1).expand(-1, n, -1).gather(0, order)
+        return t.unsqueeze(1).expand(-1, q, -1).gather(0, order)
 
-    rpx = neighbour(px) - px
-    rpy = neighbour(py) - py
+    rpx = neighbour(all_px) - px
+    rpy = neighbour(all_py) - py
     dist_sq = rpx * rpx + rpy * rpy
-    rvx = vx - neighbour(vx)
-    rvy = vy - neighbour(vy)
-    comb = radius + neighbour(radius)
+    rvx = vx - neighbour(all_vx)
+    rvy = vy - neighbour(all_vy)
+    comb = radius + neighbour(all_radius)
     comb_sq = comb * comb
 
     # Cut-off circle (time horizon) or, when already overlapping, the circle of one time step.
