@@ -420,3 +420,28 @@ def test_orca_robot_parity_on_the_500_test_cases():
     assert round((event == 2).double().mean().item(), 2) == 0.57
     assert (event == 3).nonzero().squeeze(-1).tolist() == [118, 168, 224]
     assert round(nav_time.mean().item(), 2) == 10.86
+
+
+def test_compiled_env_with_partial_resets_equals_eager(monkeypatch):
+    """The fused path the benchmarks time (static step kernels, a shape-generic kernel for the rows of
+    partial resets, the robot's ORCA for agent 0 only) gives the eager env's states bit for bit."""
+    cases = crowdnav_cases("circle_crossing", "test", 48)
+    cases = cases[torch.arange(64) % 48]
+
+    def run():
+        env, policy = CrowdNavEnv(num_envs=64, seed=3), ORCARobotPolicy()
+        td, states, resets = env.reset(cases=cases), [], 0
+        for _ in range(45):
+            td = env.step(policy(td))["next"]
+            states.append(td.exclude("robot", "action").clone())
+            if td["done"].any():
+                resets += 1
+                td["_reset"] = td["done"]
+                td = env.reset(td, cases=cases)
+        return torch.stack(states), resets
+
+    eager, resets = run()
+    monkeypatch.setenv("GTFP_COMPILE", "1")
+    compiled, _ = run()
+    assert resets >= 3  # several partial resets of different sizes
+    assert (compiled == eager).all()

@@ -206,7 +206,7 @@ def robot_orca_action(tensordict: TensorDictBase, safety_space: float = 0.0, **o
 
 
 def _human_next_velocity(robot: dict[str, Tensor], humans: dict[str, Tensor], *, robot_visible: bool,
-                         orca: dict[str, float]) -> Tensor:
+                         orca: dict[str, float], varying_batch: bool = False) -> Tensor:
     """The humans' ORCA velocities for the coming step, ``[N, H, 2]`` in the state dtype.
 
     One shared RVO2 step over all humans (plus the robot, with its last velocity, when visible)
@@ -217,7 +217,7 @@ def _human_next_velocity(robot: dict[str, Tensor], humans: dict[str, Tensor], *,
     agents = [humans[k] for k in keys]
     if robot_visible:
         agents = [torch.cat([robot[k].unsqueeze(-2), h], dim=-2) for k, h in zip(keys, agents)]
-    new = orca_velocities(*orca_inputs(*agents), **orca)
+    new = orca_velocities(*orca_inputs(*agents), **orca, varying_batch=varying_batch)
     if robot_visible:
         new = new[..., 1:, :]
     return new.to(humans["position"].dtype)
@@ -623,7 +623,7 @@ class CrowdNavEnv(EnvBase):
             v_pref=torch.full((m, 1), cfg.robot_v_pref, dtype=dt, device=dev),
         )
         humans["next_velocity"] = _human_next_velocity(robot, humans, robot_visible=cfg.robot_visible,
-                                                       orca=_orca_params(cfg))
+                                                       orca=_orca_params(cfg), varying_batch=m < self.num_envs)
         zeros = torch.zeros(m, 1, dtype=torch.int64, device=dev)
         return TensorDict(
             {"robot": TensorDict(robot, batch_size=[m]),

@@ -54,6 +54,7 @@ def orca_velocities(
     time_horizon: float = 5.0,
     active: Tensor | None = None,
     first: int | None = None,
+    varying_batch: bool = False,
 ) -> Tensor:
     """New ORCA velocities of all agents, as one RVO2 ``doStep`` would compute them.
 
@@ -67,6 +68,9 @@ def orca_velocities(
             their output velocity is exactly 0.
         first: compute only agents ``[:first]`` (all agents still act as their neighbours): an
             ORCA-driven robot needs agent 0 alone, at a fraction of the cost.
+        varying_batch: a hint for compiled runs: the batch size changes from call to call (the
+            fresh rows of partial resets), so use one shape-generic kernel instead of compiling
+            one per size; the fixed-size hot path keeps its specialised kernel.
 
     Returns:
         ``[*batch, agents, 2]`` new velocities (``[*batch, first, 2]`` with ``first``). Their speed is at most ``max_speed`` except
@@ -111,7 +115,7 @@ def orca_velocities(
     def agent_major(t: Tensor, last: int) -> Tensor:
         return t.reshape(rows, n, last).permute(2, 1, 0).contiguous()
 
-    out, fail_line, lines = _lines_and_lp2(
+    out, fail_line, lines = (_lines_and_lp2_any_rows if varying_batch else _lines_and_lp2)(
         *agent_major(position, 2), *agent_major(velocity, 2), *agent_major(preferred_velocity, 2),
         *agent_major(radius, 1), *agent_major(max_speed, 1), *agent_major(active, 1),
         k, q, inv_time_step, inv_time_horizon, range_sq,
@@ -404,5 +408,12 @@ def _lp3(px, py, dx, dy, valid, max_speed, rx, ry, fail_line):
     return rx, ry
 
 
-_lines_and_lp2 = maybe_compile(_lines_and_lp2)
+def _lines_and_lp2_any_rows(*args):
+    """:func:`_lines_and_lp2` under its own code object, so its dynamic-shape compilation is
+    cached apart from the static one (dynamo keys compiled graphs on the code object)."""
+    return _lines_and_lp2(*args)
+
+
+_lines_and_lp2_any_rows = maybe_compile(_lines_and_lp2_any_rows, dynamic=True)
+_lines_and_lp2 = maybe_compile(_lines_and_lp2, dynamic=False)
 _lp3 = maybe_compile(_lp3, dynamic=True)
