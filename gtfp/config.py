@@ -4,6 +4,8 @@ Every recipe describes its config as nested dataclasses; :func:`load_config` bui
 YAML file, applies the file's ``quick:`` overrides when asked and then ``section.field=value``
 overrides from the command line, and rejects unknown, missing or mistyped fields with the path of
 the field, before any work starts. :func:`check_run_folder` keeps a run folder tied to one config.
+The sections both game recipes use (training stages, the game's weights, the CHOMP cost, logging)
+live here too, checked by :func:`check_field`, whose messages :func:`build` prefixes with the path.
 """
 from __future__ import annotations
 

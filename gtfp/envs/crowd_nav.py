@@ -605,8 +605,8 @@ class CrowdNavEnv(EnvBase):
     def _fresh_rows(self, idx: Tensor, cases: TensorDictBase | None) -> TensorDict:
         """Start states of the envs ``idx [M]``: robot at start, humans from ``cases`` or sampled.
 
-        The humans' first ORCA velocities run on these ``M`` rows only; compiled, the ORCA kernel
-        then turns dynamic in the row count after its first partial reset (one recompile).
+        The humans' first ORCA velocities run on these ``M`` rows only (compiled, through the
+        shape-generic kernel when ``M`` is not the whole batch).
         """
         cfg, m, dt, dev = self.config, idx.shape[0], self.dtype, self.device
         if cases is not None:

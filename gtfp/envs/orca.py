@@ -73,9 +73,10 @@ def orca_velocities(
             one per size; the fixed-size hot path keeps its specialised kernel.
 
     Returns:
-        ``[*batch, agents, 2]`` new velocities (``[*batch, first, 2]`` with ``first``). Their speed is at most ``max_speed`` except
-        where RVO2 itself overshoots: its float32 LP1 loses precision on far-away points of
-        nearly parallel lines (seen in LP3 with coincident agents), reproduced here.
+        ``[*batch, agents, 2]`` new velocities (``[*batch, first, 2]`` with ``first``). Their
+        speed is at most ``max_speed`` except where RVO2 itself overshoots: its float32 LP1 loses
+        precision on far-away points of nearly parallel lines (seen in LP3 with coincident
+        agents), reproduced here.
 
     Example:
         >>> p = torch.tensor([[-1.0, 0.0], [1.0, 0.0]])
