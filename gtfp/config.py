@@ -191,6 +191,7 @@ class GameSection(TrainSection):
     mle_coeff: float
     mle_loss: str
     objective: str
+    through_planner: bool
     selection_metric: str
     constraint_tolerance: float
 
@@ -208,7 +209,8 @@ class GameSection(TrainSection):
         """``(planner, forecaster)`` keyword arguments of ``SafePlannerLoss`` / ``AdvForecasterLoss``."""
         planner = dict(cost_coeff=self.cost_coeff, mle_coeff=self.mle_coeff, radius_sum=cost.radius_sum,
                        epsilon=cost.epsilon)
-        return planner, {**planner, "cost_coeff": self.forecaster_cost_coeff}
+        return planner, {**planner, "cost_coeff": self.forecaster_cost_coeff, "mle_loss": self.mle_loss,
+                         "through_planner": self.through_planner}
 
 
 @dataclasses.dataclass

@@ -307,7 +307,7 @@ def train_game(cfg: PipelineConfig, data: dict, forecaster: Forecaster, planner:
 
     def make_trainer(logger):
         trainer = GameTrainer(
-            AdvForecasterLoss(adv, safe, objective=objective, mle_loss=game.mle_loss, **adv_weights),
+            AdvForecasterLoss(adv, safe, objective=objective, **adv_weights),
             SafePlannerLoss(safe, adv, **weights),
             forecaster_params=adv, planner_params=safe, selection_metric=game.selection_metric,
             constraint_metric="forecaster/ade", constraint_tolerance=game.constraint_tolerance, logger=logger,

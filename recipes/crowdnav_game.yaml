@@ -60,6 +60,7 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   mle_coeff: 1.0             # weight of the likelihood / imitation terms
   mle_loss: mse              # the Adv-Forecaster's likelihood term: mse (the released code) or nll
   objective: paper           # paper (forecaster maximises the planner's regret) or released (opposite sign)
+  through_planner: true      # the forecaster's gradient flows through the planner's response (false: the plan is data)
   selection_metric: planner/gt_loss  # val metric picking the epoch (min); gt_loss = Safe-Planner loss vs true futures
   constraint_tolerance: 0.1  # only epochs whose Adv-Forecaster val ADE is within 10 % of the MLE one
 

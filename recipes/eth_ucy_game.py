@@ -287,7 +287,7 @@ def train_game(cfg: PipelineConfig, data: dict, forecaster, planner, run_dir: Pa
         return {f"planner/{k}": v for k, v in gap.items()}
 
     trainer = GameTrainer(
-        AdvForecasterLoss(adv, safe, objective=game.objective, mle_loss=game.mle_loss, **adv_weights),
+        AdvForecasterLoss(adv, safe, objective=game.objective, **adv_weights),
         SafePlannerLoss(safe, adv, **weights), forecaster_params=adv, planner_params=safe,
         selection_metric=game.selection_metric, constraint_metric="forecaster/ade",
         constraint_tolerance=game.constraint_tolerance, logger=_stage_logger(logger, scene, "game"),

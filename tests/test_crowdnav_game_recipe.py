@@ -109,4 +109,4 @@ def test_each_player_gets_its_own_lambda(recipe):
     cfg = recipe.get_from_yaml(overrides=["game.cost_coeff=0.1", "game.forecaster_cost_coeff=0.3", "cost.epsilon=0.25"])
     planner, forecaster = cfg.game.weights(cfg.cost)
     assert planner == dict(cost_coeff=0.1, mle_coeff=1.0, radius_sum=0.6, epsilon=0.25)
-    assert forecaster == dict(planner, cost_coeff=0.3)
+    assert forecaster == dict(planner, cost_coeff=0.3, mle_loss="mse", through_planner=True)

@@ -272,20 +272,22 @@ def test_scheduler_steps_once_per_epoch_on_the_chosen_mean_loss(tmp_path, on):
 finite = st.floats(-10, 10, allow_nan=False)
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(st.lists(st.tuples(st.one_of(finite, st.just(math.nan)), finite), min_size=1, max_size=12),
-       st.sampled_from(["min", "max"]), st.floats(0, 1))
-def test_selection_rule_picks_the_best_feasible_earliest_epoch(rows, mode, tol):
+       st.sampled_from(["min", "max"]), st.floats(0, 1), st.integers(0, 3))
+def test_selection_rule_picks_the_best_feasible_earliest_epoch(rows, mode, tol, min_epoch):
     records = [{"epoch": e, "val/cost": c, "val/ade": a} for e, (c, a) in enumerate(rows)]
-    best = SelectionRule("cost", mode=mode, constraint="ade", tolerance=tol).best_epoch(records)
+    best = SelectionRule("cost", mode=mode, constraint="ade", tolerance=tol, min_epoch=min_epoch).best_epoch(records)
     bound = rows[0][1] + tol * abs(rows[0][1])
     feasible = [e for e, (c, a) in enumerate(rows) if a <= bound and math.isfinite(c)]
     if not feasible:
         assert best is None
         return
+    late = [e for e in feasible if e >= min_epoch]
+    pool = late or feasible  # earlier epochs only when no later one qualifies
     sign = 1 if mode == "min" else -1
-    target = min(sign * rows[e][0] for e in feasible)
-    assert best == min(e for e in feasible if sign * rows[e][0] == target)
+    target = min(sign * rows[e][0] for e in pool)
+    assert best == min(e for e in pool if sign * rows[e][0] == target)
 
 
 def test_invalid_configurations_are_rejected(tmp_path):

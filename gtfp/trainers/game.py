@@ -8,9 +8,11 @@ that player's mean loss, as in the released code.
 
 Model selection replaces the released code's hand-picked game epoch 10: by default the chosen epoch
 is the one with the lowest Safe-Planner val loss against the co-trained adversarial forecasts
-(``planner/loss_planner``), among the epochs whose Adv-Forecaster val ADE stays within 10 % of the
-initial (MLE) forecaster's, so the adversary remains a plausible forecaster. Epoch 0, the
-initialisation, always qualifies.
+(``planner/loss_planner``), among the game's epochs (1 on) whose Adv-Forecaster val ADE stays
+within 10 % of the initial (MLE) forecaster's, so the adversary remains a plausible forecaster.
+Epoch 0, the initialisation, is that constraint's reference and the fallback when no game epoch
+keeps it: a game trades some imitation error for a lower cost, so a loss dominated by the
+imitation term would otherwise often hand back the untouched Nom-Planner.
 """
 from __future__ import annotations
 
@@ -50,6 +52,8 @@ class GameTrainer(EpochTrainer):
             picking ``best.pt``.
         constraint_metric, constraint_tolerance: only epochs whose val ``constraint_metric`` is at
             most ``(1 + tolerance)`` times its epoch-0 value are eligible; ``None`` disables.
+        selection_min_epoch: the first eligible epoch (earlier ones only as a fallback); 0 lets
+            the initialisation compete.
         lr, optimizer, scheduler, scheduler_on, train_data, val_data, run_dir, epochs, batch_size,
         logger, seed, progress_bar, max_grad_norm, divergence_threshold, resume, val_batch_size,
         drop_last: as for :class:`~gtfp.trainers.SupervisedTrainer`, applied to each player.
@@ -106,6 +110,7 @@ class GameTrainer(EpochTrainer):
         selection_mode: Literal["min", "max"] = "min",
         constraint_metric: str | None = "forecaster/ade",
         constraint_tolerance: float = 0.1,
+        selection_min_epoch: int = 1,
         logger: Any = None,
         seed: int = 0,
         progress_bar: bool = True,
@@ -128,7 +133,7 @@ class GameTrainer(EpochTrainer):
             players, train_data=train_data, val_data=val_data, run_dir=run_dir, epochs=epochs,
             batch_size=batch_size, val_batch_size=val_batch_size, drop_last=drop_last, scheduler_on=scheduler_on,
             selection=SelectionRule(selection_metric, mode=selection_mode, constraint=constraint_metric,
-                                    tolerance=constraint_tolerance),
+                                    tolerance=constraint_tolerance, min_epoch=selection_min_epoch),
             logger=logger, seed=seed, progress_bar=progress_bar, max_grad_norm=max_grad_norm,
             divergence_threshold=divergence_threshold, resume=resume,
         )
