@@ -121,6 +121,15 @@ def _check_dataset(data: Any, name: str) -> TensorDictBase:
     return data
 
 
+def _selection_config(rule: SelectionRule) -> dict:
+    """The rule as the resume check compares it; ``min_epoch=0`` (its default) is left out so that
+    checkpoints written before the field existed still resume."""
+    config = asdict(rule)
+    if config["min_epoch"] == 0:
+        del config["min_epoch"]
+    return config
+
+
 class EpochTrainer:
     """Alternating per-minibatch optimisation of one or more players over a TensorDict dataset.
 
@@ -190,7 +199,7 @@ class EpochTrainer:
             "players": [[p.name, p.loss_key, type(p.optimizer).__name__, type(p.scheduler).__name__] for p in players],
             "num_train": int(self.train_data.shape[0]), "num_val": int(self.val_data.shape[0]),
             "batch_size": batch_size, "val_batch_size": val_batch_size, "drop_last": drop_last, "seed": seed,
-            "scheduler_on": scheduler_on, "selection": asdict(selection), "max_grad_norm": max_grad_norm,
+            "scheduler_on": scheduler_on, "selection": _selection_config(selection), "max_grad_norm": max_grad_norm,
         }
         if self.last_path.exists():
             if not resume:
