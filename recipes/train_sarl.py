@@ -50,14 +50,13 @@ from tensordict.nn import TensorDictModule
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, SamplerWithoutReplacement
-from torchrl.envs import TransformedEnv
 from tqdm import tqdm
 
 from gtfp.config import check_field
 from gtfp.config import load_config as _load_config
-from gtfp.envs.crowd_nav import SCENARIOS, CrowdNavConfig, CrowdNavEnv
+from gtfp.envs.crowd_nav import SCENARIOS, CrowdNavConfig
 from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
-from gtfp.envs.transforms import JointStateTransform
+from gtfp.envs.transforms import joint_state_env
 from gtfp.eval.closed_loop import evaluate_policy
 from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import SARLPolicy, SARLValueNet, sarl_checkpoint
@@ -168,10 +167,10 @@ def load_config(path: str | Path = DEFAULT_CONFIG, overrides: Sequence[str] = ()
 # ============================================================================ Environment and collector
 
 
-def make_env(cfg: TrainSARLConfig, seed: int) -> TransformedEnv:
-    """One batched CrowdNav env on train scenes, with SARL's joint state as an observation."""
-    env = CrowdNavEnv(cfg.env_config(), num_envs=cfg.env.num_envs, seed=seed)
-    return TransformedEnv(env, JointStateTransform())
+def make_env(cfg: TrainSARLConfig, seed: int):
+    """A factory of one batched CrowdNav env on train scenes with SARL's joint state (picklable, for
+    the workers of a multi-process collector)."""
+    return functools.partial(joint_state_env, cfg.env_config(), cfg.env.num_envs, seed)
 
 
 def make_collector(cfg: TrainSARLConfig, policy, seed: int) -> Collector:
@@ -180,7 +179,7 @@ def make_collector(cfg: TrainSARLConfig, policy, seed: int) -> Collector:
     multi = cfg.env.num_collectors > 1
     frames = cfg.env.num_envs * cfg.env.frames_per_env * cfg.env.num_collectors
     collector = Collector(
-        functools.partial(make_env, cfg, seed) if multi else make_env(cfg, seed), policy,
+        make_env(cfg, seed) if multi else make_env(cfg, seed)(), policy,
         frames_per_batch=frames, total_frames=-1, auto_register_policy_transforms=False,
         **(dict(num_collectors=cfg.env.num_collectors, sync=True) if multi else {}),
     )

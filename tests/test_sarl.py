@@ -192,6 +192,13 @@ def test_tiny_training_run_and_resume(tmp_path, monkeypatch):
     torch.testing.assert_close(policy.value_net.state_dict()["mlp3.6.weight"], final["value_net"]["mlp3.6.weight"])
 
 
+def test_tiny_training_run_with_a_multi_process_collector(tmp_path):
+    """``env.num_collectors=2`` collects through torchrl's MultiSyncCollector (two worker processes)."""
+    summary = recipe.main([*TINY, f"run_dir={tmp_path / 'multi'}", "env.num_collectors=2", "wandb=false"])
+    assert summary["demos"]["episodes"] == 12 and summary["test"]["episodes"] == 4
+    assert summary["history"]["rl_loss"][-1][0] >= 8
+
+
 def test_value_loss_targets_by_hand():
     from tensordict.nn import TensorDictModule
 

@@ -12,9 +12,11 @@ from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import Transform
+from torchrl.envs import Transform, TransformedEnv
 
-__all__ = ["JOINT_STATE_DIM", "JointStateTransform", "PositionHistory", "robot_centric_features"]
+from gtfp.envs.crowd_nav import CrowdNavConfig, CrowdNavEnv
+
+__all__ = ["JOINT_STATE_DIM", "JointStateTransform", "PositionHistory", "joint_state_env", "robot_centric_features"]
 
 JOINT_STATE_DIM = 13
 """SARL's per-human feature count: 6 robot features, then 7 human features (CrowdNav's ``rotate``)."""
@@ -184,3 +186,12 @@ class JointStateTransform(Transform):
         observation_spec[self.out_keys[0]] = Unbounded(
             shape=(*src.shape[:-1], JOINT_STATE_DIM), dtype=src.dtype, device=src.device)
         return observation_spec
+
+
+def joint_state_env(config: CrowdNavConfig, num_envs: int, seed: int) -> TransformedEnv:
+    """A :class:`CrowdNavEnv` with SARL's joint state as an observation.
+
+    A module-level factory, so ``functools.partial(joint_state_env, ...)`` pickles by reference and
+    torchrl's multi-process collectors can rebuild the env in their workers.
+    """
+    return TransformedEnv(CrowdNavEnv(config, num_envs=num_envs, seed=seed), JointStateTransform())
