@@ -316,7 +316,8 @@ def main(argv=None) -> None:
     parser.add_argument("--modes", nargs="+", choices=["eager", "compiled"], default=["eager", "compiled"])
     parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per row")
     parser.add_argument("--loop-seconds", type=float, default=3.0, help="measuring time of the loop reference")
-    parser.add_argument("--warmup", type=int, default=20, help="untimed steps per row (compilation happens here)")
+    parser.add_argument("--warmup", type=int, default=120,
+                        help="untimed steps per row: compilation, including the first partial resets (episodes end from step 31)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--cuda", action="store_true", help="add CUDA rows if a GPU is present")
     args = parser.parse_args(argv)

@@ -35,6 +35,9 @@ def maybe_compile(fn: F, **compile_kwargs) -> F:
         if not compile_enabled():
             return fn(*args, **kwargs)
         if compiled is None:
+            # One static graph per batch size and agent count adds up (a benchmark sweeping five
+            # env counts needs ten for ORCA alone); dynamo's default of 8 would drop to eager.
+            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 32)
             compiled = torch.compile(fn, **compile_kwargs)
         return compiled(*args, **kwargs)
 
