@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import typing
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
@@ -21,6 +20,7 @@ import torch
 import yaml
 
 from gtfp.trainers import reduce_on_plateau
+from gtfp.trainers.checkpoint import save_text_atomic
 
 T = TypeVar("T")
 
@@ -125,10 +125,7 @@ def check_run_folder(cfg: Any, out: str | Path, run_local: Sequence[str]) -> Pat
         if diff:
             raise ValueError(f"{out} holds a run with a different config in {diff} (see {saved_path}); "
                              "use a new --out or the same settings")
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = saved_path.with_name(f".config.{os.getpid()}.yaml")
-    tmp.write_text(yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False))
-    os.replace(tmp, saved_path)
+    save_text_atomic(yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False), saved_path)
     return out
 
 

@@ -68,7 +68,7 @@ from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
 from gtfp.trainers import GameTrainer, SupervisedTrainer
-from gtfp.trainers.checkpoint import save_json_atomic
+from gtfp.trainers.checkpoint import save_json_atomic, save_text_atomic
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 ABLATIONS = {"released": "released"}
@@ -568,11 +568,7 @@ def main(argv: list[str] | None = None) -> dict:
               "num_windows": {name: int(w.shape[0]) for name, w in data.items()}, **summary,
               "plots": [str(fig3), *plots], "timing_s": {"run": run_timing, "seeds": timing}, "wall_time_s": time.perf_counter() - start}
     save_json_atomic(report, out / "results.json")
-    md = out / "results.md"
-    tmp = md.with_name(f".results.{os.getpid()}.md")
-    tmp.write_text(results_markdown(report, cfg))
-    os.replace(tmp, md)
-    print(md.read_text())
+    print(save_text_atomic(results_markdown(report, cfg), out / "results.md").read_text())
     return report
 
 

@@ -52,7 +52,6 @@ import argparse
 import copy
 import dataclasses
 import json
-import os
 import sys
 import time
 import typing
@@ -72,7 +71,7 @@ from gtfp.modules.constant_velocity import constant_velocity_forecast
 from gtfp.modules.trajectron import TrajectronConfig, TrajectronForecaster, TrajectronPlanner
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss, ade, fde
 from gtfp.trainers import GameTrainer, SupervisedTrainer
-from gtfp.trainers.checkpoint import save_json_atomic
+from gtfp.trainers.checkpoint import save_json_atomic, save_text_atomic
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
@@ -485,11 +484,7 @@ def main(argv: list[str] | None = None) -> dict:
     report["plots"] = [str(plot_matrix(report["cost"][s], report["collision_rate"][s], out / "plots" / f"{s}_matrix.png",
                                        title=f"ETH-UCY {s} (held out), test windows")) for s in cfg.scenes]
     save_json_atomic(report, out / "results.json")
-    md = out / "results.md"
-    tmp = md.with_name(f".results.{os.getpid()}.md")
-    tmp.write_text(results_markdown(report, cfg))
-    os.replace(tmp, md)
-    print(md.read_text())
+    print(save_text_atomic(results_markdown(report, cfg), out / "results.md").read_text())
     return report
 
 

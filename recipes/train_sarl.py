@@ -38,7 +38,6 @@ import argparse
 import dataclasses
 import functools
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -61,6 +60,7 @@ from gtfp.eval.closed_loop import evaluate_policy
 from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import SARLPolicy, SARLValueNet, sarl_checkpoint
 from gtfp.objectives.value import ValueRegressionLoss, monte_carlo_returns
+from gtfp.trainers.checkpoint import save_atomic
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 STATE_KEY = ("humans", "joint_state")
@@ -299,9 +299,7 @@ class SARLTraining:
                      optimizer=None if self.optimizer is None else self.optimizer.state_dict(),
                      optimizer_phase=self.state["phase"], rng=torch.get_rng_state(),
                      config=dataclasses.asdict(self.cfg))
-        tmp = self.ckpt_path.with_name(f".{self.ckpt_path.name}.{os.getpid()}.tmp")
-        torch.save(sarl_checkpoint(self.greedy, train=train), tmp)
-        os.replace(tmp, self.ckpt_path)
+        save_atomic(sarl_checkpoint(self.greedy, train=train), self.ckpt_path)
 
     def _load(self) -> None:
         ckpt = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
@@ -480,9 +478,7 @@ class SARLTraining:
             self.reinforcement_learning()
         self.state["phase"] = "done"
         weights = self.run_dir / "sarl.pt"
-        tmp = weights.with_name(f".{weights.name}.{os.getpid()}.tmp")
-        torch.save(sarl_checkpoint(self.greedy, trained_with=dataclasses.asdict(self.cfg)), tmp)
-        os.replace(tmp, weights)
+        save_atomic(sarl_checkpoint(self.greedy, trained_with=dataclasses.asdict(self.cfg)), weights)
         summary: dict[str, Any] = dict(weights=str(weights), demos=self.state["demos"], wall_s=self.state["wall"],
                                        history=self.state["history"])
         if self.cfg.test_episodes:

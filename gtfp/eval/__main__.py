@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from gtfp.envs.crowd_nav import PHASES, SCENARIOS, CrowdNavConfig
 from gtfp.eval.closed_loop import evaluate_policy
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
+from gtfp.trainers.checkpoint import save_text_atomic
 
 BUILTIN = ("orca", "linear", "sarl")
 
@@ -73,10 +73,7 @@ def main(argv: list[str] | None = None) -> dict:
     print(metrics.summary(args.cases.upper()))
     result = metrics.to_json()
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(f".{args.json.name}.{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        os.replace(tmp, args.json)
+        save_text_atomic(json.dumps(result, indent=2) + "\n", args.json)
     if args.render is not None:
         for path in _render(rollout, args.render, args.render_count, f"{args.scenario}_{args.cases}",
                             config.time_step):

@@ -17,7 +17,8 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-__all__ = ["save_atomic", "save_json_atomic", "load_checkpoint", "capture_rng_state", "restore_rng_state"]
+__all__ = ["save_atomic", "save_json_atomic", "save_text_atomic", "load_checkpoint", "capture_rng_state",
+           "restore_rng_state"]
 
 
 def _write_atomic(path: str | os.PathLike, write: Callable[[Any], None]) -> Path:
@@ -53,6 +54,11 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
 def save_json_atomic(obj: Any, path: str | os.PathLike) -> Path:
     """Atomically write ``obj`` as JSON (used for the plottable training history)."""
     return _write_atomic(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
+
+
+def save_text_atomic(text: str, path: str | os.PathLike) -> Path:
+    """Atomically write ``text`` (UTF-8): reports, configs."""
+    return _write_atomic(path, lambda f: f.write(text.encode()))
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> dict:
