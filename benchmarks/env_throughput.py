@@ -320,6 +320,9 @@ def main(argv=None) -> None:
                         help="untimed steps per row: compilation, including the first partial resets (episodes end from step 31)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--cuda", action="store_true", help="add CUDA rows if a GPU is present")
+    parser.add_argument("--crowdnav", metavar="DIR", default=None,
+                        help="a CrowdNav checkout: adds unmodified CrowdNav (its CrowdSim and Explorer on pyrvo) "
+                             "as a third reference column")
     args = parser.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -329,9 +332,25 @@ def main(argv=None) -> None:
           f"{torch.get_num_threads()} threads")
     loop = loop_rate(_CrowdNavScene(config), cases, args.loop_seconds)
     lean = loop_rate(_LeanScene(config), cases, args.loop_seconds)
-    print(f"{'impl':<22}{'device':<8}{'num_envs':>9}{'env-steps/s':>14}{'x loop':>9}{'x lean':>9}")
-    print(f"{'crowdnav-style loop':<22}{'cpu':<8}{1:>9}{loop:>14,.0f}{1.0:>9.1f}{loop / lean:>9.2f}")
-    print(f"{'lean pyrvo loop':<22}{'cpu':<8}{1:>9}{lean:>14,.0f}{lean / loop:>9.1f}{1.0:>9.2f}", flush=True)
+    refs = {"loop": loop, "lean": lean}
+    if args.crowdnav is not None:
+        from crowdnav_reference import crowdnav_rate
+
+        unmodified = crowdnav_rate(args.crowdnav)
+        refs["crowdnav"] = unmodified["steps_per_s"]
+        print(f"# unmodified CrowdNav, 500 test cases: success {unmodified['success']:.2f}, collision "
+              f"{unmodified['collision']:.2f}, nav time {unmodified['nav_time']:.2f} s, {unmodified['steps']} steps in "
+              f"{unmodified['seconds']:.1f} s")
+
+    def row(name: str, device: str, n: int, rate: float) -> None:
+        ratios = "".join(f"{rate / ref:>11.1f}" for ref in refs.values())
+        print(f"{name:<22}{device:<8}{n:>9}{rate:>14,.0f}{ratios}", flush=True)
+
+    print(f"{'impl':<22}{'device':<8}{'num_envs':>9}{'env-steps/s':>14}" + "".join(f"{'x ' + k:>11}" for k in refs))
+    row("crowdnav-style loop", "cpu", 1, loop)
+    row("lean pyrvo loop", "cpu", 1, lean)
+    if "crowdnav" in refs:
+        row("unmodified CrowdNav", "cpu", 1, refs["crowdnav"])
     devices = ["cpu"] + (["cuda"] if args.cuda and torch.cuda.is_available() else [])
     if args.cuda and not torch.cuda.is_available():
         print("# --cuda: no GPU here, CUDA rows skipped")
@@ -339,9 +358,7 @@ def main(argv=None) -> None:
         for mode in args.modes:
             os.environ["GTFP_COMPILE"] = "1" if mode == "compiled" else "0"
             for n in args.envs:
-                rate = env_rate(cases, config, n, device, args.seconds, args.warmup)
-                print(f"{'CrowdNavEnv ' + mode:<22}{device:<8}{n:>9}{rate:>14,.0f}{rate / loop:>9.1f}"
-                      f"{rate / lean:>9.1f}", flush=True)
+                row(f"CrowdNavEnv {mode}", device, n, env_rate(cases, config, n, device, args.seconds, args.warmup))
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from typing import Any, Sequence, TypeVar
 import torch
 import yaml
 
+from gtfp.objectives.errors import FORECAST_LOSSES
 from gtfp.trainers import reduce_on_plateau
 from gtfp.trainers.checkpoint import save_text_atomic
 
@@ -196,7 +197,7 @@ class GameSection(TrainSection):
         super().__post_init__()
         for name in ("cost_coeff", "forecaster_cost_coeff", "mle_coeff", "constraint_tolerance"):
             check_field(name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
-        check_field("mle_loss", self.mle_loss in ("nll", "mse"), "'nll' or 'mse'", self.mle_loss)
+        check_field("mle_loss", self.mle_loss in FORECAST_LOSSES, " | ".join(FORECAST_LOSSES), self.mle_loss)
         check_field("objective", self.objective in ("paper", "released"), "'paper' or 'released'",
                     self.objective)
         check_field("selection_metric", self.selection_metric.split("/")[0] in ("planner", "forecaster"),

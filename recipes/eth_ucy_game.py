@@ -19,8 +19,11 @@ on their val part, tested on the held-out one), every stage resumable (re-runnin
    Gaussian noise of a per-window std in ``[0, windows.jitter]`` m: the biwi scenes (eth, hotel)
    are raw detections with centimetre jitter, the UCY ones spline-interpolated tracks, so a model
    trained on one kind must not over-trust the last displacement of the other.
-2. **MLE-Forecaster** (Eq. 2: ``mle.loss`` = ``mse``, a fixed-variance Gaussian, or ``nll`` with
-   the learned std, of :class:`~gtfp.modules.trajectron.TrajectronForecaster`), then the
+2. **MLE-Forecaster** (Eq. 2: ``mle.loss`` = ``ade``, the mean Euclidean error, i.e. the likelihood
+   of an isotropic Laplace-type density, whose optimum is the point the benchmark's ADE / FDE
+   score; ``mse``, a fixed-variance Gaussian, whose conditional mean shortens every forecast whose
+   heading is uncertain; or ``nll`` with the learned std, of
+   :class:`~gtfp.modules.trajectron.TrajectronForecaster`), then the
    **Nom-Planner** (Eq. 3, :class:`~gtfp.modules.trajectron.TrajectronPlanner`) on its frozen
    forecasts; each keeps its best val-loss epoch.
 3. **Game** (Algorithm 1) from copies of both: Adv-Forecaster and Safe-Planner, the epoch chosen
@@ -69,7 +72,8 @@ from gtfp.eval.plots import plot_matrix
 from gtfp.keys import HUMANS_FUTURE_MASK, HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_FUTURE, ROBOT_HISTORY
 from gtfp.modules.constant_velocity import constant_velocity_forecast
 from gtfp.modules.trajectron import TrajectronConfig, TrajectronForecaster, TrajectronPlanner
-from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss, ade, fde
+from gtfp.objectives import (FORECAST_LOSSES, AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss,
+                             ade, fde)
 from gtfp.trainers import GameTrainer, SupervisedTrainer
 from gtfp.trainers.checkpoint import save_json_atomic, save_text_atomic
 
@@ -126,7 +130,7 @@ class MLESection(TrainSection):
 
     def __post_init__(self):
         super().__post_init__()
-        check_field("loss", self.loss in ("nll", "mse"), "'nll' or 'mse'", self.loss)
+        check_field("loss", self.loss in FORECAST_LOSSES, " | ".join(FORECAST_LOSSES), self.loss)
 
 
 

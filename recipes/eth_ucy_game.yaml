@@ -11,7 +11,7 @@ windows:
   max_neighbors: 16          # humans per val / test window, nearest to the robot first
   train_max_neighbors: 4     # in training windows: every human of a window is forecast, so this sets the cost
   rotation: true             # a random rotation per training window and minibatch (Trajectron++ augmentation)
-  jitter: 0.05               # training histories get N(0, s^2) noise per position, s ~ U(0, jitter) per window (m)
+  jitter: 0.02               # training histories get N(0, s^2) noise per position, s ~ U(0, jitter) per window (m)
   max_windows: 0             # keep this many random windows per split (0 = all)
 
 model:                       # TrajectronConfig (history 8, horizon 12, dt 0.4 are the benchmark's)
@@ -30,7 +30,7 @@ mle:                         # MLE-Forecaster (Eq. 2)
   lr: 0.002
   scheduler: exponential     # plateau (the released ReduceLROnPlateau), exponential (lr *= lr_decay per epoch) or none
   lr_decay: 0.7              # Trajectron++ decays its lr too (0.9999 per step); ends on a quieter model
-  loss: mse                  # mse (fixed-variance Gaussian, the ADE's own geometry) or nll (the learned std)
+  loss: ade                  # ade (mean Euclidean error: its optimum is the point ADE/FDE score), mse (fixed-variance Gaussian) or nll
 
 nom:                         # Nom-Planner (Eq. 3) on the frozen MLE-Forecaster
   epochs: 3
@@ -48,7 +48,7 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   cost_coeff: 0.1            # lambda, weight of the cost difference (both players; the paper's code: 0.1)
   forecaster_cost_coeff: 0.1 # lambda of the Adv-Forecaster's regret term (the paper uses one lambda for both)
   mle_coeff: 1.0             # weight of the likelihood / imitation terms
-  mle_loss: mse              # the Adv-Forecaster's likelihood term: mse anchors the mean the planner reads
+  mle_loss: ade              # the Adv-Forecaster's likelihood term: the MLE-Forecaster's own (mle.loss)
   objective: paper           # paper (forecaster maximises the planner's regret) or released (opposite sign)
   through_planner: true      # the forecaster's gradient flows through the planner's response (false: the plan is data)
   selection_metric: planner/gt_loss  # val metric picking the epoch (min): Safe-Planner loss vs the true futures

@@ -29,6 +29,7 @@ from gtfp.objectives import (
     NominalPlannerLoss,
     SafePlannerLoss,
     chomp_cost,
+    forecast_loss,
 )
 
 
@@ -105,6 +106,26 @@ def test_mle_nll_matches_torch_normal(nets):
     assert all(torch.isfinite(g).all() for g in grads(forecaster))
     with pytest.raises(KeyError, match="forecast_scale"):
         MLEForecasterLoss(Forecaster(), loss="nll")(td)
+
+
+def test_mle_ade_loss_is_the_ade_and_trains_toward_the_spatial_median(nets):
+    forecaster, _ = nets
+    td = crossing()
+    out = MLEForecasterLoss(forecaster, loss="ade")(td)
+    torch.testing.assert_close(out["loss_forecaster"], out["ade"])
+    out["loss_forecaster"].backward()
+    assert all(torch.isfinite(g).all() for g in grads(forecaster) if g is not None)
+    # One free point forecast against three futures at the origin and an outlier 10 m away:
+    # MSE pulls it to the mean (2.5, 0), the ADE loss to the spatial median (the origin).
+    future = torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [10.0, 0.0]]).view(4, 1, 1, 2)
+    for kind, expected in (("mse", [2.5, 0.0]), ("ade", [0.0, 0.0])):
+        point = torch.tensor([4.0, 1.0], requires_grad=True)
+        opt = torch.optim.Adam([point], lr=0.05)
+        for _ in range(800):
+            opt.zero_grad()
+            forecast_loss(kind, point.expand(4, 1, 1, 2), future).backward()
+            opt.step()
+        torch.testing.assert_close(point.detach(), torch.tensor(expected), atol=0.05, rtol=0)
 
 
 def test_nominal_planner_gets_detached_forecasts(nets):

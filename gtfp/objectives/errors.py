@@ -1,4 +1,4 @@
-"""Masked trajectory errors: MSE and Gaussian NLL (training signals) and ADE / FDE (metrics).
+"""Masked trajectory errors: MSE, Gaussian NLL and ADE (training signals) and ADE / FDE (metrics).
 
 Trajectories are ``[*batch, T, 2]`` with an optional ``[*batch, T]`` mask (True = the target
 step exists). Masked entries are selected away with ``torch.where``, so padded targets may hold
@@ -11,7 +11,10 @@ import math
 
 import torch
 
-__all__ = ["masked_mse", "gaussian_nll", "ade", "fde"]
+__all__ = ["FORECAST_LOSSES", "masked_mse", "gaussian_nll", "ade", "fde", "forecast_loss"]
+
+FORECAST_LOSSES = ("mse", "nll", "ade")
+"""Likelihood terms a forecaster can be trained with: see :func:`forecast_loss`."""
 
 
 def _valid(target: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -84,3 +87,29 @@ def fde(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = No
     last = torch.where(valid, steps, 0).argmax(dim=-1, keepdim=True)
     final = _distance(pred, target, valid).gather(-1, last).squeeze(-1)
     return _masked_mean(final, valid.any(dim=-1))
+
+
+def forecast_loss(kind: str, forecast: torch.Tensor, future: torch.Tensor, mask: torch.Tensor | None = None,
+                  scale: torch.Tensor | None = None) -> torch.Tensor:
+    """The negative log-likelihood term of a forecast under one of three noise models.
+
+    * ``"mse"``: a fixed-variance Gaussian per coordinate (:func:`masked_mse`); its optimum is the
+      conditional mean, which shortens forecasts whose direction is uncertain.
+    * ``"nll"``: a Gaussian with the forecaster's own ``scale`` (:func:`gaussian_nll`).
+    * ``"ade"``: an isotropic 2-D density ``exp(-|e| / b)`` with fixed ``b``, whose likelihood is
+      maximised by minimising the mean Euclidean error, i.e. :func:`ade` itself; its optimum is
+      the spatial median, the point forecast the ADE / FDE benchmarks score.
+
+    >>> pred, target = torch.zeros(1, 2, 2), torch.tensor([[[3.0, 4.0], [0.0, 0.0]]])
+    >>> forecast_loss("mse", pred, target), forecast_loss("ade", pred, target)
+    (tensor(6.2500), tensor(2.5000))
+    """
+    if kind == "mse":
+        return masked_mse(forecast, future, mask)
+    if kind == "ade":
+        return ade(forecast, future, mask)
+    if kind == "nll":
+        if scale is None:
+            raise ValueError("forecast_loss('nll') needs the forecast scale")
+        return gaussian_nll(forecast, scale, future, mask)
+    raise ValueError(f"forecast_loss: kind must be one of {FORECAST_LOSSES}, got {kind!r}")

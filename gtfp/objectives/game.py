@@ -35,7 +35,7 @@ from gtfp.keys import (
 )
 from gtfp.objectives._base import ForecastPlanLoss
 from gtfp.objectives.chomp import chomp_cost
-from gtfp.objectives.errors import ade, fde, gaussian_nll, masked_mse
+from gtfp.objectives.errors import FORECAST_LOSSES, ade, fde, forecast_loss, masked_mse
 
 __all__ = ["AdvForecasterLoss", "SafePlannerLoss"]
 
@@ -77,7 +77,9 @@ class AdvForecasterLoss(_GameLoss):
         cost_coeff: lambda, weight of the cost difference (0.1 in the paper's code); schedulable.
         mle_coeff: weight of the likelihood term; schedulable.
         objective: ``"paper"`` (maximise regret) or ``"released"`` (the released code's sign: minimise it).
-        mle_loss: ``"mse"`` or ``"nll"`` (Gaussian NLL with ``forecast_scale``, paper Eq. 6's log-likelihood).
+        mle_loss: ``"mse"``, ``"nll"`` (Gaussian NLL with ``forecast_scale``, paper Eq. 6's log-likelihood)
+            or ``"ade"`` (see :func:`~gtfp.objectives.errors.forecast_loss`); the same choice as the
+            MLE-Forecaster's keeps the anchor where the MLE-Forecaster was trained.
         through_planner: differentiate through pi_psi(y_hat) (default). False treats the plan as data,
             the literal reading of Algorithm 1 where xi_hat^i comes from the round's dataset.
         radius_sum, epsilon: CHOMP clearance offset and margin (m).
@@ -153,8 +155,8 @@ class AdvForecasterLoss(_GameLoss):
         name = type(self).__name__
         if objective not in ("paper", "released"):
             raise ValueError(f"{name}: objective must be 'paper' or 'released', got {objective!r}")
-        if mle_loss not in ("mse", "nll"):
-            raise ValueError(f"{name}: mle_loss must be 'mse' or 'nll', got {mle_loss!r}")
+        if mle_loss not in FORECAST_LOSSES:
+            raise ValueError(f"{name}: mle_loss must be one of {FORECAST_LOSSES}, got {mle_loss!r}")
         self._check_network(forecaster, "forecaster", name)
         self._check_network(planner, "planner", name)
         self._init_game(cost_coeff=cost_coeff, mle_coeff=mle_coeff, radius_sum=radius_sum, epsilon=epsilon)
@@ -182,10 +184,8 @@ class AdvForecasterLoss(_GameLoss):
         cost_plan = self._cost(plan, forecast, mask)
         regret = cost_plan - cost_demo
         mse = masked_mse(forecast, future, mask)
-        if self.mle_loss == "nll":
-            likelihood = gaussian_nll(forecast, self._output(td, "forecast_scale", "forecaster"), future, mask)
-        else:
-            likelihood = mse
+        scale = self._output(td, "forecast_scale", "forecaster") if self.mle_loss == "nll" else None
+        likelihood = mse if self.mle_loss == "mse" else forecast_loss(self.mle_loss, forecast, future, mask, scale)
         sign = -1.0 if self.objective == "paper" else 1.0
         loss = self.mle_coeff * likelihood + sign * self.cost_coeff * regret
         with torch.no_grad():

@@ -24,7 +24,7 @@ from gtfp.keys import (
     ROBOT_PLAN,
 )
 from gtfp.objectives._base import ForecastPlanLoss
-from gtfp.objectives.errors import ade, fde, gaussian_nll, masked_mse
+from gtfp.objectives.errors import FORECAST_LOSSES, ade, fde, forecast_loss
 
 __all__ = ["MLEForecasterLoss", "NominalPlannerLoss"]
 
@@ -36,6 +36,8 @@ class MLEForecasterLoss(ForecastPlanLoss):
     coordinates of valid future steps only (the released code averaged zeros of padded steps in).
     ``loss="nll"``: Gaussian NLL with the forecaster's ``forecast_scale`` (requires a forecaster
     that writes it, e.g. ``Forecaster(gaussian=True)``).
+    ``loss="ade"``: the mean Euclidean error, the likelihood of an isotropic Laplace-type density
+    (:func:`~gtfp.objectives.errors.forecast_loss`); its optimum is the point ADE / FDE score.
 
     Metrics: ``ade`` (mean L2 over valid human steps) and ``fde`` (L2 at each human's last valid
     future step, mean over humans with any), both detached.
@@ -44,7 +46,7 @@ class MLEForecasterLoss(ForecastPlanLoss):
         forecaster: writes ``forecast`` (``[*B, H, Tf, 2]``) and, for NLL, ``forecast_scale``.
 
     Keyword Args:
-        loss: ``"mse"`` or ``"nll"``.
+        loss: ``"mse"``, ``"nll"`` or ``"ade"``.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -85,8 +87,8 @@ class MLEForecasterLoss(ForecastPlanLoss):
 
     def __init__(self, forecaster: TensorDictModule, *, loss: str = "mse") -> None:
         super().__init__()
-        if loss not in ("mse", "nll"):
-            raise ValueError(f"MLEForecasterLoss: loss must be 'mse' or 'nll', got {loss!r}")
+        if loss not in FORECAST_LOSSES:
+            raise ValueError(f"MLEForecasterLoss: loss must be one of {FORECAST_LOSSES}, got {loss!r}")
         self._check_network(forecaster, "forecaster", type(self).__name__)
         self.loss = loss
         self.convert_to_functional(forecaster, "forecaster")
@@ -100,10 +102,8 @@ class MLEForecasterLoss(ForecastPlanLoss):
         forecast = self._output(td, "forecast", "forecaster")
         future = td.get(self.tensor_keys.human_future)
         mask = td.get(self.tensor_keys.human_future_mask)
-        if self.loss == "nll":
-            value = gaussian_nll(forecast, self._output(td, "forecast_scale", "forecaster"), future, mask)
-        else:
-            value = masked_mse(forecast, future, mask)
+        scale = self._output(td, "forecast_scale", "forecaster") if self.loss == "nll" else None
+        value = forecast_loss(self.loss, forecast, future, mask, scale)
         with torch.no_grad():
             metrics = {"ade": ade(forecast, future, mask), "fde": fde(forecast, future, mask)}
         return TensorDict({"loss_forecaster": value, **metrics}, batch_size=[])
