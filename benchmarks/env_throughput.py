@@ -1,7 +1,7 @@
 """Env-steps/s of the batched CrowdNavEnv against a CrowdNav-style Python loop, in one run.
 
 All run CrowdNav's test scenes (circle crossing, robot invisible) with the ORCA robot (safety 0)
-and end the 500 test episodes exactly as CrowdNav does. Two Python references, one scene at a time:
+and end the 500 test episodes exactly as CrowdNav does. Python references, one scene at a time:
 
 * the CrowdNav-style loop (the ratio the goal is stated against) is structured as CrowdNav's code:
   agents build ``FullState`` / ``ObservableState`` / ``JointState`` objects to act, each agent's
@@ -10,7 +10,11 @@ and end the 500 test episodes exactly as CrowdNav does. Two Python references, o
   explorer keeps the actions and rewards. It is the reference notes' "CrowdNav-style loop, one sim
   per human" (about 3,100 env-steps/s on 2 cores; unmodified CrowdNav about 2,500);
 * the lean pyrvo loop does the same pyrvo calls and arithmetic with all of that stripped out, a
-  stricter floor for what Python stepping can reach.
+  stricter floor for what Python stepping can reach;
+* with ``--crowdnav DIR`` (a clone of https://github.com/vita-epfl/CrowdNav), unmodified CrowdNav
+  itself: its ``CrowdSim`` and ``Explorer`` running ``test.py --policy orca``'s loop on pyrvo
+  (:mod:`crowdnav_reference`); it also prints CrowdNav's own success / collision / time on the
+  500 test cases, which must be the published ORCA row.
 
 The batched env runs ``num_envs`` scenes per tensor op (each env slot replays its own test case
 when it ends); a row is an env step of one scene.
@@ -21,6 +25,7 @@ the second core is busy (a 15k-element sqrt then takes ~15 ms instead of ~10 us)
     python benchmarks/env_throughput.py                 # eager and compiled, 1 .. 16384 envs
     python benchmarks/env_throughput.py --threads 1 --modes eager --envs 1 64 4096
     python benchmarks/env_throughput.py --cuda          # adds CUDA rows when a GPU is present
+    python benchmarks/env_throughput.py --crowdnav ~/CrowdNav   # adds the unmodified-CrowdNav column
 """
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-# The paper's ETH-UCY experiment (Kedia, Dan & Choudhury, IROS 2023), leave one scene out, sized for ~30 min on
-# 2 shared CPU cores for all five scenes (measured 30.1 min). Every field can be overridden: `python recipes/eth_ucy_game.py --data D mle.epochs=8`.
+# The paper's ETH-UCY experiment (Kedia, Dan & Choudhury, IROS 2023), leave one scene out, sized for ~25 min on
+# 2 shared CPU cores for all five scenes (measured 23.7 min). Every field can be overridden: `python recipes/eth_ucy_game.py --data D mle.epochs=8`.
 data: ""                     # the ETH-UCY folder (--data), with <scene>/{train,val,test}/*.txt
 scenes: [eth, hotel, univ, zara1, zara2]  # held-out scenes, one pipeline each (--scene picks one)
 seed: 0                      # model init, minibatch order and augmentation (--seed)
