@@ -76,7 +76,7 @@ def test_bad_invocations_are_rejected(quick_run, eth_ucy_root):
         recipe.parse_args(["--data", str(eth_ucy_root), "--scene", "mars"])
     with pytest.raises(ValueError, match="unknown field 'mle.epoch'"):
         recipe.get_from_yaml(recipe.DEFAULT_CONFIG, ["data=x", "mle.epoch=3"])
-    with pytest.raises(ValueError, match="mle.loss must be mse \| nll \| ade"):
+    with pytest.raises(ValueError, match=r"mle.loss must be mse \| nll \| ade"):
         recipe.get_from_yaml(recipe.DEFAULT_CONFIG, ["data=x", "mle.loss=l1"])
     with pytest.raises(ValueError, match=r"different config in \['game'\]"):
         recipe.main([*argv, "game.cost_coeff=0.5"])
