@@ -329,6 +329,13 @@ def main(argv=None) -> None:
                         help="a CrowdNav checkout: adds unmodified CrowdNav (its CrowdSim and Explorer on pyrvo) "
                              "as a third reference column")
     args = parser.parse_args(argv)
+    if args.crowdnav is not None:
+        from crowdnav_reference import load_crowdnav
+
+        try:
+            load_crowdnav(args.crowdnav)
+        except FileNotFoundError as err:
+            parser.error(f"--crowdnav: {err}")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     config = CrowdNavConfig()

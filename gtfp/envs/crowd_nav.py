@@ -593,9 +593,8 @@ class CrowdNavEnv(EnvBase):
         self._episodes[idx] += 1
         if idx.numel() == n:
             state = fresh
-        else:
-            state = self._state.clone()
-            state[idx] = fresh
+        else:  # a new tensor per leaf, never written in place: earlier outputs share the old ones
+            state = self._state.apply(lambda old, new: old.index_put((idx,), new), fresh)
         self._state = state
         out = state.clone(recurse=False)
         for key in ("done", "terminated", "truncated"):
