@@ -55,6 +55,7 @@ import argparse
 import copy
 import dataclasses
 import json
+import math
 import sys
 import time
 import typing
@@ -127,10 +128,28 @@ class ModelSection:
 @dataclasses.dataclass
 class MLESection(TrainSection):
     loss: str
+    min_steps: int
 
     def __post_init__(self):
         super().__post_init__()
         check_field("loss", self.loss in FORECAST_LOSSES, " | ".join(FORECAST_LOSSES), self.loss)
+        check_field("min_steps", self.min_steps >= 0, ">= 0 (0: the epochs alone)", self.min_steps)
+
+    def for_windows(self, num_windows: int) -> "MLESection":
+        """This stage stretched to at least ``min_steps`` optimizer steps on ``num_windows`` windows.
+
+        The leave-one-out training sets differ threefold (univ held out: 9,874 windows, the others
+        26-30k), so a fixed epoch count gives the smallest a third of the updates. It gets more
+        epochs instead, with the per-epoch decay spread so that the learning rate ends where
+        ``epochs`` epochs would leave it.
+
+        >>> s = MLESection(epochs=5, batch_size=64, lr=1e-3, scheduler="exponential", lr_decay=0.7, loss="ade",
+        ...                min_steps=2000)
+        >>> s.for_windows(28577).epochs, s.for_windows(9874).epochs, round(s.for_windows(9874).lr_decay ** 13, 4)
+        (5, 13, 0.1681)
+        """
+        epochs = max(self.epochs, math.ceil(self.min_steps / math.ceil(num_windows / self.batch_size)))
+        return dataclasses.replace(self, epochs=epochs, lr_decay=self.lr_decay ** (self.epochs / epochs))
 
 
 
@@ -265,7 +284,7 @@ def train_mle_forecaster(cfg: PipelineConfig, data: dict, run_dir: Path, logger,
     forecaster = TrajectronForecaster(cfg.model.trajectron())
     trainer = SupervisedTrainer(MLEForecasterLoss(forecaster, loss=cfg.mle.loss), forecaster,
                                 logger=_stage_logger(logger, scene, "mle_forecaster"),
-                                **_trainer_kwargs(cfg, cfg.mle, data, run_dir))
+                                **_trainer_kwargs(cfg, cfg.mle.for_windows(data["train"].shape[0]), data, run_dir))
     return forecaster, _fit(cfg, trainer)
 
 

@@ -31,6 +31,7 @@ mle:                         # MLE-Forecaster (Eq. 2)
   scheduler: exponential     # plateau (the released ReduceLROnPlateau), exponential (lr *= lr_decay per epoch) or none
   lr_decay: 0.7              # Trajectron++ decays its lr too (0.9999 per step); ends on a quieter model
   loss: ade                  # ade (mean Euclidean error: its optimum is the point ADE/FDE score), mse (fixed-variance Gaussian) or nll
+  min_steps: 2000            # at least this many steps: univ held out has 1/3 of the windows, so 13 epochs (decay spread)
 
 nom:                         # Nom-Planner (Eq. 3) on the frozen MLE-Forecaster
   epochs: 3
@@ -64,6 +65,7 @@ logger:
 quick:                       # applied by --quick before command-line overrides: a seconds-scale smoke run
   windows.max_windows: 160
   mle.epochs: 1
+  mle.min_steps: 0
   nom.epochs: 1
   game.epochs: 1
   mle.batch_size: 32
