@@ -84,6 +84,17 @@ def test_bad_invocations_are_rejected(quick_run, eth_ucy_root):
         recipe.main(["--data", str(out / "plots"), "--scene", "zara1", "--out", str(out / "other")])
 
 
+@pytest.mark.parametrize("windows, min_steps", [(28577, 2000), (9874, 2000), (100, 50), (9874, 0)])
+def test_min_steps_stretches_small_training_sets_to_the_same_final_lr(windows, min_steps):
+    cfg = recipe.get_from_yaml(recipe.DEFAULT_CONFIG, ["data=x", f"mle.min_steps={min_steps}"]).mle
+    stage, per_epoch = cfg.for_windows(windows), math.ceil(windows / cfg.batch_size)
+    assert stage.epochs >= cfg.epochs and stage.epochs * per_epoch >= min_steps
+    assert stage.epochs == cfg.epochs or (stage.epochs - 1) * per_epoch < min_steps  # no epoch more than needed
+    assert math.isclose(stage.lr_decay ** stage.epochs, cfg.lr_decay ** cfg.epochs, rel_tol=1e-9)
+    with pytest.raises(ValueError, match="mle.min_steps must be >= 0"):
+        recipe.get_from_yaml(recipe.DEFAULT_CONFIG, ["data=x", "mle.min_steps=-1"])
+
+
 def test_augmentation_touches_histories_only_and_forecastable_masks(eth_ucy_root):
     windows = recipe.load_eth_ucy(eth_ucy_root, "hotel", "test", max_neighbors=8)[:64]
     masked = recipe.forecastable(windows.clone())
