@@ -78,7 +78,8 @@ def load_crowdnav(checkout: str | Path):
         raise FileNotFoundError(f"{root} is not a CrowdNav checkout (no crowd_sim/envs/crowd_sim.py or "
                                 f"crowd_nav/configs/env.config); clone https://github.com/vita-epfl/CrowdNav")
     _install_shims()
-    sys.path.insert(0, str(root))
+    if str(root) not in sys.path:
+        sys.path.insert(0, str(root))
     from crowd_nav.utils.explorer import Explorer
     from crowd_sim.envs.crowd_sim import CrowdSim
     from crowd_sim.envs.policy.orca import ORCA

@@ -45,9 +45,10 @@ Outputs in ``--out``: ``results.json`` (``ade[model][scene]``, ``fde[model][scen
 Timing: the shipped YAML (MLE 5, Nom 3, game 2 epochs of 64-window minibatches, 4 humans per
 training window) runs all five scenes in ~25 min on 2 shared CPU cores with one torch thread
 (measured 23.7 min with another job on the second core; per scene 4-7 min, univ 4 min of which
-2 min is its 24k test windows; ``mle.min_steps`` gives univ's small training set 13 MLE epochs). Each window forecasts every one of its humans, so a window epoch is several passes over
-the pedestrians; the epoch counts are what that budget affords, not convergence (Trajectron++
-trains ~10k steps of 256).
+2 min is its 24k test windows; ``mle.min_steps`` gives univ's small training set 13 MLE epochs).
+Each window forecasts every one of its humans, so a window epoch is several passes over the
+pedestrians; the epoch counts are what that budget affords, not convergence (Trajectron++ trains
+~10k steps of 256).
 """
 from __future__ import annotations
 
