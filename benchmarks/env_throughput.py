@@ -26,11 +26,13 @@ the second core is busy (a 15k-element sqrt then takes ~15 ms instead of ~10 us)
     python benchmarks/env_throughput.py --threads 1 --modes eager --envs 1 64 4096
     python benchmarks/env_throughput.py --cuda          # adds CUDA rows when a GPU is present
     python benchmarks/env_throughput.py --crowdnav ~/CrowdNav   # adds the unmodified-CrowdNav column
+    python benchmarks/env_throughput.py --modes compiled --envs 4096 --workers 2   # adds 2 x 2048 in 2 processes
 """
 from __future__ import annotations
 
 import argparse
 import collections
+import multiprocessing as mp
 import os
 import platform
 import time
@@ -288,9 +290,11 @@ def loop_rate(scene, cases, seconds: float) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def env_rate(cases, config: CrowdNavConfig, num_envs: int, device: str, seconds: float, warmup: int) -> float:
-    """Env-steps/s of CrowdNavEnv with ``num_envs`` scenes (env slot i replays case i mod 500)."""
-    tiled = cases[torch.arange(num_envs) % cases.shape[0]].to(device)
+def env_rate(cases, config: CrowdNavConfig, num_envs: int, device: str, seconds: float, warmup: int,
+             first_slot: int = 0, barrier=None) -> float:
+    """Env-steps/s of CrowdNavEnv with ``num_envs`` scenes (env slot i replays case i mod 500,
+    counting slots from ``first_slot``); the timing starts after ``barrier`` when one is given."""
+    tiled = cases[(first_slot + torch.arange(num_envs)) % cases.shape[0]].to(device)
     env = CrowdNavEnv(config, num_envs=num_envs, device=device, seed=0)
     policy = ORCARobotPolicy(time_step=config.time_step)
     td = env.reset(cases=tiled)
@@ -307,12 +311,41 @@ def env_rate(cases, config: CrowdNavConfig, num_envs: int, device: str, seconds:
         td = step(td)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     sync()
+    if barrier is not None:
+        barrier.wait()
     steps, t0 = 0, time.perf_counter()
     while steps < 3 or time.perf_counter() - t0 < seconds:
         td = step(td)
         steps += 1
     sync()
     return num_envs * steps / (time.perf_counter() - t0)
+
+
+def _worker(rank: int, workers: int, num_envs: int, seconds: float, warmup: int, barrier, results) -> None:
+    torch.set_num_threads(1)
+    config = CrowdNavConfig()
+    cases = crowdnav_cases("circle_crossing", "test", config=config)
+    results[rank] = env_rate(cases, config, num_envs // workers, "cpu", seconds, warmup,
+                             first_slot=rank * (num_envs // workers), barrier=barrier)
+
+
+def split_rate(num_envs: int, workers: int, seconds: float, warmup: int) -> float:
+    """Env-steps/s of ``num_envs`` scenes split over ``workers`` processes (one CrowdNavEnv and one
+    torch thread each, timed over the same window): how the cores are best used once per-call
+    overhead, not arithmetic, bounds a step."""
+    if num_envs % workers:
+        raise ValueError(f"--workers {workers} does not divide {num_envs} envs")
+    ctx = mp.get_context("spawn")
+    barrier, results = ctx.Barrier(workers), ctx.Manager().dict()
+    procs = [ctx.Process(target=_worker, args=(r, workers, num_envs, seconds, warmup, barrier, results))
+             for r in range(workers)]
+    for proc in procs:
+        proc.start()
+    for proc in procs:
+        proc.join()
+    if any(proc.exitcode for proc in procs) or len(results) != workers:
+        raise RuntimeError(f"a benchmark worker failed (exit codes {[proc.exitcode for proc in procs]})")
+    return sum(results.values())
 
 
 def main(argv=None) -> None:
@@ -325,10 +358,14 @@ def main(argv=None) -> None:
                         help="untimed steps per row: compilation, including the first partial resets (episodes end from step 31)")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--cuda", action="store_true", help="add CUDA rows if a GPU is present")
+    parser.add_argument("--workers", type=int, default=0,
+                        help="also run each compiled CPU row split over this many processes, one torch thread each")
     parser.add_argument("--crowdnav", metavar="DIR", default=None,
                         help="a CrowdNav checkout: adds unmodified CrowdNav (its CrowdSim and Explorer on pyrvo) "
                              "as a third reference column")
     args = parser.parse_args(argv)
+    if args.workers < 0:
+        parser.error(f"--workers must be >= 0, got {args.workers}")
     if args.crowdnav is not None:
         from crowdnav_reference import load_crowdnav
 
@@ -371,6 +408,9 @@ def main(argv=None) -> None:
             os.environ["GTFP_COMPILE"] = "1" if mode == "compiled" else "0"
             for n in args.envs:
                 row(f"CrowdNavEnv {mode}", device, n, env_rate(cases, config, n, device, args.seconds, args.warmup))
+                if args.workers > 1 and device == "cpu" and mode == "compiled" and n % args.workers == 0:
+                    row(f"  {args.workers} procs x {n // args.workers}", device, n,
+                        split_rate(n, args.workers, args.seconds, args.warmup))
 
 
 if __name__ == "__main__":

@@ -51,7 +51,8 @@ from torch import Tensor
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from gtfp.envs.orca import orca_velocities
+from gtfp._compile import maybe_compile
+from gtfp.envs.orca import at_least_two, exact_sqrt, orca_lines, orca_parameters, orca_resolve, rows_vary
 from gtfp.envs.outcome import RUNNING, TIMEOUT, step_outcome
 
 __all__ = [
@@ -170,8 +171,14 @@ def preferred_velocity(position: Tensor, goal: Tensor) -> Tensor:
     Unit length, not ``v_pref``: RVO2's ``maxSpeed = v_pref`` does the clipping.
     """
     d = goal - position
-    speed = torch.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]).unsqueeze(-1)
-    return torch.where(speed > 1, d / speed, d)
+    return torch.stack(_unit_clip(d[..., 0], d[..., 1]), dim=-1)
+
+
+def _unit_clip(dx: Tensor, dy: Tensor) -> tuple[Tensor, Tensor]:
+    """``(dx, dy)`` scaled to unit length when longer, per component."""
+    speed = exact_sqrt(dx * dx + dy * dy)
+    far = speed > 1
+    return torch.where(far, dx / speed, dx), torch.where(far, dy / speed, dy)
 
 
 def orca_inputs(position: Tensor, velocity: Tensor, goal: Tensor, radius: Tensor, v_pref: Tensor,
@@ -179,8 +186,8 @@ def orca_inputs(position: Tensor, velocity: Tensor, goal: Tensor, radius: Tensor
     """The float32 ``(position, velocity, preferred_velocity, radius, max_speed)`` CrowdNav gives RVO2.
 
     ``position, velocity, goal [*B, A, 2]``, ``radius, v_pref [*B, A, 1]`` in any float dtype;
-    the preferred velocity and ``radius + 0.01 + safety_space`` are formed in float64 first, as
-    CrowdNav does in Python, then rounded to RVO2's float32.
+    the preferred velocity is formed in that dtype and ``radius + 0.01 + safety_space`` in
+    float64, as CrowdNav does in Python, then both are rounded to RVO2's float32.
     """
     pref = preferred_velocity(position, goal)
     padded = radius.squeeze(-1).to(torch.float64) + ORCA_RADIUS_PAD + safety_space
@@ -197,39 +204,82 @@ def robot_orca_action(tensordict: TensorDictBase, safety_space: float = 0.0, **o
     agent 0, so they are set to zero. ``orca`` takes :func:`orca_velocities`' keyword arguments.
     """
     names = ("position", "velocity", "goal", "radius", "v_pref")
-    robot = {k: tensordict.get(("robot", k)).unsqueeze(-2) for k in names}
+    robot = {k: tensordict.get(("robot", k)) for k in names}
     humans = {k: tensordict.get(("humans", k)) for k in names if k != "goal"}
-    humans["goal"] = humans["position"]
-    agents = [torch.cat([robot[k], humans[k]], dim=-2) for k in names]
-    velocity = orca_velocities(*orca_inputs(*agents, safety_space=safety_space), **orca, first=1)
-    return velocity[..., 0, :].to(robot["position"].dtype)
+    batch = robot["position"].shape[:-1]
+    robot = {k: v.reshape(-1, v.shape[-1]) for k, v in robot.items()}
+    humans = {k: v.reshape(-1, *v.shape[-2:]) for k, v in humans.items()}
+    orca = {**_ORCA_DEFAULTS, **orca}
+    if orca.keys() != _ORCA_DEFAULTS.keys():
+        raise TypeError(f"robot_orca_action: unknown ORCA arguments {sorted(orca.keys() - _ORCA_DEFAULTS.keys())}")
+    if batch.numel() == 0:
+        return robot["position"].new_zeros(*batch, 2)
+    params = orca_parameters(orca["max_neighbors"], humans["position"].shape[-2] + 1, orca["time_step"],
+                             orca["time_horizon"], orca["neighbor_dist"], torch.float32)
+    return _robot_orca(robot, humans, float(safety_space), params).reshape(*batch, 2)
 
 
-def _human_next_velocity(robot: dict[str, Tensor], humans: dict[str, Tensor], *, robot_visible: bool,
-                         orca: dict[str, float], varying_batch: bool = False) -> Tensor:
-    """The humans' ORCA velocities for the coming step, ``[N, H, 2]`` in the state dtype.
+_ORCA_DEFAULTS = dict(time_step=0.25, neighbor_dist=10.0, max_neighbors=10, time_horizon=5.0)
 
-    One shared RVO2 step over all humans (plus the robot, with its last velocity, when visible)
-    equals CrowdNav's one-sim-per-human loop: each agent's result depends only on its own
-    preferred velocity and the others' positions, velocities and radii.
+
+def _agent_major_inputs(groups: list[dict[str, Tensor]], safety_space: float = 0.0) -> tuple:
+    """:func:`orca_agent_major` of the agents of ``groups`` in order, as :func:`orca_inputs` forms
+    them (same arithmetic, bit for bit), each group's ``position, velocity, goal [R, A, 2]`` and
+    ``radius, v_pref [R, A, 1]`` (``A`` omitted for a single agent).
+
+    Transposed first, computed after: the arithmetic then runs along the long row dim instead
+    of a last dim of 2, several times faster compiled.
     """
-    keys = ("position", "velocity", "goal", "radius", "v_pref")
-    agents = [humans[k] for k in keys]
-    if robot_visible:
-        agents = [torch.cat([robot[k].unsqueeze(-2), h], dim=-2) for k, h in zip(keys, agents)]
-    new = orca_velocities(*orca_inputs(*agents), **orca, varying_batch=varying_batch)
-    if robot_visible:
+    def agent_major(key: str) -> Tensor:  # [C, agents, R]
+        parts = [g[key] if g[key].dim() == 3 else g[key].unsqueeze(-2) for g in groups]
+        return torch.cat([t.permute(2, 1, 0) for t in parts], dim=1).contiguous()
+
+    (px, py), (vx, vy), (gx, gy) = agent_major("position"), agent_major("velocity"), agent_major("goal")
+    pvx, pvy = _unit_clip(gx - px, gy - py)
+    radius = agent_major("radius")[0].to(torch.float64) + ORCA_RADIUS_PAD + safety_space
+    f32 = torch.float32
+    return (*(t.to(f32) for t in (px, py, vx, vy, pvx, pvy, radius)), agent_major("v_pref")[0].to(f32), None)
+
+
+def _robot_orca_agents(robot: dict[str, Tensor], humans: dict[str, Tensor], safety_space: float) -> tuple:
+    """:func:`orca_agent_major` of ``[robot] + humans``, whose preferred velocities are zero."""
+    return _agent_major_inputs([robot, dict(humans, goal=humans["position"])], safety_space)
+
+
+_robot_orca_agents = maybe_compile(_robot_orca_agents, dynamic=False)
+
+
+def _robot_orca(robot: dict[str, Tensor], humans: dict[str, Tensor], safety_space: float, params: tuple) -> Tensor:
+    k, *consts = params
+    velocity = orca_resolve(*orca_lines(*_robot_orca_agents(robot, humans, safety_space), k, 1, *consts))
+    return velocity.reshape(robot["position"].shape).to(robot["position"].dtype)
+
+
+def _human_orca_agents(robot: dict[str, Tensor], humans: dict[str, Tensor], robot_visible: bool) -> tuple:
+    """:func:`orca_agent_major` of the humans' shared RVO2 step (with the robot first, and its last
+    velocity, when visible)."""
+    return _agent_major_inputs([robot, humans] if robot_visible else [humans])
+
+
+def _human_velocity(agents: tuple, humans: dict[str, Tensor], config: "CrowdNavConfig",
+                    varying_batch: bool = False) -> Tensor:
+    """The humans' new velocities ``[N, H, 2]`` in the state dtype from :func:`_human_orca_agents`."""
+    visible = config.robot_visible
+    k, *consts = _orca_params(config, visible)
+    position = humans["position"]
+    lines = orca_lines(*agents, k, position.shape[-2] + int(visible), *consts, varying_batch=varying_batch)
+    new = orca_resolve(*lines).reshape(*position.shape[:-2], -1, 2)
+    if visible:
         new = new[..., 1:, :]
-    return new.to(humans["position"].dtype)
+    return new.to(position.dtype)
 
 
-def _transition(robot: dict[str, Tensor], humans: dict[str, Tensor], step_count: Tensor, action: Tensor,
-                *, config: CrowdNavConfig) -> tuple[dict, dict, Tensor, Tensor, Tensor, Tensor]:
-    """One CrowdNav step on ``[N]`` scenes: outcome of ``action``, then move every agent.
-
-    Returns the new robot and human states (with the humans' next ORCA velocities), the new step
-    count ``[N, 1]`` and ``reward, event, dmin`` ``[N, 1]``.
-    """
+def _transition_agents(robot: dict[str, Tensor], humans: dict[str, Tensor], step_count: Tensor, action: Tensor,
+                       config: "CrowdNavConfig"):
+    """Everything of one step up to the humans' ORCA solve: outcome of ``action``, the moves, and
+    the humans' :func:`orca_agent_major` inputs. One compiled graph per batch size."""
+    if config.clip_action:
+        action = _clip_speed(action, robot["v_pref"])
     reward, event, dmin = step_outcome(
         robot["position"], action, robot["radius"].squeeze(-1), robot["goal"],
         humans["position"], humans["velocity"], humans["radius"].squeeze(-1), step_count.squeeze(-1),
@@ -241,26 +291,86 @@ def _transition(robot: dict[str, Tensor], humans: dict[str, Tensor], step_count:
     robot = dict(robot, position=robot["position"] + action * dt, velocity=action)
     moved = humans["next_velocity"]
     humans = dict(humans, position=humans["position"] + moved * dt, velocity=moved)
-    humans["next_velocity"] = _human_next_velocity(robot, humans, robot_visible=config.robot_visible,
-                                                   orca=_orca_params(config))
-    return robot, humans, step_count + 1, reward.unsqueeze(-1), event.unsqueeze(-1), dmin.unsqueeze(-1)
+    agents = _human_orca_agents(robot, humans, config.robot_visible)
+    return robot, humans, step_count + 1, reward.unsqueeze(-1), event.unsqueeze(-1), dmin.unsqueeze(-1), agents
 
 
-def _orca_params(config: CrowdNavConfig) -> dict[str, float]:
-    return dict(time_step=config.time_step, neighbor_dist=config.neighbor_dist,
-                max_neighbors=config.max_neighbors, time_horizon=config.time_horizon)
+_transition_agents_compiled = maybe_compile(_transition_agents, dynamic=False)
+
+
+def _transition(robot: dict[str, Tensor], humans: dict[str, Tensor], step_count: Tensor, action: Tensor,
+                *, config: "CrowdNavConfig") -> tuple[dict, dict, Tensor, Tensor, Tensor, Tensor]:
+    """One CrowdNav step on ``[N]`` scenes: outcome of ``action`` (clipped to ``v_pref`` when the
+    config says so), then move every agent.
+
+    Returns the new robot and human states (with the humans' next ORCA velocities), the new step
+    count ``[N, 1]`` and ``reward, event, dmin`` ``[N, 1]``.
+    """
+    robot, humans, step_count, reward, event, dmin, agents = _transition_agents_compiled(
+        robot, humans, step_count, action, config)
+    humans["next_velocity"] = _human_velocity(agents, humans, config)
+    return robot, humans, step_count, reward, event, dmin
+
+
+def _orca_params(config: CrowdNavConfig, robot_visible: bool) -> tuple[int, float, float, float]:
+    """:func:`orca_parameters` of the humans' shared ORCA step."""
+    return orca_parameters(config.max_neighbors, config.human_num + int(robot_visible), config.time_step,
+                           config.time_horizon, config.neighbor_dist, torch.float32)
 
 
 def _clip_speed(action: Tensor, v_pref: Tensor) -> Tensor:
     """``action [N, 2]`` scaled down to norm ``v_pref [N, 1]`` when longer, else unchanged."""
-    speed = torch.sqrt(action[..., 0] * action[..., 0] + action[..., 1] * action[..., 1]).unsqueeze(-1)
+    speed = exact_sqrt(action[..., 0] * action[..., 0] + action[..., 1] * action[..., 1]).unsqueeze(-1)
     return torch.where(speed > v_pref, action * (v_pref / speed), action)
 
 
 def _clearance(robot: dict[str, Tensor], humans: dict[str, Tensor]) -> Tensor:
     """Smallest robot-human boundary distance now, ``[N, 1]``."""
-    d = (humans["position"] - robot["position"].unsqueeze(-2)).norm(dim=-1)
+    d = humans["position"] - robot["position"].unsqueeze(-2)
+    d = exact_sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
     return (d - humans["radius"].squeeze(-1) - robot["radius"]).amin(-1, keepdim=True)
+
+
+def _start_rows(scene: dict[str, Tensor], config: CrowdNavConfig):
+    """Start states of ``M`` envs from their human scenes (``position, goal [M, H, 2]``, ``radius,
+    v_pref [M, H, 1]``, in the state dtype): the robot at its start, everyone at rest.
+
+    Returns the robot and human dicts, the humans' :func:`orca_agent_major` inputs (their first
+    ORCA velocities follow from them) and the robot's clearance ``dmin [M, 1]``.
+    """
+    position = scene["position"]
+    m, dtype, device = position.shape[0], position.dtype, position.device
+    humans = dict(scene, velocity=torch.zeros_like(position))
+    robot = dict(
+        position=torch.tensor(config.robot_start, dtype=dtype, device=device).expand(m, 2).clone(),
+        velocity=torch.zeros(m, 2, dtype=dtype, device=device),
+        goal=torch.tensor(config.robot_goal, dtype=dtype, device=device).expand(m, 2).clone(),
+        radius=torch.full((m, 1), config.robot_radius, dtype=dtype, device=device),
+        v_pref=torch.full((m, 1), config.robot_v_pref, dtype=dtype, device=device),
+    )
+    return robot, humans, _human_orca_agents(robot, humans, config.robot_visible), _clearance(robot, humans)
+
+
+def _start_rows_any_rows(*args):
+    """:func:`_start_rows` under its own code object (generic in the row count, cached apart)."""
+    return _start_rows(*args)
+
+
+def _merge_rows(robot: dict, humans: dict, step_count: Tensor, event: Tensor, dmin: Tensor, idx: Tensor,
+                new_robot: dict, new_humans: dict, new_dmin: Tensor):
+    """The state with rows ``idx [M]`` replaced by fresh starts (step 0, running): new tensors."""
+    def put(old: Tensor, new: Tensor) -> Tensor:
+        return old.index_put((idx,), new)
+
+    zero = torch.zeros((), dtype=step_count.dtype, device=step_count.device)
+    return ({k: put(v, new_robot[k]) for k, v in robot.items()},
+            {k: put(v, new_humans[k]) for k, v in humans.items()},
+            step_count.index_put((idx,), zero), event.index_put((idx,), zero), put(dmin, new_dmin))
+
+
+_start_rows_all = maybe_compile(_start_rows, dynamic=False)
+_start_rows_any = maybe_compile(_start_rows_any_rows)
+_merge_rows = maybe_compile(_merge_rows)
 
 
 # ----------------------------------------------------------------------------- training scenes
@@ -583,53 +693,39 @@ class CrowdNavEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, *, cases: TensorDictBase | None = None,
                **kwargs) -> TensorDict:
-        n = self.num_envs
+        n, cfg = self.num_envs, self.config
         mask = tensordict.get("_reset", None) if tensordict is not None else None
         if mask is None or self._state is None:
             mask = torch.ones(n, dtype=torch.bool, device=self.device)
-        mask = mask.reshape(n)
-        idx = mask.nonzero().squeeze(-1)
-        fresh = self._fresh_rows(idx, cases)
+        idx = mask.reshape(n).nonzero().squeeze(-1)
+        episodes = self._episodes[idx]
         self._episodes[idx] += 1
-        if idx.numel() == n:
-            state = fresh
-        else:  # a new tensor per leaf, never written in place: earlier outputs share the old ones
-            state = self._state.apply(lambda old, new: old.index_put((idx,), new), fresh)
-        self._state = state
-        out = state.clone(recurse=False)
-        for key in ("done", "terminated", "truncated"):
-            out.set(key, torch.zeros(n, 1, dtype=torch.bool, device=self.device))
-        return out
-
-    def _fresh_rows(self, idx: Tensor, cases: TensorDictBase | None) -> TensorDict:
-        """Start states of the envs ``idx [M]``: robot at start, humans from ``cases`` or sampled.
-
-        The humans' first ORCA velocities run on these ``M`` rows only (compiled, through the
-        shape-generic kernel when ``M`` is not the whole batch).
-        """
-        cfg, m, dt, dev = self.config, idx.shape[0], self.dtype, self.device
+        partial = idx.shape[0] < n
+        if partial:
+            idx, episodes = at_least_two(idx, episodes)
         if cases is not None:
             scene = self._case_rows(cases, idx)
         else:
-            scene = sample_scenes(cfg, self._seed, idx, self._episodes[idx])
-        humans = {k: v.to(device=dev, dtype=dt) for k, v in scene.items()}
-        humans["velocity"] = torch.zeros(m, cfg.human_num, 2, dtype=dt, device=dev)
-        robot = dict(
-            position=torch.tensor(cfg.robot_start, dtype=dt, device=dev).expand(m, 2).clone(),
-            velocity=torch.zeros(m, 2, dtype=dt, device=dev),
-            goal=torch.tensor(cfg.robot_goal, dtype=dt, device=dev).expand(m, 2).clone(),
-            radius=torch.full((m, 1), cfg.robot_radius, dtype=dt, device=dev),
-            v_pref=torch.full((m, 1), cfg.robot_v_pref, dtype=dt, device=dev),
-        )
-        humans["next_velocity"] = _human_next_velocity(robot, humans, robot_visible=cfg.robot_visible,
-                                                       orca=_orca_params(cfg), varying_batch=m < self.num_envs)
-        zeros = torch.zeros(m, 1, dtype=torch.int64, device=dev)
-        return TensorDict(
-            {"robot": TensorDict(robot, batch_size=[m]),
-             "humans": TensorDict(humans, batch_size=[m, cfg.human_num]),
-             "step_count": zeros, "event": zeros.clone(), "dmin": _clearance(robot, humans)},
-            batch_size=[m], device=dev,
-        )
+            scene = sample_scenes(cfg, self._seed, idx, episodes)
+        scene = {k: v.to(device=self.device, dtype=self.dtype) for k, v in scene.items()}
+        if not partial:
+            robot, humans, agents, dmin = _start_rows_all(scene, cfg)
+            humans["next_velocity"] = _human_velocity(agents, humans, cfg)
+            zeros = torch.zeros(n, 1, dtype=torch.int64, device=self.device)
+            state = (robot, humans, zeros, zeros.clone(), dmin)
+        else:  # the fresh rows alone, merged into new tensors (earlier outputs share the old ones)
+            rows_vary(idx, *scene.values(), dim=0)
+            robot, humans, agents, dmin = _start_rows_any(scene, cfg)
+            humans["next_velocity"] = _human_velocity(agents, humans, cfg, varying_batch=True)
+            rows_vary(*robot.values(), *humans.values(), dmin, dim=0)
+            old = self._state
+            state = _merge_rows(*self._split(old), old["step_count"], old["event"], old["dmin"], idx,
+                                robot, humans, dmin)
+        self._state = self._observation(*state)
+        out = self._state.clone(recurse=False)
+        for key in ("done", "terminated", "truncated"):
+            out.set(key, torch.zeros(n, 1, dtype=torch.bool, device=self.device))
+        return out
 
     def _case_rows(self, cases: TensorDictBase, idx: Tensor) -> dict[str, Tensor]:
         """Rows ``idx`` of the ``cases`` TensorDict ``[num_envs]``, validated, as scene tensors."""
@@ -660,8 +756,6 @@ class CrowdNavEnv(EnvBase):
             raise RuntimeError("CrowdNavEnv: call reset() before step()")
         robot, humans = self._split(self._state)
         action = tensordict.get(("robot", "action")).to(device=self.device, dtype=self.dtype)
-        if self.config.clip_action:
-            action = _clip_speed(action, robot["v_pref"])
         robot, humans, step_count, reward, event, dmin = _transition(
             robot, humans, self._state["step_count"], action, config=self.config)
         self._state = self._observation(robot, humans, step_count, event, dmin)
@@ -688,7 +782,9 @@ def _demo(argv: list[str] | None = None) -> None:
     env = CrowdNavEnv(config, dtype=torch.float64)
 
     def policy(td: TensorDictBase) -> TensorDictBase:
-        return td.set(("robot", "action"), robot_orca_action(td, args.safety_space, **_orca_params(config)))
+        return td.set(("robot", "action"), robot_orca_action(
+            td, args.safety_space, time_step=config.time_step, neighbor_dist=config.neighbor_dist,
+            max_neighbors=config.max_neighbors, time_horizon=config.time_horizon))
 
     rollout = env.rollout(100, policy, auto_reset=False, tensordict=env.reset(cases=cases))
     last = rollout[0, -1]["next"]

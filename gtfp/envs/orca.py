@@ -29,13 +29,14 @@ candidates computed for all rows at once.
 from __future__ import annotations
 
 import functools
+import types
 
 import torch
 from torch import Tensor
 
 from gtfp._compile import maybe_compile
 
-__all__ = ["orca_velocities"]
+__all__ = ["exact_sqrt", "orca_agent_major", "orca_lines", "orca_parameters", "orca_resolve", "orca_velocities", "rows_vary", "at_least_two"]
 
 _EPSILON = 1e-5  # RVO_EPSILON
 _FLOAT32_INF_BITS = 0x7F800000
@@ -88,9 +89,8 @@ def orca_velocities(
     batch, n = shape[:-2], shape[-2]
     radius = _broadcast("radius", radius, shape[:-1], dtype, position.device)
     max_speed = _broadcast("max_speed", max_speed, shape[:-1], dtype, position.device)
-    if active is None:
-        active = torch.ones(shape[:-1], dtype=torch.bool, device=position.device)
-    active = _broadcast("active", active, shape[:-1], torch.bool, position.device)
+    if active is not None:
+        active = _broadcast("active", active, shape[:-1], torch.bool, position.device)
     if not time_step > 0 or not time_horizon > 0:
         raise ValueError(f"time_step and time_horizon must be > 0, got {time_step}, {time_horizon}")
     if not neighbor_dist >= 0:
@@ -102,33 +102,78 @@ def orca_velocities(
     q = n if first is None else first
     out_shape = (*batch, q, 2)
 
-    rows = batch.numel()
-    if rows * n == 0:
+    if batch.numel() * n == 0:
         return position.new_zeros(out_shape)
-    k = min(n - 1, int(max_neighbors))
-    inv_time_step, inv_time_horizon, range_sq = _constants(
-        float(time_step), float(time_horizon), float(neighbor_dist), dtype
-    )
+    k, *consts = orca_parameters(max_neighbors, n, time_step, time_horizon, neighbor_dist, dtype)
+    agents = orca_agent_major(position, velocity, preferred_velocity, radius, max_speed, active)
+    return orca_resolve(*orca_lines(*agents, k, q, *consts, varying_batch=varying_batch)).reshape(out_shape)
 
-    # Agent-major layout [agents, rows]: the big batch dim innermost, so broadcasting over lines
-    # and agents never runs along tiny inner dims (copied here: strided reads inside the
-    # compiled kernel would not vectorise).
-    def agent_major(t: Tensor, last: int) -> Tensor:
-        return t.reshape(rows, n, last).permute(2, 1, 0).contiguous()
 
-    out, fail_line, lines = (_lines_and_lp2_any_rows if varying_batch else _lines_and_lp2)(
-        *agent_major(position, 2), *agent_major(velocity, 2), *agent_major(preferred_velocity, 2),
-        *agent_major(radius, 1), *agent_major(max_speed, 1), *agent_major(active, 1),
-        k, q, inv_time_step, inv_time_horizon, range_sq,
-    )
+def orca_parameters(max_neighbors: int, agents: int, time_step: float, time_horizon: float,
+                    neighbor_dist: float, dtype: torch.dtype) -> tuple[int, float, float, float]:
+    """``(k, 1/timeStep, 1/timeHorizon, neighborDist²)`` as :func:`orca_lines` takes them."""
+    return (min(agents - 1, int(max_neighbors)),
+            *_constants(float(time_step), float(time_horizon), float(neighbor_dist), dtype))
+
+
+def orca_agent_major(position: Tensor, velocity: Tensor, preferred_velocity: Tensor, radius: Tensor,
+                     max_speed: Tensor, active: Tensor | None = None) -> tuple[Tensor, ...]:
+    """:func:`orca_velocities`' inputs (unchecked; ``radius, max_speed, active`` already
+    ``[*batch, agents]``, ``active`` None when all agents are) in the agent-major layout
+    :func:`orca_lines` takes.
+
+    ``[agents, rows]`` tensors keep the big batch dim innermost, so broadcasting over lines and
+    agents never runs along tiny inner dims. They are copied: strided reads inside the compiled
+    kernel would not vectorise, which is also why a caller fusing this into its own compiled
+    step should return these tensors from that graph rather than pass them on inside it.
+    """
+    shape = position.shape
+    rows, n = shape[:-2].numel(), shape[-2]
+
+    def agent_major(t: Tensor, last: int) -> tuple[Tensor, ...]:
+        return tuple(t.reshape(rows, n, last).permute(2, 1, 0).contiguous())
+
+    return (*agent_major(position, 2), *agent_major(velocity, 2), *agent_major(preferred_velocity, 2),
+            *agent_major(radius, 1), *agent_major(max_speed, 1),
+            *(agent_major(active, 1) if active is not None else (None,)))
+
+
+def orca_lines(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k: int, q: int, inv_time_step: float,
+               inv_time_horizon: float, range_sq: float, *, varying_batch: bool = False):
+    """Neighbours, ORCA lines and LP2 of agents ``[:q]`` from :func:`orca_agent_major`'s ``[N, R]``
+    tensors, compiled; :func:`orca_resolve` then finishes the rows where LP2 failed.
+
+    ``k, inv_time_step, ...`` come from :func:`orca_parameters`; ``varying_batch`` picks the
+    shape-generic kernel (see :func:`orca_velocities`).
+    """
+    kernel = _lines_and_lp2
+    if varying_batch:
+        kernel = _lines_and_lp2_any_rows
+        rows_vary(px, py, vx, vy, pvx, pvy, radius, max_speed, *(() if active is None else (active,)), dim=1)
+    out, fail_line, lines = kernel(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k, q,
+                                   inv_time_step, inv_time_horizon, range_sq)
+    return out, fail_line, lines, max_speed.T, k
+
+
+def orca_resolve(out: Tensor, fail_line: Tensor, lines: tuple, max_speed: Tensor, k: int) -> Tensor:
+    """:func:`orca_lines`' velocities ``[R, q, 2]`` with RVO2's LP3 run where LP2 failed."""
     if k > 0 and bool(fail_line.amin() < k):
-        agent, row = (fail_line < k).nonzero(as_tuple=True)
-        x, y = _lp3(
-            *(line[:, agent, row] for line in lines), max_speed.reshape(rows, n)[row, agent],
+        agent, row = at_least_two(*(fail_line < k).nonzero(as_tuple=True))
+        x, y = _lp3_for(k)(
+            *(line[:, agent, row] for line in lines), max_speed[row, agent],
             out[row, agent, 0], out[row, agent, 1], fail_line[agent, row],
         )
         out.index_put_((row, agent), torch.stack((x, y), dim=-1))
-    return out.reshape(out_shape)
+    return out
+
+
+def at_least_two(*index: Tensor) -> tuple[Tensor, ...]:
+    """Index tensors ``[M]`` with a lone entry repeated: the row-generic compiled kernels never see
+    one row. Dynamo specialises size 1, and a kernel first compiled for it makes the generic one
+    that follows about twice as slow."""
+    if index[0].shape[0] != 1:
+        return index
+    return tuple(i.repeat(2) for i in index)
 
 
 def _check_inputs(position: Tensor, velocity: Tensor, preferred_velocity: Tensor):
@@ -194,9 +239,10 @@ def _select(cond: Tensor, a: Tensor, b: Tensor) -> Tensor:
     return (((ai ^ bi) & cond) ^ bi).view(a.dtype)
 
 
-def _sqrt(x: Tensor) -> Tensor:
-    """Correctly rounded sqrt, as RVO2's ``std::sqrt``: eager float32 CPU sqrt is off by one ulp
-    for ~1% of inputs (inductor's is exact), the float64 root rounded to float32 is exact."""
+def exact_sqrt(x: Tensor) -> Tensor:
+    """Correctly rounded float32 sqrt, as RVO2's ``std::sqrt``, eager or compiled alike: eager
+    float32 CPU sqrt is off by one ulp for ~1% of inputs (inductor's is exact), the float64 root
+    rounded to float32 is exact. Other dtypes take ``torch.sqrt``."""
     if x.dtype == torch.float32 and x.device.type == "cpu" and not torch.compiler.is_compiling():
         return x.double().sqrt().float()
     return x.sqrt()
@@ -218,7 +264,7 @@ def _sorting_network(n: int) -> tuple[tuple[int, int], ...]:
     return tuple(pairs)
 
 
-def _neighbours(px: Tensor, py: Tensor, active: Tensor, k: int, q: int, range_sq: float):
+def _neighbours(px: Tensor, py: Tensor, active: Tensor | None, k: int, q: int, range_sq: float):
     """RVO2's neighbour lists of agents ``[:q]``: index ``[k, q, R]`` of the ``k`` nearest other
     active agents with ``dist² < range_sq``, ascending ``dist²``, ties to the lower index, and which
     slots are used.
@@ -233,7 +279,9 @@ def _neighbours(px: Tensor, py: Tensor, active: Tensor, k: int, q: int, range_sq
     ox = px[other] - px[:q]
     oy = py[other] - py[:q]
     dist_sq = ox * ox + oy * oy
-    cand = active[other] & active[:q] & (dist_sq < range_sq)
+    cand = dist_sq < range_sq
+    if active is not None:
+        cand = cand & active[other] & active[:q]
     inf = torch.full((), float("inf"), dtype=px.dtype, device=px.device)
     key = _select(cand, dist_sq, inf)
     other = other.unsqueeze(-1).expand_as(key)
@@ -267,7 +315,7 @@ def _lp2(px, py, dx, dy, valid, radius, ox, oy, rx, ry, direction: bool):
     inf = torch.full((), float("inf"), dtype=px.dtype, device=px.device)
     dot = px * dx + py * dy  # the speed-circle chord of every line
     disc = (dot * dot + radius * radius) - (px * px + py * py)
-    root = _sqrt(disc)
+    root = exact_sqrt(disc)
     chord_left, chord_right, off_circle = -dot - root, -dot + root, disc < 0
     fail_line = torch.zeros(rx.shape, dtype=torch.long, device=rx.device)
     stopped = torch.zeros(rx.shape, dtype=torch.bool, device=rx.device)
@@ -308,19 +356,24 @@ def _lines_and_lp2(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k: int, 
     valid)`` ``[k, q, R]``. Inactive agents have no lines and velocity 0.
     """
     all_px, all_py, all_vx, all_vy, all_radius, all_active = px, py, vx, vy, radius, active
-    px, py, vx, vy, radius, active = (t[:q] for t in (px, py, vx, vy, radius, active))
+    px, py, vx, vy, radius = (t[:q] for t in (px, py, vx, vy, radius))
     pvx, pvy, max_speed = pvx[:q], pvy[:q], max_speed[:q]
 
     pref_sq = pvx * pvx + pvy * pvy
-    inv_pref = 1.0 / _sqrt(pref_sq)
+    inv_pref = 1.0 / exact_sqrt(pref_sq)
     outside = _mask(pref_sq > max_speed * max_speed, px.dtype)
     rx = _select(outside, (pvx * inv_pref) * max_speed, pvx)
     ry = _select(outside, (pvy * inv_pref) * max_speed, pvy)
     zero = torch.zeros((), dtype=px.dtype, device=px.device)
-    act = _mask(active, px.dtype)
+    act = None if active is None else _mask(active[:q], px.dtype)
+
+    def output(rx: Tensor, ry: Tensor) -> Tensor:  # [R, q, 2], inactive agents at rest
+        if act is not None:
+            rx, ry = _select(act, rx, zero), _select(act, ry, zero)
+        return torch.stack((rx.T, ry.T), dim=-1)
+
     if k == 0:
-        out = torch.stack((_select(act, rx, zero).T, _select(act, ry, zero).T), dim=-1)
-        return out, torch.zeros_like(px, dtype=torch.long), ()
+        return output(rx, ry), torch.zeros_like(px, dtype=torch.long), ()
 
     order, valid = _neighbours(all_px, all_py, all_active, k, q, range_sq)
 
@@ -344,7 +397,7 @@ def _lines_and_lp2(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k: int, 
     dot1 = wx * rpx + wy * rpy
     circle = _mask(~apart | ((dot1 < 0) & (dot1 * dot1 > comb_sq * w_sq)), px.dtype)
     # One root serves both kinds of line: |w| on circle lines, the leg length on the others.
-    root = _sqrt(_select(circle, w_sq, dist_sq - comb_sq))
+    root = exact_sqrt(_select(circle, w_sq, dist_sq - comb_sq))
     inv_w = 1.0 / root
     ux, uy = wx * inv_w, wy * inv_w
     circ_u = comb * inv_t - root
@@ -364,8 +417,7 @@ def _lines_and_lp2(px, py, vx, vy, pvx, pvy, radius, max_speed, active, k: int, 
     lpx = vx + 0.5 * _select(circle, circ_u * ux, dot2 * lx - rvx)
     lpy = vy + 0.5 * _select(circle, circ_u * uy, dot2 * ly - rvy)
     rx, ry, fail_line = _lp2(lpx, lpy, dx, dy, valid, max_speed, pvx, pvy, rx, ry, direction=False)
-    out = torch.stack((_select(act, rx, zero).T, _select(act, ry, zero).T), dim=-1)
-    return out, fail_line, (lpx, lpy, dx, dy, valid)
+    return output(rx, ry), fail_line, (lpx, lpy, dx, dy, valid)
 
 
 def _lp3(px, py, dx, dy, valid, max_speed, rx, ry, fail_line):
@@ -385,7 +437,7 @@ def _lp3(px, py, dx, dy, valid, max_speed, rx, ry, fail_line):
     qx = _select(parallel, 0.5 * (pxi + pxj), pxi + t * dxi)
     qy = _select(parallel, 0.5 * (pyi + pyj), pyi + t * dyi)
     ex, ey = dxj - dxi, dyj - dyi
-    inv_e = 1.0 / _sqrt(ex * ex + ey * ey)
+    inv_e = 1.0 / exact_sqrt(ex * ex + ey * ey)
     ex, ey = ex * inv_e, ey * inv_e
     lower = torch.ones(k, k, dtype=torch.bool, device=px.device).triu(1).unsqueeze(-1)  # j < i
     qvalid = valid.unsqueeze(1) & lower & ~(parallel & ((dxi * dxj + dyi * dyj) > 0))
@@ -409,12 +461,30 @@ def _lp3(px, py, dx, dy, valid, max_speed, rx, ry, fail_line):
     return rx, ry
 
 
+def rows_vary(*tensors: Tensor, dim: int) -> None:
+    """Mark dim ``dim`` (the rows) of ``tensors`` as varying from call to call, so the compiled
+    kernel is generic in it alone: line and agent counts stay static, and their short loops
+    stay unrolled (a fully dynamic kernel is several times slower per row)."""
+    for t in tensors:
+        torch._dynamo.maybe_mark_dynamic(t, dim)
+
+
 def _lines_and_lp2_any_rows(*args):
     """:func:`_lines_and_lp2` under its own code object, so its dynamic-shape compilation is
     cached apart from the static one (dynamo keys compiled graphs on the code object)."""
     return _lines_and_lp2(*args)
 
 
-_lines_and_lp2_any_rows = maybe_compile(_lines_and_lp2_any_rows, dynamic=True)
+_lines_and_lp2_any_rows = maybe_compile(_lines_and_lp2_any_rows)
 _lines_and_lp2 = maybe_compile(_lines_and_lp2, dynamic=False)
-_lp3 = maybe_compile(_lp3, dynamic=True)
+def _lp3_entry(*args):
+    return _lp3(*args)
+
+
+@functools.lru_cache(maxsize=None)
+def _lp3_for(k: int):
+    """LP3 compiled generic in the row count, under a code object of its own for each line count
+    ``k``: dynamo caches graphs per code object, and the graph it recompiles for a second ``k``
+    runs about twice as slow as a first compile would."""
+    code = _lp3_entry.__code__.replace(co_name=f"_lp3_{k}_lines")
+    return maybe_compile(types.FunctionType(code, _lp3_entry.__globals__, code.co_name), dynamic=True)

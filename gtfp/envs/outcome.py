@@ -11,6 +11,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from gtfp.envs.orca import exact_sqrt
+
 RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
 
 
@@ -25,7 +27,12 @@ def segment_point_distance(start: Tensor, end: Tensor) -> Tensor:
     u = (-(start * seg).sum(-1) / seg_sq.clamp_min(torch.finfo(seg.dtype).tiny)).clamp(0.0, 1.0)
     u = torch.where(seg_sq > 0, u, torch.zeros_like(u))
     closest = start + u.unsqueeze(-1) * seg
-    return closest.norm(dim=-1)
+    return _norm(closest)
+
+
+def _norm(v: Tensor) -> Tensor:
+    """``|v|`` over the last dim of 2, rounded alike eager and compiled."""
+    return exact_sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1])
 
 
 def step_outcome(
@@ -76,7 +83,7 @@ def step_outcome(
     dmin = clearance.min(dim=-1).values if clearance.shape[-1] > 0 else clearance.sum(-1) + float("inf")
     collision = dmin < 0
     end = robot_position + robot_action * time_step
-    reached = (end - robot_goal).norm(dim=-1) < robot_radius
+    reached = _norm(end - robot_goal) < robot_radius
     timeout = step_count * time_step >= time_limit - 1
     danger = dmin < discomfort_dist
 
