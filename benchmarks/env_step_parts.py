@@ -55,8 +55,8 @@ def parts(num_envs: int, warmup: int, reps: int, resets: int | None) -> tuple[in
         td = loop_step(td)
     if resets is None:  # what finishes per step in the loop, past the first episodes' end
         resets = max(1, round(sum(finished[-50:]) / len(finished[-50:])))
-    state, action = env._state.clone(), policy(td.clone())
-    robot, humans = env._split(state)
+    state, action = env._state, policy(td.clone())  # the env never writes its state in place
+    robot, humans = state[:2]
     agents = _human_orca_agents(robot, humans, config.robot_visible)
     mask = torch.zeros(num_envs, 1, dtype=torch.bool)
     mask[torch.randperm(num_envs, generator=torch.Generator().manual_seed(0))[:resets]] = True
@@ -64,7 +64,7 @@ def parts(num_envs: int, warmup: int, reps: int, resets: int | None) -> tuple[in
 
     def at_state(fn):
         def run():
-            env._state = state.clone(recurse=False)
+            env._state = state
             return fn()
         return run
 

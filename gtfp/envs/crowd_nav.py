@@ -637,7 +637,7 @@ class CrowdNavEnv(EnvBase):
         self.config, self.num_envs, self.dtype = config, num_envs, dtype
         self._make_specs()
         self._episodes = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
-        self._state: TensorDict | None = None
+        self._state: tuple | None = None  # (robot, humans, step_count, event, dmin): never written in place
         self._set_seed(seed)
 
     def _make_specs(self) -> None:
@@ -678,16 +678,16 @@ class CrowdNavEnv(EnvBase):
 
     # -- state <-> tensordict
 
-    def _observation(self, robot: dict, humans: dict, step_count: Tensor, event: Tensor, dmin: Tensor) -> TensorDict:
+    def _output(self, robot: dict, humans: dict, step_count: Tensor, event: Tensor, dmin: Tensor,
+                **entries: Tensor) -> TensorDict:
+        """The observation TensorDict of a state, with further root ``entries`` (reward, done, ...)."""
+        n, dev = self.num_envs, self.device
         return TensorDict(
-            {"robot": TensorDict(robot, batch_size=[self.num_envs]),
-             "humans": TensorDict(humans, batch_size=[self.num_envs, self.config.human_num]),
-             "step_count": step_count, "event": event, "dmin": dmin},
-            batch_size=[self.num_envs], device=self.device,
+            {"robot": TensorDict(robot, batch_size=[n], device=dev),
+             "humans": TensorDict(humans, batch_size=[n, self.config.human_num], device=dev),
+             "step_count": step_count, "event": event, "dmin": dmin, **entries},
+            batch_size=[n], device=dev,
         )
-
-    def _split(self, state: TensorDictBase) -> tuple[dict, dict]:
-        return dict(state["robot"].items()), dict(state["humans"].items())
 
     # -- reset
 
@@ -718,14 +718,10 @@ class CrowdNavEnv(EnvBase):
             robot, humans, agents, dmin = _start_rows_any(scene, cfg)
             humans["next_velocity"] = _human_velocity(agents, humans, cfg, varying_batch=True)
             rows_vary(*robot.values(), *humans.values(), dmin, dim=0)
-            old = self._state
-            state = _merge_rows(*self._split(old), old["step_count"], old["event"], old["dmin"], idx,
-                                robot, humans, dmin)
-        self._state = self._observation(*state)
-        out = self._state.clone(recurse=False)
-        for key in ("done", "terminated", "truncated"):
-            out.set(key, torch.zeros(n, 1, dtype=torch.bool, device=self.device))
-        return out
+            state = _merge_rows(*self._state, idx, robot, humans, dmin)
+        self._state = state
+        return self._output(*state, **{key: torch.zeros(n, 1, dtype=torch.bool, device=self.device)
+                                       for key in ("done", "terminated", "truncated")})
 
     def _case_rows(self, cases: TensorDictBase, idx: Tensor) -> dict[str, Tensor]:
         """Rows ``idx`` of the ``cases`` TensorDict ``[num_envs]``, validated, as scene tensors."""
@@ -754,17 +750,13 @@ class CrowdNavEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         if self._state is None:
             raise RuntimeError("CrowdNavEnv: call reset() before step()")
-        robot, humans = self._split(self._state)
+        robot, humans, step_count = self._state[:3]
         action = tensordict.get(("robot", "action")).to(device=self.device, dtype=self.dtype)
         robot, humans, step_count, reward, event, dmin = _transition(
-            robot, humans, self._state["step_count"], action, config=self.config)
-        self._state = self._observation(robot, humans, step_count, event, dmin)
-        out = self._state.clone(recurse=False)
-        out.set("reward", reward)
-        out.set("done", event != RUNNING)
-        out.set("terminated", (event != RUNNING) & (event != TIMEOUT))
-        out.set("truncated", event == TIMEOUT)
-        return out
+            robot, humans, step_count, action, config=self.config)
+        self._state = (robot, humans, step_count, event, dmin)
+        return self._output(*self._state, reward=reward, done=event != RUNNING,
+                            terminated=(event != RUNNING) & (event != TIMEOUT), truncated=event == TIMEOUT)
 
 
 # ----------------------------------------------------------------------------- demo
