@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import argparse
 import collections
+import functools
+import gc
 import multiprocessing as mp
 import os
 import platform
@@ -336,16 +338,51 @@ def split_rate(num_envs: int, workers: int, seconds: float, warmup: int) -> floa
     if num_envs % workers:
         raise ValueError(f"--workers {workers} does not divide {num_envs} envs")
     ctx = mp.get_context("spawn")
-    barrier, results = ctx.Barrier(workers), ctx.Manager().dict()
-    procs = [ctx.Process(target=_worker, args=(r, workers, num_envs, seconds, warmup, barrier, results))
-             for r in range(workers)]
-    for proc in procs:
-        proc.start()
-    for proc in procs:
-        proc.join()
-    if any(proc.exitcode for proc in procs) or len(results) != workers:
-        raise RuntimeError(f"a benchmark worker failed (exit codes {[proc.exitcode for proc in procs]})")
+    with ctx.Manager() as manager:
+        barrier, results = ctx.Barrier(workers), manager.dict()
+        procs = [ctx.Process(target=_worker, args=(r, workers, num_envs, seconds, warmup, barrier, results))
+                 for r in range(workers)]
+        for proc in procs:
+            proc.start()
+        for proc in procs:
+            proc.join()
+        if any(proc.exitcode for proc in procs) or len(results) != workers:
+            raise RuntimeError(f"a benchmark worker failed (exit codes {[proc.exitcode for proc in procs]})")
+        results = dict(results)
     return sum(results.values())
+
+
+def _make_env(num_envs: int, seed: int) -> CrowdNavEnv:
+    return CrowdNavEnv(CrowdNavConfig(), num_envs=num_envs, seed=seed)
+
+
+def collector_rate(num_envs: int, workers: int, seconds: float, steps_per_batch: int = 16) -> float:
+    """Env-steps/s of a TorchRL ``MultiSyncCollector`` over ``workers`` CrowdNavEnvs of
+    ``num_envs / workers`` sampled training scenes (not the test cases: a collector resets through
+    ``step_and_maybe_reset``), the ORCA robot in each worker, one torch thread each; its rollout
+    bookkeeping included. The first batches (compilation) are not timed."""
+    from torchrl.collectors import MultiSyncCollector
+
+    per_worker = num_envs // workers
+    frames = num_envs * steps_per_batch
+    collector = MultiSyncCollector([functools.partial(_make_env, per_worker, seed) for seed in range(workers)],
+                                   ORCARobotPolicy(), frames_per_batch=frames, total_frames=-1, num_sub_threads=1)
+    try:
+        counted, t0 = 0, None
+        for i, batch in enumerate(collector):
+            if i == 8:  # past compilation and the first episodes' ends
+                counted, t0 = 0, time.perf_counter()
+            elif t0 is not None:
+                counted += batch.numel()
+                if time.perf_counter() - t0 >= seconds:
+                    break
+        return counted / (time.perf_counter() - t0)
+    finally:
+        collector.shutdown()
+        # torchrl 0.14's weight-sync scheme starts a queue thread in __del__, which deadlocks if
+        # it only runs at interpreter exit: collect it now.
+        del collector
+        gc.collect()
 
 
 def main(argv=None) -> None:
@@ -359,7 +396,8 @@ def main(argv=None) -> None:
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (default: torch's)")
     parser.add_argument("--cuda", action="store_true", help="add CUDA rows if a GPU is present")
     parser.add_argument("--workers", type=int, default=0,
-                        help="also run each compiled CPU row split over this many processes, one torch thread each")
+                        help="also run each compiled CPU row split over this many processes, one torch thread "
+                             "each: raw, and as a TorchRL MultiSyncCollector on sampled scenes")
     parser.add_argument("--crowdnav", metavar="DIR", default=None,
                         help="a CrowdNav checkout: adds unmodified CrowdNav (its CrowdSim and Explorer on pyrvo) "
                              "as a third reference column")
@@ -411,6 +449,8 @@ def main(argv=None) -> None:
                 if args.workers > 1 and device == "cpu" and mode == "compiled" and n % args.workers == 0:
                     row(f"  {args.workers} procs x {n // args.workers}", device, n,
                         split_rate(n, args.workers, args.seconds, args.warmup))
+                    row(f"  collector {args.workers} x {n // args.workers}", device, n,
+                        collector_rate(n, args.workers, args.seconds))
 
 
 if __name__ == "__main__":
