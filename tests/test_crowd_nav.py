@@ -16,7 +16,8 @@ from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from gtfp.envs import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
-from gtfp.envs.crowd_nav import sample_scenes
+from gtfp.envs.crowd_nav import _agent_major_inputs, orca_inputs, robot_orca_action, sample_scenes
+from gtfp.envs.orca import orca_agent_major
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 
 FAR = [(10.0 + 2 * i, 10.0) for i in range(5)]
@@ -445,3 +446,37 @@ def test_compiled_env_with_partial_resets_equals_eager(monkeypatch):
     compiled, _ = run()
     assert resets >= 3  # several partial resets of different sizes
     assert (compiled == eager).all()
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 40), st.sampled_from([torch.float32, torch.float64]),
+       st.floats(0.0, 0.3))
+def test_fused_orca_inputs_equal_orca_inputs(seed, rows, dtype, safety):
+    """The env's agent-major ORCA inputs (formed after transposing, for the compiled step) are
+    bit-equal to the public ``orca_inputs`` laid out agent-major, robot first."""
+    g = torch.Generator().manual_seed(seed)
+
+    def vec(*shape):
+        return (torch.randn(*shape, generator=g) * 3).to(dtype)
+
+    robot = dict(position=vec(rows, 2), velocity=vec(rows, 2), goal=vec(rows, 2),
+                 radius=vec(rows, 1).abs(), v_pref=vec(rows, 1).abs())
+    humans = dict(position=vec(rows, 5, 2), velocity=vec(rows, 5, 2), goal=vec(rows, 5, 2),
+                  radius=vec(rows, 5, 1).abs(), v_pref=vec(rows, 5, 1).abs())
+    agents = [torch.cat([robot[k].unsqueeze(-2), humans[k]], dim=-2) for k in robot]
+    expected = orca_agent_major(*orca_inputs(*agents, safety_space=safety))
+    fused = _agent_major_inputs([robot, humans], safety)
+    assert len(fused) == len(expected) and fused[-1] is None and expected[-1] is None
+    for got, want in zip(fused[:-1], expected[:-1]):
+        assert got.dtype == want.dtype == torch.float32 and torch.equal(got, want)
+
+
+def test_orca_robot_action_on_a_rollout_batch_equals_step_by_step():
+    """``[N, T]`` rollout data (two batch dims) gives each step's own ORCA action."""
+    env, policy = CrowdNavEnv(num_envs=3, seed=6), ORCARobotPolicy()
+    rollout = env.rollout(5, policy)
+    batched = robot_orca_action(rollout)
+    assert batched.shape == (3, 5, 2)
+    for t in range(5):
+        torch.testing.assert_close(batched[:, t], robot_orca_action(rollout[:, t]), rtol=0, atol=0)
+        torch.testing.assert_close(batched[:, t], rollout[:, t]["robot", "action"], rtol=0, atol=0)
