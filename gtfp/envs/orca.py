@@ -36,7 +36,16 @@ from torch import Tensor
 
 from gtfp._compile import maybe_compile
 
-__all__ = ["exact_sqrt", "orca_agent_major", "orca_lines", "orca_parameters", "orca_resolve", "orca_velocities", "rows_vary", "at_least_two"]
+__all__ = [
+    "at_least_two",
+    "exact_sqrt",
+    "orca_agent_major",
+    "orca_lines",
+    "orca_parameters",
+    "orca_resolve",
+    "orca_velocities",
+    "rows_vary",
+]
 
 _EPSILON = 1e-5  # RVO_EPSILON
 _FLOAT32_INF_BITS = 0x7F800000
@@ -464,7 +473,7 @@ def _lp3(px, py, dx, dy, valid, max_speed, rx, ry, fail_line):
 def rows_vary(*tensors: Tensor, dim: int) -> None:
     """Mark dim ``dim`` (the rows) of ``tensors`` as varying from call to call, so the compiled
     kernel is generic in it alone: line and agent counts stay static, and their short loops
-    stay unrolled (a fully dynamic kernel is several times slower per row)."""
+    stay unrolled (a fully dynamic LP2 kernel took 1.7x as long for 84 rows)."""
     for t in tensors:
         torch._dynamo.maybe_mark_dynamic(t, dim)
 
