@@ -480,3 +480,13 @@ def test_orca_robot_action_on_a_rollout_batch_equals_step_by_step():
     for t in range(5):
         torch.testing.assert_close(batched[:, t], robot_orca_action(rollout[:, t]), rtol=0, atol=0)
         torch.testing.assert_close(batched[:, t], rollout[:, t]["robot", "action"], rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("kwargs, match", [(dict(time_step=0.0), "time_step"), (dict(neighbor_dist=-1.0), "neighbor_dist"),
+                                           (dict(max_neighbors=2.5), "max_neighbors")])
+def test_orca_robot_action_rejects_bad_rvo2_parameters(kwargs, match):
+    td = CrowdNavEnv(num_envs=2, seed=0).reset()
+    with pytest.raises(ValueError, match=match):
+        robot_orca_action(td, **kwargs)
+    with pytest.raises(TypeError):
+        robot_orca_action(td, time_limit=3.0)

@@ -190,36 +190,36 @@ def orca_inputs(position: Tensor, velocity: Tensor, goal: Tensor, radius: Tensor
     float64, as CrowdNav does in Python, then both are rounded to RVO2's float32.
     """
     pref = preferred_velocity(position, goal)
-    padded = radius.squeeze(-1).to(torch.float64) + ORCA_RADIUS_PAD + safety_space
     f32 = torch.float32
-    return position.to(f32), velocity.to(f32), pref.to(f32), padded.to(f32), v_pref.squeeze(-1).to(f32)
+    return (position.to(f32), velocity.to(f32), pref.to(f32), _padded_radius(radius.squeeze(-1), safety_space),
+            v_pref.squeeze(-1).to(f32))
 
 
-def robot_orca_action(tensordict: TensorDictBase, safety_space: float = 0.0, **orca: float) -> Tensor:
+def _padded_radius(radius: Tensor, safety_space: float) -> Tensor:
+    """RVO2's float32 radius ``r + 0.01 + safety_space``, summed in float64 as CrowdNav does."""
+    return (radius.to(torch.float64) + ORCA_RADIUS_PAD + safety_space).to(torch.float32)
+
+
+def robot_orca_action(tensordict: TensorDictBase, safety_space: float = 0.0, *, time_step: float = 0.25,
+                      neighbor_dist: float = 10.0, max_neighbors: int = 10, time_horizon: float = 5.0) -> Tensor:
     """CrowdNav's ORCA robot: agent 0 of one RVO2 step over ``[robot] + humans``, ``[*B, 2]``.
 
     The robot sees the humans' positions and current velocities. Every radius is
     ``r + 0.01 + safety_space``, the robot's maxSpeed is its ``v_pref`` and its preferred
     velocity is ``g - p`` clipped to unit length; the humans' preferred velocities do not affect
-    agent 0, so they are set to zero. ``orca`` takes :func:`orca_velocities`' keyword arguments.
+    agent 0, so they are set to zero. The RVO2 parameters are :func:`orca_velocities`'.
     """
     names = ("position", "velocity", "goal", "radius", "v_pref")
     robot = {k: tensordict.get(("robot", k)) for k in names}
     humans = {k: tensordict.get(("humans", k)) for k in names if k != "goal"}
     batch = robot["position"].shape[:-1]
-    robot = {k: v.reshape(-1, v.shape[-1]) for k, v in robot.items()}
-    humans = {k: v.reshape(-1, *v.shape[-2:]) for k, v in humans.items()}
-    orca = {**_ORCA_DEFAULTS, **orca}
-    if orca.keys() != _ORCA_DEFAULTS.keys():
-        raise TypeError(f"robot_orca_action: unknown ORCA arguments {sorted(orca.keys() - _ORCA_DEFAULTS.keys())}")
+    params = orca_parameters(max_neighbors, humans["position"].shape[-2] + 1, time_step, time_horizon,
+                             neighbor_dist, torch.float32)
     if batch.numel() == 0:
         return robot["position"].new_zeros(*batch, 2)
-    params = orca_parameters(orca["max_neighbors"], humans["position"].shape[-2] + 1, orca["time_step"],
-                             orca["time_horizon"], orca["neighbor_dist"], torch.float32)
+    robot = {k: v.reshape(-1, v.shape[-1]) for k, v in robot.items()}
+    humans = {k: v.reshape(-1, *v.shape[-2:]) for k, v in humans.items()}
     return _robot_orca(robot, humans, float(safety_space), params).reshape(*batch, 2)
-
-
-_ORCA_DEFAULTS = dict(time_step=0.25, neighbor_dist=10.0, max_neighbors=10, time_horizon=5.0)
 
 
 def _agent_major_inputs(groups: list[dict[str, Tensor]], safety_space: float = 0.0) -> tuple:
@@ -236,9 +236,9 @@ def _agent_major_inputs(groups: list[dict[str, Tensor]], safety_space: float = 0
 
     (px, py), (vx, vy), (gx, gy) = agent_major("position"), agent_major("velocity"), agent_major("goal")
     pvx, pvy = _unit_clip(gx - px, gy - py)
-    radius = agent_major("radius")[0].to(torch.float64) + ORCA_RADIUS_PAD + safety_space
     f32 = torch.float32
-    return (*(t.to(f32) for t in (px, py, vx, vy, pvx, pvy, radius)), agent_major("v_pref")[0].to(f32), None)
+    return (*(t.to(f32) for t in (px, py, vx, vy, pvx, pvy)), _padded_radius(agent_major("radius")[0], safety_space),
+            agent_major("v_pref")[0].to(f32), None)
 
 
 def _robot_orca_agents(robot: dict[str, Tensor], humans: dict[str, Tensor], safety_space: float) -> tuple:

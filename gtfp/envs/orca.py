@@ -100,12 +100,7 @@ def orca_velocities(
     max_speed = _broadcast("max_speed", max_speed, shape[:-1], dtype, position.device)
     if active is not None:
         active = _broadcast("active", active, shape[:-1], torch.bool, position.device)
-    if not time_step > 0 or not time_horizon > 0:
-        raise ValueError(f"time_step and time_horizon must be > 0, got {time_step}, {time_horizon}")
-    if not neighbor_dist >= 0:
-        raise ValueError(f"neighbor_dist must be >= 0, got {neighbor_dist}")
-    if int(max_neighbors) != max_neighbors or max_neighbors < 0:
-        raise ValueError(f"max_neighbors must be a non-negative int, got {max_neighbors}")
+    k, *consts = orca_parameters(max_neighbors, n, time_step, time_horizon, neighbor_dist, dtype)
     if first is not None and (isinstance(first, bool) or not isinstance(first, int) or not 1 <= first <= n):
         raise ValueError(f"first must be an int in [1, agents={n}], got {first!r}")
     q = n if first is None else first
@@ -113,14 +108,20 @@ def orca_velocities(
 
     if batch.numel() * n == 0:
         return position.new_zeros(out_shape)
-    k, *consts = orca_parameters(max_neighbors, n, time_step, time_horizon, neighbor_dist, dtype)
     agents = orca_agent_major(position, velocity, preferred_velocity, radius, max_speed, active)
     return orca_resolve(*orca_lines(*agents, k, q, *consts, varying_batch=varying_batch)).reshape(out_shape)
 
 
 def orca_parameters(max_neighbors: int, agents: int, time_step: float, time_horizon: float,
                     neighbor_dist: float, dtype: torch.dtype) -> tuple[int, float, float, float]:
-    """``(k, 1/timeStep, 1/timeHorizon, neighborDist²)`` as :func:`orca_lines` takes them."""
+    """``(k, 1/timeStep, 1/timeHorizon, neighborDist²)`` as :func:`orca_lines` takes them, or a
+    ValueError naming the invalid parameter."""
+    if not time_step > 0 or not time_horizon > 0:
+        raise ValueError(f"time_step and time_horizon must be > 0, got {time_step}, {time_horizon}")
+    if not neighbor_dist >= 0:
+        raise ValueError(f"neighbor_dist must be >= 0, got {neighbor_dist}")
+    if int(max_neighbors) != max_neighbors or max_neighbors < 0:
+        raise ValueError(f"max_neighbors must be a non-negative int, got {max_neighbors}")
     return (min(agents - 1, int(max_neighbors)),
             *_constants(float(time_step), float(time_horizon), float(neighbor_dist), dtype))
 
