@@ -120,6 +120,7 @@ class ModelSection:
     history: int
     horizon: int
     hidden: int
+    forecaster_robot_context: bool
 
     def __post_init__(self):
         check_field("history", self.history >= 2, ">= 2", self.history)
@@ -221,7 +222,8 @@ def make_windows_splits(cfg: PipelineConfig, episodes) -> dict:
 
 
 def make_forecaster(cfg: PipelineConfig) -> Forecaster:
-    return Forecaster(history_len=cfg.model.history, horizon=cfg.model.horizon, hidden=cfg.model.hidden)
+    return Forecaster(history_len=cfg.model.history, horizon=cfg.model.horizon, hidden=cfg.model.hidden,
+                      robot_context=cfg.model.forecaster_robot_context)
 
 
 def make_planner(cfg: PipelineConfig) -> Planner:

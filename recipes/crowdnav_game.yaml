@@ -30,6 +30,7 @@ model:
   history: 8                 # Th: observed steps, ending now (2 s)
   horizon: 8                 # Tf: forecast and plan steps (2 s)
   hidden: 64                 # LSTM / attention width of forecaster and planner
+  forecaster_robot_context: false  # the forecasters also see the robot's history (the scene's shared context)
 
 cost:                        # CHOMP cost (Eq. 7) and collision test, in training and evaluation
   radius_sum: 0.6            # robot radius + human radius (m)

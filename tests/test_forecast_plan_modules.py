@@ -43,10 +43,10 @@ def scene(batch=(4,), humans=3, th=8, tf=8, seed=0) -> TensorDict:
     )
 
 
-@pytest.fixture(scope="module")
-def forecaster():
+@pytest.fixture(scope="module", params=[False, True], ids=["humans_only", "robot_context"])
+def forecaster(request):
     torch.manual_seed(0)
-    return Forecaster(gaussian=True)
+    return Forecaster(gaussian=True, robot_context=request.param)
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +61,8 @@ def test_parameter_counts():
     assert count(Forecaster()) == 45_200
     assert count(Forecaster(gaussian=True)) == 45_200 + 2_064
     assert count(Forecaster(horizon=12)) == 45_200 - 2_064 + 3_096
+    # + robot LSTM(4->64) 17920, head 192->2*Tf
+    assert count(Forecaster(robot_context=True)) == 45_200 + 17_920 + 1_024
     # history LSTM 18176 + forecast LSTM 17920 + human 8256 + robot 8640 + Q/K/V 12480 + head 2064
     assert count(Planner()) == 67_536
     assert count(Planner(horizon=12)) == 67_536 - 2_064 + 3_096
@@ -139,6 +141,23 @@ def test_plan_depends_on_present_humans_forecasts_only(planner):
     planner(td)[ROBOT_PLAN].sum().backward()
     assert (forecast.grad[:, :2].abs().sum(dim=(-1, -2)) > 0).all()
     assert (forecast.grad[:, 2] == 0).all()
+
+
+def test_robot_context_is_read_only_when_asked():
+    torch.manual_seed(2)
+    td = scene((3,), 4, seed=9)
+    moved = td.clone()
+    moved[ROBOT_HISTORY] = td[ROBOT_HISTORY] + torch.tensor([0.5, -0.3])
+    blind, seeing = Forecaster(), Forecaster(robot_context=True)
+    assert seeing.in_keys[-1] == ROBOT_HISTORY and ROBOT_HISTORY not in blind.in_keys
+    torch.testing.assert_close(blind(moved.clone())[HUMANS_FORECAST], blind(td.clone())[HUMANS_FORECAST])
+    change = (seeing(moved.clone())[HUMANS_FORECAST] - seeing(td.clone())[HUMANS_FORECAST]).abs()
+    assert (change.amax(dim=(-1, -2)) > 1e-4).all()
+    del td[ROBOT_HISTORY]
+    with pytest.raises(ValueError, match=r"robot_context=True.*\('robot', 'history'\).*got None"):
+        seeing.forecast(td[HUMANS_HISTORY], td[HUMANS_HISTORY_MASK])
+    with pytest.raises(ValueError, match=r"must be \(3, 8, 2\), got \(3, 6, 2\)"):
+        seeing.forecast(td[HUMANS_HISTORY], td[HUMANS_HISTORY_MASK], torch.zeros(3, 6, 2))
 
 
 def test_custom_keys():

@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from gtfp.keys import HUMANS_FORECAST, HUMANS_FORECAST_SCALE, HUMANS_HISTORY, HUMANS_HISTORY_MASK
+from gtfp.keys import HUMANS_FORECAST, HUMANS_FORECAST_SCALE, HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_HISTORY
 from gtfp.modules._tracks import TrackEncoder, integrate, masked_attention, mlp, track_features
 
 __all__ = ["ForecasterConfig", "Forecaster"]
@@ -34,6 +34,10 @@ class ForecasterConfig:
         hidden: width of the LSTM, MLP and attention.
         gaussian: add a per-step std head (writes ``forecast_scale``) for Gaussian NLL training.
         min_std: floor on each step's displacement std (m), keeps the NLL bounded.
+        robot_context: also read the robot's history, encoded in each human's local frame. The
+            paper's graph makes the robot one more node of the shared scene context (its goal
+            stays private to the planner). Humans that ignore the robot give an MLE forecaster
+            nothing to learn from it, but an adversarial forecaster needs it to aim at the robot.
     """
 
     history_len: int = 8
@@ -41,6 +45,7 @@ class ForecasterConfig:
     hidden: int = 64
     gaussian: bool = False
     min_std: float = 1e-3
+    robot_context: bool = False
 
     def __post_init__(self) -> None:
         for name in ("history_len", "horizon", "hidden"):
@@ -54,10 +59,11 @@ class ForecasterConfig:
 class Forecaster(TensorDictModuleBase):
     """Forecasts every human's next Tf positions from all humans' histories.
 
-    Reads ``history_key`` ``[*B, H, Th, 2]`` (world frame) and ``mask_key`` ``[*B, H, Th]`` (True
-    where observed); writes ``out_key`` ``[*B, H, Tf, 2]`` and, with ``gaussian=True``,
-    ``scale_key`` ``[*B, H, Tf, 2]``: the std of each forecast position, assuming independent
-    Gaussian step displacements (so it grows with the horizon). A human is present when its
+    Reads ``history_key`` ``[*B, H, Th, 2]`` (world frame), ``mask_key`` ``[*B, H, Th]`` (True
+    where observed) and, with ``robot_context=True``, ``robot_history_key`` ``[*B, Th, 2]``.
+    Writes ``out_key`` ``[*B, H, Tf, 2]`` and, with ``gaussian=True``, ``scale_key``
+    ``[*B, H, Tf, 2]``: the std of each forecast position, assuming independent Gaussian step
+    displacements (so it grows with the horizon). A human is present when its
     current (last) step is observed; absent humans are ignored by everyone's attention and get a
     finite but meaningless forecast.
 
@@ -80,6 +86,7 @@ class Forecaster(TensorDictModuleBase):
         *,
         history_key: NestedKey = HUMANS_HISTORY,
         mask_key: NestedKey = HUMANS_HISTORY_MASK,
+        robot_history_key: NestedKey = ROBOT_HISTORY,
         out_key: NestedKey = HUMANS_FORECAST,
         scale_key: NestedKey = HUMANS_FORECAST_SCALE,
         **overrides,
@@ -88,28 +95,38 @@ class Forecaster(TensorDictModuleBase):
         config = dataclasses.replace(config or ForecasterConfig(), **overrides)
         self.config = config
         hidden = config.hidden
-        self.in_keys = [history_key, mask_key]
+        self.in_keys = [history_key, mask_key] + ([robot_history_key] if config.robot_context else [])
         self.out_keys = [out_key, scale_key] if config.gaussian else [out_key]
         self.encoder = TrackEncoder(5, hidden)
         self.embed = mlp([hidden, hidden, hidden, hidden])
         self.query = nn.Linear(hidden, hidden)
         self.key = nn.Linear(hidden, hidden)
         self.value = nn.Linear(hidden, hidden)
-        self.head = nn.Linear(2 * hidden, 2 * config.horizon)
-        self.std_head = nn.Linear(2 * hidden, 2 * config.horizon) if config.gaussian else None
+        self.robot_encoder = TrackEncoder(4, hidden) if config.robot_context else None
+        width = (3 if config.robot_context else 2) * hidden
+        self.head = nn.Linear(width, 2 * config.horizon)
+        self.std_head = nn.Linear(width, 2 * config.horizon) if config.gaussian else None
 
     def forecast(
-        self, history: torch.Tensor, history_mask: torch.Tensor
+        self,
+        history: torch.Tensor,
+        history_mask: torch.Tensor,
+        robot_history: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Tensor API: ``[*B, H, Th, 2]``, ``[*B, H, Th]`` -> (forecast, scale or None), each ``[*B, H, Tf, 2]``."""
-        self._check(history, history_mask)
+        """Tensor API: ``[*B, H, Th, 2]``, ``[*B, H, Th]`` and, with ``robot_context``, the robot's
+        ``[*B, Th, 2]`` -> (forecast, scale or None), each ``[*B, H, Tf, 2]``."""
+        self._check(history, history_mask, robot_history)
         present = history_mask[..., -1]
         current = torch.where(present.unsqueeze(-1), history[..., -1, :], 0.0)
         embedding = self.embed(self.encoder(track_features(history, current, history_mask)))
         social = masked_attention(
             self.query(embedding), self.key(embedding), self.value(embedding), present
         )
-        features = torch.cat([embedding, social], dim=-1)
+        parts = [embedding, social]
+        if self.robot_encoder is not None:
+            robot = robot_history.unsqueeze(-3).expand(history.shape)
+            parts.append(self.robot_encoder(track_features(robot, current)))
+        features = torch.cat(parts, dim=-1)
         steps = self.head(features).unflatten(-1, (self.config.horizon, 2))
         forecast = integrate(current, steps)
         if self.std_head is None:
@@ -119,14 +136,16 @@ class Forecaster(TensorDictModuleBase):
         return forecast, step_std.pow(2).cumsum(dim=-2).sqrt()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        forecast, scale = self.forecast(tensordict.get(self.in_keys[0]), tensordict.get(self.in_keys[1]))
+        forecast, scale = self.forecast(*(tensordict.get(key) for key in self.in_keys))
         tensordict.set(self.out_keys[0], forecast)
         if scale is not None:
             tensordict.set(self.out_keys[1], scale)
         return tensordict
 
-    def _check(self, history: torch.Tensor, history_mask: torch.Tensor) -> None:
-        history_key, mask_key = self.in_keys
+    def _check(
+        self, history: torch.Tensor, history_mask: torch.Tensor, robot_history: torch.Tensor | None
+    ) -> None:
+        history_key, mask_key = self.in_keys[:2]
         th = self.config.history_len
         if history.ndim < 3 or history.shape[-2:] != (th, 2):
             raise ValueError(
@@ -137,4 +156,13 @@ class Forecaster(TensorDictModuleBase):
             raise ValueError(
                 f"Forecaster: {mask_key!r} must be a bool tensor of shape {tuple(history.shape[:-1])}, "
                 f"got {history_mask.dtype} {tuple(history_mask.shape)}"
+            )
+        if self.robot_encoder is None:
+            return
+        expected = (*history.shape[:-3], th, 2)
+        if robot_history is None or tuple(robot_history.shape) != expected:
+            got = None if robot_history is None else tuple(robot_history.shape)
+            raise ValueError(
+                f"Forecaster(robot_context=True): the robot history {self.in_keys[2]!r} must be "
+                f"{expected}, got {got}"
             )
