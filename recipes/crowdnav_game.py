@@ -58,7 +58,7 @@ from gtfp.envs.outcome import SUCCESS
 from gtfp.envs.render import render_episode
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
-from gtfp.eval.open_loop import MODELS, evaluate_open_loop, paper_observations, performance_gap
+from gtfp.eval.open_loop import MODELS, evaluate_open_loop, game_validation, paper_observations
 from gtfp.eval.plots import SCENE_KINDS, pick_contrast_case, plot_matrix, plot_scenes, select_scenes
 from gtfp.eval.stats import summarize
 from gtfp.modules.forecaster import Forecaster
@@ -304,8 +304,8 @@ def train_game(cfg: PipelineConfig, data: dict, forecaster: Forecaster, planner:
     weights, adv_weights = game.weights(cfg.cost)
 
     def val_gap(epoch: int) -> dict[str, float]:
-        gap = performance_gap(data["val"], adv, safe, batch_size=cfg.eval.batch_size, **weights)
-        return {f"planner/{k}": v for k, v in gap.items()}
+        return game_validation(data["val"], mle_forecaster=forecaster, nom_planner=planner, adv_forecaster=adv,
+                               safe_planner=safe, batch_size=cfg.eval.batch_size, **weights)
 
     def make_trainer(logger):
         trainer = GameTrainer(

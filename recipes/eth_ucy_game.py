@@ -69,7 +69,7 @@ from tensordict import TensorDictBase
 from gtfp.config import check_run_folder as _check_run_folder
 from gtfp.config import CostSection, GameSection, LoggerSection, TrainSection, check_field, digest, load_config
 from gtfp.data.eth_ucy import eth_ucy_files, load_eth_ucy, random_rotation
-from gtfp.eval.open_loop import evaluate_open_loop, paper_observations, performance_gap
+from gtfp.eval.open_loop import evaluate_open_loop, game_validation, paper_observations
 from gtfp.eval.plots import plot_matrix
 from gtfp.keys import HUMANS_FUTURE_MASK, HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_FUTURE, ROBOT_HISTORY
 from gtfp.modules.constant_velocity import constant_velocity_forecast
@@ -306,8 +306,8 @@ def train_game(cfg: PipelineConfig, data: dict, forecaster, planner, run_dir: Pa
     weights, adv_weights = game.weights(cfg.cost)
 
     def val_gap(epoch: int) -> dict[str, float]:
-        gap = performance_gap(data["val"], adv, safe, batch_size=cfg.eval.batch_size, **weights)
-        return {f"planner/{k}": v for k, v in gap.items()}
+        return game_validation(data["val"], mle_forecaster=forecaster, nom_planner=planner, adv_forecaster=adv,
+                               safe_planner=safe, batch_size=cfg.eval.batch_size, **weights)
 
     trainer = GameTrainer(
         AdvForecasterLoss(adv, safe, objective=game.objective, **adv_weights),

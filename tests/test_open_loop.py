@@ -18,6 +18,8 @@ from gtfp.eval.open_loop import (
     MODELS,
     PLANS,
     evaluate_open_loop,
+    game_validation,
+    hazard_ratio,
     paper_observations,
     performance_gap,
     predict,
@@ -148,6 +150,25 @@ def test_performance_gap_of_the_demonstrator_is_zero():
     shifted = performance_gap(w, oracle["mle_forecaster"], oracle["safe_planner"], cost_coeff=0.1, mle_coeff=2.0)
     assert shifted["mse"] == pytest.approx(0.125)  # (0.3^2 + 0.4^2) / 2 per coordinate
     assert shifted["gt_loss"] == pytest.approx(2.0 * 0.125 + 0.1 * shifted["gt_regret"])
+
+
+def test_hazard_ratio_is_the_matrix_o1_and_tracked_by_game_validation():
+    w, oracle = _windows(), _oracles()
+    result, _ = evaluate_open_loop(w, **oracle)
+    o1 = hazard_ratio(w, mle_forecaster=oracle["mle_forecaster"], adv_forecaster=oracle["adv_forecaster"],
+                      nom_planner=oracle["nom_planner"], batch_size=3)
+    assert o1["nom_adv_cost"] == pytest.approx(result.cost["nom"]["adv"], rel=1e-6)
+    assert o1["nom_mle_cost"] == pytest.approx(result.cost["nom"]["mle"], rel=1e-6)
+    assert o1["ratio"] == pytest.approx(paper_observations(result)["O1_cost_ratio"], rel=1e-6)
+    # Humans forecast onto the Nom plan: the most hazardous forecasts for it.
+    on_plan = TensorDictModule(lambda plan, m: plan.unsqueeze(-3).expand(*m.shape, 2),
+                               in_keys=[keys.ROBOT_FUTURE, keys.HUMANS_FUTURE_MASK], out_keys=[keys.HUMANS_FORECAST])
+    assert hazard_ratio(w, mle_forecaster=oracle["mle_forecaster"], adv_forecaster=on_plan,
+                        nom_planner=oracle["nom_planner"])["ratio"] > 5
+    val = game_validation(w, mle_forecaster=oracle["mle_forecaster"], nom_planner=oracle["nom_planner"],
+                          adv_forecaster=oracle["adv_forecaster"], safe_planner=oracle["safe_planner"], cost_coeff=0.1)
+    gap = performance_gap(w, oracle["adv_forecaster"], oracle["safe_planner"], cost_coeff=0.1)
+    assert val == {**{f"planner/{k}": v for k, v in gap.items()}, **{f"o1/{k}": v for k, v in o1.items()}}
 
 
 def test_paper_observations_verdicts():
