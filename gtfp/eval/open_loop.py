@@ -308,6 +308,7 @@ def performance_gap(
     return out
 
 
+@torch.no_grad()
 def hazard_ratio(
     windows: TensorDictBase,
     *,
