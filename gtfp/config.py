@@ -21,7 +21,7 @@ import yaml
 
 from gtfp.objectives.errors import FORECAST_LOSSES
 from gtfp.trainers import reduce_on_plateau
-from gtfp.trainers.checkpoint import save_text_atomic
+from gtfp.atomic import save_text_atomic
 
 T = TypeVar("T")
 

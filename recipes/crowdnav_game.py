@@ -68,7 +68,7 @@ from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
 from gtfp.trainers import GameTrainer, SupervisedTrainer
-from gtfp.trainers.checkpoint import save_json_atomic, save_text_atomic
+from gtfp.atomic import save_json_atomic, save_text_atomic
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 ABLATIONS = {"released": "released"}

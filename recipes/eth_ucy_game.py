@@ -77,7 +77,7 @@ from gtfp.modules.trajectron import TrajectronConfig, TrajectronForecaster, Traj
 from gtfp.objectives import (FORECAST_LOSSES, AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss,
                              ade, fde)
 from gtfp.trainers import GameTrainer, SupervisedTrainer
-from gtfp.trainers.checkpoint import save_json_atomic, save_text_atomic
+from gtfp.atomic import save_json_atomic, save_text_atomic
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")

@@ -60,7 +60,7 @@ from gtfp.eval.closed_loop import evaluate_policy
 from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import SARLPolicy, SARLValueNet, sarl_checkpoint
 from gtfp.objectives.value import ValueRegressionLoss, monte_carlo_returns
-from gtfp.trainers.checkpoint import save_atomic
+from gtfp.atomic import save_atomic
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 STATE_KEY = ("humans", "joint_state")

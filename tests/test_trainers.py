@@ -14,13 +14,13 @@ from torchrl.objectives import LossModule
 from torchrl.record.loggers import CSVLogger
 
 from gtfp import keys
+from gtfp.atomic import save_atomic
 from gtfp.trainers import (
     GameTrainer,
     SelectionRule,
     SupervisedTrainer,
     TrainingDiverged,
     load_checkpoint,
-    save_atomic,
 )
 
 H, TH, TF = 3, 4, 4

@@ -20,7 +20,7 @@ from gtfp.envs.crowd_nav import PHASES, SCENARIOS, CrowdNavConfig
 from gtfp.eval.closed_loop import evaluate_policy
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
-from gtfp.trainers.checkpoint import save_text_atomic
+from gtfp.atomic import save_text_atomic
 
 BUILTIN = ("orca", "linear", "sarl")
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import torch
 
+from gtfp.geometry import step_collisions
+
 __all__ = ["chomp_penalty", "chomp_cost", "collisions"]
 
 
@@ -101,14 +103,12 @@ def collisions(
 ) -> torch.Tensor:
     """``[*batch]`` bool: whether any valid step has centre distance below ``radius_sum``.
 
-    Checked at the discrete steps only, as in the paper's evaluation (no swept check).
+    Checked at the discrete steps only, as in the paper's evaluation (no swept check), by
+    :func:`gtfp.geometry.step_collisions`.
 
     >>> plan = torch.zeros(2, 1, 2)
     >>> collisions(plan, torch.tensor([[[[0.5, 0.0]]], [[[0.7, 0.0]]]]))
     tensor([ True, False])
     """
     _check(plan, forecasts, mask)
-    hit = (plan.unsqueeze(-3) - forecasts).pow(2).sum(-1) < radius_sum**2
-    if mask is not None:
-        hit = hit & mask
-    return hit.flatten(-2).any(-1)
+    return step_collisions(plan, forecasts, mask, radius_sum).flatten(-2).any(-1)

@@ -9,7 +9,7 @@ resume, and a :class:`TrainingDiverged` stop on NaN/inf or exploding losses.
 from __future__ import annotations
 
 from gtfp.trainers.base import EpochTrainer, Player, TrainingDiverged, reduce_on_plateau
-from gtfp.trainers.checkpoint import load_checkpoint, save_atomic
+from gtfp.trainers.checkpoint import load_checkpoint
 from gtfp.trainers.game import GameTrainer
 from gtfp.trainers.hooks import STAGES, HookRegistry
 from gtfp.trainers.selection import SelectionRule
@@ -26,5 +26,4 @@ __all__ = [
     "TrainingDiverged",
     "load_checkpoint",
     "reduce_on_plateau",
-    "save_atomic",
 ]

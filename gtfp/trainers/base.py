@@ -37,13 +37,8 @@ from torch.optim import Optimizer
 from torch.optim.lr_scheduler import ReduceLROnPlateau
 from tqdm.auto import tqdm
 
-from gtfp.trainers.checkpoint import (
-    capture_rng_state,
-    load_checkpoint,
-    restore_rng_state,
-    save_atomic,
-    save_json_atomic,
-)
+from gtfp.atomic import save_atomic, save_json_atomic
+from gtfp.trainers.checkpoint import capture_rng_state, load_checkpoint, restore_rng_state
 from gtfp.trainers.hooks import HookRegistry
 from gtfp.trainers.selection import SelectionRule
 
