@@ -6,13 +6,15 @@ can rename them with ``set_keys``). Positions are metres in a world frame; modul
 own local frame internally.
 
 Shapes: ``B`` is the batch (any number of leading dims), ``H`` the number of other agents
-("humans", masked), ``Th`` the history length, ``Tf`` the future length.
+("humans", masked), ``Th`` the history length, ``Tf`` the future length. Masks are optional where
+a loss reads them: absent, every step exists.
 
 =================================  ===============  ==============================================
 key                                shape            meaning
 =================================  ===============  ==============================================
 ``("robot", "history")``           ``[B, Th, 2]``   planning agent's past positions, ending now
 ``("robot", "future")``            ``[B, Tf, 2]``   demonstrated future positions (xi_R)
+``("robot", "future_mask")``       ``[B, Tf]``      True where the demonstrated step exists
 ``("robot", "goal")``              ``[B, 2]``       private goal of the planning agent
 ``("robot", "plan")``              ``[B, Tf, 2]``   written by a planner
 ``("humans", "history")``          ``[B, H, Th, 2]`` other agents' past positions
@@ -20,15 +22,37 @@ key                                shape            meaning
 ``("humans", "future")``           ``[B, H, Tf, 2]`` observed futures (xi_H)
 ``("humans", "future_mask")``      ``[B, H, Tf]``   True where the future exists
 ``("humans", "forecast")``         ``[B, H, Tf, 2]`` written by a forecaster
+``("humans", "forecast_scale")``   ``[B, H, Tf, 2]`` its std, written by a Gaussian forecaster
 =================================  ===============  ==============================================
+
+CrowdNav windows pad the robot's future past an episode's end with its final position (it stays
+where the episode left it) and mark those steps False in ``("robot", "future_mask")``; the planner
+losses train on them unless told to read the mask (``set_keys(robot_future_mask=ROBOT_FUTURE_MASK)``).
 """
 from __future__ import annotations
+
+__all__ = [
+    "ROBOT",
+    "HUMANS",
+    "ROBOT_HISTORY",
+    "ROBOT_FUTURE",
+    "ROBOT_FUTURE_MASK",
+    "ROBOT_GOAL",
+    "ROBOT_PLAN",
+    "HUMANS_HISTORY",
+    "HUMANS_HISTORY_MASK",
+    "HUMANS_FUTURE",
+    "HUMANS_FUTURE_MASK",
+    "HUMANS_FORECAST",
+    "HUMANS_FORECAST_SCALE",
+]
 
 ROBOT = "robot"
 HUMANS = "humans"
 
 ROBOT_HISTORY = (ROBOT, "history")
 ROBOT_FUTURE = (ROBOT, "future")
+ROBOT_FUTURE_MASK = (ROBOT, "future_mask")
 ROBOT_GOAL = (ROBOT, "goal")
 ROBOT_PLAN = (ROBOT, "plan")
 HUMANS_HISTORY = (HUMANS, "history")

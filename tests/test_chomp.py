@@ -1,4 +1,4 @@
-"""CHOMP cost and collision flags: hand values, masking, a loop reference, gradients."""
+"""CHOMP cost and collision flags: hand values, masking, a loop reference, gradients, bad inputs."""
 from __future__ import annotations
 
 import math
@@ -71,6 +71,74 @@ def test_batch_dims_and_shape_errors():
         chomp_cost(plan, torch.randn(2, 3, 4, 6, 2))
     with pytest.raises(ValueError, match="mask must be"):
         chomp_cost(plan, forecasts, mask=torch.ones(2, 3, 4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="mask must be bool"):
+        chomp_cost(plan, forecasts, mask=torch.ones(2, 3, 4, 5))
+    # Forecasts without their human axis used to broadcast against the plan's batch (cost 5.6, not 0).
+    far = torch.stack([torch.zeros(8), torch.linspace(0, 10, 8)], -1)
+    plans = torch.stack([far, far + 10.0])  # [2, 8, 2], each plan 10 m from the other's humans
+    assert chomp_cost(plans, plans.flip(0).unsqueeze(1)).tolist() == [0.0, 0.0]
+    for cost in (chomp_cost, collisions):
+        with pytest.raises(ValueError, match=r"forecasts must be \[\*B, H, T, 2\] with the plan's \*B = \[2\]"):
+            cost(plans, plans.flip(0))
+        with pytest.raises(ValueError, match="with the plan's"):
+            cost(plans, torch.zeros(3, 1, 8, 2))  # batch dims must be equal, not broadcastable
+
+
+def test_non_finite_inputs_raise_and_masked_garbage_costs_nothing():
+    plan = torch.zeros(1, 3, 2, requires_grad=True)
+    forecasts = torch.tensor([[[[0.5, 0.0], [float("nan"), 0.0], [0.7, float("inf")]]]], requires_grad=True)
+    mask = torch.tensor([[[True, False, False]]])
+    cost = chomp_cost(plan, forecasts, mask=mask)
+    torch.testing.assert_close(cost, torch.tensor([R - 0.5 + EPS / 2]))
+    cost.sum().backward()
+    assert torch.isfinite(plan.grad).all() and torch.isfinite(forecasts.grad).all()
+    assert (forecasts.grad[0, 0, 1:] == 0).all() and (forecasts.grad[0, 0, 0] != 0).any()
+    with pytest.raises(ValueError, match="forecasts have non-finite values at steps the mask keeps"):
+        chomp_cost(plan, forecasts)
+    with pytest.raises(ValueError, match="plan has non-finite values"):
+        chomp_cost(torch.full((1, 3, 2), float("nan")), forecasts.detach().nan_to_num(), mask=mask)
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="radius_sum must be finite"):
+            chomp_cost(plan, forecasts, mask=mask, radius_sum=bad)
+        with pytest.raises(ValueError, match="epsilon must be finite"):
+            chomp_cost(plan, forecasts, mask=mask, epsilon=bad)
+        with pytest.raises(ValueError, match="epsilon must be finite"):
+            chomp_penalty(torch.zeros(3), epsilon=bad)
+
+
+coordinates = st.one_of(  # the whole float32 range: differences of extremes overflow to inf
+    st.floats(allow_nan=False, allow_infinity=False, width=32),
+    st.sampled_from([0.0, -0.0, 1e-45, 3.4e38, -3.4e38]),
+)
+special = st.sampled_from([float("nan"), float("inf"), float("-inf")])
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    plan=st.lists(coordinates, min_size=6, max_size=6),
+    humans=st.lists(coordinates, min_size=12, max_size=12),
+    kept=st.lists(st.booleans(), min_size=6, max_size=6),
+    radius_sum=st.floats(0, 100),
+    epsilon=st.floats(1e-6, 10),
+    poison=st.one_of(st.none(), st.tuples(st.sampled_from(["plan", "humans"]), st.integers(0, 11), special)),
+)
+def test_finite_inputs_give_finite_costs_and_non_finite_ones_raise(plan, humans, kept, radius_sum, epsilon, poison):
+    plan = torch.tensor(plan, dtype=torch.float32).view(1, 3, 2)
+    humans = torch.tensor(humans, dtype=torch.float32).view(1, 2, 3, 2)
+    mask = torch.tensor(kept).view(1, 2, 3)
+    if poison is not None:
+        which, index, value = poison
+        target = plan if which == "plan" else humans
+        target.view(-1)[index % target.numel()] = value
+        kept_step = which == "plan" or bool(mask.view(-1)[(index % humans.numel()) // 2])
+        if kept_step:
+            with pytest.raises(ValueError, match="non-finite"):
+                chomp_cost(plan, humans, mask=mask, radius_sum=radius_sum, epsilon=epsilon)
+            return
+    cost = chomp_cost(plan, humans, mask=mask, radius_sum=radius_sum, epsilon=epsilon)
+    assert torch.isfinite(cost).all() and (cost >= 0).all()
+    unmasked = chomp_cost(plan, humans.nan_to_num(), radius_sum=radius_sum, epsilon=epsilon)
+    assert torch.isfinite(unmasked).all()
 
 
 @settings(max_examples=40, deadline=None)

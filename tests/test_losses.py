@@ -1,14 +1,26 @@
-"""The four losses: values against hand-built references, where gradients go, keys, and a game
-played with foreign TorchRL modules whose keys are renamed through ``set_keys``."""
+"""The four losses: values against hand-built references, where gradients go, keys, reductions,
+input checks, and a game played with foreign TorchRL modules whose keys are renamed through
+``set_keys`` (as the README's example does, which runs here as written)."""
 from __future__ import annotations
+
+import importlib
+import inspect
+import math
+import pkgutil
+import re
 
 import pytest
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
+from conftest import ROOT
 from torch import nn
+from torchrl.objectives import LossModule
 
+import gtfp.keys
+import gtfp.objectives
+import gtfp.trainers
 from gtfp.keys import (
     HUMANS_FORECAST,
     HUMANS_FORECAST_SCALE,
@@ -17,6 +29,7 @@ from gtfp.keys import (
     HUMANS_HISTORY,
     HUMANS_HISTORY_MASK,
     ROBOT_FUTURE,
+    ROBOT_FUTURE_MASK,
     ROBOT_GOAL,
     ROBOT_HISTORY,
     ROBOT_PLAN,
@@ -224,9 +237,8 @@ def test_safe_planner_value_and_gradients(nets):
 def test_in_keys_set_keys_and_select_out_keys(nets):
     forecaster, planner = nets
     adv = AdvForecasterLoss(forecaster, planner)
-    expected = {ROBOT_HISTORY, ROBOT_GOAL, ROBOT_FUTURE, HUMANS_HISTORY, HUMANS_HISTORY_MASK}
-    expected |= {HUMANS_FUTURE, HUMANS_FUTURE_MASK}
-    assert set(adv.in_keys) == expected  # the forecast / plan are produced inside, not inputs
+    expected = {ROBOT_HISTORY, ROBOT_GOAL, ROBOT_FUTURE, HUMANS_HISTORY, HUMANS_HISTORY_MASK, HUMANS_FUTURE}
+    assert set(adv.in_keys) == expected  # the forecast / plan are produced inside, the masks are optional
     assert set(SafePlannerLoss(planner, forecaster).in_keys) == expected - {HUMANS_FUTURE}
     assert set(SafePlannerLoss(planner).in_keys) == expected - {HUMANS_FUTURE} | {HUMANS_FORECAST}
     adv.set_keys(robot_future=("robot", "demo"))
@@ -290,6 +302,178 @@ def test_invalid_configurations_are_rejected(nets):
         MLEForecasterLoss(forecaster, loss="l2")
     with pytest.raises(TypeError, match="planner must be a TensorDictModule"):
         SafePlannerLoss(nn.Linear(2, 2))
+    for bad in ({"radius_sum": math.nan}, {"epsilon": math.nan}, {"epsilon": math.inf}, {"cost_coeff": math.inf}):
+        with pytest.raises(ValueError, match=f"{next(iter(bad))} must be finite"):
+            AdvForecasterLoss(forecaster, planner, **bad)
+    with pytest.raises(ValueError, match="reduction must be one of"):
+        NominalPlannerLoss(planner, reduction="max")
+
+
+def _every_loss(forecaster, planner, **kwargs):
+    return [MLEForecasterLoss(forecaster, **kwargs), MLEForecasterLoss(forecaster, loss="nll", **kwargs),
+            NominalPlannerLoss(planner, forecaster, **kwargs), AdvForecasterLoss(forecaster, planner, **kwargs),
+            AdvForecasterLoss(forecaster, planner, mle_loss="ade", **kwargs), SafePlannerLoss(planner, forecaster, **kwargs)]
+
+
+def _loss_key(loss):
+    return next(k for k in loss.out_keys if k.startswith("loss_"))
+
+
+def test_reduction_none_gives_each_window_alone_and_sum_their_sum(nets):
+    forecaster, planner = nets
+    td = crossing(batch=(6,))
+    for mean, none, total in zip(_every_loss(forecaster, planner), _every_loss(forecaster, planner, reduction="none"),
+                                 _every_loss(forecaster, planner, reduction="sum")):
+        per_window, summed = none(td.reshape(2, 3)), total(td)
+        for key in mean.out_keys:
+            alone = torch.stack([mean(td[i : i + 1])[key] for i in range(6)])
+            assert per_window[key].shape == (2, 3)
+            torch.testing.assert_close(per_window[key].reshape(6), alone)
+            torch.testing.assert_close(summed[key], alone.sum())
+        assert per_window[_loss_key(none)].requires_grad
+    # "mean" pools the likelihood over valid entries, so windows with more valid steps weigh more;
+    # without masks it is the mean of the per-window values.
+    td[HUMANS_FUTURE] = td[HUMANS_FUTURE].nan_to_num()
+    bare = td.exclude(HUMANS_FUTURE_MASK)
+    adv, adv_none = AdvForecasterLoss(forecaster, planner), AdvForecasterLoss(forecaster, planner, reduction="none")
+    torch.testing.assert_close(adv(bare)["mse"], adv_none(bare)["mse"].mean())
+    assert not torch.allclose(adv(td)["mse"], adv_none(td)["mse"].mean())
+
+
+def test_absent_masks_mean_every_step_exists(nets):
+    forecaster, planner = nets
+    td = crossing()
+    td[HUMANS_FUTURE] = td[HUMANS_FUTURE].nan_to_num()
+    full = td.clone()
+    full[HUMANS_FUTURE_MASK] = torch.ones_like(td[HUMANS_FUTURE_MASK])
+    bare = td.exclude(HUMANS_FUTURE_MASK)
+    for loss in _every_loss(forecaster, planner):
+        assert HUMANS_FUTURE_MASK not in loss.in_keys
+        torch.testing.assert_close(loss(bare), loss(full))
+    adv = AdvForecasterLoss(forecaster, planner)
+    assert not torch.allclose(adv(td)["cost_plan"], adv(full)["cost_plan"])  # ... and a present mask counts
+
+
+def test_robot_future_mask_is_read_only_once_its_key_is_set(nets):
+    forecaster, planner = nets
+    td = crossing()
+    robot_mask = torch.ones(8, 8, dtype=torch.bool)
+    robot_mask[:3, 5:] = False  # three windows whose episode ends after 5 steps
+    td[ROBOT_FUTURE_MASK] = robot_mask
+    padded = td.clone()
+    padded[ROBOT_FUTURE] = torch.where(robot_mask.unsqueeze(-1), td[ROBOT_FUTURE], torch.nan)
+    with torch.no_grad():
+        out = planner(forecaster(td.clone()))
+    plan, forecast, demo = out[ROBOT_PLAN], out[HUMANS_FORECAST], td[ROBOT_FUTURE]
+    steps = td[HUMANS_FUTURE_MASK] & robot_mask.unsqueeze(-2)
+    for loss in (NominalPlannerLoss(planner, forecaster), SafePlannerLoss(planner, forecaster)):
+        default = loss(td)
+        torch.testing.assert_close(default, loss(td.exclude(ROBOT_FUTURE_MASK)))  # not read by default
+        with pytest.raises(ValueError, match=r"\('robot', 'future'\) has non-finite values"):
+            loss(padded)
+        loss.set_keys(robot_future_mask=ROBOT_FUTURE_MASK)
+        masked = loss(padded)
+        mse = masked["loss_planner"] if isinstance(loss, NominalPlannerLoss) else masked["mse"]
+        torch.testing.assert_close(mse, (plan - demo).pow(2)[robot_mask].mean())
+        torch.testing.assert_close(masked["ade"], (plan - demo).norm(dim=-1)[robot_mask].mean())
+        if isinstance(loss, SafePlannerLoss):  # a step is scored where both the human and the robot step exist
+            torch.testing.assert_close(masked["cost_demo"], chomp_cost(demo, forecast, mask=steps).mean())
+            torch.testing.assert_close(masked["cost_plan"], chomp_cost(plan, forecast, mask=steps).mean())
+        masked["loss_planner"].backward()
+        assert all(torch.isfinite(g).all() for g in grads(planner))
+        torch.testing.assert_close(loss(td.exclude(ROBOT_FUTURE_MASK)), default)  # absent: every step counts
+        planner.zero_grad(set_to_none=True)
+    adv = AdvForecasterLoss(forecaster, planner)  # the adversary's costs: the same steps as the planner's
+    with pytest.raises(ValueError, match=r"\('robot', 'future'\) has non-finite values"):
+        adv(padded)
+    adv.set_keys(robot_future_mask=ROBOT_FUTURE_MASK)
+    torch.testing.assert_close(adv(padded)["cost_demo"], chomp_cost(demo, forecast, mask=steps).mean())
+    torch.testing.assert_close(adv(padded)["cost_plan"], chomp_cost(plan, forecast, mask=steps).mean())
+
+
+def _fixed_planner(horizon):
+    """A parameter-free planner reading the forecasts but standing still for ``horizon`` steps whatever they are."""
+    return TensorDictModule(lambda h, f: h[..., -1:, :].expand(*h.shape[:-2], horizon, 2).clone(),
+                            in_keys=[ROBOT_HISTORY, HUMANS_FORECAST], out_keys=[ROBOT_PLAN])
+
+
+def test_shape_errors_name_the_key_and_what_it_should_match(nets):
+    forecaster, planner = nets
+    td = crossing()  # batch 8, 4 humans, Tf = 8
+
+    def broken(key, value):
+        bad = td.clone()
+        bad.set(key, value)
+        return bad
+
+    plan_shape = r"expected \[8, 8, 2\] \(the plan's \[\*B, Tf, 2\]\)"
+    cases = [
+        (AdvForecasterLoss(forecaster, planner), broken(ROBOT_FUTURE, torch.zeros(8, 7, 2)),
+         r"AdvForecasterLoss: \('robot', 'future'\) has shape \[8, 7, 2\], " + plan_shape),
+        (SafePlannerLoss(planner, forecaster), broken(ROBOT_FUTURE, torch.zeros(8, 7, 2)),
+         r"\('robot', 'future'\) has shape \[8, 7, 2\], " + plan_shape),
+        (NominalPlannerLoss(planner, forecaster), broken(ROBOT_FUTURE, torch.zeros(8, 8, 3)),
+         r"\('robot', 'future'\) has shape \[8, 8, 3\], " + plan_shape),
+        (MLEForecasterLoss(forecaster), broken(HUMANS_FUTURE, torch.zeros(8, 4, 7, 2)),
+         r"\('humans', 'future'\) has shape \[8, 4, 7, 2\], expected \[8, 4, 8, 2\]"),
+        (AdvForecasterLoss(forecaster, planner), broken(HUMANS_FUTURE_MASK, torch.ones(8, 4, 7, dtype=torch.bool)),
+         r"\('humans', 'future_mask'\) has shape \[8, 4, 7\], expected \[8, 4, 8\]"),
+        (SafePlannerLoss(planner, forecaster), broken(HUMANS_FUTURE_MASK, torch.ones(8, 4, 8)),
+         r"\('humans', 'future_mask'\) has dtype torch.float32, expected torch.bool"),
+        (AdvForecasterLoss(forecaster, _fixed_planner(7)), td,
+         r"\('robot', 'plan'\) has shape \[8, 7, 2\], expected \[8, 8, 2\] \(the forecast's"),
+        (SafePlannerLoss(_fixed_planner(8)), broken(HUMANS_FORECAST, torch.zeros(8, 8, 2)),  # the human axis forgotten
+         r"\('humans', 'forecast'\) has shape \[8, 8, 2\], expected \[8, H, 8, 2\]"),
+    ]
+    for loss, data, message in cases:
+        with pytest.raises(ValueError, match=message):
+            loss(data)
+
+
+def test_non_finite_inputs_raise_naming_the_key(nets):
+    forecaster, planner = nets
+    td = crossing()  # NaN in the masked human futures is fine
+    assert all(torch.isfinite(v) for v in SafePlannerLoss(planner, forecaster)(td).values())
+    bad_goal = td.clone()
+    bad_goal[ROBOT_GOAL][0, 0] = torch.nan
+    with pytest.raises(ValueError, match=r"SafePlannerLoss: \('robot', 'plan'\) has non-finite values"):
+        SafePlannerLoss(planner, forecaster)(bad_goal)
+    bad_demo = td.clone()
+    bad_demo[ROBOT_FUTURE][1, 2, 0] = torch.inf
+    with pytest.raises(ValueError, match=r"AdvForecasterLoss: \('robot', 'future'\) has non-finite values"):
+        AdvForecasterLoss(forecaster, planner)(bad_demo)
+    bad_future = td.clone()
+    bad_future[HUMANS_FUTURE] = td[HUMANS_FUTURE].nan_to_num()
+    bad_future[HUMANS_FUTURE][td[HUMANS_FUTURE_MASK]] = torch.nan  # NaN where the mask keeps it
+    with pytest.raises(ValueError, match=r"\('humans', 'future'\) has non-finite values at steps its mask keeps"):
+        MLEForecasterLoss(forecaster)(bad_future)
+    with_forecast = td.clone()
+    with_forecast[HUMANS_FORECAST] = torch.full((8, 4, 8, 2), torch.nan)
+    with pytest.raises(ValueError, match=r"\('humans', 'forecast'\) has non-finite values at steps its mask keeps"):
+        SafePlannerLoss(_fixed_planner(8))(with_forecast)
+
+
+def test_empty_batch_gives_zero_not_nan(nets):
+    forecaster, planner = nets
+    empty = crossing()[:0]
+    for loss, none in zip(_every_loss(forecaster, planner), _every_loss(forecaster, planner, reduction="none")):
+        out = loss(empty)
+        assert {k: v.item() for k, v in out.items()} == dict.fromkeys(loss.out_keys, 0.0)
+        out[_loss_key(loss)].backward()
+        assert all(v.shape == (0,) for v in none(empty).values())
+
+
+def test_every_loss_module_is_exported_and_every_module_declares_all():
+    packages = (gtfp.objectives, gtfp.trainers)
+    modules = [importlib.import_module(f"{pkg.__name__}.{m.name}") for pkg in packages for m in pkgutil.iter_modules(pkg.__path__)]
+    for module in [*modules, gtfp.keys]:
+        assert all(hasattr(module, name) for name in module.__all__), module.__name__
+    losses = {name for module in modules for name, obj in vars(module).items()
+              if inspect.isclass(obj) and issubclass(obj, LossModule) and obj.__module__ == module.__name__
+              and not module.__name__.rsplit(".", 1)[1].startswith("_") and not name.startswith("_")}
+    assert losses == {"MLEForecasterLoss", "NominalPlannerLoss", "AdvForecasterLoss", "SafePlannerLoss",
+                      "ValueRegressionLoss"}
+    assert losses <= set(gtfp.objectives.__all__)
 
 
 # -- a game played with foreign modules -----------------------------------------------------------
@@ -384,3 +568,43 @@ def test_game_with_foreign_modules_moves_each_player_the_intended_way(objective)
         after = safe(td)
     assert after["cost_plan"] < 0.8 * before["cost_plan"]
     torch.testing.assert_close(after["cost_demo"], before["cost_demo"])  # forecasts untouched by the planner
+
+
+def _readme_loss_example() -> str:
+    text = (ROOT / "README.md").read_text()
+    match = re.search(r"### Using the losses in another TorchRL project\s*```python\n(.*?)```", text, re.S)
+    assert match, "README.md has no python block under 'Using the losses in another TorchRL project'"
+    return match.group(1)
+
+
+def test_readme_loss_example_runs_as_written():
+    """The README's snippet, exec'd on a user's own modules and data with the user's key names."""
+    torch.manual_seed(0)
+    my_forecaster = TensorDictModule(
+        nn.Sequential(nn.Flatten(-2), nn.Linear(TH * 2, TF * 2), nn.Unflatten(-1, (TF, 2))),
+        in_keys=[("agents", "past")], out_keys=[("agents", "pred")])
+    my_planner = TensorDictModule(_EgoPlanner(), in_keys=[("ego", "past"), ("agents", "pred")], out_keys=["my_plan"])
+    data = _foreign_data()
+    valid = torch.rand(data.shape[0], H, TF, generator=torch.Generator().manual_seed(1)) > 0.3
+    batch = TensorDict({
+        ("ego", "past"): data["ego", "past"], ("ego", "expert"): data["ego", "expert"],
+        ("agents", "past"): data["peds", "past"],
+        ("agents", "future"): torch.where(valid.unsqueeze(-1), data["peds", "next"], torch.nan),  # padding
+        ("agents", "valid"): valid,
+    }, batch_size=data.shape)
+    namespace = {"my_forecaster": my_forecaster, "my_planner": my_planner, "batch": batch}
+    exec(compile(_readme_loss_example(), "README.md", "exec"), namespace)
+
+    with torch.no_grad():
+        pred = my_forecaster(batch.clone())["agents", "pred"]
+        plan = my_planner(my_forecaster(batch.clone()))["my_plan"]
+    expert = batch["ego", "expert"]
+
+    def cost(x):
+        return chomp_cost(x, pred, mask=valid).mean()
+
+    adv_out, safe_out = namespace["adv_out"], namespace["safe_out"]
+    assert cost(expert) > 0  # the scene exercises the cost
+    torch.testing.assert_close(adv_out["cost_demo"], cost(expert))
+    torch.testing.assert_close(adv_out["mse"], (pred - data["peds", "next"]).pow(2)[valid].mean())
+    torch.testing.assert_close(safe_out["loss_planner"], F.mse_loss(plan, expert) + 0.1 * (cost(plan) - cost(expert)))

@@ -152,6 +152,43 @@ def test_performance_gap_of_the_demonstrator_is_zero():
     assert shifted["gt_loss"] == pytest.approx(2.0 * 0.125 + 0.1 * shifted["gt_regret"])
 
 
+def _performance_gap_formula(windows, forecaster, planner, cost_coeff, mle_coeff, batch_size):
+    """performance_gap as it was written before it reused SafePlannerLoss (its float64 sums)."""
+    sums = {"gt_cost": 0.0, "gt_regret": 0.0, "mse": 0.0}
+    with torch.no_grad():
+        for chunk in windows.split(batch_size):
+            plan = planner(forecaster(chunk.copy()))[keys.ROBOT_PLAN]
+            demo, future = chunk[keys.ROBOT_FUTURE], chunk[keys.HUMANS_FUTURE]
+            mask = chunk[keys.HUMANS_FUTURE_MASK] & chunk[keys.ROBOT_FUTURE_MASK].unsqueeze(-2)
+            cost_plan, cost_demo = chomp_cost(plan, future, mask=mask), chomp_cost(demo, future, mask=mask)
+            sums["gt_cost"] += cost_plan.double().sum().item()
+            sums["gt_regret"] += (cost_plan - cost_demo).double().sum().item()
+            sums["mse"] += (plan - demo).pow(2).double().mean(dim=(-2, -1)).sum().item()
+    out = {k: v / windows.shape[0] for k, v in sums.items()}
+    out["gt_loss"] = mle_coeff * out["mse"] + cost_coeff * out["gt_regret"]
+    return out
+
+
+def test_performance_gap_is_the_safe_planner_loss_on_the_true_futures():
+    """Costs are bit-identical to the formula it replaced; the per-window MSE is now the loss's float32
+    mean of Tf x 2 squared errors instead of a float64 one (relative error below ~1e-7), so ``mse`` and
+    ``gt_loss`` agree to 1e-6 (windows are still accumulated in float64)."""
+    torch.manual_seed(0)
+    w = _windows()
+    w[keys.HUMANS_FUTURE] = torch.where(w[keys.HUMANS_FUTURE_MASK].unsqueeze(-1), w[keys.HUMANS_FUTURE], torch.nan)
+    w[keys.ROBOT_FUTURE] = w[keys.ROBOT_FUTURE] + 0.3 * torch.randn(W, TF, 2)
+    forecaster, planner = Forecaster(history_len=TH, horizon=TF), Planner(history_len=TH, horizon=TF)
+    planner.eval()  # performance_gap puts them in eval mode; the reference runs them as they are
+    forecaster.eval()
+    for batch_size in (3, 4096):
+        gap = performance_gap(w, forecaster, planner, cost_coeff=0.4, mle_coeff=2.0, batch_size=batch_size)
+        reference = _performance_gap_formula(w, forecaster, planner, 0.4, 2.0, batch_size)
+        assert gap["gt_cost"] > 0 and gap["gt_regret"] != 0
+        assert (gap["gt_cost"], gap["gt_regret"]) == (reference["gt_cost"], reference["gt_regret"])
+        for key in ("mse", "gt_loss"):
+            assert gap[key] == pytest.approx(reference[key], rel=1e-6, abs=0)
+
+
 def test_hazard_ratio_is_the_matrix_o1_and_tracked_by_game_validation():
     w, oracle = _windows(), _oracles()
     result, _ = evaluate_open_loop(w, **oracle)

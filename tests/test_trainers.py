@@ -10,6 +10,7 @@ from hypothesis import given, settings, strategies as st
 from tensordict import TensorDict
 from torch import nn
 from torch.optim.lr_scheduler import ReduceLROnPlateau
+from torchrl.data import LazyMemmapStorage, LazyTensorStorage, RandomSampler, ReplayBuffer, SamplerWithoutReplacement
 from torchrl.objectives import LossModule
 from torchrl.record.loggers import CSVLogger
 
@@ -108,25 +109,35 @@ def fast_plateau(optimizer):
     return ReduceLROnPlateau(optimizer, patience=0, factor=0.5, threshold=0.9)
 
 
-def supervised(run_dir, *, init_seed=1, **kw):
+def supervised(run_dir, *, init_seed=1, train_data=None, val_data=None, **kw):
     torch.manual_seed(init_seed)
     forecaster = Forecaster()
     kw = {"epochs": 5, "batch_size": BATCH, "lr": 1e-2, "scheduler": fast_plateau, "selection_metric": "ade",
           "progress_bar": False, "seed": 7, **kw}
-    trainer = SupervisedTrainer(MLELoss(forecaster), forecaster, train_data=make_windows(N_TRAIN, 0),
-                                val_data=make_windows(N_VAL, 1), run_dir=run_dir, **kw)
+    trainer = SupervisedTrainer(MLELoss(forecaster), forecaster,
+                                train_data=make_windows(N_TRAIN, 0) if train_data is None else train_data,
+                                val_data=make_windows(N_VAL, 1) if val_data is None else val_data, run_dir=run_dir, **kw)
     return trainer, [forecaster]
 
 
-def game(run_dir, *, init_seed=1, **kw):
+def game(run_dir, *, init_seed=1, train_data=None, **kw):
     torch.manual_seed(init_seed)
     forecaster, planner = Forecaster(), Planner()
     kw = {"epochs": 5, "batch_size": BATCH, "lr": 1e-2, "scheduler": fast_plateau, "progress_bar": False,
           "seed": 7, **kw}
     trainer = GameTrainer(GameLoss(forecaster, planner, "forecaster"), GameLoss(forecaster, planner, "planner"),
-                          forecaster_params=forecaster, planner_params=planner, train_data=make_windows(N_TRAIN, 0),
+                          forecaster_params=forecaster, planner_params=planner,
+                          train_data=make_windows(N_TRAIN, 0) if train_data is None else train_data,
                           val_data=make_windows(N_VAL, 1), run_dir=run_dir, **kw)
     return trainer, [forecaster, planner]
+
+
+def buffer_of(windows, storage=None, batch_size=BATCH, **sampler):
+    """The windows in a torchrl replay buffer iterated as epochs, each window tagged with its id."""
+    rb = ReplayBuffer(storage=storage or LazyTensorStorage(1000), sampler=SamplerWithoutReplacement(**sampler),
+                      batch_size=batch_size)
+    rb.extend(windows.clone().set("id", torch.arange(windows.shape[0])))
+    return rb
 
 
 def params_of(modules):
@@ -299,9 +310,16 @@ def test_invalid_configurations_are_rejected(tmp_path):
         GameTrainer(adv, safe, forecaster_params=f, planner_params=[*p.parameters(), f.net[0].weight], **common)
     with pytest.raises(ValueError, match="not parameters of GameLoss"):
         GameTrainer(adv, safe, forecaster_params=Forecaster(), planner_params=p, **common)
-    with pytest.raises(ValueError, match="train_data must have one non-empty batch dim"):
-        GameTrainer(adv, safe, forecaster_params=f, planner_params=p,
-                    **{**common, "train_data": data.reshape(4, 5)})
+    with pytest.raises(ValueError, match="train_data must have at least one batch dim and some windows"):
+        GameTrainer(adv, safe, forecaster_params=f, planner_params=p, **{**common, "train_data": data[:0]})
+    rb = ReplayBuffer(storage=LazyTensorStorage(100), sampler=RandomSampler(), batch_size=20)
+    rb.extend(data)
+    with pytest.raises(TypeError, match="needs a SamplerWithoutReplacement"):
+        SupervisedTrainer(MLELoss(f), f, **{**common, "train_data": rb, "batch_size": 20})
+    with pytest.raises(ValueError, match="samples batch_size=16 but the trainer has batch_size=128"):
+        SupervisedTrainer(MLELoss(f), f, **{**common, "train_data": buffer_of(data)})
+    with pytest.raises(ValueError, match="sampler has drop_last=True but the trainer has drop_last=False"):
+        SupervisedTrainer(MLELoss(f), f, **{**common, "train_data": buffer_of(data, drop_last=True), "batch_size": BATCH})
     with pytest.raises(ValueError, match="cannot infer loss_key"):
         SupervisedTrainer(GameLoss(f, p, "planner"), p, **common)
 
@@ -325,3 +343,46 @@ def test_save_atomic_leaves_previous_file_intact_on_failure(tmp_path):
         save_atomic({"w": lambda: None}, path)
     assert torch.equal(load_checkpoint(path)["w"], torch.arange(3))
     assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]
+
+
+def test_windows_with_more_batch_dims_are_flattened(tmp_path):
+    flat, (f1,) = supervised(tmp_path / "flat", epochs=2)
+    nested, (f2,) = supervised(tmp_path / "nested", epochs=2, train_data=make_windows(N_TRAIN, 0).reshape(9, 10),
+                               val_data=make_windows(N_VAL, 1).reshape(4, 2, 5))
+    assert without_timing(flat.fit()) == without_timing(nested.fit())
+    assert all(torch.equal(a, b) for a, b in zip(params_of([f1]), params_of([f2])))
+
+
+@pytest.mark.parametrize("make", [supervised, game], ids=["supervised", "game"])
+def test_replay_buffer_epochs_visit_every_window_once_and_resume_bitwise(tmp_path, make):
+    windows = make_windows(N_TRAIN, 0)
+    full, modules = make(tmp_path / "full", train_data=buffer_of(windows, LazyMemmapStorage(1000, scratch_dir=tmp_path / "rb")))
+    seen: dict[int, list] = {}
+    full.register_op("batch", lambda batch: seen.setdefault(full.epoch + 1, []).append(batch["id"]))
+    full_history = full.fit()
+    assert all(torch.equal(torch.cat(ids).sort().values, torch.arange(N_TRAIN)) for ids in seen.values())
+    assert len(seen) == 5 and len(seen[1]) == STEPS_PER_EPOCH
+    assert not torch.equal(torch.cat(seen[1]), torch.cat(seen[2]))  # a fresh order every epoch
+
+    first, _ = make(tmp_path / "cut", train_data=buffer_of(windows))
+    first.register_op("post_epoch", lambda epoch, record: epoch == 2 and first.request_stop())
+    first.fit()
+    torch.rand(1000)  # disturb the global RNG, from which the buffer draws its order
+    with pytest.raises(ValueError, match="holds 40 windows but held 90 at that checkpoint"):
+        make(tmp_path / "cut", train_data=buffer_of(windows[:40]), resume=True)
+    resumed, resumed_modules = make(tmp_path / "cut", init_seed=99, resume=True, train_data=buffer_of(windows))
+    assert without_timing(resumed.fit()) == without_timing(full_history)
+    assert all(torch.equal(a, b) for a, b in zip(params_of(resumed_modules), params_of(modules)))
+
+
+def test_a_growing_replay_buffer_trains_on_everything_it_holds(tmp_path):
+    rb = buffer_of(make_windows(N_TRAIN, 0))
+    trainer, _ = supervised(tmp_path, epochs=1, train_data=rb)
+    sizes = []
+    trainer.register_op("batch", lambda batch: sizes.append(batch.shape[0]))
+    trainer.fit()
+    rb.extend(make_windows(30, 5).set("id", torch.arange(N_TRAIN, N_TRAIN + 30)))  # a DAgger round's new windows
+    trainer.epochs = 2
+    history = trainer.fit()
+    assert sum(sizes[:STEPS_PER_EPOCH]) == N_TRAIN and sum(sizes[STEPS_PER_EPOCH:]) == N_TRAIN + 30
+    assert [row["epoch"] for row in history] == [0, 1, 2]

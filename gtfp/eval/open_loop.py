@@ -34,7 +34,7 @@ from typing import Iterator, Mapping
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 
@@ -52,6 +52,7 @@ from gtfp.keys import (
 from gtfp.modules.constant_velocity import constant_velocity_forecast
 from gtfp.objectives.chomp import chomp_cost, collisions
 from gtfp.objectives.errors import ade, fde
+from gtfp.objectives.game import SafePlannerLoss
 
 __all__ = [
     "FORECASTS",
@@ -275,10 +276,12 @@ def performance_gap(
     """The planner (fed ``forecaster``) against the demonstrator on what the humans really did (paper Eq. 1).
 
     The game's losses score plans against forecasts, which move as the forecaster trains, so their
-    values are not comparable across epochs; this is, so it can select a game epoch on val. Means
-    over ``windows``: ``gt_cost`` = C(plan, y), ``gt_regret`` = C(plan, y) - C(xi*, y), ``mse`` =
-    MSE(plan, xi*), and ``gt_loss = mle_coeff * mse + cost_coeff * gt_regret``: the Safe-Planner
-    loss with the true futures y in place of the forecasts.
+    values are not comparable across epochs; this is, so it can select a game epoch on val. It is
+    the :class:`~gtfp.objectives.SafePlannerLoss` with the true futures y in place of the forecasts
+    (per window, ``reduction="none"``), the step mask of the evaluation matrix on both costs, and
+    means over ``windows`` accumulated in float64: ``gt_cost`` = C(plan, y), ``gt_regret`` =
+    C(plan, y) - C(xi*, y), ``mse`` = MSE(plan, xi*) and ``gt_loss = mle_coeff * mse + cost_coeff *
+    gt_regret``, the mean of the loss itself.
 
     >>> from gtfp.modules.forecaster import Forecaster
     >>> from gtfp.modules.planner import Planner
@@ -292,20 +295,20 @@ def performance_gap(
     """
     _check_module(forecaster, "forecaster")
     _check_module(planner, "planner")
-    sums = {"gt_cost": 0.0, "gt_regret": 0.0, "mse": 0.0}
+    loss = SafePlannerLoss(TensorDictSequential(forecaster, planner), cost_coeff=cost_coeff, mle_coeff=mle_coeff,
+                           radius_sum=radius_sum, epsilon=epsilon, reduction="none")
+    loss.set_keys(forecast=HUMANS_FUTURE, plan=plan_key)
+    sums = {"gt_cost": 0.0, "gt_regret": 0.0, "mse": 0.0, "gt_loss": 0.0}
     with _eval_mode(forecaster, planner):
         for chunk in windows.split(batch_size):
-            plan = planner(forecaster(chunk.copy())).get(plan_key)
-            demo, future = chunk.get(ROBOT_FUTURE), chunk.get(HUMANS_FUTURE)
-            mask = _step_mask(chunk, HUMANS_FUTURE_MASK, robot_mask_key)
-            cost_plan = chomp_cost(plan, future, mask=mask, radius_sum=radius_sum, epsilon=epsilon)
-            cost_demo = chomp_cost(demo, future, mask=mask, radius_sum=radius_sum, epsilon=epsilon)
+            chunk = chunk.copy().set(HUMANS_FUTURE_MASK, _step_mask(chunk, HUMANS_FUTURE_MASK, robot_mask_key))
+            per_window = loss(chunk)
+            cost_plan, cost_demo = per_window.get("cost_plan"), per_window.get("cost_demo")
             sums["gt_cost"] += cost_plan.double().sum().item()
             sums["gt_regret"] += (cost_plan - cost_demo).double().sum().item()
-            sums["mse"] += (plan - demo).pow(2).double().mean(dim=(-2, -1)).sum().item()
-    out = {k: v / windows.shape[0] for k, v in sums.items()}
-    out["gt_loss"] = mle_coeff * out["mse"] + cost_coeff * out["gt_regret"]
-    return out
+            sums["mse"] += per_window.get("mse").double().sum().item()
+            sums["gt_loss"] += per_window.get("loss_planner").double().sum().item()
+    return {k: v / windows.shape[0] for k, v in sums.items()}
 
 
 @torch.no_grad()

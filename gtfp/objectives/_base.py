@@ -3,27 +3,47 @@
 Each loss holds its networks functionally (``convert_to_functional``, as in DDPG) so it can run
 a network either with its trainable parameters or with detached ones; two losses built on the
 same modules share the very same ``Parameter`` objects. ``in_keys`` are the networks' inputs
-plus the targets the loss reads, minus whatever a network of the loss writes itself.
+plus the targets the loss reads, minus whatever a network of the loss writes itself; masks are
+optional (an absent mask means every step exists), so they are not ``in_keys``. The reductions
+are described in :mod:`gtfp.objectives`.
 """
 from __future__ import annotations
 
+from typing import Sequence
+
 import torch
-from tensordict import TensorDictBase
+import torch.nn.functional as F
+from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.common import LossModule
 
+from gtfp.objectives.errors import masked_mse
+
+__all__ = ["REDUCTIONS", "ForecastPlanLoss"]
+
+REDUCTIONS = ("mean", "sum", "none")
+"""The ``reduction=`` values of every gtfp loss."""
+
 
 class ForecastPlanLoss(LossModule):
-    """Base of the gtfp losses: cached ``in_keys``, functional runs and clear key errors."""
+    """Base of the gtfp losses: cached ``in_keys``, functional runs, reductions and clear input errors."""
 
-    def __init__(self) -> None:
+    # convert_to_functional warns unless these are annotated too; no target parameters are created.
+    target_forecaster_params: TensorDictParams
+    target_planner_params: TensorDictParams
+
+    def __init__(self, reduction: str | None = None) -> None:
         super().__init__()
+        reduction = "mean" if reduction is None else reduction
+        if reduction not in REDUCTIONS:
+            raise ValueError(f"{type(self).__name__}: reduction must be one of {REDUCTIONS}, got {reduction!r}")
+        self.reduction = reduction
         self._in_keys = None
 
     # -- keys -------------------------------------------------------------------------------
     def _read_keys(self) -> list[NestedKey]:
-        """Keys this loss reads itself (targets, masks), beyond its networks' inputs."""
+        """Keys this loss needs itself (targets), beyond its networks' inputs."""
         raise NotImplementedError
 
     def _loss_networks(self) -> list[TensorDictModuleBase]:
@@ -100,3 +120,80 @@ class ForecastPlanLoss(LossModule):
             tensordict = self._run("forecaster", tensordict, trainable=False)
         self._output(tensordict, "forecast", "forecaster")
         return tensordict
+
+    # -- input checks -----------------------------------------------------------------------
+    def _fail(self, field: str, problem: str) -> ValueError:
+        return ValueError(f"{type(self).__name__}: {unravel_key(getattr(self.tensor_keys, field))!r} {problem}")
+
+    def _check_shape(self, value: torch.Tensor, field: str, expected: Sequence[int | str], what: str) -> None:
+        """``value`` must have shape ``expected``, whose ``str`` entries (e.g. ``"H"``) match any size."""
+        shape = list(value.shape)
+        if len(shape) != len(expected) or any(isinstance(e, int) and s != e for s, e in zip(shape, expected)):
+            shown = ", ".join(str(e) for e in expected)
+            raise self._fail(field, f"has shape {shape}, expected [{shown}] ({what})")
+
+    def _check_trajectories(self, value: torch.Tensor, field: str, *, humans: bool) -> None:
+        """The tensor the others are checked against: ``[*B, H, Tf, 2]`` (``humans``) or ``[*B, Tf, 2]``."""
+        if value.ndim < (3 if humans else 2) or value.shape[-1] != 2:
+            raise self._fail(field, f"has shape {list(value.shape)}, expected [*B, {'H, ' if humans else ''}Tf, 2]")
+
+    def _optional_mask(self, tensordict: TensorDictBase, field: str, expected: Sequence[int], what: str):
+        """The bool mask at ``tensor_keys.<field>``, or None when the loss has no such key, it is
+        unset (``None``) or the input lacks it."""
+        key = getattr(self.tensor_keys, field, None)
+        mask = None if key is None else tensordict.get(key, None)
+        if mask is not None:
+            if mask.dtype != torch.bool:
+                raise self._fail(field, f"has dtype {mask.dtype}, expected torch.bool")
+            self._check_shape(mask, field, expected, what)
+        return mask
+
+    def _check_finite(self, value: torch.Tensor, field: str, mask: torch.Tensor | None = None) -> None:
+        """Every value of ``value [..., 2]`` the ``mask [...]`` keeps (all without one) must be finite."""
+        finite = torch.isfinite(value).all(-1)
+        if not bool((finite if mask is None else finite | ~mask).all()):
+            where = " at steps its mask keeps" if mask is not None else ""
+            raise self._fail(field, f"has non-finite values{where}")
+
+    def _forecast_targets(self, td: TensorDictBase, forecast: torch.Tensor):
+        """``(human_future, human_future_mask or None)``, checked against the ``forecast [*B, H, Tf, 2]``."""
+        self._check_trajectories(forecast, "forecast", humans=True)
+        future = td.get(self.tensor_keys.human_future)
+        self._check_shape(future, "human_future", forecast.shape, "the forecast's [*B, H, Tf, 2]")
+        mask = self._optional_mask(td, "human_future_mask", forecast.shape[:-1], "the forecast's [*B, H, Tf]")
+        self._check_finite(forecast, "forecast", mask)
+        self._check_finite(future, "human_future", mask)
+        return future, mask
+
+    def _plan_targets(self, td: TensorDictBase, plan: torch.Tensor):
+        """``(robot_future, robot_future_mask or None)``, checked against the ``plan [*B, Tf, 2]``."""
+        self._check_trajectories(plan, "plan", humans=False)
+        demo = td.get(self.tensor_keys.robot_future)
+        self._check_shape(demo, "robot_future", plan.shape, "the plan's [*B, Tf, 2]")
+        robot_mask = self._optional_mask(td, "robot_future_mask", plan.shape[:-1], "the plan's [*B, Tf]")
+        self._check_finite(plan, "plan")
+        self._check_finite(demo, "robot_future", robot_mask)
+        return demo, robot_mask
+
+    def _imitation(self, plan: torch.Tensor, demo: torch.Tensor, robot_mask: torch.Tensor | None) -> torch.Tensor:
+        """MSE of the plan to the demonstration over the existing robot steps, reduced."""
+        if self.reduction == "mean" and robot_mask is None:
+            return F.mse_loss(plan, demo) if plan.numel() else (plan - demo).pow(2).sum()
+        return self._total(masked_mse(plan, demo, robot_mask, batch_dims=self._sample_dims(plan.ndim - 2)))
+
+    # -- reductions -------------------------------------------------------------------------
+    def _sample_dims(self, batch_ndim: int) -> int | None:
+        """``batch_dims`` for :mod:`gtfp.objectives.errors`: None (pooled) under ``"mean"``."""
+        return None if self.reduction == "mean" else batch_ndim
+
+    def _total(self, value: torch.Tensor) -> torch.Tensor:
+        """A term computed with :meth:`_sample_dims`, reduced: per-sample values summed under ``"sum"``."""
+        return value.sum() if self.reduction == "sum" else value
+
+    def _reduce(self, per_sample: torch.Tensor) -> torch.Tensor:
+        """Per-sample values ``[*B]`` reduced; the mean of no sample is 0, not NaN."""
+        if self.reduction == "none":
+            return per_sample
+        if self.reduction == "sum" or per_sample.numel() == 0:
+            return per_sample.sum()
+        return per_sample.mean()

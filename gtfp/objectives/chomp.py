@@ -8,6 +8,8 @@ with any number of pedestrians.
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
 from gtfp.geometry import step_collisions
@@ -16,18 +18,34 @@ __all__ = ["chomp_penalty", "chomp_cost", "collisions"]
 
 
 def _check(plan: torch.Tensor, forecasts: torch.Tensor, mask: torch.Tensor | None) -> None:
+    """Shapes: ``plan [*B, T, 2]``, ``forecasts [*B, H, T, 2]`` with the same ``*B`` (no broadcasting:
+    forecasts missing their human axis would otherwise broadcast against the plan's batch), ``mask
+    [*B, H, T]`` bool; then finiteness of every value the mask keeps."""
     if plan.ndim < 2 or plan.shape[-1] != 2:
-        raise ValueError(f"plan must be [*batch, T, 2], got shape {tuple(plan.shape)}")
-    if forecasts.ndim < 3 or forecasts.shape[-1] != 2:
-        raise ValueError(f"forecasts must be [*batch, H, T, 2], got shape {tuple(forecasts.shape)}")
+        raise ValueError(f"plan must be [*B, T, 2], got shape {list(plan.shape)}")
+    if forecasts.ndim != plan.ndim + 1 or forecasts.shape[-1] != 2 or forecasts.shape[:-3] != plan.shape[:-2]:
+        raise ValueError(
+            f"forecasts must be [*B, H, T, 2] with the plan's *B = {list(plan.shape[:-2])}, got shape "
+            f"{list(forecasts.shape)} for a plan of shape {list(plan.shape)}"
+        )
     if forecasts.shape[-2] != plan.shape[-2]:
+        raise ValueError(f"plan has T={plan.shape[-2]} steps but forecasts have T={forecasts.shape[-2]}")
+    if mask is not None and (mask.shape != forecasts.shape[:-1] or mask.dtype != torch.bool):
         raise ValueError(
-            f"plan has T={plan.shape[-2]} steps but forecasts have T={forecasts.shape[-2]}"
+            f"mask must be bool [*B, H, T] = {list(forecasts.shape[:-1])}, got {mask.dtype} {list(mask.shape)}"
         )
-    if mask is not None and mask.shape != forecasts.shape[:-1]:
-        raise ValueError(
-            f"mask must be [*batch, H, T] = {tuple(forecasts.shape[:-1])}, got {tuple(mask.shape)}"
-        )
+    if not bool(torch.isfinite(plan).all()):
+        raise ValueError("plan has non-finite values")
+    finite = torch.isfinite(forecasts).all(-1)
+    if not bool((finite if mask is None else finite | ~mask).all()):
+        raise ValueError("forecasts have non-finite values at steps the mask keeps")
+
+
+def _check_parameters(radius_sum: float, epsilon: float) -> None:
+    if not (math.isfinite(radius_sum) and radius_sum >= 0):
+        raise ValueError(f"radius_sum must be finite and >= 0, got {radius_sum}")
+    if not (math.isfinite(epsilon) and epsilon > 0):
+        raise ValueError(f"epsilon must be finite and > 0, got {epsilon}")
 
 
 def _safe_norm(x: torch.Tensor) -> torch.Tensor:
@@ -46,8 +64,8 @@ def chomp_penalty(d: torch.Tensor, epsilon: float = 0.2) -> torch.Tensor:
     >>> chomp_penalty(torch.tensor([-0.1, 0.0, 0.1, 0.3]), epsilon=0.2)
     tensor([0.2000, 0.1000, 0.0250, 0.0000])
     """
-    if epsilon <= 0:
-        raise ValueError(f"epsilon must be > 0, got {epsilon}")
+    if not (math.isfinite(epsilon) and epsilon > 0):
+        raise ValueError(f"epsilon must be finite and > 0, got {epsilon}")
     inside = -d + 0.5 * epsilon
     margin = (d - epsilon).pow(2) / (2.0 * epsilon)
     return torch.where(d < 0, inside, torch.where(d < epsilon, margin, torch.zeros_like(d)))
@@ -64,15 +82,21 @@ def chomp_cost(
     """Per-sample CHOMP cost ``max_h sum_t c(||plan_t - forecast_{h,t}|| - radius_sum)``.
 
     Args:
-        plan: ``[*batch, T, 2]`` robot positions.
-        forecasts: ``[*batch, H, T, 2]`` human positions (batch dims broadcast against ``plan``'s).
-        mask: ``[*batch, H, T]``, True where the human step exists; masked steps add nothing and a
-            fully masked human costs 0 (costs are >= 0, so it never wins the max).
+        plan: ``[*batch, T, 2]`` robot positions, finite.
+        forecasts: ``[*batch, H, T, 2]`` human positions with exactly the plan's batch dims (no
+            broadcasting), finite wherever ``mask`` keeps them.
+        mask: ``[*batch, H, T]`` bool, True where the human step exists; masked steps add nothing,
+            whatever they hold (NaN included, in value and gradient), and a fully masked human
+            costs 0 (costs are >= 0, so it never wins the max).
         radius_sum: robot radius + human radius (m): the clearance is measured from here.
         epsilon: width of the quadratic margin (m).
 
     Returns:
         ``[*batch]`` costs; 0 when there are no humans.
+
+    Raises:
+        ValueError: on mismatched shapes, a non-finite plan or kept forecast step, or a
+            non-finite / out-of-range ``radius_sum`` or ``epsilon``.
 
     >>> plan = torch.zeros(1, 2, 2)
     >>> humans = torch.tensor([[[[0.5, 0.0], [0.7, 0.0]], [[3.0, 0.0], [3.0, 0.0]]]])
@@ -82,10 +106,11 @@ def chomp_cost(
     tensor([0.0250])
     """
     _check(plan, forecasts, mask)
-    if radius_sum < 0:
-        raise ValueError(f"radius_sum must be >= 0, got {radius_sum}")
-    dist = _safe_norm(plan.unsqueeze(-3) - forecasts)
-    per_step = chomp_penalty(dist - radius_sum, epsilon)
+    _check_parameters(radius_sum, epsilon)
+    diff = plan.unsqueeze(-3) - forecasts
+    if mask is not None:  # select first: a masked step's garbage gets no gradient (nan * 0 is nan)
+        diff = torch.where(mask.unsqueeze(-1), diff, 0.0)
+    per_step = chomp_penalty(_safe_norm(diff) - radius_sum, epsilon)
     if mask is not None:
         per_step = torch.where(mask, per_step, torch.zeros_like(per_step))
     per_human = per_step.sum(-1)
@@ -103,7 +128,7 @@ def collisions(
 ) -> torch.Tensor:
     """``[*batch]`` bool: whether any valid step has centre distance below ``radius_sum``.
 
-    Checked at the discrete steps only, as in the paper's evaluation (no swept check), by
+    Inputs as for :func:`chomp_cost` (same checks). Checked at the discrete steps only, as in the paper's evaluation (no swept check), by
     :func:`gtfp.geometry.step_collisions`.
 
     >>> plan = torch.zeros(2, 1, 2)

@@ -1,8 +1,8 @@
 """The two players of the forecasting / planning game (paper Eq. 5-7, Algorithm 1).
 
-With C the batch-mean CHOMP cost (:func:`~gtfp.objectives.chomp.chomp_cost`, humans' future
-mask applied), y the observed human futures, xi* the demonstrated robot future and pi_psi the
-planner:
+With C the CHOMP cost (:func:`~gtfp.objectives.chomp.chomp_cost`, humans' future mask applied,
+averaged over the batch under the default ``reduction="mean"``), y the observed human futures, xi*
+the demonstrated robot future and pi_psi the planner:
 
 * Adv-Forecaster: ``mle_coeff * MSE(y_hat, y) + cost_coeff * [C(xi*, y_hat) - C(pi_psi(y_hat), y_hat)]``,
   i.e. it maximises the planner's regret against the demonstrator while staying near the data.
@@ -17,10 +17,10 @@ modules (their parameters are shared objects).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
@@ -46,19 +46,30 @@ class _GameLoss(ForecastPlanLoss):
     _schedulable_buffers = frozenset({"cost_coeff", "mle_coeff"})
 
     def _init_game(self, *, cost_coeff: float, mle_coeff: float, radius_sum: float, epsilon: float) -> None:
-        for name, value in (("cost_coeff", cost_coeff), ("mle_coeff", mle_coeff), ("radius_sum", radius_sum)):
-            if not value >= 0:
-                raise ValueError(f"{type(self).__name__}: {name} must be >= 0, got {value!r}")
-        if not epsilon > 0:
-            raise ValueError(f"{type(self).__name__}: epsilon must be > 0, got {epsilon!r}")
+        name = type(self).__name__
+        for what, value in (("cost_coeff", cost_coeff), ("mle_coeff", mle_coeff), ("radius_sum", radius_sum)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name}: {what} must be finite and >= 0, got {value!r}")
+        if not (math.isfinite(epsilon) and epsilon > 0):
+            raise ValueError(f"{name}: epsilon must be finite and > 0, got {epsilon!r}")
         self.register_coeff_buffer("cost_coeff", cost_coeff)
         self.register_coeff_buffer("mle_coeff", mle_coeff)
         self.radius_sum = float(radius_sum)
         self.epsilon = float(epsilon)
 
-    def _cost(self, plan: torch.Tensor, forecast: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """Batch mean of the CHOMP cost of ``plan`` against the existing forecast steps."""
-        return chomp_cost(plan, forecast, mask=mask, radius_sum=self.radius_sum, epsilon=self.epsilon).mean()
+    @staticmethod
+    def _scored_steps(demo: torch.Tensor, robot_mask: torch.Tensor | None, mask: torch.Tensor | None,
+                      forecast: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(demo, cost mask)``: a step is scored where both the human and the robot step exist, and
+        the demonstration's missing steps are selected away (they may hold anything)."""
+        if robot_mask is None:
+            return demo, mask
+        step = robot_mask.unsqueeze(-2).expand(forecast.shape[:-1])
+        return torch.where(robot_mask.unsqueeze(-1), demo, 0.0), step if mask is None else mask & step
+
+    def _cost(self, plan: torch.Tensor, forecast: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """The reduced CHOMP cost of ``plan`` against the existing forecast steps."""
+        return self._reduce(chomp_cost(plan, forecast, mask=mask, radius_sum=self.radius_sum, epsilon=self.epsilon))
 
 
 class AdvForecasterLoss(_GameLoss):
@@ -83,6 +94,7 @@ class AdvForecasterLoss(_GameLoss):
         through_planner: differentiate through pi_psi(y_hat) (default). False treats the plan as data,
             the literal reading of Algorithm 1 where xi_hat^i comes from the round's dataset.
         radius_sum, epsilon: CHOMP clearance offset and margin (m).
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (``[*B]``), see :mod:`gtfp.objectives`.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -116,8 +128,11 @@ class AdvForecasterLoss(_GameLoss):
             plan (NestedKey): where the planner writes its plan ``[*B, Tf, 2]``.
             robot_future (NestedKey): the demonstration xi* ``[*B, Tf, 2]``.
             human_future (NestedKey): observed human futures ``[*B, H, Tf, 2]``.
-            human_future_mask (NestedKey): ``[*B, H, Tf]``, True where the future step exists; masks
-                both the likelihood term and the costs.
+            human_future_mask (NestedKey): optional ``[*B, H, Tf]`` bool, True where the future step
+                exists; masks both the likelihood term and the costs. Absent, every step exists.
+            robot_future_mask (NestedKey, optional): ``[*B, Tf]`` bool, True where the demonstrated
+                step exists; both costs leave the others out. Defaults to ``None`` (every step counts),
+                as for :class:`SafePlannerLoss`.
         """
 
         forecast: NestedKey = HUMANS_FORECAST
@@ -126,6 +141,7 @@ class AdvForecasterLoss(_GameLoss):
         robot_future: NestedKey = ROBOT_FUTURE
         human_future: NestedKey = HUMANS_FUTURE
         human_future_mask: NestedKey = HUMANS_FUTURE_MASK
+        robot_future_mask: NestedKey | None = None
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -133,10 +149,8 @@ class AdvForecasterLoss(_GameLoss):
 
     forecaster: TensorDictModule
     forecaster_params: TensorDictParams
-    target_forecaster_params: TensorDictParams
     planner: TensorDictModule
     planner_params: TensorDictParams
-    target_planner_params: TensorDictParams
 
     def __init__(
         self,
@@ -150,8 +164,9 @@ class AdvForecasterLoss(_GameLoss):
         through_planner: bool = True,
         radius_sum: float = 0.6,
         epsilon: float = 0.2,
+        reduction: str | None = None,
     ) -> None:
-        super().__init__()
+        super().__init__(reduction)
         name = type(self).__name__
         if objective not in ("paper", "released"):
             raise ValueError(f"{name}: objective must be 'paper' or 'released', got {objective!r}")
@@ -167,25 +182,31 @@ class AdvForecasterLoss(_GameLoss):
         self.convert_to_functional(planner, "planner")
 
     def _read_keys(self) -> list[NestedKey]:
-        keys = self.tensor_keys
-        return [keys.robot_future, keys.human_future, keys.human_future_mask]
+        return [self.tensor_keys.robot_future, self.tensor_keys.human_future]
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         td = self._run("forecaster", self._prepare(tensordict), trainable=True)
         forecast = self._output(td, "forecast", "forecaster")
+        future, mask = self._forecast_targets(td, forecast)
+        scale = None
+        if self.mle_loss == "nll":
+            scale = self._output(td, "forecast_scale", "forecaster")
+            self._check_shape(scale, "forecast_scale", forecast.shape, "the forecast's [*B, H, Tf, 2]")
         if not self.through_planner:
             td.set(self.tensor_keys.forecast, forecast.detach())
         td = self._run("planner", td, trainable=False)
         plan = self._output(td, "plan", "planner")
-        future = td.get(self.tensor_keys.human_future)
-        mask = td.get(self.tensor_keys.human_future_mask)
-        cost_demo = self._cost(td.get(self.tensor_keys.robot_future), forecast, mask)
-        cost_plan = self._cost(plan, forecast, mask)
+        self._check_shape(plan, "plan", [*forecast.shape[:-3], forecast.shape[-2], 2],
+                          f"the forecast's [*B, H, Tf, 2] is {list(forecast.shape)}")
+        demo, cost_mask = self._scored_steps(*self._plan_targets(td, plan), mask, forecast)
+        cost_demo = self._cost(demo, forecast, cost_mask)
+        cost_plan = self._cost(plan, forecast, cost_mask)
         regret = cost_plan - cost_demo
-        mse = masked_mse(forecast, future, mask)
-        scale = self._output(td, "forecast_scale", "forecaster") if self.mle_loss == "nll" else None
-        likelihood = mse if self.mle_loss == "mse" else forecast_loss(self.mle_loss, forecast, future, mask, scale)
+        dims = self._sample_dims(forecast.ndim - 3)
+        mse = self._total(masked_mse(forecast, future, mask, batch_dims=dims))
+        likelihood = mse if self.mle_loss == "mse" else self._total(
+            forecast_loss(self.mle_loss, forecast, future, mask, scale, batch_dims=dims))
         sign = -1.0 if self.objective == "paper" else 1.0
         loss = self.mle_coeff * likelihood + sign * self.cost_coeff * regret
         with torch.no_grad():
@@ -194,8 +215,8 @@ class AdvForecasterLoss(_GameLoss):
                 "cost_plan": cost_plan.detach(),
                 "regret": regret.detach(),
                 "mse": mse.detach(),
-                "ade": ade(forecast, future, mask),
-                "fde": fde(forecast, future, mask),
+                "ade": self._total(ade(forecast, future, mask, batch_dims=dims)),
+                "fde": self._total(fde(forecast, future, mask, batch_dims=dims)),
             }
         return TensorDict({"loss_forecaster": loss, **metrics}, batch_size=[])
 
@@ -216,6 +237,7 @@ class SafePlannerLoss(_GameLoss):
 
     Keyword Args:
         cost_coeff, mle_coeff: weights (schedulable buffers). radius_sum, epsilon: CHOMP parameters (m).
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (``[*B]``), see :mod:`gtfp.objectives`.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -245,14 +267,21 @@ class SafePlannerLoss(_GameLoss):
             forecast (NestedKey): the (adversarial) forecasts the planner reads ``[*B, H, Tf, 2]``.
             plan (NestedKey): where the planner writes its plan ``[*B, Tf, 2]``.
             robot_future (NestedKey): the demonstration xi* ``[*B, Tf, 2]``.
-            human_future_mask (NestedKey): ``[*B, H, Tf]``, True where the human future exists;
-                forecast steps beyond it are left out of the costs.
+            human_future_mask (NestedKey): optional ``[*B, H, Tf]`` bool, True where the human
+                future exists; forecast steps beyond it are left out of the costs. Absent, every
+                step exists.
+            robot_future_mask (NestedKey, optional): ``[*B, Tf]`` bool, True where the demonstrated
+                step exists; the imitation term, the metrics and both costs leave the others out.
+                Defaults to ``None``: every step counts, as CrowdNav's windows are trained (they pad
+                the robot's future with its resting final position);
+                ``set_keys(robot_future_mask=ROBOT_FUTURE_MASK)`` reads it where present.
         """
 
         forecast: NestedKey = HUMANS_FORECAST
         plan: NestedKey = ROBOT_PLAN
         robot_future: NestedKey = ROBOT_FUTURE
         human_future_mask: NestedKey = HUMANS_FUTURE_MASK
+        robot_future_mask: NestedKey | None = None
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -260,10 +289,8 @@ class SafePlannerLoss(_GameLoss):
 
     planner: TensorDictModule
     planner_params: TensorDictParams
-    target_planner_params: TensorDictParams
     forecaster: TensorDictModule
     forecaster_params: TensorDictParams
-    target_forecaster_params: TensorDictParams
 
     def __init__(
         self,
@@ -274,8 +301,9 @@ class SafePlannerLoss(_GameLoss):
         mle_coeff: float = 1.0,
         radius_sum: float = 0.6,
         epsilon: float = 0.2,
+        reduction: str | None = None,
     ) -> None:
-        super().__init__()
+        super().__init__(reduction)
         name = type(self).__name__
         self._check_network(planner, "planner", name)
         self._init_game(cost_coeff=cost_coeff, mle_coeff=mle_coeff, radius_sum=radius_sum, epsilon=epsilon)
@@ -287,7 +315,7 @@ class SafePlannerLoss(_GameLoss):
             self.convert_to_functional(forecaster, "forecaster")
 
     def _read_keys(self) -> list[NestedKey]:
-        keys = [self.tensor_keys.robot_future, self.tensor_keys.human_future_mask]
+        keys = [self.tensor_keys.robot_future]
         return keys if self.forecaster is not None else keys + [self.tensor_keys.forecast]
 
     @dispatch
@@ -295,19 +323,24 @@ class SafePlannerLoss(_GameLoss):
         td = self._frozen_forecasts(self._prepare(tensordict))
         td = self._run("planner", td, trainable=True)
         plan = self._output(td, "plan", "planner")
+        demo, robot_mask = self._plan_targets(td, plan)
         forecast = td.get(self.tensor_keys.forecast)
-        demo = td.get(self.tensor_keys.robot_future)
-        mask = td.get(self.tensor_keys.human_future_mask)
+        self._check_shape(forecast, "forecast", [*plan.shape[:-2], "H", *plan.shape[-2:]],
+                          f"the plan's [*B, Tf, 2] is {list(plan.shape)}")
+        mask = self._optional_mask(td, "human_future_mask", forecast.shape[:-1], "the forecast's [*B, H, Tf]")
+        demo_steps, mask = self._scored_steps(demo, robot_mask, mask, forecast)
+        self._check_finite(forecast, "forecast", mask)
         cost_plan = self._cost(plan, forecast, mask)
-        cost_demo = self._cost(demo, forecast, mask)
-        mse = F.mse_loss(plan, demo)
+        cost_demo = self._cost(demo_steps, forecast, mask)
+        mse = self._imitation(plan, demo, robot_mask)
         loss = self.mle_coeff * mse + self.cost_coeff * (cost_plan - cost_demo)
+        dims = self._sample_dims(plan.ndim - 2)
         with torch.no_grad():
             metrics = {
                 "cost_plan": cost_plan.detach(),
                 "cost_demo": cost_demo.detach(),
                 "mse": mse.detach(),
-                "ade": ade(plan, demo),
-                "fde": fde(plan, demo),
+                "ade": self._total(ade(plan, demo, robot_mask, batch_dims=dims)),
+                "fde": self._total(fde(plan, demo, robot_mask, batch_dims=dims)),
             }
         return TensorDict({"loss_planner": loss, **metrics}, batch_size=[])

@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
@@ -47,6 +46,7 @@ class MLEForecasterLoss(ForecastPlanLoss):
 
     Keyword Args:
         loss: ``"mse"``, ``"nll"`` or ``"ade"``.
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (``[*B]``), see :mod:`gtfp.objectives`.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -69,7 +69,8 @@ class MLEForecasterLoss(ForecastPlanLoss):
             forecast (NestedKey): where the forecaster writes its forecast ``[*B, H, Tf, 2]``.
             forecast_scale (NestedKey): where it writes the position std (``loss="nll"`` only).
             human_future (NestedKey): observed human futures ``[*B, H, Tf, 2]``.
-            human_future_mask (NestedKey): ``[*B, H, Tf]``, True where the future step exists.
+            human_future_mask (NestedKey): optional ``[*B, H, Tf]`` bool, True where the future step
+                exists; absent, every step does.
         """
 
         forecast: NestedKey = HUMANS_FORECAST
@@ -83,10 +84,9 @@ class MLEForecasterLoss(ForecastPlanLoss):
 
     forecaster: TensorDictModule
     forecaster_params: TensorDictParams
-    target_forecaster_params: TensorDictParams
 
-    def __init__(self, forecaster: TensorDictModule, *, loss: str = "mse") -> None:
-        super().__init__()
+    def __init__(self, forecaster: TensorDictModule, *, loss: str = "mse", reduction: str | None = None) -> None:
+        super().__init__(reduction)
         if loss not in FORECAST_LOSSES:
             raise ValueError(f"MLEForecasterLoss: loss must be one of {FORECAST_LOSSES}, got {loss!r}")
         self._check_network(forecaster, "forecaster", type(self).__name__)
@@ -94,18 +94,22 @@ class MLEForecasterLoss(ForecastPlanLoss):
         self.convert_to_functional(forecaster, "forecaster")
 
     def _read_keys(self) -> list[NestedKey]:
-        return [self.tensor_keys.human_future, self.tensor_keys.human_future_mask]
+        return [self.tensor_keys.human_future]
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         td = self._run("forecaster", self._prepare(tensordict), trainable=True)
         forecast = self._output(td, "forecast", "forecaster")
-        future = td.get(self.tensor_keys.human_future)
-        mask = td.get(self.tensor_keys.human_future_mask)
-        scale = self._output(td, "forecast_scale", "forecaster") if self.loss == "nll" else None
-        value = forecast_loss(self.loss, forecast, future, mask, scale)
+        future, mask = self._forecast_targets(td, forecast)
+        scale = None
+        if self.loss == "nll":
+            scale = self._output(td, "forecast_scale", "forecaster")
+            self._check_shape(scale, "forecast_scale", forecast.shape, "the forecast's [*B, H, Tf, 2]")
+        dims = self._sample_dims(forecast.ndim - 3)
+        value = self._total(forecast_loss(self.loss, forecast, future, mask, scale, batch_dims=dims))
         with torch.no_grad():
-            metrics = {"ade": ade(forecast, future, mask), "fde": fde(forecast, future, mask)}
+            metrics = {"ade": self._total(ade(forecast, future, mask, batch_dims=dims)),
+                       "fde": self._total(fde(forecast, future, mask, batch_dims=dims))}
         return TensorDict({"loss_forecaster": value, **metrics}, batch_size=[])
 
 
@@ -120,6 +124,9 @@ class NominalPlannerLoss(ForecastPlanLoss):
     Args:
         planner: writes ``plan`` ``[*B, Tf, 2]`` from (among others) the forecasts.
         forecaster: the frozen forecaster feeding the planner, or None.
+
+    Keyword Args:
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (``[*B]``), see :mod:`gtfp.objectives`.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -145,11 +152,17 @@ class NominalPlannerLoss(ForecastPlanLoss):
             forecast (NestedKey): the forecasts the planner reads ``[*B, H, Tf, 2]``.
             plan (NestedKey): where the planner writes its plan ``[*B, Tf, 2]``.
             robot_future (NestedKey): the demonstrated robot future ``[*B, Tf, 2]``.
+            robot_future_mask (NestedKey, optional): ``[*B, Tf]`` bool, True where the demonstrated
+                step exists; the imitation term and metrics leave the others out. Defaults to
+                ``None``: every step counts, as CrowdNav's windows are trained (they pad the robot's
+                future with its resting final position); ``set_keys(robot_future_mask=ROBOT_FUTURE_MASK)``
+                reads it where present.
         """
 
         forecast: NestedKey = HUMANS_FORECAST
         plan: NestedKey = ROBOT_PLAN
         robot_future: NestedKey = ROBOT_FUTURE
+        robot_future_mask: NestedKey | None = None
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
@@ -157,13 +170,13 @@ class NominalPlannerLoss(ForecastPlanLoss):
 
     planner: TensorDictModule
     planner_params: TensorDictParams
-    target_planner_params: TensorDictParams
     forecaster: TensorDictModule
     forecaster_params: TensorDictParams
-    target_forecaster_params: TensorDictParams
 
-    def __init__(self, planner: TensorDictModule, forecaster: TensorDictModule | None = None) -> None:
-        super().__init__()
+    def __init__(
+        self, planner: TensorDictModule, forecaster: TensorDictModule | None = None, *, reduction: str | None = None
+    ) -> None:
+        super().__init__(reduction)
         name = type(self).__name__
         self._check_network(planner, "planner", name)
         self.convert_to_functional(planner, "planner")
@@ -182,8 +195,10 @@ class NominalPlannerLoss(ForecastPlanLoss):
         td = self._frozen_forecasts(self._prepare(tensordict))
         td = self._run("planner", td, trainable=True)
         plan = self._output(td, "plan", "planner")
-        demo = td.get(self.tensor_keys.robot_future)
+        demo, robot_mask = self._plan_targets(td, plan)
+        dims = self._sample_dims(plan.ndim - 2)
         with torch.no_grad():
-            metrics = {"ade": ade(plan, demo), "fde": fde(plan, demo)}
-        return TensorDict({"loss_planner": F.mse_loss(plan, demo), **metrics}, batch_size=[])
+            metrics = {"ade": self._total(ade(plan, demo, robot_mask, batch_dims=dims)),
+                       "fde": self._total(fde(plan, demo, robot_mask, batch_dims=dims))}
+        return TensorDict({"loss_planner": self._imitation(plan, demo, robot_mask), **metrics}, batch_size=[])
 

@@ -10,15 +10,26 @@ use a plain loop for the same reason. So this is a thin loop of our own that kee
 vocabulary: ``register_op(stage, fn)`` hooks (:mod:`gtfp.trainers.hooks`), any
 ``torchrl.record.loggers.Logger``, and losses that are ``LossModule``s returning ``loss_*`` entries.
 
-One epoch: a generator-seeded permutation of the windows is cut into minibatches; on each, every
-*player* (one for supervised training, planner then forecaster for the game) takes one step of its
-own optimizer on its own loss, recomputed after the previous player's step. Then both losses are
+One epoch: a generator-seeded permutation of the windows (data with more batch dims, e.g.
+``[N, T]``, is flattened first) is cut into minibatches; on each, every *player* (one for
+supervised training, planner then forecaster for the game) takes one step of its own optimizer on
+its own loss, recomputed after the previous player's step. Then both losses are
 evaluated on the validation set, schedulers step on the epoch's mean train (or val) loss, the
 :class:`SelectionRule` picks the best epoch so far, and the full state (modules, optimizers,
 schedulers, sampler generator, global RNG, history) is written atomically to ``run_dir/last.pt``,
 the selected weights to ``run_dir/best.pt`` and the history to ``run_dir/history.json``. Epoch 0 is
 the evaluation of the initial models, before any step. A resumed run restores every piece of that
 state, so it ends with bitwise the same parameters as an uninterrupted one.
+
+The training windows may instead come from a torchrl ``ReplayBuffer`` with a
+``SamplerWithoutReplacement`` (e.g. one that DAgger-style rounds extend between calls to ``fit``):
+an epoch is then one ``for batch in buffer`` pass over whatever it holds at that time, in the
+sampler's order, drawn from the global torch RNG. The checkpoint stores the sampler's state and
+the buffer's length, not the stored windows: those are the owner's (the same ``LazyMemmapStorage``
+scratch dir, ``rb.dumps`` / ``rb.loads``, or re-extending the same windows) and must be back in
+the buffer before resuming, which checks the length. With that, a resumed run is bitwise the
+uninterrupted one, as long as the buffer draws from the global RNG; a buffer built with its own
+``generator`` needs that generator's state restored by its owner too (``rb.loads`` does).
 """
 from __future__ import annotations
 
@@ -27,7 +38,7 @@ import random
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Literal, Sequence
+from typing import Any, Callable, Iterable, Iterator, Literal, Sequence
 
 import numpy as np
 import torch
@@ -35,6 +46,7 @@ from tensordict import TensorDictBase
 from torch import nn
 from torch.optim import Optimizer
 from torch.optim.lr_scheduler import ReduceLROnPlateau
+from torchrl.data import ReplayBuffer, SamplerWithoutReplacement
 from tqdm.auto import tqdm
 
 from gtfp.atomic import save_atomic, save_json_atomic
@@ -109,11 +121,29 @@ def param_list(params: nn.Module | Iterable[torch.Tensor], what: str, loss_modul
 
 
 def _check_dataset(data: Any, name: str) -> TensorDictBase:
+    """``data`` as ``[num_windows]``: more batch dims (e.g. ``[N, T]``) are flattened."""
     if not isinstance(data, TensorDictBase):
         raise TypeError(f"{name} must be a TensorDict of windows, got {type(data).__name__}")
-    if data.batch_dims != 1 or data.shape[0] == 0:
-        raise ValueError(f"{name} must have one non-empty batch dim [num_windows], got batch_size {tuple(data.shape)}")
-    return data
+    if data.batch_dims == 0 or data.batch_size.numel() == 0:
+        raise ValueError(f"{name} must have at least one batch dim and some windows, got batch_size {tuple(data.shape)}")
+    return data if data.batch_dims == 1 else data.reshape(-1)
+
+
+def _check_buffer(buffer: ReplayBuffer, batch_size: int, drop_last: bool) -> ReplayBuffer:
+    """A replay buffer whose iteration is one pass over its windows, in minibatches of ``batch_size``."""
+    sampler = buffer.sampler
+    if not isinstance(sampler, SamplerWithoutReplacement):
+        raise TypeError(f"a ReplayBuffer train_data needs a SamplerWithoutReplacement (one epoch = one pass over "
+                        f"what it stores), got {type(sampler).__name__}")
+    if buffer.batch_size != batch_size:
+        raise ValueError(f"the ReplayBuffer train_data samples batch_size={buffer.batch_size} but the trainer has "
+                         f"batch_size={batch_size}; pass the buffer's")
+    if sampler.drop_last != drop_last:
+        raise ValueError(f"the ReplayBuffer's sampler has drop_last={sampler.drop_last} but the trainer has "
+                         f"drop_last={drop_last}; pass the sampler's")
+    if len(buffer) == 0:
+        raise ValueError("the ReplayBuffer train_data is empty")
+    return buffer
 
 
 def _selection_config(rule: SelectionRule) -> dict:
@@ -129,7 +159,8 @@ class EpochTrainer:
     """Alternating per-minibatch optimisation of one or more players over a TensorDict dataset.
 
     Subclasses build the :class:`Player` list; see :class:`~gtfp.trainers.SupervisedTrainer` and
-    :class:`~gtfp.trainers.GameTrainer` for the arguments. ``fit()`` returns the history: one dict
+    :class:`~gtfp.trainers.GameTrainer` for the arguments; ``train_data`` is a TensorDict of windows
+    or a ``ReplayBuffer`` (module docstring). ``fit()`` returns the history: one dict
     per epoch (0 = initial models) with ``train/<metric>``, ``val/<metric>``, ``lr/<player>``,
     ``best_epoch``, ``step`` and ``time/epoch_s``. ``fit()`` seeds the global RNGs with ``seed`` on
     a fresh run (and restores them on a resumed one) so dropout or sampling inside the losses is
@@ -140,7 +171,7 @@ class EpochTrainer:
         self,
         players: Sequence[Player],
         *,
-        train_data: TensorDictBase,
+        train_data: TensorDictBase | ReplayBuffer,
         val_data: TensorDictBase,
         run_dir: str | Path,
         epochs: int,
@@ -156,13 +187,15 @@ class EpochTrainer:
         divergence_threshold: float | None,
         resume: bool,
     ) -> None:
-        self.train_data = _check_dataset(train_data, "train_data")
-        self.val_data = _check_dataset(val_data, "val_data")
         for name, value in (("epochs", epochs), ("batch_size", batch_size), ("val_batch_size", val_batch_size)):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if drop_last and batch_size > self.train_data.shape[0]:
-            raise ValueError(f"drop_last with batch_size {batch_size} > {self.train_data.shape[0]} windows leaves no minibatch")
+        self.buffer = _check_buffer(train_data, batch_size, drop_last) if isinstance(train_data, ReplayBuffer) else None
+        self.train_data = train_data if self.buffer is not None else _check_dataset(train_data, "train_data")
+        self.val_data = _check_dataset(val_data, "val_data")
+        num_train = len(self.buffer) if self.buffer is not None else self.train_data.shape[0]
+        if drop_last and batch_size > num_train:
+            raise ValueError(f"drop_last with batch_size {batch_size} > {num_train} windows leaves no minibatch")
         if scheduler_on not in ("train", "val"):
             raise ValueError(f"scheduler_on must be 'train' or 'val', got {scheduler_on!r}")
         for name, value in (("max_grad_norm", max_grad_norm), ("divergence_threshold", divergence_threshold)):
@@ -192,7 +225,8 @@ class EpochTrainer:
         self._stop = False
         self._config = {
             "players": [[p.name, p.loss_key, type(p.optimizer).__name__, type(p.scheduler).__name__] for p in players],
-            "num_train": int(self.train_data.shape[0]), "num_val": int(self.val_data.shape[0]),
+            "num_train": "replay_buffer" if self.buffer is not None else int(num_train),
+            "num_val": int(self.val_data.shape[0]),
             "batch_size": batch_size, "val_batch_size": val_batch_size, "drop_last": drop_last, "seed": seed,
             "scheduler_on": scheduler_on, "selection": _selection_config(selection), "max_grad_norm": max_grad_norm,
         }
@@ -246,18 +280,29 @@ class EpochTrainer:
 
     # -- one epoch ---------------------------------------------------------------------------------
 
-    def _train_epoch(self, epoch: int) -> dict[str, float]:
-        for player in self.players:
-            player.loss_module.train()
+    def _minibatches(self) -> Iterator[TensorDictBase]:
+        """One epoch of training minibatches ``[batch_size]`` (the last one may be smaller)."""
+        if self.buffer is not None:
+            if len(self.buffer) == 0:
+                raise ValueError("the ReplayBuffer train_data is empty")
+            for batch in self.buffer:
+                yield batch if batch.batch_dims == 1 else batch.reshape(-1)
+            return
         n = self.train_data.shape[0]
         perm = torch.randperm(n, generator=self._generator)
         if self.train_data.device is not None:
             perm = perm.to(self.train_data.device)
         end = n - n % self.batch_size if self.drop_last else n
+        for start in range(0, end, self.batch_size):
+            yield self.train_data[perm[start:start + self.batch_size]]
+
+    def _train_epoch(self, epoch: int) -> dict[str, float]:
+        for player in self.players:
+            player.loss_module.train()
         sums: dict[str, torch.Tensor] = {}
         seen = 0
-        for start in range(0, end, self.batch_size):
-            batch = self._hooks.process_batch(self.train_data[perm[start:start + self.batch_size]])
+        for batch in self._minibatches():
+            batch = self._hooks.process_batch(batch)
             size = batch.shape[0]
             self.step += 1
             for player in self.players:
@@ -370,6 +415,8 @@ class EpochTrainer:
         return {p.name: p.loss_module.state_dict() for p in self.players}
 
     def _state_dict(self) -> dict[str, Any]:
+        buffer = {} if self.buffer is None else {
+            "buffer": {"len": len(self.buffer), "sampler": self.buffer.sampler.state_dict()}}
         return {
             "version": CHECKPOINT_VERSION,
             "config": self._config,
@@ -381,6 +428,7 @@ class EpochTrainer:
             "schedulers": {p.name: p.scheduler.state_dict() for p in self.players if p.scheduler is not None},
             "generator": self._generator.get_state(),
             "rng": capture_rng_state(),
+            **buffer,
         }
 
     def _load(self, state: dict[str, Any]) -> None:
@@ -390,11 +438,16 @@ class EpochTrainer:
         diff = {k: (saved.get(k), v) for k, v in self._config.items() if saved.get(k) != v}
         if diff:
             raise ValueError(f"cannot resume {self.last_path}: settings differ (saved, now): {diff}")
+        if self.buffer is not None and len(self.buffer) != state["buffer"]["len"]:
+            raise ValueError(f"cannot resume {self.last_path}: the ReplayBuffer holds {len(self.buffer)} windows but "
+                             f"held {state['buffer']['len']} at that checkpoint; restore its contents first")
         for player in self.players:
             player.loss_module.load_state_dict(state["modules"][player.name])
             player.optimizer.load_state_dict(state["optimizers"][player.name])
             if player.scheduler is not None:
                 player.scheduler.load_state_dict(state["schedulers"][player.name])
+        if self.buffer is not None:
+            self.buffer.sampler.load_state_dict(state["buffer"]["sampler"])
         self._generator.set_state(state["generator"])
         self._pending_rng = state["rng"]
         self.epoch, self.step, self.history = state["epoch"], state["step"], state["history"]

@@ -22,6 +22,7 @@ from typing import Any, Iterable, Literal
 import torch
 from tensordict import TensorDictBase
 from torch import nn
+from torchrl.data import ReplayBuffer
 
 from gtfp.trainers.base import (
     EpochTrainer,
@@ -95,7 +96,7 @@ class GameTrainer(EpochTrainer):
         *,
         forecaster_params: nn.Module | Iterable[torch.Tensor],
         planner_params: nn.Module | Iterable[torch.Tensor],
-        train_data: TensorDictBase,
+        train_data: TensorDictBase | ReplayBuffer,
         val_data: TensorDictBase,
         run_dir: str | Path,
         epochs: int = 200,

@@ -7,6 +7,7 @@ from typing import Any, Iterable, Literal
 import torch
 from tensordict import TensorDictBase
 from torch import nn
+from torchrl.data import ReplayBuffer
 
 from gtfp.trainers.base import (
     EpochTrainer,
@@ -37,7 +38,11 @@ class SupervisedTrainer(EpochTrainer):
             ``loss_module``, e.g. only the planner's in the Nom-Planner loss, whose forecaster is frozen.
 
     Keyword Args:
-        train_data, val_data: TensorDicts ``[num_windows]`` with the keys of :mod:`gtfp.keys`.
+        train_data, val_data: TensorDicts ``[num_windows]`` with the keys of :mod:`gtfp.keys` (more
+            batch dims, e.g. ``[N, T]``, are flattened). ``train_data`` may also be a torchrl
+            ``ReplayBuffer`` with a ``SamplerWithoutReplacement``, its ``batch_size`` and
+            ``drop_last`` equal to the trainer's: an epoch is one pass over what it stores (resume:
+            :mod:`gtfp.trainers.base`).
         run_dir: where ``last.pt``, ``best.pt`` and ``history.json`` go.
         epochs: number of passes over ``train_data`` (the released code: 200).
         batch_size: minibatch size (128); the last, smaller minibatch is kept unless ``drop_last``.
@@ -85,7 +90,7 @@ class SupervisedTrainer(EpochTrainer):
         loss_module: nn.Module,
         params: nn.Module | Iterable[torch.Tensor],
         *,
-        train_data: TensorDictBase,
+        train_data: TensorDictBase | ReplayBuffer,
         val_data: TensorDictBase,
         run_dir: str | Path,
         epochs: int = 200,
