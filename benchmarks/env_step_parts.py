@@ -19,7 +19,7 @@ import torch
 os.environ.setdefault("GTFP_COMPILE", "1")
 
 from gtfp.envs import CrowdNavConfig, CrowdNavEnv, crowdnav_cases  # noqa: E402
-from gtfp.envs.crowd_nav import _human_orca_agents, _human_velocity  # noqa: E402
+from gtfp.envs.transition import human_orca_agents, human_velocity  # noqa: E402
 from gtfp.modules.robot_policies import ORCARobotPolicy  # noqa: E402
 
 
@@ -57,7 +57,7 @@ def parts(num_envs: int, warmup: int, reps: int, resets: int | None) -> tuple[in
         resets = max(1, round(sum(finished[-50:]) / len(finished[-50:])))
     state, action = env._state, policy(td.clone())  # the env never writes its state in place
     robot, humans = state[:2]
-    agents = _human_orca_agents(robot, humans, config.robot_visible)
+    agents = human_orca_agents(robot, humans, config.robot_visible)
     mask = torch.zeros(num_envs, 1, dtype=torch.bool)
     mask[torch.randperm(num_envs, generator=torch.Generator().manual_seed(0))[:resets]] = True
     reset_input = td.clone().set("_reset", mask)
@@ -72,7 +72,8 @@ def parts(num_envs: int, warmup: int, reps: int, resets: int | None) -> tuple[in
         "robot policy (ORCA, first=1)": _ms(lambda: policy(td.clone(recurse=False)), reps),
         "env.step": _ms(at_state(lambda: env.step(action.clone(recurse=False))), reps),
         "  env._step": _ms(at_state(lambda: env._step(action)), reps),
-        "    humans' ORCA solve": _ms(lambda: _human_velocity(agents, humans, config), reps),
+        "    action check (one sync)": _ms(lambda: env._action(action, robot["position"]), reps),
+        "    humans' ORCA solve": _ms(lambda: human_velocity(agents, humans, config), reps),
         "env.reset (partial)": _ms(at_state(lambda: env.reset(reset_input.clone(recurse=False), cases=tiled)), reps),
         "  env._reset (partial)": _ms(at_state(lambda: env._reset(reset_input, cases=tiled)), reps),
     }

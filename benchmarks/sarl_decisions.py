@@ -74,7 +74,7 @@ def crowdnav_action_values(policy: SARLPolicy, td: TensorDictBase, i: int) -> Te
         action = torch.tensor([ax, ay], dtype=robot["position"].dtype)
         reward, _, _ = step_outcome(
             robot["position"], action, robot["radius"].squeeze(-1), robot["goal"], humans["position"],
-            humans["velocity"], humans["radius"].squeeze(-1), td["step_count"][i].squeeze(-1),
+            humans["velocity"], humans["radius"].squeeze(-1), td["episode_step"][i].squeeze(-1),
             time_step=dt, time_limit=cfg.time_limit, success_reward=cfg.success_reward,
             collision_penalty=cfg.collision_penalty, discomfort_dist=cfg.discomfort_dist,
             discomfort_penalty_factor=cfg.discomfort_penalty_factor)

@@ -6,18 +6,28 @@ CrowdNav drives it, one simulator per agent.
 """
 from __future__ import annotations
 
+import inspect
+import re
+
 import numpy as np
 import pyrvo
 import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 from tensordict import TensorDict
+from torchrl.data import Bounded, Unbounded
+from torchrl.envs import StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
+import gtfp.envs.crowd_nav as crowd_nav
+from gtfp._compile import compile_enabled, compiling
 from gtfp.envs import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
-from gtfp.envs.crowd_nav import _agent_major_inputs, orca_inputs, robot_orca_action, sample_scenes
+from gtfp.envs.crowd_nav import MAGNITUDE_LIMIT
 from gtfp.envs.orca import orca_agent_major
+from gtfp.envs.scenes import sample_scenes
+from gtfp.envs.transition import _agent_major_inputs, orca_inputs, robot_orca_action
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 
 FAR = [(10.0 + 2 * i, 10.0) for i in range(5)]
@@ -124,31 +134,24 @@ def test_config_rejects_invalid_values_naming_the_field(field, value):
         CrowdNavConfig(**{field: value})
 
 
-def test_config_from_dict_and_yaml(tmp_path):
+def test_config_from_dict_names_unknown_fields():
     assert CrowdNavConfig.from_dict({"human_num": 3}).human_num == 3
     with pytest.raises(ValueError, match="humans_num"):
         CrowdNavConfig.from_dict({"humans_num": 3})
-    path = tmp_path / "env.yaml"
-    path.write_text("scenario: square_crossing\nrobot_visible: true\n")
-    cfg = CrowdNavConfig.from_yaml(path)
-    assert (cfg.scenario, cfg.robot_visible) == ("square_crossing", True)
-    path.write_text("time_step: -1\n")
-    with pytest.raises(ValueError, match="env.yaml.*time_step"):
-        CrowdNavConfig.from_yaml(path)
 
 
 # ----------------------------------------------------------------------------- TorchRL contract
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("config", [CrowdNavConfig(),
+@pytest.mark.parametrize("config", [CrowdNavConfig(), CrowdNavConfig(clip_action=False),
                                     CrowdNavConfig(scenario="square_crossing", robot_visible=True, human_num=3)])
 def test_check_env_specs(config, dtype):
     env = CrowdNavEnv(config, num_envs=3, seed=0, dtype=dtype)
     check_env_specs(env)
     td = env.reset()
     assert td["humans", "next_velocity"].shape == (3, config.human_num, 2)
-    assert td["humans", "position"].dtype == dtype and td["step_count"].dtype == torch.int64
+    assert td["humans", "position"].dtype == dtype and td["episode_step"].dtype == torch.int64
 
 
 def test_env_rejects_bad_arguments():
@@ -163,6 +166,145 @@ def test_env_rejects_bad_arguments():
         env.reset(cases=crowdnav_cases(count=2).exclude(("humans", "goal")))
 
 
+def test_cases_out_of_range_are_rejected_naming_the_envs():
+    env = CrowdNavEnv(num_envs=3, seed=0)
+    cases = crowdnav_cases(count=3)
+    cases["humans", "position"][2, 1, 0] = float("nan")
+    with pytest.raises(ValueError, match=r"cases\('humans', 'position'\) must be in .* env\(s\) \[2\]"):
+        env.reset(cases=cases)
+    cases = crowdnav_cases(count=3).set(("humans", "radius"), torch.full((3, 5, 1), -0.3, dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"cases\('humans', 'radius'\) must be in \[0, .* env\(s\) \[0, 1, 2\]"):
+        env.reset(cases=cases)
+
+
+def test_torchrl_step_counter_runs_beside_the_episode_step():
+    """``"episode_step"`` leaves TorchRL's ``StepCounter`` its default ``"step_count"``; both count alike."""
+    env = TransformedEnv(CrowdNavEnv(num_envs=3, seed=0), StepCounter())
+    check_env_specs(env)
+    r = env.rollout(40, LinearRobotPolicy(), break_when_any_done=False)  # episodes end and auto-reset
+    assert r["next", "done"].any() and (r["next", "episode_step"] < 40).all()
+    assert torch.equal(r["step_count"], r["episode_step"])
+    assert torch.equal(r["next", "step_count"], r["next", "episode_step"])
+
+
+# ----------------------------------------------------------------------------- the robot's action
+
+
+def test_action_spec_and_norm_clipping():
+    """The norm is clipped to v_pref, not each component; unclipped actions are applied as given."""
+    clipped, free = CrowdNavEnv(num_envs=1, seed=0), CrowdNavEnv(CrowdNavConfig(clip_action=False), num_envs=1, seed=0)
+    spec = clipped.full_action_spec["robot", "action"]
+    assert isinstance(spec, Bounded) and spec.space.low.min() == -1 and spec.space.high.max() == 1
+    assert isinstance(free.full_action_spec["robot", "action"], Unbounded)
+    for env, velocity in ((clipped, [0.6, 0.8]), (free, [3.0, 4.0])):
+        out = env.step(_act(env.reset(), [3.0, 4.0]))["next"]
+        torch.testing.assert_close(out["robot", "velocity"][0], torch.tensor(velocity))
+
+
+def test_huge_actions_keep_their_direction_at_norm_v_pref():
+    """Squaring 1e20 overflows float32; the clip must not turn such an action into 0 or NaN."""
+    for dtype, big in ((torch.float32, [1e20, 3.4e38, 1.9e19]), (torch.float64, [1e160, 1.7e308, 1e154])):
+        action = torch.tensor([[big[0], big[0]], [big[1], -big[1]], [-big[2], 2 * big[2] / 3], [0.0, big[1]]], dtype=dtype)
+        env = CrowdNavEnv(num_envs=4, seed=0, dtype=dtype)
+        velocity = env.step(env.reset().set(("robot", "action"), action))["next", "robot", "velocity"]
+        direction = action / action.abs().amax(-1, keepdim=True)
+        torch.testing.assert_close(velocity, direction / direction.norm(dim=-1, keepdim=True))
+
+
+def test_bad_actions_raise_naming_the_envs_and_leave_the_state():
+    env, ref = CrowdNavEnv(num_envs=4, seed=2), CrowdNavEnv(num_envs=4, seed=2)
+    td, good = env.reset(), torch.tensor([[0.0, 1.0]]).expand(4, 2)
+    action = good.clone()
+    action[1, 0], action[3, 1] = float("nan"), float("-inf")
+    with pytest.raises(ValueError, match=re.escape('("robot", "action") is not finite in env(s) [1, 3]')):
+        env.step(td.clone().set(("robot", "action"), action))
+    with pytest.raises(KeyError, match=re.escape('("robot", "action")')):
+        env.step(td.clone())
+    for shape in ((4, 3), (4, 1)):
+        with pytest.raises(ValueError, match=re.escape(f"must have shape [num_envs, 2] = [4, 2], got {list(shape)}")):
+            env.step(td.clone().set(("robot", "action"), torch.zeros(shape)))
+    free = CrowdNavEnv(CrowdNavConfig(clip_action=False), num_envs=2, seed=0)
+    far = torch.tensor([[0.0, 1.0], [2 * MAGNITUDE_LIMIT, 0.0]])
+    with pytest.raises(ValueError, match=re.escape("exceeds 4.29e+09 in env(s) [1] (clip_action=False")):
+        free.step(free.reset().set(("robot", "action"), far))
+    after = env.step(td.set(("robot", "action"), good))["next"]
+    assert (after == ref.step(ref.reset().set(("robot", "action"), good))["next"]).all()
+
+
+_ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True) | st.sampled_from(
+    [0.0, 1.0, -3.0, 1e19, -1e20, 3.4e38, 4.2e9, -4.3e9, 1e300, 1e-40])
+
+
+@settings(max_examples=60, deadline=None)
+@given(actions=hnp.arrays(np.float64, (4, 3, 2), elements=_ANY_FLOAT), clip=st.booleans(),
+       dtype=st.sampled_from([torch.float32, torch.float64]))
+def test_any_action_gives_a_finite_step_or_raises(actions, clip, dtype):
+    """Finite actions (within the limit when unclipped) give finite outputs; any other raises, naming
+    the envs, and the env goes on from the state before."""
+    env = CrowdNavEnv(CrowdNavConfig(clip_action=clip), num_envs=3, seed=0, dtype=dtype)
+    td = env.reset()
+    for action in torch.from_numpy(actions).to(dtype):
+        position = td["robot", "position"]
+        finite = action.isfinite().all(-1)
+        ok = finite if clip else ((action.abs() <= MAGNITUDE_LIMIT)
+                                  & ((position + action * 0.25).abs() <= MAGNITUDE_LIMIT)).all(-1)
+        td["robot", "action"] = action
+        if not ok.all():
+            bad = (~finite if not finite.all() else ~ok).nonzero().squeeze(-1).tolist()
+            with pytest.raises(ValueError, match=re.escape(f"in env(s) {bad}")):
+                env.step(td)
+            continue
+        out = env.step(td)["next"]
+        assert all(v.isfinite().all() for v in out.values(True, True) if v.is_floating_point())
+        velocity = out["robot", "velocity"]
+        if clip:
+            assert (velocity.norm(dim=-1) <= 1 + 1e-6).all()
+        else:
+            assert torch.equal(velocity, action)
+        td = out
+
+
+# ----------------------------------------------------------------------------- compile switch
+
+
+def test_compile_keyword_auto_threshold_and_signature(monkeypatch):
+    monkeypatch.delenv("GTFP_COMPILE")
+    monkeypatch.setattr(crowd_nav, "AUTO_COMPILE_MIN_ENVS", 8)
+    assert not CrowdNavEnv(num_envs=7).compiled and CrowdNavEnv(num_envs=8).compiled
+    assert CrowdNavEnv(compile=True).compiled and not CrowdNavEnv(num_envs=8, compile=False).compiled
+    for bad in ("yes", 1, None):
+        with pytest.raises(ValueError, match="compile must be True, False or 'auto'"):
+            CrowdNavEnv(compile=bad)
+    for forced, expected in (("0", False), ("1", True)):
+        monkeypatch.setenv("GTFP_COMPILE", forced)
+        assert CrowdNavEnv(compile=not expected).compiled is expected
+    params = inspect.signature(CrowdNavEnv).parameters
+    assert list(params) == ["config", "num_envs", "device", "seed", "dtype", "compile"]
+    assert params["compile"].default == "auto"
+
+
+def test_steps_and_resets_run_under_the_envs_own_switch(monkeypatch):
+    """Not the caller's: an eager env called from compiled code stays eager, and the other way round."""
+    monkeypatch.delenv("GTFP_COMPILE")
+    seen = []
+
+    def spy(real):
+        def run(*args, **kwargs):
+            seen.append(compile_enabled())
+            with compiling(False):  # note the switch, then run eagerly
+                return real(*args, **kwargs)
+        return run
+
+    monkeypatch.setattr(crowd_nav, "transition", spy(crowd_nav.transition))
+    monkeypatch.setattr(crowd_nav, "start_rows", spy(crowd_nav.start_rows))
+    for compile in (True, False):
+        env = CrowdNavEnv(num_envs=2, seed=0, compile=compile)
+        with compiling(not compile):
+            env.step(_act(env.reset(), [0.0, 1.0]))
+        assert seen == [compile, compile]
+        seen.clear()
+
+
 def test_partial_reset_leaves_other_envs_untouched():
     env = CrowdNavEnv(num_envs=4, seed=1)
     td = env.reset()
@@ -173,10 +315,10 @@ def test_partial_reset_leaves_other_envs_untouched():
     after = env.reset(td)
     keep, redo = torch.tensor([0, 2]), torch.tensor([1, 3])
     assert (after[keep] == before[keep].select(*after.keys(True, True))).all()
-    assert (after["step_count"][redo] == 0).all()
+    assert (after["episode_step"][redo] == 0).all()
     assert not torch.equal(after["humans", "position"][redo], before["humans", "position"][redo])
     nxt = env.step(_act(after, [0.0, 1.0]))["next"]  # the state the env continues from is the merged one
-    assert nxt["step_count"].squeeze(-1).tolist() == [4, 1, 4, 1]
+    assert nxt["episode_step"].squeeze(-1).tolist() == [4, 1, 4, 1]
     torch.testing.assert_close(nxt["robot", "position"][keep], before["robot", "position"][keep] + torch.tensor([0.0, 0.25]))
 
 
@@ -198,7 +340,7 @@ def test_terminal_observations_survive_auto_reset_in_rollouts():
     assert (r["next", "event"].squeeze(-1)[done] != 0).all()  # the terminal step's own state, not the reset one
     after = torch.zeros_like(done)
     after[:, 1:] = done[:, :-1]
-    assert (r["step_count"].squeeze(-1)[after] == 0).all()  # and the next step starts a fresh episode
+    assert (r["episode_step"].squeeze(-1)[after] == 0).all()  # and the next step starts a fresh episode
 
 
 # ----------------------------------------------------------------------------- seeding
@@ -308,7 +450,7 @@ def test_standing_robot_times_out_after_97_steps_and_timeout_beats_goal():
         td = td["next"]
     assert events[:96] == [0] * 96 and events[96] == 3
     assert td["truncated"].item() and td["done"].item() and not td["terminated"].item()
-    assert td["reward"].item() == 0 and td["step_count"].item() == 97
+    assert td["reward"].item() == 0 and td["episode_step"].item() == 97
 
 
 def test_straight_run_reaches_the_goal_in_31_steps():
@@ -416,7 +558,7 @@ def test_orca_robot_parity_on_the_500_test_cases():
     end = done.to(torch.int8).argmax(-1)
     rows = torch.arange(500)
     event = r["next", "event"].squeeze(-1)[rows, end]
-    nav_time = r["next", "step_count"].squeeze(-1)[rows, end][event == 1].double() * 0.25
+    nav_time = r["next", "episode_step"].squeeze(-1)[rows, end][event == 1].double() * 0.25
     assert round((event == 1).double().mean().item(), 2) == 0.43
     assert round((event == 2).double().mean().item(), 2) == 0.57
     assert (event == 3).nonzero().squeeze(-1).tolist() == [118, 168, 224]
@@ -425,25 +567,34 @@ def test_orca_robot_parity_on_the_500_test_cases():
 
 def test_compiled_env_with_partial_resets_equals_eager(monkeypatch):
     """The fused path the benchmarks time (static step kernels, a shape-generic kernel for the rows of
-    partial resets, the robot's ORCA for agent 0 only) gives the eager env's states bit for bit."""
+    partial resets, the robot's ORCA for agent 0 only, huge actions clipped), switched on by the
+    ``compile`` keyword, gives the eager env's states bit for bit."""
+    monkeypatch.delenv("GTFP_COMPILE")
     cases = crowdnav_cases("circle_crossing", "test", 48)
     cases = cases[torch.arange(64) % 48]
+    huge = torch.tensor([[1e20, -1e20], [3e38, 1.0], [-1e30, 2e30], [0.0, 5e19]])
+    frames = torch._dynamo.utils.counters["frames"]
 
-    def run():
-        env, policy = CrowdNavEnv(num_envs=64, seed=3), ORCARobotPolicy()
+    def run(compile):
+        compiled_before = frames["ok"]
+        env, policy = CrowdNavEnv(num_envs=64, seed=3, compile=compile), ORCARobotPolicy()
         td, states, resets = env.reset(cases=cases), [], 0
-        for _ in range(45):
-            td = env.step(policy(td))["next"]
-            states.append(td.exclude("robot", "action").clone())
-            if td["done"].any():
-                resets += 1
-                td["_reset"] = td["done"]
-                td = env.reset(td, cases=cases)
-        return torch.stack(states), resets
+        with compiling(compile):  # the robot's ORCA, outside the env
+            for t in range(45):
+                td = policy(td)
+                if t % 7 == 3:
+                    td["robot", "action"][:4] = huge
+                td = env.step(td)["next"]
+                states.append(td.exclude("robot", "action").clone())
+                if td["done"].any():
+                    resets += 1
+                    td["_reset"] = td["done"]
+                    td = env.reset(td, cases=cases)
+        return torch.stack(states), resets, frames["ok"] - compiled_before
 
-    eager, resets = run()
-    monkeypatch.setenv("GTFP_COMPILE", "1")
-    compiled, _ = run()
+    eager, resets, eager_graphs = run(False)
+    compiled, _, compiled_graphs = run(True)
+    assert eager_graphs == 0 and compiled_graphs > 0
     assert resets >= 3  # several partial resets of different sizes
     assert (compiled == eager).all()
 

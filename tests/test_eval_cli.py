@@ -51,7 +51,7 @@ def test_closed_loop_matches_single_episode_rollouts():
         env = CrowdNavEnv(cfg, num_envs=1, seed=0, compile=False)
         td = env.rollout(100, LinearRobotPolicy(), auto_reset=False, tensordict=env.reset(cases=cases[k : k + 1]))
         last = td[0, -1]["next"]
-        assert outcomes["event"][k] == last["event"].item() and outcomes["steps"][k] == last["step_count"].item()
+        assert outcomes["event"][k] == last["event"].item() and outcomes["steps"][k] == last["episode_step"].item()
         rewards = td["next", "reward"][0, :, 0].double()
         total = sum(0.9 ** (t * 0.25) * r for t, r in enumerate(rewards.tolist()))
         assert outcomes["reward"][k].item() == pytest.approx(total, abs=1e-9)

@@ -9,8 +9,8 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from gtfp import keys
-from gtfp.envs.crowd_nav import crowdnav_cases
 from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
+from gtfp.envs.scenes import crowdnav_cases
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
 from gtfp.eval.open_loop import (
@@ -247,7 +247,7 @@ def test_planning_policy_clips_and_masks():
                             in_keys=[keys.ROBOT_HISTORY], out_keys=[keys.ROBOT_PLAN])
     td = TensorDict({keys.ROBOT_HISTORY: torch.zeros(3, 4, 2), keys.ROBOT_GOAL: torch.ones(3, 2),
                      ("robot", "v_pref"): torch.tensor([[1.0], [1.0], [3.0]]),
-                     keys.HUMANS_HISTORY: torch.zeros(3, 2, 4, 2), "step_count": torch.tensor([[0], [2], [9]])}, [3])
+                     keys.HUMANS_HISTORY: torch.zeros(3, 2, 4, 2), "episode_step": torch.tensor([[0], [2], [9]])}, [3])
     out = PlanningPolicy(forecaster, fast, time_step=0.25)(td)
     torch.testing.assert_close(out["robot", "action"], torch.tensor([[1.0, 0.0], [1.0, 0.0], [2.0, 0.0]]))
     expected = torch.tensor([[False, False, False, True], [False, True, True, True], [True, True, True, True]])

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import gtfp.envs.orca as orca
-from gtfp.envs.orca import orca_velocities
+from gtfp.envs.orca import input_limit, orca_velocities
 
 TOL = 1e-4
 
@@ -198,3 +198,58 @@ def test_bad_input_names_the_field(bad, match):
     args.update(bad)
     with pytest.raises(ValueError, match=match):
         orca_velocities(**args)
+
+
+@pytest.mark.parametrize("name, index, value, message", [
+    ("position", (1, 2, 0), float("nan"), r"position must be finite, within ±4.29e\+09 \(torch.float32\), but is not at \(\*batch, agent\) \[\(1, 2\)\]"),
+    ("velocity", (0, 1, 1), float("inf"), r"velocity .* \[\(0, 1\)\]"),
+    ("preferred_velocity", (1, 0, 0), 1e10, r"preferred_velocity .* \[\(1, 0\)\]"),
+    ("radius", (0, 2), float("nan"), r"radius must be in \[0, 4.29e\+09\] .* \[\(0, 2\)\]"),
+    ("radius", (1, 1), -0.3, r"radius .* \[\(1, 1\)\]"),
+    ("max_speed", (0, 0), -1.0, r"max_speed .* \[\(0, 0\)\]"),
+])
+def test_bad_values_name_the_argument_and_the_agents(name, index, value, message):
+    """RVO2 would hide these: a NaN neighbour drops out of view, a NaN radius switches avoidance off."""
+    args = dict(position=torch.randn(2, 3, 2), velocity=torch.zeros(2, 3, 2), preferred_velocity=torch.zeros(2, 3, 2),
+                radius=torch.full((2, 3), 0.3), max_speed=torch.ones(2, 3))
+    args[name][index] = value
+    with pytest.raises(ValueError, match=message):
+        orca_velocities(**args)
+
+
+def test_inactive_agents_may_hold_anything():
+    """Padding rows are not checked and do not leak into the active agents' velocities."""
+    rng = np.random.default_rng(3)
+    (pos, vel, pref, radius, max_speed), _ = _family(rng, "dense", 64)
+    scene = [torch.from_numpy(a) for a in (pos, vel, pref, radius, max_speed)]
+    active = torch.from_numpy(rng.random((64, 6)) < 0.7)
+    clean = orca_velocities(*scene, active=active)
+    padded = [t.clone() for t in scene]
+    for t in padded:
+        t[~active] = float("nan")
+    assert torch.equal(orca_velocities(*padded, active=active), clean)
+
+
+@settings(max_examples=300, deadline=None)
+@given(n=st.integers(1, 6), data=st.data(), dtype=st.sampled_from([np.float32, np.float64]))
+def test_non_finite_inputs_raise_and_extreme_finite_ones_give_finite_velocities(n, data, dtype):
+    """Any float: NaN, inf, beyond ``input_limit``, negative radius or max_speed raise; everything
+    else, up to the limit, gives finite velocities."""
+    limit = input_limit(torch.float32 if dtype == np.float32 else torch.float64)
+    width = 32 if dtype == np.float32 else 64
+    extreme = st.floats(-limit, limit, width=width) | st.sampled_from([limit, -limit, 0.0, 2.0**-100])
+    anything = st.floats(allow_nan=True, allow_infinity=True, width=width) | extreme | extreme | extreme
+
+    def arr(shape, elements=anything):
+        return torch.from_numpy(data.draw(hnp.arrays(dtype, shape, elements=elements)))
+
+    near = st.floats(-2, 2, width=width)  # some agents close enough to be neighbours
+    pos = arr((n, 2), anything | near | near)
+    vel, pref, radius, max_speed = arr((n, 2)), arr((n, 2)), arr((n,)), arr((n,))
+    in_range = lambda t: bool((t.abs() <= limit).all())  # noqa: E731  (NaN fails)
+    ok = all(in_range(t) for t in (pos, vel, pref, radius, max_speed)) and (radius >= 0).all() and (max_speed >= 0).all()
+    if not ok:
+        with pytest.raises(ValueError, match="orca_velocities: "):
+            orca_velocities(pos, vel, pref, radius, max_speed)
+    else:
+        assert orca_velocities(pos, vel, pref, radius, max_speed).isfinite().all()

@@ -11,7 +11,8 @@ from tensordict import TensorDict
 from torchrl.envs.libs.pettingzoo import PettingZooWrapper
 from torchrl.envs.utils import check_env_specs
 
-from gtfp.envs.crowd_nav import CrowdNavConfig, CrowdNavEnv
+from gtfp.envs.config import CrowdNavConfig
+from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.pettingzoo import CrowdNavParallelEnv
 
 CONFIG = CrowdNavConfig(human_num=3)
@@ -62,7 +63,7 @@ def test_matches_the_torchrl_env_step_for_step():
         assert rew["robot"] == nxt["reward"].item() and rew["human_2"] == 0.0
         assert set(term.values()) == {nxt["terminated"].item()}
         assert set(trunc.values()) == {nxt["truncated"].item()}
-        assert infos["human_2"]["event"] == nxt["event"].item() and infos["robot"]["step_count"] == steps
+        assert infos["human_2"]["event"] == nxt["event"].item() and infos["robot"]["episode_step"] == steps
     assert nxt["done"].item() and infos["robot"]["event"] in (1, 2)  # straight at 1 m/s ends before timeout
 
 
@@ -99,6 +100,18 @@ def test_bad_actions_and_calls_are_rejected():
         env.step({"robot": [0.0, -1.0]})  # walk away from the goal until the timeout
     with pytest.raises(RuntimeError, match="no live agents"):
         env.step({"robot": [0.0, 1.0]})
+
+
+def test_compile_keyword_and_action_space_follow_the_env(monkeypatch):
+    monkeypatch.delenv("GTFP_COMPILE")
+    assert CrowdNavParallelEnv(CONFIG).env.compiled is CrowdNavEnv(CONFIG).compiled  # the env's "auto"
+    assert not CrowdNavParallelEnv(CONFIG, compile=False).env.compiled
+    assert CrowdNavParallelEnv(CONFIG, compile=True).env.compiled
+    with pytest.raises(ValueError, match="compile must be True, False or 'auto'"):
+        CrowdNavParallelEnv(CONFIG, compile="sometimes")
+    assert CrowdNavParallelEnv(CONFIG).action_space("robot").high.tolist() == [1.0, 1.0]
+    free = CrowdNavParallelEnv(CrowdNavConfig(human_num=3, clip_action=False))
+    assert np.isinf(free.action_space("robot").high).all()  # applied as given, like the env's Unbounded spec
 
 
 def test_render_rgb_array():

@@ -12,7 +12,8 @@ from PIL import Image
 from tensordict import TensorDict
 
 from gtfp.envs import render
-from gtfp.envs.render import episode_frames, plan_collisions, plot_scene, render_episode
+from gtfp.envs.render import episode_frames, plot_scene, render_episode
+from gtfp.geometry import step_collisions
 
 H = 3
 
@@ -31,7 +32,7 @@ def _states(steps: torch.Tensor) -> TensorDict:
                 "goal": torch.tensor([0.0, 4.0]).expand(*shape, 2).clone(),
             },
             "humans": {"position": humans, "radius": torch.full((*shape, H, 1), 0.3), "goal": -humans},
-            "step_count": steps.unsqueeze(-1),
+            "episode_step": steps.unsqueeze(-1),
             "event": torch.zeros(*shape, 1, dtype=torch.int64),
         },
         list(shape),
@@ -83,7 +84,7 @@ def test_crowdnav_rollout_renders_up_to_its_first_end(tmp_path):
 def test_episode_frames_end_at_the_terminal_state():
     td = _rollout(2, 6, [None, 2])
     frames = episode_frames(td, batch_index=1)
-    assert frames["step_count"].reshape(-1).tolist() == [0, 1, 2, 3]
+    assert frames["episode_step"].reshape(-1).tolist() == [0, 1, 2, 3]
     assert frames["event"].reshape(-1).tolist() == [0, 0, 0, 1]
     torch.testing.assert_close(frames["robot", "position"][-1], td["next", "robot", "position"][1, 2])
     assert len(episode_frames(td[0].exclude("next"))) == 6
@@ -127,7 +128,7 @@ def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
 
 @settings(max_examples=30, deadline=None)
 @given(st.integers(0, 4), st.integers(1, 6), st.integers(0, 2**31 - 1))
-def test_plan_collisions_match_pairwise_distances(n_humans, horizon, seed):
+def test_step_collisions_match_pairwise_distances(n_humans, horizon, seed):
     g = torch.Generator().manual_seed(seed)
     plan = torch.randn(horizon, 2, generator=g)
     humans = plan + torch.randn(n_humans, horizon, 2, generator=g) * 0.6
@@ -137,7 +138,7 @@ def test_plan_collisions_match_pairwise_distances(n_humans, horizon, seed):
          for h in range(n_humans)],
         dtype=bool,
     ).reshape(n_humans, horizon)
-    np.testing.assert_array_equal(plan_collisions(plan, humans, mask).numpy(), expected)
+    np.testing.assert_array_equal(step_collisions(plan, humans, mask).numpy(), expected)
 
 
 def test_plot_scene_marks_collisions_in_red():

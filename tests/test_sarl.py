@@ -65,7 +65,7 @@ def test_batched_scoring_equals_crowdnav_loop(privileged):
 
     reward, event, _ = step_outcome(
         td["robot", "position"][1], actions, td["robot", "radius"][1], td["robot", "goal"][1], td["humans", "position"][1],
-        td["humans", "velocity"][1], td["humans", "radius"][1].squeeze(-1), td["step_count"][1], time_step=0.25,
+        td["humans", "velocity"][1], td["humans", "radius"][1].squeeze(-1), td["episode_step"][1], time_step=0.25,
         time_limit=cfg.time_limit, success_reward=1.0, collision_penalty=-0.25, discomfort_dist=0.2,
         discomfort_penalty_factor=0.5)
     assert (event == 2).any() and (reward < 0).sum() > (event == 2).sum()  # collisions and discomfort both scored

@@ -40,7 +40,8 @@ from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
 from gtfp import keys
-from gtfp.envs.crowd_nav import CrowdNavConfig, CrowdNavEnv
+from gtfp.envs.config import CrowdNavConfig
+from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.outcome import SUCCESS
 
 _STATE_KEYS = [
@@ -139,7 +140,7 @@ def collect_episodes(
             keep = traj < config.episodes
             flat = flat[keep]
             chunks.append(flat.select(*_STATE_KEYS, ("robot", "action"), ("robot", "expert_action"),
-                                      ("robot", "goal"), ("humans", "goal"), "step_count",
+                                      ("robot", "goal"), ("humans", "goal"), "episode_step",
                                       ("collector", "traj_ids"), *[("next", k) for k in _STATE_KEYS],
                                       ("next", "event"), ("next", "done")))
             done_ids = flat.get(("collector", "traj_ids"))[flat.get(("next", "done")).reshape(-1)]
@@ -158,7 +159,7 @@ def collect_episodes(
 def _pack_episodes(steps: TensorDict, episodes: int, max_steps: int) -> TensorDict:
     """Scatter flat collector steps ``[S]`` into padded episodes ``[E, L(+1)]``."""
     traj = steps.get(("collector", "traj_ids"))
-    t = steps.get("step_count").reshape(-1)
+    t = steps.get("episode_step").reshape(-1)
     done = steps.get(("next", "done")).reshape(-1)
     length = torch.zeros(episodes, dtype=torch.long)
     length.scatter_reduce_(0, traj, t + 1, reduce="amax")

@@ -1,17 +1,25 @@
-"""gtfp.envs: the batched CrowdNav simulator (TorchRL env), its ORCA and step outcome.
+"""gtfp.envs: the batched CrowdNav simulator (TorchRL env), its scenes, ORCA, transforms and views.
 
-Names are imported on first use (PEP 562), so ``python -m gtfp.envs.crowd_nav`` runs the module
-once, not after a package-level import of it.
+Names are imported on first use (PEP 562): ``from gtfp.envs import CrowdNavEnv`` does not load
+matplotlib (:mod:`~gtfp.envs.render`) or PettingZoo and gymnasium (:mod:`~gtfp.envs.pettingzoo`).
 """
 from __future__ import annotations
 
 import importlib
 
 _EXPORTS = {
-    "CrowdNavConfig": "gtfp.envs.crowd_nav",
+    "CrowdNavConfig": "gtfp.envs.config",
     "CrowdNavEnv": "gtfp.envs.crowd_nav",
-    "crowdnav_cases": "gtfp.envs.crowd_nav",
+    "CrowdNavParallelEnv": "gtfp.envs.pettingzoo",
+    "JointStateTransform": "gtfp.envs.transforms",
+    "PositionHistory": "gtfp.envs.transforms",
+    "crowdnav_cases": "gtfp.envs.scenes",
+    "joint_state_env": "gtfp.envs.transforms",
     "orca_velocities": "gtfp.envs.orca",
+    "plot_scene": "gtfp.envs.render",
+    "render_episode": "gtfp.envs.render",
+    "robot_centric_features": "gtfp.envs.transforms",
+    "robot_orca_action": "gtfp.envs.transition",
     "step_outcome": "gtfp.envs.outcome",
 }
 __all__ = list(_EXPORTS)

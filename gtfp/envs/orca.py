@@ -29,6 +29,7 @@ candidates computed for all rows at once.
 from __future__ import annotations
 
 import functools
+import math
 import types
 
 import torch
@@ -39,6 +40,7 @@ from gtfp._compile import maybe_compile
 __all__ = [
     "at_least_two",
     "exact_sqrt",
+    "input_limit",
     "orca_agent_major",
     "orca_lines",
     "orca_parameters",
@@ -82,6 +84,13 @@ def orca_velocities(
             fresh rows of partial resets), so use one shape-generic kernel instead of compiling
             one per size; the fixed-size hot path keeps its specialised kernel.
 
+    Raises:
+        ValueError: naming the argument and the ``(*batch, agent)`` indices where a value is NaN,
+            infinite or beyond :func:`input_limit`, or a radius or max_speed is negative (RVO2 would
+            silently return a finite but meaningless velocity, drop the agent from its
+            neighbours' view or switch avoidance off). Inactive agents are not checked, so
+            padding may hold anything.
+
     Returns:
         ``[*batch, agents, 2]`` new velocities (``[*batch, first, 2]`` with ``first``). Their
         speed is at most ``max_speed`` except where RVO2 itself overshoots: its float32 LP1 loses
@@ -100,6 +109,7 @@ def orca_velocities(
     max_speed = _broadcast("max_speed", max_speed, shape[:-1], dtype, position.device)
     if active is not None:
         active = _broadcast("active", active, shape[:-1], torch.bool, position.device)
+    _check_values(position, velocity, preferred_velocity, radius, max_speed, active)
     k, *consts = orca_parameters(max_neighbors, n, time_step, time_horizon, neighbor_dist, dtype)
     if first is not None and (isinstance(first, bool) or not isinstance(first, int) or not 1 <= first <= n):
         raise ValueError(f"first must be an int in [1, agents={n}], got {first!r}")
@@ -202,6 +212,43 @@ def _check_inputs(position: Tensor, velocity: Tensor, preferred_velocity: Tensor
                 f"{tuple(position.shape)} {position.dtype} {position.device}"
             )
     return position.shape, position.dtype
+
+
+def input_limit(dtype: torch.dtype) -> float:
+    """The largest magnitude :func:`orca_velocities` accepts in ``dtype``: 2**32 (4.3e9) in float32.
+
+    The fourth root of the dtype's range: ORCA squares products of input magnitudes (relative
+    speed times distance, LP3's near-parallel intersections), so inputs beyond it can overflow to
+    inf and NaN although they are finite.
+    """
+    return 2.0 ** (math.frexp(torch.finfo(dtype).max)[1] // 4)
+
+
+def _check_values(position: Tensor, velocity: Tensor, preferred_velocity: Tensor, radius: Tensor,
+                  max_speed: Tensor, active: Tensor | None) -> None:
+    """A ValueError naming the argument and the ``(*batch, agent)`` indices of bad values of
+    active agents (one reduction and sync when all are good). NaN fails every comparison."""
+    limit = input_limit(position.dtype)
+    valid = {
+        "position": (position.abs() <= limit).all(-1),
+        "velocity": (velocity.abs() <= limit).all(-1),
+        "preferred_velocity": (preferred_velocity.abs() <= limit).all(-1),
+        "radius": (radius >= 0) & (radius <= limit),
+        "max_speed": (max_speed >= 0) & (max_speed <= limit),
+    }
+    if active is not None:
+        valid = {name: ok | ~active for name, ok in valid.items()}
+    if bool(torch.stack([ok.all() for ok in valid.values()]).all()):
+        return
+    for name, ok in valid.items():
+        bad = (~ok).nonzero()
+        if bad.shape[0]:
+            need = "in [0, {:.3g}]" if name in ("radius", "max_speed") else "finite, within ±{:.3g}"
+            where = (f"agent(s) {bad[:10, 0].tolist()}" if ok.dim() == 1
+                     else f"(*batch, agent) {[tuple(i) for i in bad[:10].tolist()]}")
+            more = f" ({bad.shape[0]} in all)" if bad.shape[0] > 10 else ""
+            raise ValueError(f"orca_velocities: {name} must be {need.format(limit)} ({position.dtype}), "
+                             f"but is not at {where}{more}")
 
 
 def _broadcast(name: str, t: Tensor, shape: torch.Size, dtype: torch.dtype, device) -> Tensor:

@@ -13,6 +13,8 @@ from torch import Tensor
 
 from gtfp.envs.orca import exact_sqrt
 
+__all__ = ["COLLISION", "RUNNING", "SUCCESS", "TIMEOUT", "segment_point_distance", "step_outcome"]
+
 RUNNING, SUCCESS, COLLISION, TIMEOUT = 0, 1, 2, 3
 
 

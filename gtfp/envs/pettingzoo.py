@@ -16,7 +16,7 @@ observable states,
 
 All agents share the scene's outcome: one step terminates (success, collision) or truncates
 (timeout) everyone, ``agents`` is then emptied, and every agent's info is
-``{"event": int, "dmin": float, "step_count": int}`` (event 0 running, 1 success, 2 collision,
+``{"event": int, "dmin": float, "episode_step": int}`` (event 0 running, 1 success, 2 collision,
 3 timeout; numbers, not names, so TorchRL's ``PettingZooWrapper`` can turn infos into tensors).
 
 Example:
@@ -27,7 +27,7 @@ Example:
     >>> obs["robot"]["self"].tolist()
     [0.0, -4.0, 0.0, 0.0, 0.0, 4.0, 0.30000001192092896, 1.0]
     >>> obs, rewards, terms, truncs, infos = env.step({"robot": [0.0, 1.0]})
-    >>> obs["robot"]["self"][:2].tolist(), infos["human_0"]["step_count"]
+    >>> obs["robot"]["self"][:2].tolist(), infos["human_0"]["episode_step"]
     ([0.0, -3.75], 1)
 """
 from __future__ import annotations
@@ -42,14 +42,17 @@ from matplotlib.figure import Figure
 from pettingzoo.utils.env import ParallelEnv
 from tensordict import TensorDict, TensorDictBase
 
-from gtfp.envs.crowd_nav import CrowdNavConfig, CrowdNavEnv
+from gtfp.envs.config import CrowdNavConfig
+from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.render import draw_frame, figure_rgb, scene_limits
+
+__all__ = ["CrowdNavParallelEnv", "joint_observations"]
 
 ROBOT = "robot"
 SELF_FIELDS = ("px", "py", "vx", "vy", "gx", "gy", "radius", "v_pref")
 OTHER_FIELDS = ("px", "py", "vx", "vy", "radius")
 _FRAME_KEYS = (("robot", "position"), ("robot", "radius"), ("robot", "goal"), ("humans", "position"),
-               ("humans", "radius"), ("humans", "goal"), "step_count", "event")
+               ("humans", "radius"), ("humans", "goal"), "episode_step", "event")
 
 
 def joint_observations(state: TensorDictBase) -> tuple[np.ndarray, np.ndarray]:
@@ -75,18 +78,18 @@ class CrowdNavParallelEnv(ParallelEnv):
         config: the :class:`CrowdNavConfig` (defaults when None).
         seed: seeds the scene sampling; ``reset(seed=s)`` reseeds (same ``s``, same scenes).
         render_mode: None or ``"rgb_array"`` (``render()`` returns ``[height, width, 3]`` uint8).
-        compile: passed to :class:`CrowdNavEnv`; off by default since one scene per step is
-            dominated by Python overhead and compile time would dominate short runs.
+        compile: ``True``, ``False`` or ``"auto"``, passed to :class:`CrowdNavEnv` (a compiled
+            step is faster even for one scene; ``False`` saves the compile in short runs).
 
     ``reset(options={"cases": td})`` starts from a given scene (``td`` with batch ``[1]``, e.g. a
-    row of :func:`~gtfp.envs.crowd_nav.crowdnav_cases`); other option keys are ignored, as the
+    row of :func:`~gtfp.envs.scenes.crowdnav_cases`); other option keys are ignored, as the
     PettingZoo API test passes arbitrary ones.
     """
 
     metadata = {"name": "crowd_nav_v0", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
     def __init__(self, config: CrowdNavConfig | None = None, *, seed: int | None = None,
-                 render_mode: str | None = None, compile: bool = False):
+                 render_mode: str | None = None, compile: bool | str = "auto"):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"CrowdNavParallelEnv: render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
@@ -101,7 +104,7 @@ class CrowdNavParallelEnv(ParallelEnv):
             "self": spaces.Box(-np.inf, np.inf, shape=(len(SELF_FIELDS),), dtype=np.float32),
             "others": spaces.Box(-np.inf, np.inf, shape=(h, len(OTHER_FIELDS)), dtype=np.float32),
         })
-        v = self.config.robot_v_pref
+        v = self.config.robot_v_pref if self.config.clip_action else np.inf  # as the env's action spec
         self.observation_spaces = {a: obs for a in self.possible_agents}
         self.action_spaces = {ROBOT: spaces.Box(-v, v, shape=(2,), dtype=np.float32)}
         self.action_spaces.update({a: spaces.Box(0.0, 0.0, shape=(0,), dtype=np.float32) for a in self.possible_agents[1:]})
@@ -186,5 +189,5 @@ class CrowdNavParallelEnv(ParallelEnv):
 
     def _infos(self) -> dict[str, dict[str, Any]]:
         info = {"event": int(self._state["event"].item()), "dmin": self._state["dmin"].item(),
-                "step_count": int(self._state["step_count"].item())}
+                "episode_step": int(self._state["episode_step"].item())}
         return {a: dict(info) for a in self.agents}

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import uuid
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -35,10 +34,11 @@ from matplotlib.lines import Line2D
 from tensordict import TensorDictBase
 from torch import Tensor
 
+from gtfp.atomic import atomic_path
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
+from gtfp.geometry import RADIUS_SUM, step_collisions
 
-RADIUS_SUM = 0.6
-"""Centre distance below which a plan step collides with a human (robot 0.3 + human 0.3, as the paper)."""
+__all__ = ["EVENT_NAMES", "draw_frame", "episode_frames", "figure_rgb", "plot_scene", "render_episode", "scene_limits"]
 
 EVENT_NAMES = {RUNNING: "running", SUCCESS: "success", COLLISION: "collision", TIMEOUT: "timeout"}
 ROBOT_COLOR = "gold"
@@ -50,23 +50,7 @@ SUFFIXES = (".gif", ".mp4")
 
 _ROBOT_KEYS = (("robot", "position"), ("robot", "radius"), ("robot", "goal"))
 _HUMAN_KEYS = (("humans", "position"), ("humans", "radius"))
-_OPTIONAL_KEYS = (("humans", "goal"), "step_count", "event")
-
-
-def plan_collisions(plan: Tensor, humans: Tensor, mask: Tensor | None = None,
-                    radius_sum: float = RADIUS_SUM) -> Tensor:
-    """Plan steps whose centre is within ``radius_sum`` of a human at the same step.
-
-    Args:
-        plan: ``[*B, Tf, 2]``.
-        humans: ``[*B, H, Tf, 2]`` forecast or true positions.
-        mask: optional bool broadcastable to ``[*B, H, Tf]``; False never collides.
-
-    Returns:
-        ``[*B, H, Tf]`` bool.
-    """
-    hit = (plan.unsqueeze(-3) - humans).norm(dim=-1) < radius_sum
-    return hit if mask is None else hit & mask
+_OPTIONAL_KEYS = (("humans", "goal"), "episode_step", "event")
 
 
 def _points(x, name: str, shape: str) -> Tensor:
@@ -229,7 +213,7 @@ def plot_scene(
             if pts.shape[1] != plan.shape[0]:
                 raise ValueError(f"robot_plans[{plan_name!r}] has {plan.shape[0]} steps, "
                                  f"{name!r} has {pts.shape[1]}; they must match to check collisions")
-            hit = plan_collisions(plan, pts, valid[name], radius_sum)
+            hit = step_collisions(plan, pts, valid[name], radius_sum)
             collisions[plan_name, name] = hit
             ring = plan[hit.any(0)].numpy()
             d = np.full(len(ring), radius_sum)
@@ -332,7 +316,7 @@ def draw_frame(
         future = humans[:, steps.clamp(max=humans.shape[1] - 1)]
         future_mask = (steps < humans.shape[1]).expand(humans.shape[0], horizon)
     keys = frames.keys(include_nested=True)
-    step = int(frames["step_count"][index].item()) if "step_count" in keys else index
+    step = int(frames["episode_step"][index].item()) if "episode_step" in keys else index
     event = int(frames["event"][index].item()) if "event" in keys else RUNNING
     label = f"step {step}   t = {step * time_step:.2f} s"
     if event != RUNNING:
@@ -429,9 +413,7 @@ def render_episode(
     fig = Figure(figsize=figsize, dpi=dpi)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}{path.suffix}")
-    try:
+    with atomic_path(path) as tmp:
         writer.setup(fig, tmp, dpi)
         try:
             for k in range(len(frames)):
@@ -448,8 +430,4 @@ def render_episode(
                 writer.finish()  # releases an ffmpeg pipe; the first error is the one to report
             raise
         writer.finish()
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return path

@@ -14,7 +14,8 @@ from torch import Tensor
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Transform, TransformedEnv
 
-from gtfp.envs.crowd_nav import CrowdNavConfig, CrowdNavEnv
+from gtfp.envs.config import CrowdNavConfig
+from gtfp.envs.crowd_nav import CrowdNavEnv
 
 __all__ = ["JOINT_STATE_DIM", "JointStateTransform", "PositionHistory", "joint_state_env", "robot_centric_features"]
 

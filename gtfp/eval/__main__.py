@@ -16,7 +16,8 @@ from pathlib import Path
 
 from tensordict.nn import TensorDictModuleBase
 
-from gtfp.envs.crowd_nav import PHASES, SCENARIOS, CrowdNavConfig
+from gtfp.envs.config import SCENARIOS, CrowdNavConfig
+from gtfp.envs.scenes import PHASES
 from gtfp.eval.closed_loop import evaluate_policy
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy

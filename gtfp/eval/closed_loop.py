@@ -16,8 +16,10 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Transform, TransformedEnv
 from torchrl.envs.utils import step_mdp
 
-from gtfp.envs.crowd_nav import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
+from gtfp.envs.config import CrowdNavConfig
+from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
+from gtfp.envs.scenes import crowdnav_cases
 
 __all__ = ["CrowdNavMetrics", "crowdnav_metrics", "evaluate_cases", "evaluate_policy", "max_episode_steps"]
 
@@ -136,7 +138,7 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
             danger_dist += torch.where(danger, dmin.double(), 0.0)
             ended = running & (now != RUNNING)
             event = torch.where(ended, now, event)
-            steps = torch.where(ended, nxt["step_count"].squeeze(-1), steps)
+            steps = torch.where(ended, nxt["episode_step"].squeeze(-1), steps)
             if record:
                 frames.append(td.clone())
             if not bool((event == RUNNING).any()):

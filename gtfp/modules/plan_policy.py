@@ -3,7 +3,7 @@
 The paper's models are trained and scored open loop, on windows of recorded episodes; this module
 runs them in :class:`~gtfp.envs.CrowdNavEnv` (with a :class:`~gtfp.envs.transforms.PositionHistory`
 transform for the histories) and replans at every step, receding-horizon style. The history mask is
-rebuilt from ``step_count`` exactly as the demonstration windows mark it: after a reset the window
+rebuilt from ``episode_step`` exactly as the demonstration windows mark it: after a reset the window
 repeats the first position and only the steps since the reset are observed.
 """
 from __future__ import annotations
@@ -23,7 +23,7 @@ class PlanningPolicy(TensorDictModuleBase):
 
     Reads ``("robot", "history")`` ``[*B, Th, 2]`` (ending at the current position),
     ``("robot", "goal")`` ``[*B, 2]``, ``("robot", "v_pref")`` ``[*B, 1]``, ``("humans", "history")``
-    ``[*B, H, Th, 2]`` and ``"step_count"`` ``[*B, 1]``. Writes ``("humans", "history_mask")``
+    ``[*B, H, Th, 2]`` and ``"episode_step"`` ``[*B, 1]``. Writes ``("humans", "history_mask")``
     ``[*B, H, Th]``, the forecaster's ``("humans", "forecast")`` ``[*B, H, Tf, 2]``, the planner's
     ``("robot", "plan")`` ``[*B, Tf, 2]`` and ``("robot", "action")`` ``[*B, 2]``, so a recorded
     rollout carries the forecasts and plans made at every step. Runs without gradients.
@@ -60,7 +60,7 @@ class PlanningPolicy(TensorDictModuleBase):
         v_pref_key: NestedKey = ("robot", "v_pref"),
         history_key: NestedKey = HUMANS_HISTORY,
         mask_key: NestedKey = HUMANS_HISTORY_MASK,
-        step_count_key: NestedKey = "step_count",
+        episode_step_key: NestedKey = "episode_step",
         forecast_key: NestedKey = HUMANS_FORECAST,
         plan_key: NestedKey = ROBOT_PLAN,
         action_key: NestedKey = ("robot", "action"),
@@ -73,15 +73,15 @@ class PlanningPolicy(TensorDictModuleBase):
             raise ValueError(f"PlanningPolicy: time_step must be > 0, got {time_step!r}")
         self.forecaster, self.planner, self.time_step = forecaster, planner, float(time_step)
         self.robot_history_key, self.v_pref_key, self.history_key = robot_history_key, v_pref_key, history_key
-        self.mask_key, self.step_count_key = mask_key, step_count_key
+        self.mask_key, self.episode_step_key = mask_key, episode_step_key
         self.plan_key, self.action_key = plan_key, action_key
-        self.in_keys = [robot_history_key, goal_key, v_pref_key, history_key, step_count_key]
+        self.in_keys = [robot_history_key, goal_key, v_pref_key, history_key, episode_step_key]
         self.out_keys = [mask_key, forecast_key, plan_key, action_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         history = tensordict.get(self.history_key)  # [*B, H, Th, 2]
         window = history.shape[-2]
-        steps = tensordict.get(self.step_count_key)  # [*B, 1]
+        steps = tensordict.get(self.episode_step_key)  # [*B, 1]
         observed = torch.arange(window, device=history.device) >= (window - 1 - steps)  # [*B, Th]
         tensordict.set(self.mask_key, observed.unsqueeze(-2).expand(history.shape[:-1]))
         with torch.no_grad():

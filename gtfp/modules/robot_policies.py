@@ -9,7 +9,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from gtfp.envs.crowd_nav import robot_orca_action
+from gtfp.envs.transition import robot_orca_action
 
 __all__ = ["LinearRobotPolicy", "ORCARobotPolicy"]
 

@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import Tensor, nn
 from torch.nn import functional as F
 
-from gtfp.envs.crowd_nav import CrowdNavConfig
+from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.outcome import step_outcome
 from gtfp.envs.transforms import JOINT_STATE_DIM, robot_centric_features
 
@@ -144,7 +144,7 @@ class SARLPolicy(TensorDictModuleBase):
     """
 
     in_keys = [("robot", k) for k in ("position", "velocity", "goal", "radius", "v_pref")] + [
-        ("humans", k) for k in ("position", "velocity", "radius", "next_velocity")] + ["step_count"]
+        ("humans", k) for k in ("position", "velocity", "radius", "next_velocity")] + ["episode_step"]
     out_keys = [("robot", "action"), ("robot", "action_index"), ("robot", "action_value")]
 
     def __init__(self, value_net: SARLValueNet, *, privileged: bool = True, epsilon: float = 0.0, gamma: float = 0.9,
@@ -189,7 +189,7 @@ class SARLPolicy(TensorDictModuleBase):
         actions = holonomic_action_space(v_pref)  # [*B, A, 2]
         reward, _, _ = step_outcome(
             position.unsqueeze(-2), actions, radius, goal.unsqueeze(-2),
-            h_pos.unsqueeze(-3), h_vel.unsqueeze(-3), h_rad.squeeze(-1).unsqueeze(-2), get("step_count"),
+            h_pos.unsqueeze(-3), h_vel.unsqueeze(-3), h_rad.squeeze(-1).unsqueeze(-2), get("episode_step"),
             time_step=dt, time_limit=cfg.time_limit, success_reward=cfg.success_reward,
             collision_penalty=cfg.collision_penalty, discomfort_dist=cfg.discomfort_dist,
             discomfort_penalty_factor=cfg.discomfort_penalty_factor,
