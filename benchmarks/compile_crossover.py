@@ -4,9 +4,10 @@ Both envs of a row step the same scenes (CrowdNav's test cases, each env slot re
 case when it ends) with the robot walking straight at its goal, so the work is the env's alone:
 ``env.step`` plus the partial resets of the envs that finish. Compilation is excluded (``--warmup``
 untimed steps first); eager and compiled are then timed in alternating slices over the same
-window, so a load change on a shared machine hits both. The ratio compiled / eager is what
-``CrowdNavEnv(compile="auto")`` is set from (``AUTO_COMPILE_MIN_ENVS``): the smallest num_envs
-from which compiled is faster for every larger size measured.
+window, so a load change on a shared machine hits both. The ratio compiled / eager, with the
+compile's own price (``benchmarks/compile_cache.py``), is what ``CrowdNavEnv(compile="auto")`` is
+set from: with no crossover in num_envs, ``"auto"`` compiles once an env has spent
+``AUTO_COMPILE_AFTER_S`` seconds stepping eagerly.
 
     python benchmarks/compile_crossover.py
     python benchmarks/compile_crossover.py --envs 16 32 64 128 --threads 2
@@ -21,7 +22,7 @@ import time
 import torch
 
 from gtfp.envs import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
-from gtfp.envs.crowd_nav import AUTO_COMPILE_MIN_ENVS
+from gtfp.envs.crowd_nav import AUTO_COMPILE_AFTER_S
 
 
 def stepper(cases, num_envs: int, compile: bool):
@@ -73,7 +74,7 @@ def main(argv=None) -> None:
     torch.set_num_threads(args.threads)
     cases = crowdnav_cases("circle_crossing", "test", config=CrowdNavConfig())
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-          f"{torch.get_num_threads()} threads; AUTO_COMPILE_MIN_ENVS = {AUTO_COMPILE_MIN_ENVS}")
+          f"{torch.get_num_threads()} threads; AUTO_COMPILE_AFTER_S = {AUTO_COMPILE_AFTER_S}")
     print(f"{'num_envs':>9}{'eager':>14}{'compiled':>14}{'compiled/eager':>16}")
     faster = {}
     for n in args.envs:

@@ -267,10 +267,16 @@ def test_any_action_gives_a_finite_step_or_raises(actions, clip, dtype):
 # ----------------------------------------------------------------------------- compile switch
 
 
-def test_compile_keyword_auto_threshold_and_signature(monkeypatch):
+def test_compile_keyword_auto_rule_and_signature(monkeypatch):
     monkeypatch.delenv("GTFP_COMPILE")
-    monkeypatch.setattr(crowd_nav, "AUTO_COMPILE_MIN_ENVS", 8)
-    assert not CrowdNavEnv(num_envs=7).compiled and CrowdNavEnv(num_envs=8).compiled
+    monkeypatch.setattr(crowd_nav, "AUTO_COMPILE_AFTER_S", 0.05)
+    env = CrowdNavEnv(num_envs=2, seed=0)  # "auto": eager until 0.05 s of eager steps, then compiled
+    assert not env.compiled
+    td, steps = env.reset(), 0
+    while not env.compiled:  # the loop ends once the eager time is spent; nothing compiles here
+        td = env.step(td.set(("robot", "action"), torch.zeros(2, 2)))["next"]
+        steps += 1
+    assert steps >= 1 and env._eager_s >= 0.05
     assert CrowdNavEnv(compile=True).compiled and not CrowdNavEnv(num_envs=8, compile=False).compiled
     for bad in ("yes", 1, None):
         with pytest.raises(ValueError, match="compile must be True, False or 'auto'"):

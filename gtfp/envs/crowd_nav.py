@@ -27,8 +27,11 @@ time is 10.8615 s instead of 10.8627 s, so every reported two-decimal number is 
 """
 from __future__ import annotations
 
+import contextlib
 import inspect
 import operator
+import time
+from typing import Iterator
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -43,14 +46,17 @@ from gtfp.envs.outcome import RUNNING, TIMEOUT
 from gtfp.envs.scenes import sample_scenes
 from gtfp.envs.transition import merge_rows, start_rows, transition
 
-__all__ = ["AUTO_COMPILE_MIN_ENVS", "MAGNITUDE_LIMIT", "CrowdNavEnv"]
+__all__ = ["AUTO_COMPILE_AFTER_S", "MAGNITUDE_LIMIT", "CrowdNavEnv"]
 
-AUTO_COMPILE_MIN_ENVS = 1
-"""``compile="auto"`` compiles envs with at least this many scenes, the measured crossover: a
-compiled step beats an eager one at every size measured, 2.7x to 4.7x from 1 to 4096 envs with
-1 or 2 threads (``benchmarks/compile_crossover.py``, BENCHMARKS.md). What is left to pay is the
-compile itself, once per process and batch size (about 5 s with a warm cache, 35 s cold), so
-runs too short to earn it back pass ``compile=False``."""
+AUTO_COMPILE_AFTER_S = 10.0
+"""``compile="auto"``: an env steps eagerly until it has spent this many seconds in eager steps and
+resets, then compiles. A compiled step beats an eager one at every size measured (2.7x to 4.7x
+from 1 to 4096 envs, ``benchmarks/compile_crossover.py``), so there is no crossover in the batch
+size; what decides whether compiling pays is how long the env will run, which it cannot know, and
+the compile's price, once per process and batch size: about 5 s with a warm cache, 35 s cold
+(``benchmarks/compile_cache.py``). Renting until the rent reaches the price (ski rental) never
+pays more than twice the best choice made in hindsight: a short evaluation or a few interactive
+episodes never compile, a long collection or training run compiles within its first seconds."""
 
 MAGNITUDE_LIMIT = input_limit(torch.float32)
 """The largest coordinate (m) and velocity component (m/s) the env takes in, in any dtype:
@@ -123,9 +129,10 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
         dtype: float dtype of the state and keys; ``torch.float64`` reproduces CrowdNav's float64
             positions exactly.
         compile: run the step and reset as compiled graphs (``True``), eagerly (``False``), or
-            compiled from :data:`AUTO_COMPILE_MIN_ENVS` envs on (``"auto"``), where it pays
-            (compiled and eager results are bit-equal). ``GTFP_COMPILE=0`` / ``1`` in the
-            environment overrides it (:mod:`gtfp._compile`); :attr:`compiled` says what runs.
+            eagerly until the env has run long enough for a compile to pay (``"auto"``, see
+            :data:`AUTO_COMPILE_AFTER_S`); compiled and eager results are bit-equal.
+            ``GTFP_COMPILE=0`` / ``1`` in the environment overrides it (:mod:`gtfp._compile`);
+            :attr:`compiled` says what runs now.
 
     Example:
         >>> env = CrowdNavEnv(num_envs=3, seed=0)
@@ -158,13 +165,24 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
         """Apply the ``compile`` keyword (the metaclass calls this right after ``__init__``)."""
         if not (isinstance(compile, bool) or (isinstance(compile, str) and compile == "auto")):
             raise ValueError(f"CrowdNavEnv: compile must be True, False or 'auto', got {compile!r}")
-        self._compile = compile if isinstance(compile, bool) else self.num_envs >= AUTO_COMPILE_MIN_ENVS
+        self._compile, self._auto, self._eager_s = compile is True, compile == "auto", 0.0
 
     @property
     def compiled(self) -> bool:
-        """Whether this env's steps and resets run compiled (its ``compile``, or ``GTFP_COMPILE``)."""
+        """Whether this env's next step and reset run compiled (its ``compile``, or ``GTFP_COMPILE``)."""
         with compiling(self._compile):
             return compile_enabled()
+
+    @contextlib.contextmanager
+    def _hot_path(self) -> Iterator[None]:
+        """Run a step or reset as this env compiles; under ``"auto"``, count eager seconds toward the switch."""
+        timed = self._auto and not self.compiled
+        start = time.perf_counter()
+        with compiling(self._compile):
+            yield
+        if timed:
+            self._eager_s += time.perf_counter() - start
+            self._compile = self._eager_s >= AUTO_COMPILE_AFTER_S
 
     def _make_specs(self) -> None:
         n, h, dt, dev = self.num_envs, self.config.human_num, self.dtype, self.device
@@ -231,7 +249,7 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
         else:
             scene = sample_scenes(cfg, self._seed, idx, episodes)
         scene = {k: v.to(device=self.device, dtype=self.dtype) for k, v in scene.items()}
-        with compiling(self._compile):
+        with self._hot_path():
             robot, humans, dmin = start_rows(scene, cfg, varying_rows=partial)
             if not partial:
                 zeros = torch.zeros(n, 1, dtype=torch.int64, device=self.device)
@@ -281,7 +299,7 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
             raise RuntimeError("CrowdNavEnv: call reset() before step()")
         robot, humans, episode_step = self._state[:3]
         action = self._action(tensordict, robot["position"])
-        with compiling(self._compile):
+        with self._hot_path():
             robot, humans, episode_step, reward, event, dmin = transition(
                 robot, humans, episode_step, action, config=self.config)
         self._state = (robot, humans, episode_step, event, dmin)

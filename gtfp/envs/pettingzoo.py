@@ -78,8 +78,8 @@ class CrowdNavParallelEnv(ParallelEnv):
         config: the :class:`CrowdNavConfig` (defaults when None).
         seed: seeds the scene sampling; ``reset(seed=s)`` reseeds (same ``s``, same scenes).
         render_mode: None or ``"rgb_array"`` (``render()`` returns ``[height, width, 3]`` uint8).
-        compile: ``True``, ``False`` or ``"auto"``, passed to :class:`CrowdNavEnv` (a compiled
-            step is faster even for one scene; ``False`` saves the compile in short runs).
+        compile: ``True``, ``False`` or ``"auto"``, passed to :class:`CrowdNavEnv` (``"auto"``
+            compiles once the view has stepped long enough for a compile to pay).
 
     ``reset(options={"cases": td})`` starts from a given scene (``td`` with batch ``[1]``, e.g. a
     row of :func:`~gtfp.envs.scenes.crowdnav_cases`); other option keys are ignored, as the
