@@ -1,13 +1,22 @@
-"""The one atomic writer: every artifact gtfp writes appears whole or not at all.
+"""The one atomic writer, and the check that what it wrote is still whole when it is read back.
 
 A file is written to a temporary sibling in its destination directory, flushed to disk and moved
 into place with ``os.replace``, so a crash, a kill or a diverged run never leaves a half-written
 file: the previous version stays readable until the new one is complete. Checkpoints, JSON,
 reports, figures and animations all go through :func:`atomic_path`.
+
+Every artifact written with :func:`write_atomic` (and the ``save_*`` helpers) also gets a
+checksum record, a hidden sibling ``.<name>.sha256`` holding its size and SHA-256, written once
+the file is complete; a directory of files written by another library (a TensorDict memmap) is
+sealed with :func:`seal_directory`. The ``load_*`` helpers and :func:`verify` refuse a file that is
+missing, truncated, altered or without its record with :class:`DamagedArtifact`, which names the
+path and what to delete; callers that can rebuild the artifact catch it and recompute, so a
+damaged cache never turns into a silent wrong result.
 """
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -16,7 +25,35 @@ from typing import Any, BinaryIO, Callable, Iterator
 
 import torch
 
-__all__ = ["atomic_path", "save_atomic", "save_json_atomic", "save_text_atomic", "write_atomic"]
+__all__ = [
+    "DamagedArtifact",
+    "atomic_path",
+    "load_json",
+    "load_torch",
+    "save_atomic",
+    "save_json_atomic",
+    "save_text_atomic",
+    "seal_directory",
+    "verify",
+    "verify_directory",
+    "write_atomic",
+]
+
+SEAL = "gtfp-seal.json"
+"""The file :func:`seal_directory` writes: every other file's size and SHA-256."""
+
+
+class DamagedArtifact(RuntimeError):
+    """A stored artifact is missing, truncated, altered or was never completed.
+
+    Attributes:
+        path: the damaged file or directory.
+        why: what is wrong with it.
+    """
+
+    def __init__(self, path: str | os.PathLike, why: str, remedy: str | None = None) -> None:
+        self.path, self.why = Path(path), why
+        super().__init__(f"{self.path} is damaged: {why}; {remedy or f'delete {self.path} and re-run to rebuild it'}")
 
 
 @contextlib.contextmanager
@@ -40,6 +77,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".tmp")
     os.close(fd)
     tmp = Path(tmp)
+    umask = os.umask(0)
+    os.umask(umask)
+    tmp.chmod(0o666 & ~umask)  # what open() would give a new file, not mkstemp's owner-only 0600
     try:
         yield tmp
         with open(tmp, "rb") as f:
@@ -50,12 +90,50 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
+def _record_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}.sha256")
+
+
+def _fingerprint(path: Path) -> dict[str, Any]:
+    sha = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            sha.update(block)
+    return {"size": path.stat().st_size, "sha256": sha.hexdigest()}
+
+
 def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> Path:
-    """Call ``write(stream)`` on a binary stream whose bytes replace ``path`` atomically."""
+    """Call ``write(stream)`` on a binary stream whose bytes replace ``path`` atomically, then record
+    the file's size and checksum next to it (:func:`verify` reads them)."""
+    path = Path(path)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             write(f)
-    return Path(path)
+        record = _fingerprint(tmp)
+    with atomic_path(_record_path(path)) as tmp:
+        tmp.write_text(json.dumps(record))
+    return path
+
+
+def verify(path: str | os.PathLike, remedy: str | None = None) -> Path:
+    """``path`` if it is whole: present, with its checksum record, of the recorded size and checksum.
+
+    Raises :class:`DamagedArtifact` otherwise (``remedy`` replaces the default advice to delete it).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DamagedArtifact(path, "the file is missing", remedy)
+    record_path = _record_path(path)
+    try:
+        record = json.loads(record_path.read_text())
+    except (OSError, ValueError):
+        raise DamagedArtifact(path, f"its checksum record {record_path.name} is missing or unreadable "
+                                    "(the write never completed)", remedy) from None
+    if path.stat().st_size != record.get("size"):
+        raise DamagedArtifact(path, f"{path.stat().st_size} bytes, {record.get('size')} were written", remedy)
+    if _fingerprint(path)["sha256"] != record.get("sha256"):
+        raise DamagedArtifact(path, "its content differs from what was written (checksum mismatch)", remedy)
+    return path
 
 
 def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
@@ -63,11 +141,82 @@ def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
     return write_atomic(path, lambda f: torch.save(obj, f))
 
 
+def _non_finite(obj: Any, where: str = "") -> str | None:
+    """The dotted path of the first NaN or infinite number in a JSON-able tree, or None."""
+    if isinstance(obj, float) and (obj != obj or obj in (float("inf"), float("-inf"))):
+        return where or "<root>"
+    items = obj.items() if isinstance(obj, dict) else enumerate(obj) if isinstance(obj, (list, tuple)) else ()
+    for key, value in items:
+        found = _non_finite(value, f"{where}.{key}" if where else str(key))
+        if found is not None:
+            return found
+    return None
+
+
 def save_json_atomic(obj: Any, path: str | os.PathLike) -> Path:
-    """Atomically write ``obj`` as JSON."""
-    return write_atomic(path, lambda f: f.write(json.dumps(obj, indent=1).encode()))
+    """Atomically write ``obj`` as JSON. A NaN or infinite number is refused, by name: JSON has none,
+    and a non-finite metric is a bug to stop at, not a value to store.
+
+    >>> import tempfile
+    >>> save_json_atomic({"ade": {"mle": float("nan")}}, Path(tempfile.mkdtemp()) / "r.json")
+    Traceback (most recent call last):
+    ...
+    ValueError: refusing to write .../r.json: ade.mle is nan, not a finite number
+    """
+    bad = _non_finite(obj)
+    if bad is not None:
+        value = obj
+        for part in bad.split(".") if bad != "<root>" else ():
+            value = value[int(part)] if isinstance(value, (list, tuple)) else value[part]
+        raise ValueError(f"refusing to write {path}: {bad} is {value}, not a finite number")
+    text = json.dumps(obj, indent=1, allow_nan=False)
+    return write_atomic(path, lambda f: f.write(text.encode()))
 
 
 def save_text_atomic(text: str, path: str | os.PathLike) -> Path:
     """Atomically write ``text`` (UTF-8): reports, configs."""
     return write_atomic(path, lambda f: f.write(text.encode()))
+
+
+def load_json(path: str | os.PathLike, remedy: str | None = None) -> Any:
+    """The JSON at ``path``, verified (:func:`verify`) first."""
+    path = verify(path, remedy)
+    try:
+        return json.loads(path.read_text())
+    except ValueError as err:
+        raise DamagedArtifact(path, f"not valid JSON ({err})", remedy) from None
+
+
+def load_torch(path: str | os.PathLike, map_location: Any = "cpu", remedy: str | None = None) -> Any:
+    """``torch.load(path, weights_only=True)``, verified (:func:`verify`) first."""
+    path = verify(path, remedy)
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:
+        raise DamagedArtifact(path, f"torch.load failed ({err})", remedy) from None
+
+
+def seal_directory(directory: str | os.PathLike) -> Path:
+    """Record the size and checksum of every file under ``directory`` in its :data:`SEAL` file.
+
+    For directories written by another library (e.g. ``TensorDict.memmap``): seal the finished
+    directory before moving it into place, and :func:`verify_directory` it when reading it back.
+    """
+    directory = Path(directory)
+    files = {str(p.relative_to(directory)): _fingerprint(p) for p in sorted(directory.rglob("*"))
+             if p.is_file() and p.name != SEAL}
+    save_json_atomic(files, directory / SEAL)
+    return directory
+
+
+def verify_directory(directory: str | os.PathLike, remedy: str | None = None) -> Path:
+    """``directory`` if every file sealed by :func:`seal_directory` is there, whole; :class:`DamagedArtifact` if not."""
+    directory = Path(directory)
+    files = load_json(directory / SEAL, remedy)
+    for name, record in files.items():
+        path = directory / name
+        if not path.is_file():
+            raise DamagedArtifact(path, "the file is missing", remedy)
+        if path.stat().st_size != record["size"] or _fingerprint(path)["sha256"] != record["sha256"]:
+            raise DamagedArtifact(path, "its size or content differs from what was sealed", remedy)
+    return directory

@@ -1,219 +1,238 @@
-"""Typed recipe configs from YAML (BenchMARL's ``get_from_yaml`` style) and run-folder checks.
+"""Typed configs on OmegaConf structured configs, and the run folder that is tied to one config.
 
-Every recipe describes its config as nested dataclasses; :func:`load_config` builds one from a
-YAML file, applies the file's ``quick:`` overrides when asked and then ``section.field=value``
-overrides from the command line, and rejects unknown, missing or mistyped fields with the path of
-the field, before any work starts. :func:`check_run_folder` keeps a run folder tied to one config.
-The sections both game recipes use (training stages, the game's weights, the CHOMP cost, logging)
-live here too, checked by :func:`check_field`, whose messages :func:`build` prefixes with the path.
+A recipe describes its config as nested dataclasses whose values live in its YAML (BenchMARL's
+style): :func:`load_config` merges ``OmegaConf.structured(cls)`` with the YAML, then with the
+YAML's ``quick:`` overrides when asked, then with ``section.field=value`` overrides from the
+command line, and builds the dataclasses with ``OmegaConf.to_object`` so that every
+``__post_init__`` check runs. Unknown, missing or mistyped fields, malformed YAML and malformed
+overrides all fail before any work starts, with a message that names the file or override and the
+full key (``game.cost_coeff``). Interpolations (``${cost.radius_sum}``) resolve there too;
+``${add:a,b}`` sums numbers.
+
+:func:`check_run_folder` keeps a run folder tied to the settings that its artifacts depend on, and
+:func:`digest` is the one short hash of a JSON-able value that names caches and result keys.
 """
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
-import typing
+import math
 from pathlib import Path
 from typing import Any, Sequence, TypeVar
 
-import torch
 import yaml
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
-from gtfp.objectives.errors import FORECAST_LOSSES
-from gtfp.trainers import reduce_on_plateau
-from gtfp.atomic import save_text_atomic
+from gtfp.atomic import DamagedArtifact, save_text_atomic, verify
+
+__all__ = ["changed_fields", "check_field", "check_number", "check_run_folder", "config_dict", "digest", "load_config",
+           "trained_settings"]
 
 T = TypeVar("T")
 
-_SCALARS = {int: (int,), float: (int, float), str: (str,), bool: (bool,)}
-
-
-def _typed(kind, value: Any, key: str):
-    """``value`` checked against the annotation ``kind`` (scalars, ``list[scalar]``, ``dict``, dataclasses)."""
-    if dataclasses.is_dataclass(kind):
-        return build(kind, value, key)
-    if typing.get_origin(kind) is list:
-        if not isinstance(value, list):
-            raise ValueError(f"{key} must be a list, got {value!r}")
-        (item,) = typing.get_args(kind)
-        return [_typed(item, v, f"{key}[{i}]") for i, v in enumerate(value)]
-    if kind is dict:
-        if not isinstance(value, dict):
-            raise ValueError(f"{key} must be a mapping, got {value!r}")
-        return dict(value)
-    if not isinstance(value, _SCALARS[kind]) or (kind is not bool and isinstance(value, bool)):
-        raise ValueError(f"{key} must be a {kind.__name__}, got {value!r}")
-    return kind(value)
-
-
-def build(cls: type[T], values: Any, where: str = "") -> T:
-    """``cls`` from a mapping with every field given, none unknown, each of its annotated type."""
-    if not isinstance(values, dict):
-        raise ValueError(f"{where or 'config'}: expected a mapping, got {type(values).__name__}")
-    hints = typing.get_type_hints(cls)
-    names = [f.name for f in dataclasses.fields(cls)]
-    unknown = sorted(set(values) - set(names))
-    missing = [n for n in names if n not in values]
-    if unknown or missing:
-        raise ValueError(f"{where or 'config'}: unknown field(s) {unknown}, missing field(s) {missing}")
-    fields = {n: _typed(hints[n], values[n], f"{where}.{n}" if where else n) for n in names}
-    try:
-        return cls(**fields)
-    except ValueError as err:  # a section's own checks name the field; the path comes from here
-        raise ValueError(f"{where}.{err}" if where else str(err)) from None
-
-
-def apply_override(values: dict, item: str, free_sections: Sequence[str] = ()) -> None:
-    """Apply one ``section.field=value`` (value parsed as YAML) to the raw mapping.
-
-    Fields of ``free_sections`` (free-form mappings checked later, e.g. a ``CrowdNavConfig``) may be
-    new; everywhere else an unknown field is an error.
-    """
-    key, sep, raw = item.partition("=")
-    if not sep or not key:
-        raise ValueError(f"override {item!r}: expected section.field=value")
-    *parents, leaf = key.split(".")
-    node = values
-    for part in parents:
-        if not isinstance(node.get(part), dict):
-            raise ValueError(f"override {item!r}: {part!r} is not a section")
-        node = node[part]
-    if leaf not in node and ".".join(parents) not in free_sections:
-        raise ValueError(f"override {item!r}: unknown field {key!r}")
-    node[leaf] = yaml.safe_load(raw)
-
-
-def load_config(cls: type[T], path: str | Path, overrides: Sequence[str] = (), *, quick: bool = False,
-                free_sections: Sequence[str] = ()) -> T:
-    """The ``cls`` config at ``path``, with its ``quick:`` overrides when ``quick``, then ``overrides``."""
-    path = Path(path)
-    if not path.is_file():
-        raise ValueError(f"--config: no such file {path}")
-    values = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(values, dict):
-        raise ValueError(f"{path}: expected a mapping at the top level")
-    quick_overrides = values.pop("quick", {}) or {}
-    try:
-        for key, value in (quick_overrides.items() if quick else ()):
-            apply_override(values, f"{key}={json.dumps(value)}", free_sections)
-        for item in overrides:
-            apply_override(values, item, free_sections)
-        return build(cls, values)
-    except ValueError as err:
-        raise ValueError(f"{path}: {err}") from None
-
-
-def digest(obj: Any) -> str:
-    """A short stable hash of a JSON-able object (cache and run keys)."""
-    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-def check_run_folder(cfg: Any, out: str | Path, run_local: Sequence[str]) -> Path:
-    """Create ``out`` or check it holds a run of the same config; write ``config.yaml`` atomically.
-
-    Fields named in ``run_local`` may differ between runs into one folder (nothing trained
-    depends on them); any other difference is an error naming the fields.
-    """
-    out = Path(out)
-    saved_path = out / "config.yaml"
-
-    def trained(values: dict) -> dict:
-        return {k: v for k, v in values.items() if k not in run_local}
-
-    if saved_path.is_file():
-        saved, now = trained(yaml.safe_load(saved_path.read_text())), trained(dataclasses.asdict(cfg))
-        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-        if diff:
-            raise ValueError(f"{out} holds a run with a different config in {diff} (see {saved_path}); "
-                             "use a new --out or the same settings")
-    save_text_atomic(yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False), saved_path)
-    return out
-
-
-# ----------------------------------------------------------------------------- shared recipe sections
+if not OmegaConf.has_resolver("add"):
+    OmegaConf.register_resolver("add", lambda *values: sum(values))
 
 
 def check_field(name: str, ok: bool, rule: str, value: Any) -> None:
-    """Raise ``ValueError("name must be rule, got value")`` unless ``ok``; :func:`build` prefixes the section."""
+    """Raise ``ValueError("name must be rule, got value")`` unless ``ok``; :func:`load_config` adds the section."""
     if not ok:
         raise ValueError(f"{name} must be {rule}, got {value!r}")
 
 
-@dataclasses.dataclass
-class CostSection:
-    """The CHOMP cost (Eq. 7) and collision test, in training and evaluation."""
+def check_number(name: str, value: float, *, low: float | None = None, high: float | None = None,
+                 low_open: bool = False, high_open: bool = False) -> None:
+    """A finite number within ``[low, high]`` (``(low, ...`` when ``low_open``, ``..., high)`` when ``high_open``).
 
-    radius_sum: float
-    epsilon: float
+    ``inf`` and ``nan`` are never accepted, so a value meant to be finite fails before any work.
 
-    def __post_init__(self):
-        check_field("radius_sum", self.radius_sum >= 0, ">= 0", self.radius_sum)
-        check_field("epsilon", self.epsilon > 0, "> 0", self.epsilon)
-
-
-SCHEDULERS = ("plateau", "exponential", "none")
-
-
-@dataclasses.dataclass
-class TrainSection:
-    """One training stage: epochs, minibatch, Adam learning rate and its per-epoch schedule."""
-
-    epochs: int
-    batch_size: int
-    lr: float
-    scheduler: str
-    lr_decay: float
-
-    def __post_init__(self):
-        check_field("epochs", self.epochs >= 1, ">= 1", self.epochs)
-        check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
-        check_field("lr", self.lr > 0, "> 0", self.lr)
-        check_field("scheduler", self.scheduler in SCHEDULERS, f"one of {SCHEDULERS}", self.scheduler)
-        check_field("lr_decay", 0 < self.lr_decay <= 1, "in (0, 1]", self.lr_decay)
-
-    def make_scheduler(self):
-        """The per-epoch schedule: the released plateau rule, ``lr *= lr_decay`` every epoch, or none."""
-        if self.scheduler == "plateau":
-            return reduce_on_plateau
-        if self.scheduler == "exponential":
-            return lambda optimizer: torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.lr_decay)
-        return None
+    >>> check_number("lr", 1e-3, low=0, low_open=True)
+    >>> check_number("lr", float("inf"), low=0, low_open=True)
+    Traceback (most recent call last):
+    ...
+    ValueError: lr must be a finite number > 0, got inf
+    """
+    rules = []
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if low is not None:
+        rules.append(f"{'>' if low_open else '>='} {low:g}")
+        ok = ok and (value > low if low_open else value >= low)
+    if high is not None:
+        rules.append(f"{'<' if high_open else '<='} {high:g}")
+        ok = ok and (value < high if high_open else value <= high)
+    check_field(name, ok, " and ".join(["a finite number", *rules]).replace("number and", "number"), value)
 
 
-@dataclasses.dataclass
-class GameSection(TrainSection):
-    """Algorithm 1: the weights of both players' losses and the rule that picks the epoch."""
-
-    cost_coeff: float
-    forecaster_cost_coeff: float
-    mle_coeff: float
-    mle_loss: str
-    objective: str
-    through_planner: bool
-    selection_metric: str
-    constraint_tolerance: float
-
-    def __post_init__(self):
-        super().__post_init__()
-        for name in ("cost_coeff", "forecaster_cost_coeff", "mle_coeff", "constraint_tolerance"):
-            check_field(name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
-        check_field("mle_loss", self.mle_loss in FORECAST_LOSSES, " | ".join(FORECAST_LOSSES), self.mle_loss)
-        check_field("objective", self.objective in ("paper", "released"), "'paper' or 'released'",
-                    self.objective)
-        check_field("selection_metric", self.selection_metric.split("/")[0] in ("planner", "forecaster"),
-                    "'planner/<metric>' or 'forecaster/<metric>'", self.selection_metric)
-
-    def weights(self, cost: CostSection) -> tuple[dict, dict]:
-        """``(planner, forecaster)`` keyword arguments of ``SafePlannerLoss`` / ``AdvForecasterLoss``."""
-        planner = dict(cost_coeff=self.cost_coeff, mle_coeff=self.mle_coeff, radius_sum=cost.radius_sum,
-                       epsilon=cost.epsilon)
-        return planner, {**planner, "cost_coeff": self.forecaster_cost_coeff, "mle_loss": self.mle_loss,
-                         "through_planner": self.through_planner}
+def _first_line(err: Exception) -> str:
+    return str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
 
 
-@dataclasses.dataclass
-class LoggerSection:
-    """Offline wandb logging."""
+def _omegaconf_error(err: OmegaConfBaseException) -> str:
+    """``full.key: message`` from an OmegaConf error (its own text repeats the key on later lines)."""
+    key = getattr(err, "full_key", None)
+    return f"{key}: {_first_line(err)}" if key else _first_line(err)
 
-    wandb: bool
-    project: str
+
+def _locate(node: DictConfig, path: str) -> str | None:
+    """The dotted path of the innermost section of ``node`` whose ``__post_init__`` rejects it."""
+    for key in node:
+        child = node._get_node(key)
+        if isinstance(child, DictConfig) and OmegaConf.get_type(child) not in (None, dict):
+            found = _locate(child, f"{path}.{key}" if path else str(key))
+            if found is not None:
+                return found
+    try:
+        OmegaConf.to_object(node)
+    except ValueError:
+        return path
+    return None
+
+
+def _build(cls: type[T], cfg: DictConfig, path: Path, sources: dict[str, str]) -> T:
+    """``OmegaConf.to_object`` with errors naming where the offending value came from.
+
+    ``sources`` maps the full keys set by ``quick:`` entries and overrides to their description;
+    any other key's value came from the YAML at ``path``.
+    """
+    try:
+        missing = sorted(OmegaConf.missing_keys(cfg))
+        if missing:
+            raise ValueError(f"{path}: missing field(s) {missing}")
+        return OmegaConf.to_object(cfg)
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None) or ""
+        raise ValueError(f"{sources.get(key, str(path))}: {_omegaconf_error(err)}") from None
+    except ValueError as err:
+        if str(err).startswith(f"{path}: missing"):
+            raise
+        section = _locate(cfg, "")
+        node = OmegaConf.select(cfg, section) if section else cfg
+        message = str(err).removeprefix(f"{OmegaConf.get_type(node).__name__}.")  # a class that names itself
+        key = f"{section}.{message}" if section else message
+        field = key.split(" ", 1)[0]
+        raise ValueError(f"{sources.get(field, str(path))}: {key}") from None
+
+
+def load_config(cls: type[T], path: str | Path, overrides: Sequence[str] = (), *, quick: bool = False) -> T:
+    """The ``cls`` config of the YAML at ``path``, with its ``quick:`` overrides when ``quick``, then ``overrides``.
+
+    Raises ``ValueError`` naming the file, the ``quick:`` entry or the override, and the full key.
+
+    >>> import dataclasses, tempfile
+    >>> @dataclasses.dataclass
+    ... class Train:
+    ...     lr: float
+    ...     epochs: int
+    ...     final_lr: float
+    ...     def __post_init__(self):
+    ...         check_number("lr", self.lr, low=0, low_open=True)
+    >>> path = Path(tempfile.mkdtemp()) / "train.yaml"
+    >>> _ = path.write_text("lr: 1e-3\\nepochs: 5\\nfinal_lr: ${lr}\\nquick: {epochs: 1}\\n")
+    >>> load_config(Train, path, ["lr=0.01"], quick=True)
+    Train(lr=0.01, epochs=1, final_lr=0.01)
+    >>> load_config(Train, path, ["lr=-1"])
+    Traceback (most recent call last):
+    ...
+    ValueError: override 'lr=-1': lr must be a finite number > 0, got -1.0
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"--config: no such file {path}")
+    try:
+        values = OmegaConf.load(path)
+    except (yaml.YAMLError, OmegaConfBaseException) as err:
+        raise ValueError(f"{path}: {err}") from None
+    if not isinstance(values, DictConfig):
+        raise ValueError(f"{path}: expected a mapping at the top level")
+    quick_overrides = values.pop("quick", None) or {}
+    try:
+        cfg = OmegaConf.merge(OmegaConf.structured(cls), values)
+    except OmegaConfBaseException as err:
+        raise ValueError(f"{path}: {_omegaconf_error(err)}") from None
+    items = [(f"{path} (quick: {key})", str(key), value) for key, value in quick_overrides.items()] if quick else []
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"override {item!r}: expected section.field=value")
+        try:
+            value = OmegaConf.from_dotlist([f"value={raw}"]).value if raw else ""
+        except (yaml.YAMLError, OmegaConfBaseException) as err:
+            raise ValueError(f"override {item!r}: malformed value ({_first_line(err)})") from None
+        items.append((f"override {item!r}", key, value))
+    for where, key, value in items:
+        try:
+            OmegaConf.update(cfg, key, value, merge=True)
+        except OmegaConfBaseException as err:
+            raise ValueError(f"{where}: {_omegaconf_error(err)}") from None
+    return _build(cls, cfg, path, {key: where for where, key, _ in items})
+
+
+def config_dict(cfg: Any) -> dict:
+    """A config dataclass as plain nested dicts and lists (tuples become lists), JSON- and YAML-ready."""
+    return json.loads(json.dumps(OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)))
+
+
+def digest(obj: Any) -> str:
+    """A short stable hash of a JSON-able value: the one key of caches and finished results.
+
+    >>> digest({"b": 1, "a": [1, 2]}) == digest({"a": [1, 2], "b": 1})
+    True
+    """
+    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def _flatten(values: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(values, dict):
+        out: dict[str, Any] = {}
+        for key, value in values.items():
+            out.update(_flatten(value, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    return {prefix: values}
+
+
+def changed_fields(saved: dict, now: dict) -> list[str]:
+    """Each dotted field whose value differs between two config dicts, with both values.
+
+    >>> changed_fields({"game": {"lr": 0.1, "epochs": 2}}, {"game": {"lr": 0.5, "epochs": 2}})
+    ['game.lr (saved 0.1, now 0.5)']
+    """
+    old, new = _flatten(saved), _flatten(now)
+    return [f"{k} (saved {old.get(k, '<absent>')!r}, now {new.get(k, '<absent>')!r})"
+            for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+
+
+def trained_settings(cfg: Any, run_local: Sequence[str]) -> dict:
+    """The config's fields minus the top-level ones in ``run_local``: what trained artifacts depend on."""
+    return {k: v for k, v in config_dict(cfg).items() if k not in run_local}
+
+
+def check_run_folder(cfg: Any, out: str | Path, run_local: Sequence[str]) -> Path:
+    """Create ``out`` or check that it holds a run of the same trained settings; write ``config.yaml``.
+
+    Top-level fields named in ``run_local`` may differ between runs into one folder (nothing
+    trained depends on them); any other difference is an error naming each differing field with
+    its saved and current value.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a run folder")
+    saved_path = out / "config.yaml"
+    now = trained_settings(cfg, run_local)
+    if saved_path.exists():
+        remedy = (f"delete {saved_path} to tie {out} to the current settings (each stage still checks its own "
+                  "checkpoint), or use a new --out")
+        verify(saved_path, remedy)
+        try:
+            saved = yaml.safe_load(saved_path.read_text())
+        except yaml.YAMLError as err:
+            raise DamagedArtifact(saved_path, f"not valid YAML ({_first_line(err)})", remedy) from None
+        if not isinstance(saved, dict):
+            raise DamagedArtifact(saved_path, "it does not hold a config", remedy)
+        diff = changed_fields({k: v for k, v in saved.items() if k not in run_local}, now)
+        if diff:
+            raise ValueError(f"{out} holds a run with different trained settings: {'; '.join(diff)} "
+                             f"(see {saved_path}); use a new --out or the same settings")
+    save_text_atomic(yaml.safe_dump(config_dict(cfg), sort_keys=False), saved_path)
+    return out
+

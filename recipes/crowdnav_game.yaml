@@ -7,10 +7,10 @@ compile: false               # torch.compile the env's ORCA hot path (eager is f
 progress_bar: true           # tqdm bars for collection and every training stage
 ablations: []                # extra games from the same Nom/MLE init; "released" = the released code's sign
 
-env:                         # CrowdNavConfig fields; the defaults are the paper's (invisible robot, 5 humans)
-  scenario: circle_crossing
+env:                         # gtfp.envs.CrowdNavConfig: any of its fields; the rest keep CrowdNav's defaults
+  scenario: circle_crossing  # circle_crossing (the paper's) or square_crossing
   human_num: 5
-  robot_visible: false
+  robot_visible: false       # the paper's setting: the humans ignore the robot
 
 expert:
   policy: sarl               # sarl (gtfp/assets/sarl_expert.pt), orca, or the path of a SARL checkpoint
@@ -33,7 +33,7 @@ model:
   forecaster_robot_context: false  # the forecasters also see the robot's history (the scene's shared context)
 
 cost:                        # CHOMP cost (Eq. 7) and collision test, in training and evaluation
-  radius_sum: 0.6            # robot radius + human radius (m)
+  radius_sum: ${add:${env.robot_radius},${env.human_radius}}  # robot radius + human radius (m): 0.6
   epsilon: 0.2               # width of the quadratic margin (m)
 
 mle:                         # MLE-Forecaster (Eq. 2)
@@ -42,6 +42,8 @@ mle:                         # MLE-Forecaster (Eq. 2)
   lr: 0.001
   scheduler: plateau         # plateau (the released ReduceLROnPlateau), exponential (lr *= lr_decay) or none
   lr_decay: 1.0              # per-epoch factor of the exponential schedule
+  loss: mse                  # likelihood term: mse (the released code), nll (with the forecast std) or ade
+  min_steps: 0               # at least this many optimizer steps (0: the epochs alone)
 
 nom:                         # Nom-Planner (Eq. 3) on the frozen MLE-Forecaster
   epochs: 8                  # paper: 200 (its evaluation used epoch 40); ~30 s each
@@ -57,9 +59,9 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   scheduler: plateau
   lr_decay: 1.0
   cost_coeff: 0.1            # lambda, weight of the Safe-Planner's cost difference
-  forecaster_cost_coeff: 0.1 # lambda of the Adv-Forecaster's regret term (the paper uses one lambda for both)
+  forecaster_cost_coeff: ${.cost_coeff}  # lambda of the Adv-Forecaster's regret term (the paper: one lambda for both)
   mle_coeff: 1.0             # weight of the likelihood / imitation terms
-  mle_loss: mse              # the Adv-Forecaster's likelihood term: mse (the released code) or nll
+  mle_loss: ${mle.loss}      # the Adv-Forecaster's likelihood term: the MLE-Forecaster's own
   objective: paper           # paper (forecaster maximises the planner's regret) or released (opposite sign)
   through_planner: true      # the forecaster's gradient flows through the planner's response (false: the plan is data)
   selection_metric: planner/gt_loss  # val metric picking the epoch (min); gt_loss = Safe-Planner loss vs true futures
@@ -72,7 +74,7 @@ eval:
   gif: true                  # animate one closed-loop episode of each planner
 
 logger:
-  wandb: true                # offline wandb runs under <out>/seed_<n>/<stage>
+  backend: wandb             # wandb (offline; one run per stage under <out>/seed_<n>/<stage>, grouped), csv, tensorboard or none
   project: gtfp
 
 quick:                       # applied by --quick before command-line overrides: a minute-scale smoke run

@@ -2,10 +2,11 @@
 # 2 shared CPU cores for all five scenes (measured 23.7 min). Every field can be overridden: `python recipes/eth_ucy_game.py --data D mle.epochs=8`.
 data: ""                     # the ETH-UCY folder (--data), with <scene>/{train,val,test}/*.txt
 scenes: [eth, hotel, univ, zara1, zara2]  # held-out scenes, one pipeline each (--scene picks one)
-seed: 0                      # model init, minibatch order and augmentation (--seed)
-out: runs/eth_ucy_game       # run folder: per-scene checkpoints and results, plots, offline wandb (--out)
+seeds: [0]                   # one pipeline per seed (model init, minibatch order, augmentation); --seed / --seeds
+out: runs/eth_ucy_game       # run folder: per-seed, per-scene checkpoints and results, plots, logger runs (--out)
 num_threads: 1               # torch intra-op threads (1 is fastest on a shared 2-core machine)
 progress_bar: true           # tqdm bars for every training stage
+ablations: []                # extra games from the same Nom/MLE init; "released" = the released code's sign
 
 windows:
   max_neighbors: 16          # humans per val / test window, nearest to the robot first
@@ -47,9 +48,9 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   scheduler: none
   lr_decay: 1.0
   cost_coeff: 0.1            # lambda, weight of the cost difference (both players; the paper's code: 0.1)
-  forecaster_cost_coeff: 0.1 # lambda of the Adv-Forecaster's regret term (the paper uses one lambda for both)
+  forecaster_cost_coeff: ${.cost_coeff}  # lambda of the Adv-Forecaster's regret term (the paper: one lambda for both)
   mle_coeff: 1.0             # weight of the likelihood / imitation terms
-  mle_loss: ade              # the Adv-Forecaster's likelihood term: the MLE-Forecaster's own (mle.loss)
+  mle_loss: ${mle.loss}      # the Adv-Forecaster's likelihood term: the MLE-Forecaster's own
   objective: paper           # paper (forecaster maximises the planner's regret) or released (opposite sign)
   through_planner: true      # the forecaster's gradient flows through the planner's response (false: the plan is data)
   selection_metric: planner/gt_loss  # val metric picking the epoch (min): Safe-Planner loss vs the true futures
@@ -59,7 +60,7 @@ eval:
   batch_size: 1024           # windows per forward pass (validation and test)
 
 logger:
-  wandb: true                # one offline wandb run under <out>, metrics as <scene>/<stage>/<name>
+  backend: wandb             # wandb (offline; one run per scene and stage, grouped by run folder), csv, tensorboard or none
   project: gtfp
 
 quick:                       # applied by --quick before command-line overrides: a seconds-scale smoke run

@@ -12,13 +12,11 @@ val_interval: 1000           # RL episodes between validations (CrowdNav: 1000, 
 val_episodes: 100            # CrowdNav val cases per validation
 test_episodes: 500           # final greedy test on CrowdNav's test cases (0 skips it)
 progress_bar: true           # tqdm bars per phase
-wandb: true                  # offline wandb run under run_dir
-project: gtfp                # wandb project name
 
 env:
   num_envs: 64               # parallel sub-envs of one batched CrowdNavEnv
   frames_per_env: 8          # env steps per sub-env per collector batch (the update rhythm, see the recipe)
-  num_collectors: 1          # > 1 runs a torchrl MultiSyncCollector with this many worker processes
+  num_collectors: 1          # collector worker processes: > 1 runs a torchrl MultiSyncCollector
   scenario: circle_crossing  # train_val_sim
   human_num: 5
   robot_visible: false       # the invisible setting of the paper
@@ -40,3 +38,7 @@ rl:
   epsilon_decay: 4000        # episodes of linear decay
   target_update_interval: 50 # episodes between target-network syncs
   low_precision_collection: true  # bfloat16 look-ahead while exploring (evaluation stays float32)
+
+logger:
+  backend: wandb             # wandb (offline, under run_dir), csv, tensorboard or none
+  project: gtfp

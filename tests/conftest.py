@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -27,3 +29,11 @@ def _wandb_dirs(tmp_path, monkeypatch):
     """Keep any wandb run of a test inside its tmp dir."""
     for var in ("WANDB_DIR", "WANDB_CACHE_DIR", "WANDB_CONFIG_DIR"):
         monkeypatch.setenv(var, str(tmp_path / "wandb"))
+
+
+def run_recipe(script: str, *args: str, tmp: Path) -> subprocess.CompletedProcess:
+    """``python recipes/<script> *args`` in a fresh interpreter, as a user runs it: eager, wandb offline under ``tmp``."""
+    env = dict(os.environ, GTFP_COMPILE="0", WANDB_MODE="offline", WANDB_SILENT="true",
+               **{var: str(tmp / "wandb") for var in ("WANDB_DIR", "WANDB_CACHE_DIR", "WANDB_CONFIG_DIR")})
+    return subprocess.run([sys.executable, str(ROOT / "recipes" / script), *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=900)

@@ -10,7 +10,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gtfp.data.eth_ucy import eth_ucy_files, load_eth_ucy, random_rotation
+from gtfp.data.augment import random_rotation
+from gtfp.data.eth_ucy import eth_ucy_files, load_eth_ucy
 from gtfp.keys import ROBOT_FUTURE, ROBOT_HISTORY
 from gtfp.modules.constant_velocity import ConstantVelocityForecaster, constant_velocity_forecast
 from gtfp.objectives.errors import ade, fde

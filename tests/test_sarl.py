@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -10,8 +12,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from gtfp.config import load_config
 from gtfp.envs import CrowdNavConfig
+from gtfp.eval.closed_loop import policy_evaluator
+from gtfp.loggers import make_logger
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy, SARLValueNet, holonomic_action_space, sarl_checkpoint
+from gtfp.trainers.sarl import SARLConfig, SARLTraining
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -139,62 +145,67 @@ def test_committed_expert_loads():
     assert td["robot", "action"].norm(dim=-1).max() <= 1.0 + 1e-6
 
 
-# ---------------------------------------------------------------------------- the training recipe
-
-recipe = _load("train_sarl_recipe", ROOT / "recipes" / "train_sarl.py")
+# ---------------------------------------------------------------------------- training (gtfp.trainers.sarl)
 
 TINY = ["il.episodes=12", "il.epochs=6", "rl.episodes=8", "rl.batches_per_episode=3", "env.num_envs=6",
         "env.frames_per_env=6", "val_episodes=4", "val_interval=4", "test_episodes=4", "checkpoint_interval=4",
-        "progress_bar=false"]
+        "progress_bar=false", "logger.backend=csv"]
+
+
+def _training(*overrides: str) -> SARLTraining:
+    cfg = load_config(SARLConfig, ROOT / "recipes" / "train_sarl.yaml", [*TINY, *overrides])
+    logger = make_logger(cfg.logger, cfg.run_dir, exp_name="train_sarl", group="test", job_type="sarl")
+    return SARLTraining(cfg, evaluate=policy_evaluator(cfg.env_config()), logger=logger)
 
 
 def test_config_rejects_bad_values():
-    with pytest.raises(ValueError, match=r"rl\.lr"):
-        recipe.load_config(recipe.DEFAULT_CONFIG, ["rl.lr=-1"])
-    with pytest.raises(ValueError, match=r"unknown field 'rl.foo'"):
-        recipe.load_config(recipe.DEFAULT_CONFIG, ["rl.foo=1"])
-    with pytest.raises(ValueError, match=r"env\.num_envs must be a int"):
-        recipe.load_config(recipe.DEFAULT_CONFIG, ["env.num_envs=many"])
-    with pytest.raises(ValueError, match=r"env\.scenario"):
-        recipe.load_config(recipe.DEFAULT_CONFIG, ["env.scenario=mixed"])
-    cfg = recipe.load_config(recipe.DEFAULT_CONFIG, ["rl.episodes=7", "il.lr=0.02"])
-    assert cfg.rl.episodes == 7 and cfg.il.lr == 0.02 and cfg.il.epochs == 50
+    for override, named in (("rl.lr=-1", "rl.lr"), ("rl.foo=1", "rl.foo"), ("env.num_envs=many", "env.num_envs"),
+                            ("env.scenario=mixed", "env.scenario"), ("gamma=inf", "gamma")):
+        with pytest.raises(ValueError, match=re.escape(named)):
+            load_config(SARLConfig, ROOT / "recipes" / "train_sarl.yaml", [override])
 
 
 def test_tiny_training_run_and_resume(tmp_path, monkeypatch):
     run = tmp_path / "run"
-    args = [*TINY, f"run_dir={run}", "checkpoint_interval=3", "val_interval=6"]
-    validate = recipe.SARLTraining.validate
+    args = [f"run_dir={run}", "checkpoint_interval=3", "val_interval=6"]
+    validate = SARLTraining.validate
 
     def killed(self, episode):
         if episode >= 6:
             raise KeyboardInterrupt("killed")
         validate(self, episode)
 
-    monkeypatch.setattr(recipe.SARLTraining, "validate", killed)
+    monkeypatch.setattr(SARLTraining, "validate", killed)
     with pytest.raises(KeyboardInterrupt):
-        recipe.main(args)
+        _training(*args).run()
     saved = torch.load(run / "checkpoint.pt", weights_only=False)["train"]
     assert saved["phase"] == "rl" and 3 <= saved["rl_episodes"] < 6
-    monkeypatch.setattr(recipe.SARLTraining, "validate", validate)
+    assert set(saved["rng"]) >= {"python", "numpy", "torch"}
+    monkeypatch.setattr(SARLTraining, "validate", validate)
 
-    summary = recipe.main(args)  # the same command resumes from the last checkpoint
+    summary = _training(*args).run()  # the same command resumes from the last checkpoint
     losses = summary["history"]["il_loss"]
     assert len(losses) == 6 and losses[-1] < losses[0]
     assert summary["wall_s"]["il_collect"] == saved["wall"]["il_collect"] and losses == saved["history"]["il_loss"]
     rl_loss = summary["history"]["rl_loss"]
     assert rl_loss[: len(saved["history"]["rl_loss"])] == saved["history"]["rl_loss"] and rl_loss[-1][0] >= 8
     assert summary["test"]["episodes"] == 4
-    assert (run / "sarl.pt").is_file() and (run / "metrics.json").is_file() and any((run / "wandb").iterdir())
+    assert json.loads((run / "metrics.json").read_text())["test"] == summary["test"]
+    assert (run / "sarl.pt").is_file() and list((run / "train_sarl" / "scalars" / "rl").glob("loss.csv"))
     policy = SARLPolicy.from_checkpoint(run / "sarl.pt")
     final = torch.load(run / "checkpoint.pt", weights_only=False)
     assert final["train"]["phase"] == "done"
     torch.testing.assert_close(policy.value_net.state_dict()["mlp3.6.weight"], final["value_net"]["mlp3.6.weight"])
 
+    longer = _training(*args, "rl.episodes=10").run()  # a longer schedule continues the finished run
+    assert longer["history"]["rl_loss"][: len(rl_loss)] == rl_loss and longer["history"]["rl_loss"][-1][0] >= 10
+    with pytest.raises(ValueError, match=r"trained settings differ from the saved run: il\.lr \(saved 0\.01, now 0\.5\)"):
+        _training(*args, "il.lr=0.5")
+
 
 def test_tiny_training_run_with_a_multi_process_collector(tmp_path):
     """``env.num_collectors=2`` collects through torchrl's MultiSyncCollector (two worker processes)."""
-    summary = recipe.main([*TINY, f"run_dir={tmp_path / 'multi'}", "env.num_collectors=2", "wandb=false"])
+    summary = _training(f"run_dir={tmp_path / 'multi'}", "env.num_collectors=2", "logger.backend=none").run()
     assert summary["demos"]["episodes"] == 12 and summary["test"]["episodes"] == 4
     assert summary["history"]["rl_loss"][-1][0] >= 8
 

@@ -159,7 +159,7 @@ def test_supervised_learns_selects_best_and_logs(tmp_path):
     assert forecaster.training
 
     assert [row["epoch"] for row in history] == list(range(7))
-    assert history[-1]["step"] == 6 * STEPS_PER_EPOCH
+    assert history[-1]["optim_steps"] == 6 * STEPS_PER_EPOCH
     assert history[-1]["val/ade"] < 0.5 * history[0]["val/ade"]
     assert history[-1]["train/loss_forecaster"] < history[1]["train/loss_forecaster"]
     best = min(range(7), key=lambda e: history[e]["val/ade"])
@@ -167,6 +167,8 @@ def test_supervised_learns_selects_best_and_logs(tmp_path):
     assert json.loads((tmp_path / "run" / "history.json").read_text()) == history
     lines = (tmp_path / "logs" / "mle" / "scalars" / "val" / "ade.csv").read_text().splitlines()
     assert [float(line.split(",")[1]) for line in lines] == pytest.approx([row["val/ade"] for row in history])
+    assert [int(line.split(",")[0]) for line in lines] == list(range(7))  # logged at step = epoch
+    assert not (tmp_path / "logs" / "mle" / "scalars" / "step.csv").exists()  # no metric named step
 
     assert trainer.load_best() == best
     loss = MLELoss(forecaster).eval()
@@ -240,7 +242,8 @@ def test_divergence_stops_with_clear_error_and_keeps_last_good_checkpoint(tmp_pa
     restored = Forecaster()
     restored.load_state_dict({k[len("forecaster."):]: v for k, v in state["modules"]["forecaster"].items()})
     assert all(torch.equal(a, b) for a, b in zip(params_of([restored]), saved[2]))
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["best.pt", "history.json", "last.pt"]
+    files = sorted(p.name for p in tmp_path.iterdir() if not p.name.endswith(".sha256"))  # not the checksum records
+    assert files == ["best.pt", "history.json", "last.pt"]
 
 
 def test_game_alternates_planner_then_forecaster_with_disjoint_optimizers(tmp_path):
@@ -342,7 +345,7 @@ def test_save_atomic_leaves_previous_file_intact_on_failure(tmp_path):
     with pytest.raises(Exception):
         save_atomic({"w": lambda: None}, path)
     assert torch.equal(load_checkpoint(path)["w"], torch.arange(3))
-    assert [p.name for p in tmp_path.iterdir()] == ["ckpt.pt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".ckpt.pt.sha256", "ckpt.pt"]  # no temporary file left
 
 
 def test_windows_with_more_batch_dims_are_flattened(tmp_path):

@@ -1,6 +1,7 @@
 """gtfp.data: CrowdNav expert demonstrations and ETH-UCY windows, both in the :mod:`gtfp.keys` contract."""
 from gtfp.data.demonstrations import DemoConfig, collect_episodes, load_demonstrations, make_windows, split_episodes
-from gtfp.data.eth_ucy import eth_ucy_files, load_eth_ucy, random_rotation
+from gtfp.data.augment import augment, jitter_histories, random_rotation
+from gtfp.data.eth_ucy import eth_ucy_files, forecastable, load_eth_ucy
 
 __all__ = [
     "DemoConfig",
@@ -8,7 +9,10 @@ __all__ = [
     "load_demonstrations",
     "make_windows",
     "split_episodes",
+    "augment",
     "eth_ucy_files",
+    "forecastable",
+    "jitter_histories",
     "load_eth_ucy",
     "random_rotation",
 ]

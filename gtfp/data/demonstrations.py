@@ -24,25 +24,30 @@ key                                    shape               meaning
 """
 from __future__ import annotations
 
-import hashlib
-import math
 import json
+import math
 import os
 import shutil
 import tempfile
+import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
 from gtfp import keys
+from gtfp.atomic import SEAL, DamagedArtifact, seal_directory, verify_directory
+from gtfp.config import digest
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.outcome import SUCCESS
+
+__all__ = ["DemoConfig", "ExecutionNoise", "collect_episodes", "demonstrations_entry", "load_demonstrations",
+           "make_windows", "split_episodes"]
 
 _STATE_KEYS = [
     ("robot", "position"),
@@ -192,13 +197,12 @@ def _pack_episodes(steps: TensorDict, episodes: int, max_steps: int) -> TensorDi
     return out
 
 
-def _cache_key(policy_id: str, config: DemoConfig, env_config: CrowdNavConfig) -> str:
-    blob = json.dumps(
-        {"policy": policy_id, "demo": asdict(config), "env": asdict(env_config), "v": _FORMAT_VERSION},
-        sort_keys=True,
-        default=str,
-    )
-    return hashlib.sha1(blob.encode()).hexdigest()[:16]
+def demonstrations_entry(cache_dir: str | os.PathLike, policy_id: str, config: DemoConfig,
+                         env_config: CrowdNavConfig | None = None) -> Path:
+    """The cache folder of one demonstration set: named by the digest of everything that determines it."""
+    env_config = env_config or CrowdNavConfig()
+    key = digest({"policy": policy_id, "demo": asdict(config), "env": asdict(env_config), "v": _FORMAT_VERSION})
+    return Path(cache_dir) / f"demos-{key}"
 
 
 def load_demonstrations(
@@ -212,30 +216,40 @@ def load_demonstrations(
 ) -> TensorDict:
     """Episodes from the on-disk cache, collecting and writing them atomically on a miss.
 
+    An entry is sealed when complete (every file's size and checksum, :func:`gtfp.atomic.seal_directory`)
+    and verified when read: a truncated, altered or half-written entry is collected again, into the
+    same episodes (the collection is a function of its key). Its ``gtfp.json`` records what made it
+    and the seconds the collection took (``collection_s``).
+
     Args:
         policy_id: a string that identifies the policy's behaviour (e.g. the hash of its
             checkpoint); it is part of the cache key with both configs.
-        cache_dir: where entries ``demos-<hash>`` live.
+        cache_dir: where entries ``demos-<hash>`` live (:func:`demonstrations_entry`).
     """
     env_config = env_config or CrowdNavConfig()
-    root = Path(cache_dir)
-    final = root / f"demos-{_cache_key(policy_id, config, env_config)}"
-    if (final / "meta.json").exists():
-        return TensorDict.load_memmap(final).to_tensordict()
+    final = demonstrations_entry(cache_dir, policy_id, config, env_config)
+    if final.exists():
+        try:
+            return TensorDict.load_memmap(verify_directory(final)).to_tensordict()
+        except DamagedArtifact as err:
+            print(f"{err.path} is damaged ({err.why}); collecting the demonstrations again", flush=True)
+            shutil.rmtree(final)
+    start = time.perf_counter()
     episodes = collect_episodes(policy, config, env_config, progress=progress)
-    root.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=root, prefix=".tmp-demos-"))
+    meta = {"policy": policy_id, "demo": asdict(config), "env": asdict(env_config),
+            "collection_s": time.perf_counter() - start}
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=".tmp-demos-"))
     try:
         episodes.memmap(tmp / "data")
-        (tmp / "data" / "gtfp.json").write_text(
-            json.dumps({"policy": policy_id, "demo": asdict(config), "env": asdict(env_config)}, default=str)
-        )
+        (tmp / "data" / "gtfp.json").write_text(json.dumps(meta, default=str))
+        seal_directory(tmp / "data")
         try:
             os.replace(tmp / "data", final)
         except OSError:
             # Another process wrote the same entry first (renaming onto a non-empty directory
             # fails); the entry is deterministic in its key, so keep theirs.
-            if not (final / "meta.json").exists():
+            if not (final / SEAL).exists():
                 raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -36,7 +36,6 @@ position for humans not present then); ``max_neighbors`` keeps the nearest that 
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,29 +43,15 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from gtfp.keys import (
-    HUMANS,
-    HUMANS_FORECAST,
-    HUMANS_FUTURE,
-    HUMANS_HISTORY,
-    ROBOT,
-    ROBOT_FUTURE,
-    ROBOT_GOAL,
-    ROBOT_HISTORY,
-    ROBOT_PLAN,
-)
+from gtfp.data.augment import random_rotation
+from gtfp.keys import HUMANS, HUMANS_FUTURE_MASK, HUMANS_HISTORY_MASK, ROBOT
 
-ROBOT_VELOCITY = (ROBOT, "velocity")
-HUMANS_VELOCITY = (HUMANS, "velocity")
+__all__ = ["FRAME", "HUMANS_PED_ID", "PED_ID", "SCENE_ID", "eth_ucy_files", "forecastable", "load_eth_ucy"]
+
 HUMANS_PED_ID = (HUMANS, "ped_id")
 SCENE_ID = "scene_id"
 FRAME = "frame"
 PED_ID = "ped_id"
-
-POSITION_KEYS = (ROBOT_HISTORY, ROBOT_FUTURE, ROBOT_GOAL, ROBOT_PLAN, HUMANS_HISTORY, HUMANS_FUTURE, HUMANS_FORECAST)
-"""Keys :func:`random_rotation` rotates about the robot's current position."""
-VELOCITY_KEYS = (ROBOT_VELOCITY, HUMANS_VELOCITY)
-"""Keys :func:`random_rotation` rotates as free vectors."""
 
 
 def eth_ucy_files(root: str | Path, scene: str, split: str) -> list[Path]:
@@ -329,43 +314,11 @@ def load_eth_ucy(
     return random_rotation(td, generator) if augment_rotation else td
 
 
-def random_rotation(td: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
-    """Rotate each window about the robot's current position by its own uniform random angle.
+def forecastable(windows: TensorDictBase) -> TensorDictBase:
+    """``windows`` with each human's future masked unless the human is observed at the current step.
 
-    Positions in :data:`POSITION_KEYS` turn about ``("robot", "history")[..., -1, :]`` and vectors
-    in :data:`VELOCITY_KEYS` turn with them, so distances, speeds and the backward-difference
-    velocities stay consistent (the Trajectron++ rotation augmentation, drawn per window). Keys
-    absent from ``td`` are skipped; masks and metadata are untouched. Returns a new TensorDict.
-
-    >>> from tensordict import TensorDict
-    >>> td = TensorDict({"robot": {"history": torch.tensor([[[0.0, 0.0], [1.0, 0.0]]]),
-    ...                            "goal": torch.tensor([[2.0, 0.0]])}}, batch_size=[1])
-    >>> out = random_rotation(td, torch.Generator().manual_seed(0))
-    >>> out["robot", "history"][:, -1]  # the pivot stays, the goal is still 1 m from it
-    tensor([[1., 0.]])
-    >>> torch.linalg.norm(out["robot", "goal"] - out["robot", "history"][:, -1], dim=-1).round(decimals=4)
-    tensor([1.])
+    A human absent at the current step has no state to forecast from (Trajectron++ forecasts only
+    the nodes present at t), so its future leaves losses, costs and errors. Modifies ``windows``.
     """
-    center = td.get(ROBOT_HISTORY)[..., -1, :]
-    angle = 2 * math.pi * torch.rand(td.batch_size, generator=generator, dtype=center.dtype)
-    angle = angle.to(center.device)
-    cos, sin = angle.cos(), angle.sin()
-    batch_dims = len(td.batch_size)
-    out = td.copy()
-
-    def turn(vec: torch.Tensor) -> torch.Tensor:
-        shape = (*td.batch_size, *([1] * (vec.ndim - batch_dims - 1)))
-        c, s = cos.reshape(shape), sin.reshape(shape)
-        return torch.stack((c * vec[..., 0] - s * vec[..., 1], s * vec[..., 0] + c * vec[..., 1]), dim=-1)
-
-    for key in POSITION_KEYS:
-        value = td.get(key, None)
-        if value is not None:
-            anchor = center.reshape(*td.batch_size, *([1] * (value.ndim - batch_dims - 1)), 2)
-            out.set(key, turn(value - anchor) + anchor)
-    for key in VELOCITY_KEYS:
-        value = td.get(key, None)
-        if value is not None:
-            out.set(key, turn(value))
-    return out
-
+    windows.set(HUMANS_FUTURE_MASK, windows.get(HUMANS_FUTURE_MASK) & windows.get(HUMANS_HISTORY_MASK)[..., -1:])
+    return windows

@@ -1,1 +1,60 @@
-"""gtfp.eval."""
+"""gtfp.eval: the four models scored open loop (the paper's plan x forecast matrix, ADE / FDE, the standard
+ETH-UCY protocol), robot policies in closed loop on CrowdNav (``python -m gtfp.eval``), statistics over
+seeds and the paper's figures."""
+from gtfp.eval.closed_loop import (
+    CrowdNavMetrics,
+    crowdnav_metrics,
+    evaluate_cases,
+    evaluate_policy,
+    max_episode_steps,
+    policy_evaluator,
+)
+from gtfp.eval.open_loop import (
+    FORECASTS,
+    MODELS,
+    PLANS,
+    OpenLoopResult,
+    evaluate_open_loop,
+    game_validation,
+    hazard_ratio,
+    paper_observations,
+    performance_gap,
+    plan_forecast_matrix,
+    predict,
+    straight_to_goal,
+    trajectory_errors,
+)
+from gtfp.eval.plots import pick_contrast_case, plot_matrix, plot_scenes, scene_verdict, select_scenes
+from gtfp.eval.protocol import robot_forecast, standard_errors
+from gtfp.eval.stats import mean_ci, summarize
+
+__all__ = [
+    "FORECASTS",
+    "MODELS",
+    "PLANS",
+    "CrowdNavMetrics",
+    "OpenLoopResult",
+    "crowdnav_metrics",
+    "evaluate_cases",
+    "evaluate_open_loop",
+    "evaluate_policy",
+    "game_validation",
+    "hazard_ratio",
+    "max_episode_steps",
+    "mean_ci",
+    "paper_observations",
+    "performance_gap",
+    "pick_contrast_case",
+    "plan_forecast_matrix",
+    "plot_matrix",
+    "plot_scenes",
+    "policy_evaluator",
+    "predict",
+    "robot_forecast",
+    "scene_verdict",
+    "select_scenes",
+    "standard_errors",
+    "straight_to_goal",
+    "summarize",
+    "trajectory_errors",
+]

@@ -21,7 +21,8 @@ from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from gtfp.envs.scenes import crowdnav_cases
 
-__all__ = ["CrowdNavMetrics", "crowdnav_metrics", "evaluate_cases", "evaluate_policy", "max_episode_steps"]
+__all__ = ["CrowdNavMetrics", "crowdnav_metrics", "evaluate_cases", "evaluate_policy", "max_episode_steps",
+           "policy_evaluator"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -158,3 +159,15 @@ def evaluate_policy(policy: TensorDictModuleBase, *, scenario: str = "circle_cro
     config = dataclasses.replace(config or CrowdNavConfig(), scenario=scenario, robot_visible=robot_visible)
     cases = crowdnav_cases(scenario, phase, episodes, config=config)
     return evaluate_cases(policy, cases, config=config, **kwargs)
+
+
+def policy_evaluator(config: CrowdNavConfig | None = None, **kwargs):
+    """``evaluate(policy, phase, episodes) -> CrowdNavMetrics`` on the first ``episodes`` of CrowdNav's fixed
+    ``phase`` cases under ``config`` (its scenario and robot visibility): the check a trainer runs."""
+    config = config or CrowdNavConfig()
+
+    def evaluate(policy: TensorDictModuleBase, phase: str, episodes: int) -> CrowdNavMetrics:
+        return evaluate_policy(policy, scenario=config.scenario, phase=phase, episodes=episodes,
+                               robot_visible=config.robot_visible, config=config, **kwargs)[0]
+
+    return evaluate

@@ -45,6 +45,7 @@ from gtfp.keys import (
     HUMANS_HISTORY,
     HUMANS_HISTORY_MASK,
     ROBOT_FUTURE,
+    ROBOT_FUTURE_MASK,
     ROBOT_GOAL,
     ROBOT_HISTORY,
     ROBOT_PLAN,
@@ -58,7 +59,6 @@ __all__ = [
     "FORECASTS",
     "MODELS",
     "PLANS",
-    "ROBOT_FUTURE_MASK",
     "OpenLoopResult",
     "evaluate_open_loop",
     "game_validation",
@@ -74,8 +74,6 @@ __all__ = [
 PLANS = ("demo", "nom", "safe")
 FORECASTS = ("gt", "mle", "adv")
 MODELS = ("mle_forecaster", "adv_forecaster", "nom_planner", "safe_planner")
-ROBOT_FUTURE_MASK = ("robot", "future_mask")
-"""Optional ``[B, Tf]`` mask of the demonstrated robot future (CrowdNav windows past an episode's end)."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import os
-import uuid
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -20,6 +19,7 @@ from matplotlib.figure import Figure
 from tensordict import TensorDictBase
 from torch import Tensor
 
+from gtfp.atomic import atomic_path
 from gtfp.envs.outcome import COLLISION, SUCCESS
 from gtfp.envs.render import plot_scene
 from gtfp.eval.open_loop import FORECASTS, PLANS
@@ -33,7 +33,8 @@ from gtfp.keys import (
     ROBOT_HISTORY,
 )
 
-__all__ = ["SCENE_KINDS", "pick_contrast_case", "plot_matrix", "plot_scenes", "save_figure", "select_scenes"]
+__all__ = ["SCENE_KINDS", "pick_contrast_case", "plot_matrix", "plot_scenes", "save_figure", "scene_verdict",
+           "select_scenes"]
 
 FORECAST_COLORS = {"gt": "tab:blue", "mle": "tab:purple", "adv": "tab:pink"}
 PLAN_COLORS = {"demo": "tab:gray", "nom": "tab:orange", "safe": "tab:green"}
@@ -42,28 +43,49 @@ FORECAST_LABELS = {"gt": "ground truth", "mle": "MLE-Forecaster", "adv": "Adv-Fo
 
 SCENE_KINDS = {
     "o1": dict(plans=("nom",), forecasts=("mle", "adv"), gt=False,
-               title="O1: Nom-Planner avoids the MLE forecasts, not the adversarial ones"),
+               picked="windows where the Nom plan collides with the adversarial forecasts but neither with the MLE "
+                      "forecasts nor with the true futures, ranked by C(nom, adv) - C(nom, mle)"),
     "o2": dict(plans=("nom", "safe"), forecasts=("adv",), gt=False,
-               title="O2: Safe-Planner guards against the adversarial forecasts"),
+               picked="windows where the Nom plan collides with the adversarial forecasts and the Safe plan does "
+                      "not, neither colliding with the true futures, ranked by C(nom, adv) - C(safe, adv)"),
     "o3": dict(plans=("demo", "safe"), forecasts=("adv",), gt=True,
-               title="O3: plausible counterfactual forecasts and plans"),
+               picked="windows where the Safe plan is collision-free against the true futures, ranked by how far "
+                      "the adversarial forecasts and the Safe plan deviate from what happened"),
 }
-"""What each scene figure shows (paper Fig. 4, 5, 6): plans, forecast sets, whether the true future is drawn."""
+"""What each scene figure shows (paper Fig. 4, 5, 6): plans, forecast sets, whether the true future is drawn,
+and how its windows were picked (:func:`select_scenes`; when too few meet the condition, the best-ranked
+others fill in, one window per episode)."""
+
+
+def scene_verdict(kind: str, result) -> str:
+    """The title of a scene figure: the observation as measured on the whole test set, holds or not.
+
+    ``result`` is the :class:`~gtfp.eval.open_loop.OpenLoopResult` of the same windows.
+    """
+    cost, ade = result.cost, result.ade
+    if kind == "o1":
+        regret = {f: cost["nom"][f] - cost["demo"][f] for f in ("adv", "mle")}
+        holds = [name for name, ok in (("cost", cost["nom"]["adv"] > cost["nom"]["mle"]),
+                                       ("regret", regret["adv"] > regret["mle"])) if ok]
+        verdict = f"holds by {' and '.join(holds)}" if holds else "does not hold"
+        return (f"O1 {verdict}: C(nom, adv) {cost['nom']['adv']:.4f} vs C(nom, mle) {cost['nom']['mle']:.4f}; "
+                f"regret {regret['adv']:.4f} vs {regret['mle']:.4f}")
+    if kind == "o2":
+        holds = cost["safe"]["adv"] < cost["nom"]["adv"] and cost["safe"]["gt"] < cost["nom"]["gt"]
+        return (f"O2 {'holds' if holds else 'does not hold'}: C(safe, adv) {cost['safe']['adv']:.4f} vs C(nom, adv) "
+                f"{cost['nom']['adv']:.4f}; C(safe, gt) {cost['safe']['gt']:.4f} vs C(nom, gt) {cost['nom']['gt']:.4f}")
+    ratio = ade["adv_forecaster"] / ade["mle_forecaster"], ade["safe_planner"] / ade["nom_planner"]
+    holds = max(ratio) <= 1.1
+    return (f"O3 {'holds' if holds else 'does not hold'}: ADE adv / mle {ratio[0]:.3f}, safe / nom {ratio[1]:.3f} "
+            "(plausible within 10 %)")
 
 
 def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 120) -> Path:
-    """Write ``fig`` to ``path`` (format from the suffix) through a temporary sibling, then rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex[:8]}{path.suffix}")
-    try:
-        FigureCanvasAgg(fig)
+    """Write ``fig`` to ``path`` (format from the suffix) atomically."""
+    FigureCanvasAgg(fig)
+    with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, bbox_inches="tight")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    return path
+    return Path(path)
 
 
 def _grid(values: Mapping[str, Mapping[str, float]], name: str) -> np.ndarray:
@@ -104,7 +126,7 @@ def plot_matrix(
         ax.set_ylabel(label)
         ax.grid(axis="y", alpha=0.3)
         if k == 0:
-            ax.legend(fontsize="small")
+            ax.legend(fontsize="small", loc="upper left", bbox_to_anchor=(0.0, -0.16), ncol=len(FORECASTS))
     if title is not None:
         fig.suptitle(title)
     return save_figure(fig, path)
@@ -159,9 +181,15 @@ def plot_scenes(
     path: str | os.PathLike,
     kind: str,
     *,
+    result=None,
     radius_sum: float = 0.6,
 ) -> Path:
-    """One panel per window of ``indices``: what :data:`SCENE_KINDS` ``[kind]`` lists, collisions in red."""
+    """One panel per window of ``indices``: what :data:`SCENE_KINDS` ``[kind]`` lists, collisions in red.
+
+    The title states the observation as measured by ``result`` (the test set's
+    :class:`~gtfp.eval.open_loop.OpenLoopResult`), and nothing when it is not given; the caption
+    says how the windows were picked.
+    """
     if kind not in SCENE_KINDS:
         raise ValueError(f"plot_scenes: kind must be one of {sorted(SCENE_KINDS)}, got {kind!r}")
     spec = SCENE_KINDS[kind]
@@ -190,7 +218,9 @@ def plot_scenes(
             handles.setdefault(label, handle)
     fig.legend(list(handles.values()), list(handles), loc="upper center", bbox_to_anchor=(0.5, 0.0),
                ncol=len(handles), fontsize="small")
-    fig.suptitle(spec["title"])
+    fig.text(0.5, -0.06, f"Picked: {spec['picked']}.", ha="center", va="top", fontsize="x-small", wrap=True)
+    if result is not None:
+        fig.suptitle(scene_verdict(kind, result), fontsize="medium")
     return save_figure(fig, path)
 
 

@@ -4,7 +4,8 @@
 Algorithm 1 (alternating Safe-Planner / Adv-Forecaster steps). Both share the loop in
 :mod:`gtfp.trainers.base` (why it is not ``torchrl.trainers.Trainer`` is explained there): named
 hooks, torchrl loggers, val-based model selection, atomic per-epoch checkpoints with bitwise-exact
-resume, and a :class:`TrainingDiverged` stop on NaN/inf or exploding losses.
+resume, and a :class:`TrainingDiverged` stop on NaN/inf or exploding losses. :class:`SARLTraining`
+trains the SARL expert with CrowdNav's imitation-then-RL schedule.
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from gtfp.trainers.base import EpochTrainer, Player, TrainingDiverged, reduce_on
 from gtfp.trainers.checkpoint import load_checkpoint
 from gtfp.trainers.game import GameTrainer
 from gtfp.trainers.hooks import STAGES, HookRegistry
+from gtfp.trainers.sarl import SARLConfig, SARLTraining
 from gtfp.trainers.selection import SelectionRule
 from gtfp.trainers.supervised import SupervisedTrainer
 
@@ -20,6 +22,8 @@ __all__ = [
     "GameTrainer",
     "HookRegistry",
     "Player",
+    "SARLConfig",
+    "SARLTraining",
     "STAGES",
     "SelectionRule",
     "SupervisedTrainer",

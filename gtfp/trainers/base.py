@@ -19,7 +19,9 @@ evaluated on the validation set, schedulers step on the epoch's mean train (or v
 schedulers, sampler generator, global RNG, history) is written atomically to ``run_dir/last.pt``,
 the selected weights to ``run_dir/best.pt`` and the history to ``run_dir/history.json``. Epoch 0 is
 the evaluation of the initial models, before any step. A resumed run restores every piece of that
-state, so it ends with bitwise the same parameters as an uninterrupted one.
+state, so it ends with bitwise the same parameters as an uninterrupted one. Each of the three files
+carries a checksum record (:mod:`gtfp.atomic`), and a resume verifies all three first: a truncated
+or altered one stops with :class:`gtfp.atomic.DamagedArtifact` naming it, never trains on.
 
 The training windows may instead come from a torchrl ``ReplayBuffer`` with a
 ``SamplerWithoutReplacement`` (e.g. one that DAgger-style rounds extend between calls to ``fit``):
@@ -49,7 +51,7 @@ from torch.optim.lr_scheduler import ReduceLROnPlateau
 from torchrl.data import ReplayBuffer, SamplerWithoutReplacement
 from tqdm.auto import tqdm
 
-from gtfp.atomic import save_atomic, save_json_atomic
+from gtfp.atomic import DamagedArtifact, save_atomic, save_json_atomic, verify
 from gtfp.trainers.checkpoint import capture_rng_state, load_checkpoint, restore_rng_state
 from gtfp.trainers.hooks import HookRegistry
 from gtfp.trainers.selection import SelectionRule
@@ -146,15 +148,6 @@ def _check_buffer(buffer: ReplayBuffer, batch_size: int, drop_last: bool) -> Rep
     return buffer
 
 
-def _selection_config(rule: SelectionRule) -> dict:
-    """The rule as the resume check compares it; ``min_epoch=0`` (its default) is left out so that
-    checkpoints written before the field existed still resume."""
-    config = asdict(rule)
-    if config["min_epoch"] == 0:
-        del config["min_epoch"]
-    return config
-
-
 class EpochTrainer:
     """Alternating per-minibatch optimisation of one or more players over a TensorDict dataset.
 
@@ -162,7 +155,8 @@ class EpochTrainer:
     :class:`~gtfp.trainers.GameTrainer` for the arguments; ``train_data`` is a TensorDict of windows
     or a ``ReplayBuffer`` (module docstring). ``fit()`` returns the history: one dict
     per epoch (0 = initial models) with ``train/<metric>``, ``val/<metric>``, ``lr/<player>``,
-    ``best_epoch``, ``step`` and ``time/epoch_s``. ``fit()`` seeds the global RNGs with ``seed`` on
+    ``best_epoch``, ``optim_steps`` (optimizer steps so far; no metric is named ``step``, the
+    loggers' step key) and ``time/epoch_s``. ``fit()`` seeds the global RNGs with ``seed`` on
     a fresh run (and restores them on a resumed one) so dropout or sampling inside the losses is
     reproducible too.
     """
@@ -201,8 +195,8 @@ class EpochTrainer:
         for name, value in (("max_grad_norm", max_grad_norm), ("divergence_threshold", divergence_threshold)):
             if value is not None and not value > 0:
                 raise ValueError(f"{name} must be None or > 0, got {value!r}")
-        if logger is not None and not callable(getattr(logger, "log_scalar", None)):
-            raise TypeError(f"logger must be a torchrl Logger (with log_scalar), got {type(logger).__name__}")
+        if logger is not None and not callable(getattr(logger, "log_metrics", None)):
+            raise TypeError(f"logger must be a torchrl Logger (with log_metrics), got {type(logger).__name__}")
         seen: dict[int, str] = {}
         for player in players:
             for p in player.params:
@@ -228,12 +222,16 @@ class EpochTrainer:
             "num_train": "replay_buffer" if self.buffer is not None else int(num_train),
             "num_val": int(self.val_data.shape[0]),
             "batch_size": batch_size, "val_batch_size": val_batch_size, "drop_last": drop_last, "seed": seed,
-            "scheduler_on": scheduler_on, "selection": _selection_config(selection), "max_grad_norm": max_grad_norm,
+            "scheduler_on": scheduler_on, "selection": asdict(selection), "max_grad_norm": max_grad_norm,
         }
         if self.last_path.exists():
             if not resume:
                 raise FileExistsError(f"{self.last_path} exists; pass resume=True to continue that run or use a new run_dir")
             self._load(load_checkpoint(self.last_path))
+            verify(self.best_path)
+            verify(self.run_dir / "history.json")
+        elif self.best_path.exists() or (self.run_dir / "history.json").exists():
+            raise DamagedArtifact(self.last_path, "the file is missing but the run's best.pt or history.json is there")
 
     def register_op(self, stage: str, op: Callable, **kwargs: Any) -> None:
         """Register ``op`` at a named hook point (see :mod:`gtfp.trainers.hooks`)."""
@@ -351,7 +349,7 @@ class EpochTrainer:
         return val
 
     def _finish_epoch(self, epoch: int, train: dict[str, float], start: float) -> dict[str, Any]:
-        record: dict[str, Any] = {"epoch": epoch, "step": self.step, **train, **self._evaluate(epoch)}
+        record: dict[str, Any] = {"epoch": epoch, "optim_steps": self.step, **train, **self._evaluate(epoch)}
         record.update({f"lr/{p.name}": p.optimizer.param_groups[0]["lr"] for p in self.players})
         if epoch == 0:
             self.selection.check(record)
@@ -365,9 +363,8 @@ class EpochTrainer:
         record["time/epoch_s"] = time.perf_counter() - start
         record.update(self._hooks.collect("log", epoch, record))
         if self.logger is not None:
-            for name, value in record.items():
-                if name != "epoch" and value is not None:
-                    self.logger.log_scalar(name, float(value), step=epoch)
+            self.logger.log_metrics({name: float(value) for name, value in record.items()
+                                     if name != "epoch" and value is not None}, step=epoch)
         self._hooks.notify("post_epoch", epoch, record)
         self.history.append(record)
         self.epoch = epoch

@@ -1,7 +1,7 @@
 """Checkpoint files and the process-wide RNG state they carry.
 
 Checkpoints are written with :func:`gtfp.atomic.save_atomic` (a crash never leaves a half-written
-file). RNG states are stored as tensors and plain Python values so every file loads with
+file) and verified against their checksum record when loaded. RNG states are stored as tensors and plain Python values so every file loads with
 ``torch.load(weights_only=True)``.
 """
 from __future__ import annotations
@@ -13,18 +13,22 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from gtfp.atomic import load_torch
+
 __all__ = ["load_checkpoint", "capture_rng_state", "restore_rng_state"]
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> dict:
-    """Load a checkpoint written by :func:`save_atomic` (``weights_only=True``: no arbitrary pickles)."""
+    """A checkpoint written by :func:`gtfp.atomic.save_atomic`, verified against its checksum record
+    (``weights_only=True``: no arbitrary pickles).
+
+    Raises FileNotFoundError when there is none and :class:`gtfp.atomic.DamagedArtifact` when it is
+    truncated, altered or was never completed.
+    """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        return torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:
-        raise RuntimeError(f"checkpoint {path} could not be read: {err}") from err
+    return load_torch(path, map_location=map_location)
 
 
 def capture_rng_state() -> dict:

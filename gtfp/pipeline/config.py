@@ -1,0 +1,365 @@
+"""The typed configs of the game pipelines, loaded from each recipe's YAML by :func:`gtfp.config.load_config`.
+
+The values live in the YAML (``recipes/crowdnav_game.yaml``, ``recipes/eth_ucy_game.yaml``); these
+dataclasses give them types and checks. Each section checks its own fields in ``__post_init__``
+(finite numbers, ranges, names); each pipeline config checks what spans sections in ``validate``.
+``RUN_LOCAL`` lists the top-level fields that change no number, ``EVALUATION`` those that change what
+is evaluated but not what is trained: the run-folder check tolerates both, and the keys of finished
+results (:mod:`gtfp.pipeline.run_folder`) leave out only the first.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import ClassVar
+
+import torch
+
+from gtfp.config import check_field, check_number
+from gtfp.envs.crowd_nav import CrowdNavConfig
+from gtfp.loggers import LoggerSection
+from gtfp.modules.trajectron import TrajectronConfig
+from gtfp.objectives.errors import FORECAST_LOSSES
+from gtfp.trainers import reduce_on_plateau
+
+__all__ = [
+    "OBJECTIVES",
+    "SCHEDULERS",
+    "CostSection",
+    "CrowdNavEvalSection",
+    "CrowdNavGameConfig",
+    "CrowdNavModelSection",
+    "DemoSection",
+    "ETH_UCY_SCENES",
+    "EthUcyEvalSection",
+    "EthUcyGameConfig",
+    "EthUcyModelSection",
+    "ExpertSection",
+    "GameSection",
+    "MLESection",
+    "TrainSection",
+    "WindowsSection",
+]
+
+SCHEDULERS = ("plateau", "exponential", "none")
+OBJECTIVES = ("paper", "released")
+"""``AdvForecasterLoss`` objectives: the paper's (the default) and the released code's opposite sign."""
+ETH_UCY_SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
+
+
+def _check_seeds(seeds: list[int]) -> None:
+    check_field("seeds", bool(seeds) and min(seeds) >= 0 and len(set(seeds)) == len(seeds),
+                "a non-empty list of distinct ints >= 0", seeds)
+
+
+def _check_run(out: str, num_threads: int) -> None:
+    check_field("out", bool(out), "a non-empty path", out)
+    check_field("num_threads", num_threads >= 1, ">= 1", num_threads)
+
+
+# ----------------------------------------------------------------------------- shared sections
+
+
+@dataclasses.dataclass
+class CostSection:
+    """The CHOMP cost (Eq. 7) and the collision test, in training and evaluation."""
+
+    radius_sum: float
+    epsilon: float
+
+    def __post_init__(self):
+        check_number("radius_sum", self.radius_sum, low=0)
+        check_number("epsilon", self.epsilon, low=0, low_open=True)
+
+
+@dataclasses.dataclass
+class TrainSection:
+    """One training stage: epochs, minibatch, Adam learning rate and its per-epoch schedule."""
+
+    epochs: int
+    batch_size: int
+    lr: float
+    scheduler: str
+    lr_decay: float
+
+    def __post_init__(self):
+        check_field("epochs", self.epochs >= 1, ">= 1", self.epochs)
+        check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
+        check_number("lr", self.lr, low=0, low_open=True)
+        check_field("scheduler", self.scheduler in SCHEDULERS, f"one of {SCHEDULERS}", self.scheduler)
+        check_number("lr_decay", self.lr_decay, low=0, high=1, low_open=True)
+
+    def make_scheduler(self):
+        """The per-epoch schedule: the released plateau rule, ``lr *= lr_decay`` every epoch, or none."""
+        if self.scheduler == "plateau":
+            return reduce_on_plateau
+        if self.scheduler == "exponential":
+            return lambda optimizer: torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.lr_decay)
+        return None
+
+
+@dataclasses.dataclass
+class MLESection(TrainSection):
+    """The MLE-Forecaster's stage (Eq. 2): its likelihood term and a floor on its optimizer steps."""
+
+    loss: str
+    min_steps: int
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_field("loss", self.loss in FORECAST_LOSSES, " | ".join(FORECAST_LOSSES), self.loss)
+        check_field("min_steps", self.min_steps >= 0, ">= 0 (0: the epochs alone)", self.min_steps)
+
+    def for_windows(self, num_windows: int) -> "MLESection":
+        """This stage stretched to at least ``min_steps`` optimizer steps on ``num_windows`` windows.
+
+        The ETH-UCY leave-one-out training sets differ threefold (univ held out: 9,874 windows, the
+        others 26-30k), so a fixed epoch count gives the smallest a third of the updates. It gets
+        more epochs instead, with the per-epoch decay spread so that the learning rate ends where
+        ``epochs`` epochs would leave it.
+
+        >>> s = MLESection(epochs=5, batch_size=64, lr=1e-3, scheduler="exponential", lr_decay=0.7, loss="ade",
+        ...                min_steps=2000)
+        >>> s.for_windows(28577).epochs, s.for_windows(9874).epochs, round(s.for_windows(9874).lr_decay ** 13, 4)
+        (5, 13, 0.1681)
+        """
+        epochs = max(self.epochs, math.ceil(self.min_steps / math.ceil(num_windows / self.batch_size)))
+        if epochs == self.epochs:
+            return self
+        return dataclasses.replace(self, epochs=epochs, lr_decay=self.lr_decay ** (self.epochs / epochs))
+
+
+@dataclasses.dataclass
+class GameSection(TrainSection):
+    """Algorithm 1: the weights of both players' losses and the rule that picks the epoch."""
+
+    cost_coeff: float
+    forecaster_cost_coeff: float
+    mle_coeff: float
+    mle_loss: str
+    objective: str
+    through_planner: bool
+    selection_metric: str
+    constraint_tolerance: float
+
+    def __post_init__(self):
+        super().__post_init__()
+        for name in ("cost_coeff", "forecaster_cost_coeff", "mle_coeff", "constraint_tolerance"):
+            check_number(name, getattr(self, name), low=0)
+        check_field("mle_loss", self.mle_loss in FORECAST_LOSSES, " | ".join(FORECAST_LOSSES), self.mle_loss)
+        check_field("objective", self.objective in OBJECTIVES, " or ".join(map(repr, OBJECTIVES)), self.objective)
+        check_field("selection_metric", self.selection_metric.split("/")[0] in ("planner", "forecaster"),
+                    "'planner/<metric>' or 'forecaster/<metric>'", self.selection_metric)
+
+    def weights(self, cost: CostSection) -> tuple[dict, dict]:
+        """``(planner, forecaster)`` keyword arguments of ``SafePlannerLoss`` / ``AdvForecasterLoss``."""
+        planner = dict(cost_coeff=self.cost_coeff, mle_coeff=self.mle_coeff, radius_sum=cost.radius_sum,
+                       epsilon=cost.epsilon)
+        return planner, {**planner, "cost_coeff": self.forecaster_cost_coeff, "mle_loss": self.mle_loss,
+                         "through_planner": self.through_planner}
+
+
+def _check_ablations(ablations: list[str], game: GameSection) -> None:
+    others = [o for o in OBJECTIVES if o != game.objective]
+    check_field("ablations", all(a in others for a in ablations) and len(set(ablations)) == len(ablations),
+                f"distinct objectives other than game.objective, from {others}", ablations)
+
+
+# ----------------------------------------------------------------------------- CrowdNav
+
+
+@dataclasses.dataclass
+class ExpertSection:
+    """The demonstrator: the committed SARL, a SARL checkpoint, or the ORCA robot."""
+
+    policy: str
+    orca_safety_space: float
+    low_precision: bool
+
+    def __post_init__(self):
+        check_field("policy", self.policy in ("sarl", "orca") or self.policy.endswith(".pt"),
+                    "'sarl', 'orca' or the path of a SARL checkpoint (.pt)", self.policy)
+        check_number("orca_safety_space", self.orca_safety_space, low=0)
+
+
+@dataclasses.dataclass
+class DemoSection:
+    """The demonstration episodes and their split by episode into train / val / test."""
+
+    episodes: int
+    num_envs: int
+    noise: float
+    seed: int
+    split: list[float]
+    split_seed: int
+    keep_failed: bool
+
+    def __post_init__(self):
+        for name in ("episodes", "num_envs"):
+            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+        check_number("noise", self.noise, low=0)
+        for name in ("seed", "split_seed"):
+            check_field(name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
+        check_field("split", len(self.split) == 3 and all(math.isfinite(f) and f > 0 for f in self.split)
+                    and abs(sum(self.split) - 1) < 1e-6, "three fractions > 0 summing to 1 (train, val, test)",
+                    self.split)
+
+
+@dataclasses.dataclass
+class CrowdNavModelSection:
+    """The window lengths and the width of the Forecaster and Planner."""
+
+    history: int
+    horizon: int
+    hidden: int
+    forecaster_robot_context: bool
+
+    def __post_init__(self):
+        check_field("history", self.history >= 2, ">= 2", self.history)
+        for name in ("horizon", "hidden"):
+            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+
+
+@dataclasses.dataclass
+class CrowdNavEvalSection:
+    """Test: the open-loop matrix's chunk size, the closed-loop cases and the pictures."""
+
+    closed_loop_episodes: int
+    batch_size: int
+    scenes: int
+    gif: bool
+
+    def __post_init__(self):
+        check_field("closed_loop_episodes", 1 <= self.closed_loop_episodes <= 500, "in [1, 500]",
+                    self.closed_loop_episodes)
+        check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
+        check_field("scenes", self.scenes >= 0, ">= 0", self.scenes)
+
+
+@dataclasses.dataclass
+class CrowdNavGameConfig:
+    """``recipes/crowdnav_game.yaml``: the paper's CrowdNav pipeline."""
+
+    seeds: list[int]
+    out: str
+    num_threads: int
+    compile: bool
+    progress_bar: bool
+    ablations: list[str]
+    env: CrowdNavConfig
+    expert: ExpertSection
+    demo: DemoSection
+    model: CrowdNavModelSection
+    cost: CostSection
+    mle: MLESection
+    nom: TrainSection
+    game: GameSection
+    eval: CrowdNavEvalSection
+    logger: LoggerSection
+
+    RUN_LOCAL: ClassVar[tuple[str, ...]] = ("seeds", "out", "num_threads", "compile", "progress_bar", "logger")
+    """Fields that change no number (eager and compiled runs are bit-equal; a seed's results are its own)."""
+    EVALUATION: ClassVar[tuple[str, ...]] = ("ablations", "eval")
+    """Fields that change what is evaluated, not what is trained (finished results are keyed on them)."""
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """The checks that span fields (each section has checked its own)."""
+        _check_seeds(self.seeds)
+        _check_run(self.out, self.num_threads)
+        _check_ablations(self.ablations, self.game)
+
+
+# ----------------------------------------------------------------------------- ETH-UCY
+
+
+@dataclasses.dataclass
+class WindowsSection:
+    """Which ETH-UCY windows each split keeps, and the training augmentation."""
+
+    max_neighbors: int
+    train_max_neighbors: int
+    rotation: bool
+    jitter: float
+    max_windows: int
+
+    def __post_init__(self):
+        for name in ("max_neighbors", "train_max_neighbors"):
+            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+        check_number("jitter", self.jitter, low=0)
+        check_field("max_windows", self.max_windows >= 0, ">= 0 (0 keeps every window)", self.max_windows)
+
+
+@dataclasses.dataclass
+class EthUcyModelSection:
+    """The Trajectron++-style unimodal forecaster and planner (history 8, horizon 12, dt 0.4 are the benchmark's)."""
+
+    history_hidden: int
+    edge_hidden: int
+    decoder_hidden: int
+    attention_radius: float
+
+    HISTORY: ClassVar[int] = 8
+    HORIZON: ClassVar[int] = 12
+    DT: ClassVar[float] = 0.4
+
+    def trajectron(self) -> TrajectronConfig:
+        return TrajectronConfig(history_len=self.HISTORY, horizon=self.HORIZON, dt=self.DT,
+                                **dataclasses.asdict(self))
+
+    def __post_init__(self):
+        check_number("attention_radius", self.attention_radius, low=0, low_open=True)
+        self.trajectron()  # TrajectronConfig's own checks
+
+
+@dataclasses.dataclass
+class EthUcyEvalSection:
+    """Windows per forward pass in validation hooks and the test."""
+
+    batch_size: int
+
+    def __post_init__(self):
+        check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
+
+
+@dataclasses.dataclass
+class EthUcyGameConfig:
+    """``recipes/eth_ucy_game.yaml``: the paper's ETH-UCY experiment, leave one scene out."""
+
+    data: str
+    scenes: list[str]
+    seeds: list[int]
+    out: str
+    num_threads: int
+    progress_bar: bool
+    ablations: list[str]
+    windows: WindowsSection
+    model: EthUcyModelSection
+    cost: CostSection
+    mle: MLESection
+    nom: TrainSection
+    game: GameSection
+    eval: EthUcyEvalSection
+    logger: LoggerSection
+
+    RUN_LOCAL: ClassVar[tuple[str, ...]] = ("data", "scenes", "seeds", "out", "num_threads", "progress_bar",
+                                            "logger")
+    """Fields that change no number (each scene's results are keyed by its files' names and contents,
+    so ``data`` may move; a scene's and a seed's results are their own)."""
+    EVALUATION: ClassVar[tuple[str, ...]] = ("ablations", "eval")
+    """Fields that change what is evaluated, not what is trained (finished results are keyed on them)."""
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """The checks that span fields (each section has checked its own)."""
+        check_field("data", bool(self.data), "the ETH-UCY folder (--data)", self.data)
+        unknown = [s for s in self.scenes if s not in ETH_UCY_SCENES]
+        check_field("scenes", bool(self.scenes) and not unknown and len(set(self.scenes)) == len(self.scenes),
+                    f"a non-empty list of distinct scenes from {ETH_UCY_SCENES}", self.scenes)
+        _check_seeds(self.seeds)
+        _check_run(self.out, self.num_threads)
+        _check_ablations(self.ablations, self.game)

@@ -1,0 +1,173 @@
+"""The results report of a game pipeline: ``results.json``, ``results.md`` and the plots, on disk and in the logger.
+
+:func:`seed_summary` turns per-seed results into one tree (mean and 95 % interval at every number
+when there are several seeds); :func:`write_report` is the one writer both pipelines use: it stores
+the report's file paths relative to the run folder, writes ``results.json`` and ``results.md``
+atomically and logs the tables, figures and animations to the evaluation's logger run. The
+Markdown of each benchmark comes from :func:`crowdnav_markdown` and :func:`eth_ucy_markdown`.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from gtfp.atomic import save_json_atomic, save_text_atomic
+from gtfp.eval.open_loop import FORECASTS, MODELS
+from gtfp.eval.stats import summarize
+from gtfp.loggers import log_media
+from gtfp.pipeline.run_folder import relative_to
+
+__all__ = ["CROWDNAV_PAPER_ERRORS", "ETH_UCY_PAPER_ERRORS", "crowdnav_markdown", "eth_ucy_markdown", "fmt", "means",
+           "report_tables", "seed_summary", "write_report"]
+
+CROWDNAV_PAPER_ERRORS = {"mle_forecaster": (0.268, 0.371), "adv_forecaster": (0.274, 0.383),
+                         "nom_planner": (0.184, 0.268), "safe_planner": (0.193, 0.283)}
+"""The paper's CrowdNav ADE / FDE (Table I), shown next to ours."""
+ETH_UCY_PAPER_ERRORS = {"mle_forecaster": (0.387, 0.947), "adv_forecaster": (0.405, 0.950),
+                        "nom_planner": (0.387, 0.947), "safe_planner": (0.391, 0.956)}
+"""The paper's ETH-UCY ADE / FDE (Table I, scene average), shown next to ours."""
+
+
+def seed_summary(per_seed: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """One seed's results as they are, several seeds' as ``{mean, ci95, std, n, values}`` at every number."""
+    return dict(per_seed[0]) if len(per_seed) == 1 else summarize(per_seed)
+
+
+def means(tree: Mapping[str, Any], field: str = "mean") -> dict:
+    """``field`` (``mean`` or ``ci95``) of every summarized leaf of ``tree``, in its shape."""
+    return {k: (v[field] if "mean" in v else means(v, field)) for k, v in tree.items()}
+
+
+def report_tables(report: Mapping[str, Any]) -> dict[str, tuple[list[str], list[list[str]]]]:
+    """The report's plan x forecast matrices as logger tables: ``eval/<metric>`` or ``eval/<scene>/<metric>``."""
+    tables = {}
+    for metric in ("cost", "collision_rate"):
+        values = report[metric]
+        per_scene = values if not set(values) & {"demo", "nom", "safe"} else {"": values}
+        for scene, grid in per_scene.items():
+            name = f"eval/{scene}/{metric}" if scene else f"eval/{metric}"
+            tables[name] = (["plan", *(f"vs {f}" for f in FORECASTS)], matrix_rows(grid))
+    return tables
+
+
+def write_report(out: str | Path, report: dict[str, Any], markdown: str, *, logger=None,
+                 tables: Mapping[str, tuple[Sequence[str], Sequence[Sequence[Any]]]] = ()) -> dict[str, Any]:
+    """Write ``results.json`` and ``results.md`` into the run folder ``out`` and log them.
+
+    ``report["plots"]`` (paths) are stored relative to ``out``; PNGs are logged as images and GIFs
+    as videos, ``tables`` as tables (name -> (columns, rows)). Returns the report as written.
+    """
+    out = Path(out)
+    plots = [Path(p) for p in report.get("plots", [])]
+    report = {**report, "plots": relative_to(out, plots)}
+    save_json_atomic(report, out / "results.json")
+    save_text_atomic(markdown, out / "results.md")
+    log_media(logger, images={f"plots/{p.stem}": p for p in plots if p.suffix == ".png"},
+              videos={f"plots/{p.stem}": p for p in plots if p.suffix == ".gif"}, tables=tables)
+    return report
+
+
+# ----------------------------------------------------------------------------- Markdown
+
+
+def fmt(x: Any, digits: int = 3) -> str:
+    """A number, a ``{mean, ci95}`` summary as ``mean ± ci``, a verdict as yes / no."""
+    if isinstance(x, dict) and "mean" in x:
+        ci = x["ci95"]
+        return f"{x['mean']:.{digits}f}" + ("" if ci is None or math.isnan(ci) else f" ± {ci:.{digits}f}")
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if x is None:
+        return "-"
+    return f"{x:.{digits}f}" if isinstance(x, float) else str(x)
+
+
+def matrix_rows(values: Mapping[str, Mapping[str, Any]]) -> list[list[str]]:
+    """``values[plan][forecast]`` as table rows ``[plan, vs gt, vs mle, vs adv]``."""
+    return [[plan, *(fmt(values[plan][f]) for f in FORECASTS)] for plan in values]
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header),
+            *("| " + " | ".join(r) + " |" for r in rows), ""]
+
+
+def _matrix_md(title: str, values: Mapping) -> list[str]:
+    return _table([title, "vs gt", "vs mle", "vs adv"], matrix_rows(values))
+
+
+def _closed_md(closed: Mapping[str, Mapping], expert: str) -> list[str]:
+    rows = [[f"expert ({expert})" if name == "expert" else name,
+             *(fmt(m[k], 2) for k in ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_freq"))]
+            for name, m in closed.items()]
+    return _table(["policy", "success", "collision", "timeout", "nav time (s)", "discomfort freq"], rows)
+
+
+def _checks_md(observations: Mapping[str, Any]) -> list[str]:
+    return _table(["check", "value"], [[k, fmt(v)] for k, v in observations.items()])
+
+
+def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, cost_coeff: float,
+                      epochs: Mapping[str, int], closed_loop_episodes: int) -> str:
+    """``results.md`` of the CrowdNav pipeline: the matrices, ADE / FDE with the paper's numbers, closed loop."""
+    lines = ["# CrowdNav game pipeline", "",
+             f"Seeds {report['seeds']}; expert `{expert}`; {episodes} demonstration episodes; "
+             f"{report['num_windows']['test']} test windows; lambda = {cost_coeff}; "
+             f"epochs MLE {epochs['mle']}, Nom {epochs['nom']}, game {epochs['game']}; "
+             f"wall time {report['wall_time_s'] / 60:.1f} min. Values are mean ± 95 % CI over seeds when several.", "",
+             "## Open loop: CHOMP cost (plan x forecast)", ""]
+    lines += _matrix_md("plan", report["cost"])
+    lines += ["## Open loop: collision rate (per frame)", ""] + _matrix_md("plan", report["collision_rate"])
+    lines += ["## ADE / FDE (m) on the test windows", ""]
+    lines += _table(["model", "ADE", "FDE", "paper ADE", "paper FDE"],
+                    [[m, fmt(report["ade"][m]), fmt(report["fde"][m]),
+                      *map(fmt, CROWDNAV_PAPER_ERRORS.get(m, (None, None)))] for m in report["ade"]])
+    lines += [f"## Closed loop ({closed_loop_episodes} CrowdNav test cases, replanning every step)", ""]
+    lines += _closed_md(report["closed_loop"], expert)
+    timing = report["timing_s"]
+    stages = {**timing["run"], **timing["seeds"][0]}
+    lines += [f"Minutes per stage (seed {report['seeds'][0]}; each the time its artifact took to make): "
+              + ", ".join(f"{k} {v / 60:.1f}" for k, v in stages.items()) + ".", ""]
+    lines += ["## Paper observations", ""] + _checks_md(report["observations"])
+    for name, entry in report.get("ablations", {}).items():
+        lines += [f"## Ablation: {name}", ""] + _matrix_md("cost", entry["cost"])
+        lines += _matrix_md("collision rate", entry["collision_rate"])
+        lines += _table(["model", "ADE", "FDE"], [[m, fmt(entry["ade"][m]), fmt(entry["fde"][m])] for m in MODELS])
+        lines += _closed_md({k: v for k, v in entry["closed_loop"].items() if k != "expert"}, expert)
+        lines += _checks_md(entry["observations"])
+    return "\n".join(lines)
+
+
+def eth_ucy_markdown(report: Mapping[str, Any], *, reported: Sequence[str], cost_coeff: float,
+                     epochs: Mapping[str, int]) -> str:
+    """``results.md`` of the ETH-UCY pipeline: ADE / FDE per model and scene with the paper's averages,
+    the matrices and O1-O3 per scene."""
+    scenes = list(report["cost"])
+    lines = ["# ETH-UCY game pipeline (leave one scene out)", "",
+             f"Seeds {report['seeds']}; Trajectron++-style unimodal base; lambda = {cost_coeff}; epochs MLE "
+             f"{epochs['mle']}, Nom {epochs['nom']}, game {epochs['game']}; wall time "
+             f"{report['wall_time_s'] / 60:.1f} min. ADE / FDE (m) by the standard protocol (every fully observed "
+             "pedestrian once, causal derivatives, no future leak). Values are mean ± 95 % CI over seeds when "
+             "several.", "", "## ADE / FDE (m) on the held-out scenes", ""]
+    rows = []
+    for model in reported:
+        paper = ETH_UCY_PAPER_ERRORS.get(model)
+        rows.append([model, *(f"{fmt(report['ade'][model][s])} / {fmt(report['fde'][model][s])}"
+                              for s in [*scenes, "average"]), "-" if paper is None else f"{paper[0]} / {paper[1]}"])
+    lines += _table(["model", *scenes, "average", "paper average"], rows)
+    for scene in scenes:
+        lines += [f"## {scene}: CHOMP cost / collision rate (plan x forecast)", ""]
+        lines += _table(["plan", "vs gt", "vs mle", "vs adv"], [
+            [plan, *(f"{fmt(row[f])} / {fmt(report['collision_rate'][scene][plan][f])}" for f in FORECASTS)]
+            for plan, row in report["cost"][scene].items()])
+        lines += _checks_md(report["observations"][scene])
+    for name, entry in report.get("ablations", {}).items():
+        lines += [f"## Ablation: {name}", ""]
+        lines += _table(["model", *scenes, "average"], [
+            [m, *(f"{fmt(entry['ade'][m][s])} / {fmt(entry['fde'][m][s])}" for s in [*scenes, "average"])]
+            for m in reported])
+        for scene in scenes:
+            lines += [f"### {scene}", ""] + _matrix_md("cost", entry["cost"][scene]) + _checks_md(
+                entry["observations"][scene])
+    return "\n".join(lines) + "\n"

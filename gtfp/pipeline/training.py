@@ -1,0 +1,191 @@
+"""The three training stages both game pipelines run: MLE-Forecaster, Nom-Planner, the game.
+
+Each stage takes a factory of its network, its typed config section and the train / val windows,
+trains (or resumes, or reuses) in its own folder and returns the val-selected module with the
+selected epoch. Three rules hold for every stage of every pipeline:
+
+* **seeding**: the network is built right after ``torch.manual_seed(seed)`` and its trainer runs
+  with ``seed`` (minibatch order and the global RNGs of a fresh run), so a stage's result depends
+  on the seed and its inputs only, never on what ran before it in the process;
+* **timing**: a stage's time is the seconds its trainer spent, summed over every run that resumed
+  it (:func:`train_time`), so it is the same whether the stage ran at once or across restarts;
+* **logging**: a stage that still has epochs to train gets its own logger run from ``logger``
+  (``job_type`` = the stage); a finished stage is only loaded;
+* **damage**: a stage whose checkpoint or history fails its checksum is retrained from scratch
+  (by the seeding rule, into the very model it held), never trained on.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+from pathlib import Path
+from typing import Any, Callable, TypeVar
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from gtfp.atomic import DamagedArtifact, load_json
+from gtfp.eval.open_loop import game_validation
+from gtfp.loggers import LoggerSection, close_logger, make_logger
+from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
+from gtfp.pipeline.config import CostSection, GameSection, MLESection, TrainSection
+from gtfp.trainers import GameTrainer, SupervisedTrainer
+
+T = TypeVar("T")
+
+__all__ = ["StageContext", "stage_finished", "stage_loggers", "train_game", "train_mle_forecaster", "train_nom_planner",
+           "train_time"]
+
+
+@dataclasses.dataclass
+class StageContext:
+    """What every training stage of one seed shares.
+
+    Attributes:
+        seed: the seed of the pipeline run (see the module's seeding rule).
+        logger: ``(stage, run_dir) -> Logger | None``, called once per stage that trains.
+        eval_batch_size: windows per forward pass of the game's validation hook.
+        progress_bar: tqdm bars for the epochs.
+        batch_hook: a trainer ``batch`` hook (e.g. ETH-UCY's augmentation), or None.
+    """
+
+    seed: int
+    logger: Callable[[str, Path], Any]
+    eval_batch_size: int
+    progress_bar: bool = True
+    batch_hook: Callable[[TensorDictBase], TensorDictBase] | None = None
+
+
+def stage_loggers(section: LoggerSection, group: str, run_name: str,
+                  config: dict | None = None) -> Callable[[str, Path], Any]:
+    """The ``logger`` of a :class:`StageContext`: stage ``s`` of run ``run_name`` (e.g. ``seed0``) logs to its
+    own run ``<s>-<run_name>`` in its folder, grouped under ``group`` (the run folder's name), ``job_type`` ``s``."""
+    def make(stage: str, run_dir: Path):
+        return make_logger(section, run_dir, exp_name=f"{stage}-{run_name}", group=group, job_type=stage,
+                           config=config)
+    return make
+
+
+STAGE_FILES = ("last.pt", "best.pt", "history.json")
+"""What an epoch trainer writes into its stage folder (each with its checksum record)."""
+
+
+def _history(run_dir: Path) -> list[dict]:
+    return load_json(run_dir / "history.json")
+
+
+def _rebuilt(run_dir: Path, stage: str, train: Callable[[], T]) -> T:
+    """``train()``, or, when a stage file is damaged, the stage retrained from scratch: a stage is a
+    function of its seed and inputs, so the rebuilt one is the one the damaged files held."""
+    try:
+        return train()
+    except DamagedArtifact as err:
+        print(f"{stage}: {err.path} is damaged ({err.why}); retraining the stage from scratch", flush=True)
+        for name in STAGE_FILES:
+            for path in (run_dir / name, run_dir / f".{name}.sha256"):
+                path.unlink(missing_ok=True)
+        return train()
+
+
+def stage_finished(run_dir: str | Path, epochs: int) -> bool:
+    """Whether the stage in ``run_dir`` has trained its ``epochs`` (its history verified first)."""
+    run_dir = Path(run_dir)
+    return (run_dir / "history.json").is_file() and _history(run_dir)[-1]["epoch"] >= epochs
+
+
+def train_time(run_dir: str | Path) -> float:
+    """Seconds the stage's trainer spent in ``run_dir``, over all the runs that resumed it."""
+    return sum(record["time/epoch_s"] for record in _history(Path(run_dir)))
+
+
+def _fit(make_trainer: Callable[[Any], Any], run_dir: Path, epochs: int, stage: str, ctx: StageContext) -> int:
+    """Build the trainer (with a logger unless the stage is done), fit, load the selected epoch."""
+    logger = None if stage_finished(run_dir, epochs) else ctx.logger(stage, run_dir)
+    try:
+        trainer = make_trainer(logger)
+        if ctx.batch_hook is not None:
+            trainer.register_op("batch", ctx.batch_hook)
+        trainer.fit()
+    finally:
+        close_logger(logger)
+    return trainer.load_best()
+
+
+def _trainer_kwargs(section: TrainSection, data: dict[str, TensorDictBase], run_dir: Path,
+                    ctx: StageContext) -> dict:
+    return dict(train_data=data["train"], val_data=data["val"], run_dir=run_dir, epochs=section.epochs,
+                batch_size=section.batch_size, lr=section.lr, scheduler=section.make_scheduler(), seed=ctx.seed,
+                progress_bar=ctx.progress_bar, resume=True)
+
+
+def train_mle_forecaster(make_forecaster: Callable[[], TensorDictModuleBase], section: MLESection,
+                         data: dict[str, TensorDictBase], run_dir: str | Path,
+                         ctx: StageContext) -> tuple[TensorDictModuleBase, int]:
+    """Eq. 2: the forecaster's likelihood (``section.loss``) of the observed human futures; best val loss.
+
+    ``section.min_steps`` stretches the epochs on a small training set (:meth:`MLESection.for_windows`).
+    """
+    section, run_dir = section.for_windows(data["train"].shape[0]), Path(run_dir)
+
+    def train():
+        torch.manual_seed(ctx.seed)
+        forecaster = make_forecaster()
+        return forecaster, _fit(lambda logger: SupervisedTrainer(
+            MLEForecasterLoss(forecaster, loss=section.loss), forecaster, logger=logger,
+            **_trainer_kwargs(section, data, run_dir, ctx)), run_dir, section.epochs, "mle_forecaster", ctx)
+
+    return _rebuilt(run_dir, "mle_forecaster", train)
+
+
+def train_nom_planner(make_planner: Callable[[], TensorDictModuleBase], forecaster: TensorDictModuleBase,
+                      section: TrainSection, data: dict[str, TensorDictBase], run_dir: str | Path,
+                      ctx: StageContext) -> tuple[TensorDictModuleBase, int]:
+    """Eq. 3 as trained in the released code: MSE to the demonstrated future, on frozen MLE forecasts."""
+    run_dir = Path(run_dir)
+
+    def train():
+        torch.manual_seed(ctx.seed)
+        planner = make_planner()
+        return planner, _fit(lambda logger: SupervisedTrainer(
+            NominalPlannerLoss(planner, forecaster), planner, logger=logger,
+            **_trainer_kwargs(section, data, run_dir, ctx)), run_dir, section.epochs, "nom_planner", ctx)
+
+    return _rebuilt(run_dir, "nom_planner", train)
+
+
+def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, section: GameSection,
+               cost: CostSection, data: dict[str, TensorDictBase], run_dir: str | Path, ctx: StageContext, *,
+               objective: str | None = None) -> tuple[TensorDictModuleBase, TensorDictModuleBase, int]:
+    """Algorithm 1 from copies of the MLE-Forecaster and Nom-Planner; the val-selected epoch.
+
+    Every epoch's val record holds the Safe-Planner's gap to the demonstrator on the true futures
+    (``planner/*``, which the selection rule reads) and the paper's O1 on val (``o1/*``), from
+    :func:`gtfp.eval.open_loop.game_validation`. ``objective`` overrides ``section.objective``
+    (the ablation games).
+    """
+    weights, adv_weights = section.weights(cost)
+    objective = section.objective if objective is None else objective
+    stage = "game" if objective == section.objective else f"game_{objective}"
+    run_dir = Path(run_dir)
+
+    def train():
+        adv, safe = copy.deepcopy(forecaster), copy.deepcopy(planner)
+
+        def validation(epoch: int) -> dict[str, float]:
+            return game_validation(data["val"], mle_forecaster=forecaster, nom_planner=planner,
+                                   adv_forecaster=adv, safe_planner=safe, batch_size=ctx.eval_batch_size, **weights)
+
+        def make_trainer(logger):
+            trainer = GameTrainer(
+                AdvForecasterLoss(adv, safe, objective=objective, **adv_weights),
+                SafePlannerLoss(safe, adv, **weights), forecaster_params=adv, planner_params=safe,
+                selection_metric=section.selection_metric, constraint_metric="forecaster/ade",
+                constraint_tolerance=section.constraint_tolerance, logger=logger,
+                **_trainer_kwargs(section, data, run_dir, ctx))
+            trainer.register_op("eval", validation)
+            return trainer
+
+        return adv, safe, _fit(make_trainer, run_dir, section.epochs, stage, ctx)
+
+    return _rebuilt(run_dir, stage, train)

@@ -1,0 +1,103 @@
+"""Every stored artifact is verified when read back: damage is rebuilt into the same result, or refused by path."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from gtfp.atomic import SEAL, DamagedArtifact, load_json, save_json_atomic, seal_directory, verify, verify_directory
+from gtfp.config import check_run_folder, load_config
+from gtfp.data.demonstrations import DemoConfig, demonstrations_entry, load_demonstrations
+from gtfp.envs import CrowdNavConfig
+from gtfp.modules.robot_policies import ORCARobotPolicy
+from gtfp.pipeline.config import CrowdNavGameConfig
+from gtfp.pipeline.training import train_mle_forecaster
+from test_pipeline import DATA, MLE, _ctx, _forecaster
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+
+
+def flip(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+DAMAGE = {"truncated": truncate, "flipped": flip, "deleted": Path.unlink}
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_a_damaged_file_is_refused_by_name(tmp_path, damage):
+    path = save_json_atomic({"ade": 0.5}, tmp_path / "results.json")
+    assert load_json(path) == {"ade": 0.5}
+    DAMAGE[damage](path)
+    with pytest.raises(DamagedArtifact, match=str(path)):
+        load_json(path)
+
+
+def test_a_file_without_its_checksum_record_was_never_completed(tmp_path):
+    path = tmp_path / "history.json"
+    path.write_text("[]")
+    with pytest.raises(DamagedArtifact, match="checksum record"):
+        verify(path)
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_a_sealed_directory_is_verified_file_by_file(tmp_path, damage):
+    folder = tmp_path / "entry"
+    (folder / "humans").mkdir(parents=True)
+    (folder / "humans" / "position.memmap").write_bytes(bytes(range(256)) * 8)
+    seal_directory(folder)
+    verify_directory(folder)
+    DAMAGE[damage](folder / "humans" / "position.memmap")
+    with pytest.raises(DamagedArtifact, match="position.memmap"):
+        verify_directory(folder)
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_damaged_demonstrations_are_collected_again_into_the_same_episodes(tmp_path, damage):
+    config, env = DemoConfig(episodes=6, num_envs=6, noise=0.2, seed=1), CrowdNavConfig()
+    policy = ORCARobotPolicy(0.15, time_step=env.time_step)
+    episodes = load_demonstrations(policy, "orca:0.15", config, env, cache_dir=tmp_path, progress=False)
+    entry = demonstrations_entry(tmp_path, "orca:0.15", config, env)
+    assert (entry / SEAL).is_file() and json.loads((entry / "gtfp.json").read_text())["collection_s"] > 0
+    DAMAGE[damage](entry / "humans" / "position.memmap")
+    again = load_demonstrations(policy, "orca:0.15", config, env, cache_dir=tmp_path, progress=False)
+    assert (again == episodes).all()
+    verify_directory(entry)
+
+
+@pytest.mark.parametrize("name", ["last.pt", "best.pt", "history.json"])
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_a_damaged_training_stage_is_retrained_into_the_same_model(tmp_path, name, damage, capsys):
+    first, epoch = train_mle_forecaster(_forecaster, MLE, DATA, tmp_path, _ctx())
+    DAMAGE[damage](tmp_path / name)
+    again, again_epoch = train_mle_forecaster(_forecaster, MLE, DATA, tmp_path, _ctx())
+    assert "retraining the stage from scratch" in capsys.readouterr().out
+    assert epoch == again_epoch and all(torch.equal(p, q) for p, q in zip(first.parameters(), again.parameters()))
+    for stage_file in ("last.pt", "best.pt", "history.json"):
+        verify(tmp_path / stage_file)
+
+
+@pytest.mark.parametrize("damage", DAMAGE)
+def test_a_damaged_run_config_is_refused_with_what_to_delete(tmp_path, damage):
+    cfg = load_config(CrowdNavGameConfig, ROOT / "recipes" / "crowdnav_game.yaml", [f"out={tmp_path}"], quick=True)
+    check_run_folder(cfg, tmp_path, cfg.RUN_LOCAL)
+    DAMAGE[damage](tmp_path / "config.yaml")
+    if damage == "deleted":  # a deleted config.yaml is simply written again
+        check_run_folder(cfg, tmp_path, cfg.RUN_LOCAL)
+        return
+    with pytest.raises(DamagedArtifact, match=rf"{tmp_path / 'config.yaml'} is damaged.*delete .*config\.yaml"):
+        check_run_folder(cfg, tmp_path, cfg.RUN_LOCAL)
+
+
+def test_a_non_finite_number_is_never_written_to_json(tmp_path):
+    with pytest.raises(ValueError, match=r"observations\.O1_cost_ratio is inf"):
+        save_json_atomic({"observations": {"O1_cost_ratio": float("inf")}}, tmp_path / "results.json")
+    assert not (tmp_path / "results.json").exists()

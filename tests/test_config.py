@@ -1,0 +1,107 @@
+"""Recipe configs on OmegaConf: the shipped YAMLs load, bad input fails before any work naming where, run folders."""
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from conftest import ROOT
+from gtfp.config import check_run_folder, digest, load_config
+from gtfp.pipeline.config import CrowdNavGameConfig, EthUcyGameConfig
+from gtfp.trainers.sarl import SARLConfig
+
+CROWDNAV = ROOT / "recipes" / "crowdnav_game.yaml"
+ETH_UCY = ROOT / "recipes" / "eth_ucy_game.yaml"
+SARL = ROOT / "recipes" / "train_sarl.yaml"
+
+
+def crowdnav(*overrides: str, quick: bool = False) -> CrowdNavGameConfig:
+    return load_config(CrowdNavGameConfig, CROWDNAV, overrides, quick=quick)
+
+
+def test_the_shipped_yamls_load_with_their_quick_overrides():
+    cfg = crowdnav(quick=True)
+    assert cfg.demo.episodes == 60 and cfg.env.human_num == 5 and cfg.logger.backend == "wandb"
+    eth = load_config(EthUcyGameConfig, ETH_UCY, ["data=x"], quick=True)
+    assert eth.windows.max_windows == 160 and eth.game.mle_loss == eth.mle.loss == "ade"
+    sarl = load_config(SARLConfig, SARL, ["rl.episodes=7", "il.lr=0.02"])
+    assert sarl.rl.episodes == 7 and sarl.il.lr == 0.02 and sarl.il.epochs == 50
+
+
+def test_interpolations_follow_the_values_they_read():
+    cfg = crowdnav()
+    assert cfg.cost.radius_sum == 0.6 and cfg.game.forecaster_cost_coeff == cfg.game.cost_coeff == 0.1
+    cfg = crowdnav("env.human_radius=0.4", "game.cost_coeff=0.3")
+    assert cfg.cost.radius_sum == pytest.approx(0.7) and cfg.game.forecaster_cost_coeff == 0.3
+    cfg = crowdnav("game.cost_coeff=0.1", "game.forecaster_cost_coeff=0.3", "cost.epsilon=0.25")
+    planner, forecaster = cfg.game.weights(cfg.cost)
+    assert planner == dict(cost_coeff=0.1, mle_coeff=1.0, radius_sum=0.6, epsilon=0.25)
+    assert forecaster == dict(planner, cost_coeff=0.3, mle_loss="mse", through_planner=True)
+
+
+def test_scientific_notation_works_on_the_command_line_and_in_yaml(tmp_path):
+    assert crowdnav("game.lr=1e-3").game.lr == 1e-3
+    yaml = tmp_path / "c.yaml"
+    yaml.write_text(CROWDNAV.read_text().replace("  lr: 0.001\n", "  lr: 1e-3\n"))
+    assert load_config(CrowdNavGameConfig, yaml).mle.lr == 1e-3
+
+
+@pytest.mark.parametrize("override, named", [
+    ("game.cost_coeff=-1", "game.cost_coeff"), ("mle.epochs=two", "mle.epochs"), ("game.nope=1", "game.nope"),
+    ("env.human_num=0", "env.human_num"), ("demo.split=[0.5,0.5]", "demo.split"),
+    ("game.forecaster_cost_coeff=-0.1", "game.forecaster_cost_coeff"), ("nom.scheduler=cosine", "nom.scheduler"),
+    ("game.lr=inf", "game.lr"), ("game.cost_coeff=nan", "game.cost_coeff"), ("cost.epsilon=inf", "cost.epsilon"),
+    ("demo.noise=inf", "demo.noise"), ("ablations=[paper]", "ablations"), ("logger.backend=mlflow", "logger.backend"),
+])
+def test_a_bad_override_is_named_by_override_and_field(override, named):
+    with pytest.raises(ValueError) as err:
+        crowdnav(override)
+    assert f"override {override!r}" in str(err.value) and named in str(err.value)
+
+
+@pytest.mark.parametrize("item, message", [
+    ("game.epochs=[1", "malformed value"), ("seeds", "expected section.field=value"), ("=3", "expected"),
+])
+def test_a_malformed_override_is_named(item, message):
+    with pytest.raises(ValueError, match=message) as err:
+        crowdnav(item)
+    assert repr(item) in str(err.value)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("game: [1\n", "while parsing"), ("seeds: [0]\nseeds: [1]\n", "duplicate key"),
+    ("- 1\n- 2\n", "a mapping"),
+])
+def test_a_malformed_yaml_file_is_named(tmp_path, text, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=message) as err:
+        load_config(CrowdNavGameConfig, path)
+    assert str(path) in str(err.value)
+
+
+def test_a_bad_or_missing_value_in_the_yaml_names_the_file_and_field(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text(CROWDNAV.read_text().replace("  epsilon: 0.2 ", "  epsilon: -0.2 "))
+    with pytest.raises(ValueError, match=r"c\.yaml: cost\.epsilon must be a finite number > 0"):
+        load_config(CrowdNavGameConfig, path)
+    path.write_text(CROWDNAV.read_text().replace("  gif: true", ""))
+    with pytest.raises(ValueError, match=r"c\.yaml: .*eval\.gif"):
+        load_config(CrowdNavGameConfig, path)
+
+
+def test_run_folder_refuses_changed_trained_settings_naming_each_field(tmp_path):
+    cfg = crowdnav(f"out={tmp_path}", quick=True)
+    check_run_folder(cfg, cfg.out, (*cfg.RUN_LOCAL, *cfg.EVALUATION))
+    again = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, scenes=1), seeds=[3], num_threads=2)
+    check_run_folder(again, cfg.out, (*cfg.RUN_LOCAL, *cfg.EVALUATION))  # run-local and evaluation fields may change
+    changed = dataclasses.replace(cfg, game=dataclasses.replace(cfg.game, cost_coeff=0.5))
+    with pytest.raises(ValueError, match=r"game\.cost_coeff \(saved 0\.1, now 0\.5\)"):
+        check_run_folder(changed, cfg.out, (*cfg.RUN_LOCAL, *cfg.EVALUATION))
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ValueError, match="is a file, not a run folder"):
+        check_run_folder(cfg, tmp_path / "file", cfg.RUN_LOCAL)
+
+
+def test_digest_depends_on_content_not_order():
+    assert digest({"a": 1, "b": [1, 2]}) == digest({"b": [1, 2], "a": 1}) != digest({"a": 1, "b": [2, 1]})
