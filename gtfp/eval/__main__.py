@@ -16,12 +16,14 @@ from pathlib import Path
 
 from tensordict.nn import TensorDictModuleBase
 
+from gtfp.atomic import save_text_atomic
 from gtfp.envs.config import SCENARIOS, CrowdNavConfig
 from gtfp.envs.scenes import PHASES
 from gtfp.eval.closed_loop import evaluate_policy
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
-from gtfp.atomic import save_text_atomic
+
+__all__ = ["main", "make_policy"]
 
 BUILTIN = ("orca", "linear", "sarl")
 

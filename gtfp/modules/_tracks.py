@@ -11,6 +11,8 @@ import math
 import torch
 from torch import nn
 
+__all__ = ["TrackEncoder", "integrate", "masked_attention", "mlp", "track_features"]
+
 
 def track_features(
     positions: torch.Tensor,

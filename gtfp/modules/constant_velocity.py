@@ -13,6 +13,8 @@ from tensordict.nn import TensorDictModuleBase
 
 from gtfp.keys import HUMANS_FORECAST, HUMANS_HISTORY, HUMANS_HISTORY_MASK
 
+__all__ = ["ConstantVelocityForecaster", "constant_velocity_forecast"]
+
 
 def constant_velocity_forecast(
     history: torch.Tensor, horizon: int, mask: torch.Tensor | None = None
