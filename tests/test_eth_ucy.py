@@ -210,7 +210,8 @@ GOOD = "".join(f"{10 * t}\t1.0\t{t * 0.3:.2f}\t1.0\n" for t in range(20))
     [
         (GOOD + "200\t1.0\t6.0\n", r"bad\.txt, line 21: expected 4 columns .* got 3"),
         ("0\t1\t0.1\t0.2\n\n10\t1\t0.x\t0.2\n", r"bad\.txt, line 3: non-numeric value '0\.x'"),
-        ("0\t1\t0.1\tnan\n", r"bad\.txt, line 1: non-finite"),
+        ("0\t1\t0.1\tnan\n", r"bad\.txt, line 1: a value that is not finite in float32"),
+        (GOOD + "200\t1\t1e39\t0.2\n", r"bad\.txt, line 21: a value that is not finite in float32"),
         ("0\t1.5\t0.1\t0.2\n", r"bad\.txt, line 1: frame and pedestrian ids must be integers"),
         (GOOD + "0\t7\t0.0\t0.0\n10\t7\t0.0\t0.0\n30\t7\t0.0\t0.0\n",
          r"bad\.txt, line 23: pedestrian 7 steps from frame 10 \(line 22\) to frame 30: .* got 20"),
@@ -223,6 +224,16 @@ def test_malformed_files_name_file_and_line(tmp_path, text, match):
     _write(tmp_path, text)
     with pytest.raises(ValueError, match=match):
         load_eth_ucy(tmp_path, "s", "test")
+
+
+def test_a_binary_file_is_named_and_an_empty_one_skipped_with_a_warning(tmp_path):
+    _write(tmp_path, GOOD, name="a_good.txt")
+    (tmp_path / "s" / "test" / "bad.txt").write_bytes(b"\xee\x00\x01\xff")
+    with pytest.raises(ValueError, match=r"bad\.txt: not a text file"):
+        load_eth_ucy(tmp_path, "s", "test")
+    (tmp_path / "s" / "test" / "bad.txt").write_text("")
+    with pytest.warns(UserWarning, match=r"bad\.txt holds no observation; it is skipped"):
+        assert load_eth_ucy(tmp_path, "s", "test").shape[0] == 1  # the good file's one 20-step track
 
 
 def test_missing_scene_split_or_files_list_what_exists(tmp_path):

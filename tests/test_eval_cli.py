@@ -96,3 +96,14 @@ def test_cli_rejects_bad_arguments(tmp_path):
         main(["--policy", str(tmp_path / "missing.pt"), "--episodes", "1"])
     with pytest.raises(SystemExit):
         main(["--episodes", "501"])
+
+
+def test_cli_names_a_garbage_checkpoint_and_a_json_directory(tmp_path, capsys):
+    garbage = tmp_path / "sarl.pt"
+    garbage.write_bytes(b"not a checkpoint")
+    with pytest.raises(SystemExit):
+        main(["--policy", str(garbage), "--episodes", "1"])
+    assert f"--policy: {garbage}: not a SARL checkpoint" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--policy", "orca", "--episodes", "1", "--json", str(tmp_path)])
+    assert f"--json {tmp_path} is a directory" in capsys.readouterr().err

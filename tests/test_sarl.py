@@ -12,6 +12,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from gtfp.atomic import DamagedArtifact
 from gtfp.config import load_config
 from gtfp.envs import CrowdNavConfig
 from gtfp.eval.closed_loop import policy_evaluator
@@ -201,6 +202,9 @@ def test_tiny_training_run_and_resume(tmp_path, monkeypatch):
     assert longer["history"]["rl_loss"][: len(rl_loss)] == rl_loss and longer["history"]["rl_loss"][-1][0] >= 10
     with pytest.raises(ValueError, match=r"trained settings differ from the saved run: il\.lr \(saved 0\.01, now 0\.5\)"):
         _training(*args, "il.lr=0.5")
+    (run / "checkpoint.pt").write_bytes((run / "checkpoint.pt").read_bytes()[:1000])
+    with pytest.raises(DamagedArtifact, match=r"checkpoint\.pt is damaged.*delete .*checkpoint\.pt to train from scratch"):
+        _training(*args)
 
 
 def test_tiny_training_run_with_a_multi_process_collector(tmp_path):

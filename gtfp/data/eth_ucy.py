@@ -36,6 +36,7 @@ position for humans not present then); ``max_neighbors`` keeps the nearest that 
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -87,8 +88,15 @@ class _Grid:
 
 
 def _parse(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Rows ``[N, 4]`` (frame, ped, x, y) as float64 and their 1-based line numbers ``[N]``."""
-    lines = path.read_text().splitlines()
+    """Rows ``[N, 4]`` (frame, ped, x, y) as float64 and their 1-based line numbers ``[N]``.
+
+    Every value must be a number that float32 holds (positions are stored in float32; 1e39 is
+    finite as text and infinite there), and a file must be text.
+    """
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not a text file of 'frame ped x y' lines ({err.reason} at byte {err.start})") from None
     rows = [line.split() for line in lines]
     ncols = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
     bad = np.flatnonzero((ncols != 0) & (ncols != 4))
@@ -106,10 +114,10 @@ def _parse(path: Path) -> tuple[np.ndarray, np.ndarray]:
                 except ValueError:
                     raise ValueError(f"{path}, line {n}: non-numeric value {tok!r} in {lines[n - 1]!r}") from None
         raise
-    bad = np.flatnonzero(~np.isfinite(values).all(1))
+    bad = np.flatnonzero(~(np.abs(values) <= np.finfo(np.float32).max).all(1))
     if bad.size:
         n = int(line_no[bad[0]])
-        raise ValueError(f"{path}, line {n}: non-finite value in {lines[n - 1]!r}")
+        raise ValueError(f"{path}, line {n}: a value that is not finite in float32 in {lines[n - 1]!r}")
     bad = np.flatnonzero((values[:, :2] != np.round(values[:, :2])).any(1))
     if bad.size:
         n = int(line_no[bad[0]])
@@ -121,6 +129,7 @@ def _grid(path: Path, frame_step: int) -> _Grid | None:
     """Validate one file's tracks (gap-free, ``frame_step`` apart) and lay them on a grid."""
     values, line_no = _parse(path)
     if not len(values):
+        warnings.warn(f"{path} holds no observation; it is skipped", stacklevel=3)
         return None
     frame = values[:, 0].astype(np.int64)
     ped = values[:, 1].astype(np.int64)

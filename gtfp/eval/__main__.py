@@ -65,9 +65,16 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--episodes must be in [1, {size}] for --cases {args.cases}, got {args.episodes}")
     if args.render_count < 1:
         parser.error(f"--render-count must be >= 1, got {args.render_count}")
+    if args.json is not None and args.json.is_dir():
+        parser.error(f"--json {args.json} is a directory; give the path of a file to write")
+    if args.render is not None and args.render.exists() and not args.render.is_dir():
+        parser.error(f"--render {args.render} is a file; give a directory for the GIFs")
 
     config = dataclasses.replace(CrowdNavConfig(), scenario=args.scenario, robot_visible=args.robot_visible)
-    policy = make_policy(args.policy, config, safety_space=args.safety_space)
+    try:
+        policy = make_policy(args.policy, config, safety_space=args.safety_space)
+    except ValueError as err:
+        parser.error(f"--policy: {err}")
     metrics, _, rollout = evaluate_policy(policy, scenario=args.scenario, phase=args.cases, episodes=args.episodes,
                                           robot_visible=args.robot_visible, config=config,
                                           record=args.render is not None)

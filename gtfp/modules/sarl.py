@@ -235,7 +235,10 @@ class SARLPolicy(TensorDictModuleBase):
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"SARLPolicy.from_checkpoint: no such file {path}")
-        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+        try:
+            ckpt = torch.load(path, map_location=map_location, weights_only=False)
+        except Exception as err:
+            raise ValueError(f"{path}: not a SARL checkpoint (torch.load failed: {err})") from None
         if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
             got = ckpt.get("format") if isinstance(ckpt, dict) else type(ckpt).__name__
             raise ValueError(f"{path}: not a SARL checkpoint (format {got!r}, expected {CHECKPOINT_FORMAT!r})")

@@ -21,7 +21,7 @@ next collection (fractions carry over). The update-to-episode ratio is therefore
 configured one; the policy acting lags by at most ``frames_per_env`` steps instead of one
 episode, and epsilon and target syncs advance per batch from the completed-episode count.
 
-Resume: ``run_dir/checkpoint.pt`` (written atomically) holds the network, target network,
+Resume: ``run_dir/checkpoint.pt`` (written atomically, verified against its checksum when read) holds the network, target network,
 optimizer, memory, the full RNG state (Python, NumPy, torch), counters and the config; it is
 written after IL collection, after every IL epoch and every ``checkpoint_interval`` RL episodes.
 A new :class:`SARLTraining` on the same ``run_dir`` continues from it (episodes in flight at the
@@ -44,7 +44,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler, SamplerWithoutReplacement
 from tqdm.auto import tqdm
 
-from gtfp.atomic import save_atomic, save_json_atomic
+from gtfp.atomic import DamagedArtifact, save_atomic, save_json_atomic, verify
 from gtfp.config import changed_fields, check_field, check_number, config_dict
 from gtfp.data.episodes import EpisodeAssembler
 from gtfp.envs.config import SCENARIOS, CrowdNavConfig
@@ -228,11 +228,12 @@ class SARLTraining:
         save_atomic(sarl_checkpoint(self.greedy, train=train), self.ckpt_path)
 
     def _load(self) -> None:
+        remedy = f"delete {self.ckpt_path} to train from scratch"
+        verify(self.ckpt_path, remedy)
         try:
-            ckpt = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)
-            train = ckpt["train"]
+            train = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)["train"]
         except Exception as err:
-            raise RuntimeError(f"{self.ckpt_path} could not be read ({err}); delete it to start over") from None
+            raise DamagedArtifact(self.ckpt_path, f"torch.load failed ({err})", remedy) from None
         diff = changed_fields(train["config"], self.cfg.trained_settings())
         if diff:
             raise ValueError(f"cannot resume {self.ckpt_path}: trained settings differ from the saved run: "
