@@ -51,7 +51,7 @@ from gtfp.pipeline.cli import config_from_args, game_parser
 from gtfp.pipeline.config import CrowdNavGameConfig
 from gtfp.pipeline.crowdnav import (closed_loop_gifs, demonstrations, evaluate_game, expert_closed_loop, make_expert,
                                     make_forecaster, make_planner, scene_figures)
-from gtfp.pipeline.report import crowdnav_markdown, means, report_tables, seed_summary, write_report
+from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, report_tables, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key, save_results
 from gtfp.pipeline.training import (StageContext, stage_loggers, train_game, train_mle_forecaster, train_nom_planner,
                                     train_time)
@@ -134,7 +134,8 @@ def main(argv: list[str] | None = None) -> dict:
                        collision_ci=means(summary["collision_rate"], "ci95") if several else None,
                        title=f"CrowdNav test windows, seeds {cfg.seeds}")
     report = {"seeds": cfg.seeds, "expert": expert_id, "num_windows": {k: int(w.shape[0]) for k, w in data.items()},
-              **summary, "plots": [fig3, *plots], "timing_s": {"run": run_timing, "seeds": timing},
+              **summary, "claims": crowdnav_claims(per_seed, cfg.game.objective, cfg.ablations),
+              "plots": [fig3, *plots], "timing_s": {"run": run_timing, "seeds": timing},
               "wall_time_s": time.perf_counter() - start}
     markdown = crowdnav_markdown(report, expert=cfg.expert.policy, episodes=cfg.demo.episodes,
                                  cost_coeff=cfg.game.cost_coeff, closed_loop_episodes=cfg.eval.closed_loop_episodes,

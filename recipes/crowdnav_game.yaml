@@ -58,6 +58,7 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   lr: 0.001
   scheduler: plateau
   lr_decay: 1.0
+  planner_lr: ${.lr}         # the Safe-Planner's rate (0: the Adv-Forecaster's best response to the Nom-Planner)
   cost_coeff: 0.1            # lambda, weight of the Safe-Planner's cost difference
   forecaster_cost_coeff: ${.cost_coeff}  # lambda of the Adv-Forecaster's regret term (the paper: one lambda for both)
   mle_coeff: 1.0             # weight of the likelihood / imitation terms

@@ -53,7 +53,7 @@ from gtfp.pipeline.cli import config_from_args, game_parser
 from gtfp.pipeline.config import ETH_UCY_SCENES, EthUcyGameConfig
 from gtfp.pipeline.eth_ucy import (REPORTED, SPLITS, batch_hook, combine_scenes, evaluate_scene, load_scene,
                                    make_forecaster, make_planner, scene_key)
-from gtfp.pipeline.report import eth_ucy_markdown, means, report_tables, seed_summary, write_report
+from gtfp.pipeline.report import eth_ucy_claims, eth_ucy_markdown, means, report_tables, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, save_results
 from gtfp.pipeline.training import (StageContext, stage_loggers, train_game, train_mle_forecaster, train_nom_planner,
                                     train_time)
@@ -127,7 +127,9 @@ def main(argv: list[str] | None = None) -> dict:
                          cost_ci=means(summary["cost"][s], "ci95") if several else None,
                          collision_ci=means(summary["collision_rate"][s], "ci95") if several else None,
                          title=f"ETH-UCY {s} (held out), test windows, seeds {cfg.seeds}") for s in cfg.scenes]
-    report = {"seeds": cfg.seeds, **summary, "plots": plots, "timing_s": timing,
+    report = {"seeds": cfg.seeds, **summary, "claims": eth_ucy_claims(per_seed, cfg.game.objective, cfg.ablations,
+                                                                      cfg.scenes),
+              "plots": plots, "timing_s": timing,
               "pipeline_time_s": sum(sum(t.values()) for scenes in timing.values() for t in scenes.values()),
               "wall_time_s": time.perf_counter() - start}
     markdown = eth_ucy_markdown(report, reported=REPORTED, cost_coeff=cfg.game.cost_coeff,

@@ -47,6 +47,7 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   lr: 0.001
   scheduler: none
   lr_decay: 1.0
+  planner_lr: ${.lr}         # the Safe-Planner's rate (0: the Adv-Forecaster's best response to the Nom-Planner)
   cost_coeff: 0.1            # lambda, weight of the cost difference (both players; the paper's code: 0.1)
   forecaster_cost_coeff: ${.cost_coeff}  # lambda of the Adv-Forecaster's regret term (the paper: one lambda for both)
   mle_coeff: 1.0             # weight of the likelihood / imitation terms

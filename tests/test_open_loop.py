@@ -19,7 +19,6 @@ from gtfp.eval.open_loop import (
     PLANS,
     evaluate_open_loop,
     game_validation,
-    hazard_ratio,
     paper_observations,
     performance_gap,
     predict,
@@ -189,23 +188,25 @@ def test_performance_gap_is_the_safe_planner_loss_on_the_true_futures():
             assert gap[key] == pytest.approx(reference[key], rel=1e-6, abs=0)
 
 
-def test_hazard_ratio_is_the_matrix_o1_and_tracked_by_game_validation():
+def test_game_validation_tracks_the_claims_of_the_matrix_each_epoch():
     w, oracle = _windows(), _oracles()
     result, _ = evaluate_open_loop(w, **oracle)
-    o1 = hazard_ratio(w, mle_forecaster=oracle["mle_forecaster"], adv_forecaster=oracle["adv_forecaster"],
-                      nom_planner=oracle["nom_planner"], batch_size=3)
-    assert o1["nom_adv_cost"] == pytest.approx(result.cost["nom"]["adv"], rel=1e-6)
-    assert o1["nom_mle_cost"] == pytest.approx(result.cost["nom"]["mle"], rel=1e-6)
-    assert o1["ratio"] == pytest.approx(paper_observations(result)["O1_cost_ratio"], rel=1e-6)
+    val = game_validation(w, **{k: oracle[k] for k in ("mle_forecaster", "nom_planner", "adv_forecaster",
+                                                       "safe_planner")}, cost_coeff=0.1, batch_size=3)
+    gap = performance_gap(w, oracle["adv_forecaster"], oracle["safe_planner"], cost_coeff=0.1)
+    assert {k: v for k, v in val.items() if k.startswith("planner/")} == {f"planner/{k}": v for k, v in gap.items()}
+    assert val["o1/nom_adv_cost"] == pytest.approx(result.cost["nom"]["adv"], rel=1e-6)
+    assert val["o1/ratio"] == pytest.approx(paper_observations(result)["O1_cost_ratio"], rel=1e-6)
+    regret = {f: result.cost["nom"][f] - result.cost["demo"][f] for f in ("adv", "mle")}
+    assert val["claims/o1_regret_difference"] == pytest.approx(regret["adv"] - regret["mle"], rel=1e-6)
+    assert regret["mle"] <= 0 and "claims/o1_regret" not in val  # no regret to compare against: undefined
+    assert val["claims/o2_cost_gt"] == pytest.approx(result.cost["safe"]["gt"] / result.cost["nom"]["gt"], rel=1e-6)
+    assert "claims/o3_forecaster_ade" not in val  # a perfect MLE-Forecaster: the ratio is undefined, left out
     # Humans forecast onto the Nom plan: the most hazardous forecasts for it.
     on_plan = TensorDictModule(lambda plan, m: plan.unsqueeze(-3).expand(*m.shape, 2),
                                in_keys=[keys.ROBOT_FUTURE, keys.HUMANS_FUTURE_MASK], out_keys=[keys.HUMANS_FORECAST])
-    assert hazard_ratio(w, mle_forecaster=oracle["mle_forecaster"], adv_forecaster=on_plan,
-                        nom_planner=oracle["nom_planner"])["ratio"] > 5
-    val = game_validation(w, mle_forecaster=oracle["mle_forecaster"], nom_planner=oracle["nom_planner"],
-                          adv_forecaster=oracle["adv_forecaster"], safe_planner=oracle["safe_planner"], cost_coeff=0.1)
-    gap = performance_gap(w, oracle["adv_forecaster"], oracle["safe_planner"], cost_coeff=0.1)
-    assert val == {**{f"planner/{k}": v for k, v in gap.items()}, **{f"o1/{k}": v for k, v in o1.items()}}
+    hazardous = game_validation(w, **{**oracle, "adv_forecaster": on_plan}, cost_coeff=0.1)
+    assert hazardous["o1/ratio"] > 5 and hazardous["claims/o1_cost"] == hazardous["o1/ratio"]
 
 
 def test_paper_observations_verdicts():

@@ -132,6 +132,15 @@ def game(run_dir, *, init_seed=1, train_data=None, **kw):
     return trainer, [forecaster, planner]
 
 
+def test_a_zero_planner_lr_freezes_the_planner_for_a_best_response(tmp_path):
+    trainer, (forecaster, planner) = game(tmp_path, epochs=2, planner_lr=0.0)
+    before = (params_of([forecaster]), params_of([planner]))
+    trainer.fit()
+    assert all(torch.equal(a, b) for a, b in zip(params_of([planner]), before[1]))
+    assert not all(torch.equal(a, b) for a, b in zip(params_of([forecaster]), before[0]))
+    assert trainer.history[-1]["lr/planner"] == 0.0 and trainer.history[-1]["lr/forecaster"] == 1e-2
+
+
 def buffer_of(windows, storage=None, batch_size=BATCH, **sampler):
     """The windows in a torchrl replay buffer iterated as epochs, each window tagged with its id."""
     rb = ReplayBuffer(storage=storage or LazyTensorStorage(1000), sampler=SamplerWithoutReplacement(**sampler),

@@ -1,6 +1,7 @@
 """gtfp.eval: the four models scored open loop (the paper's plan x forecast matrix, ADE / FDE, the standard
 ETH-UCY protocol), robot policies in closed loop on CrowdNav (``python -m gtfp.eval``), statistics over
 seeds and the paper's figures."""
+from gtfp.eval.claims import CLAIMS, claim_values, claims_block, verdict
 from gtfp.eval.closed_loop import (
     CrowdNavMetrics,
     crowdnav_metrics,
@@ -16,7 +17,6 @@ from gtfp.eval.open_loop import (
     OpenLoopResult,
     evaluate_open_loop,
     game_validation,
-    hazard_ratio,
     paper_observations,
     performance_gap,
     plan_forecast_matrix,
@@ -29,17 +29,19 @@ from gtfp.eval.protocol import robot_forecast, standard_errors
 from gtfp.eval.stats import mean_ci, summarize
 
 __all__ = [
+    "CLAIMS",
     "FORECASTS",
     "MODELS",
     "PLANS",
     "CrowdNavMetrics",
     "OpenLoopResult",
+    "claim_values",
+    "claims_block",
     "crowdnav_metrics",
     "evaluate_cases",
     "evaluate_open_loop",
     "evaluate_policy",
     "game_validation",
-    "hazard_ratio",
     "max_episode_steps",
     "mean_ci",
     "paper_observations",
@@ -57,4 +59,5 @@ __all__ = [
     "straight_to_goal",
     "summarize",
     "trajectory_errors",
+    "verdict",
 ]

@@ -50,6 +50,7 @@ from gtfp.keys import (
     ROBOT_HISTORY,
     ROBOT_PLAN,
 )
+from gtfp.eval.claims import claim_values
 from gtfp.modules.constant_velocity import constant_velocity_forecast
 from gtfp.objectives.chomp import chomp_cost, collisions
 from gtfp.objectives.errors import ade, fde
@@ -62,7 +63,6 @@ __all__ = [
     "OpenLoopResult",
     "evaluate_open_loop",
     "game_validation",
-    "hazard_ratio",
     "paper_observations",
     "performance_gap",
     "plan_forecast_matrix",
@@ -309,55 +309,6 @@ def performance_gap(
     return {k: v / windows.shape[0] for k, v in sums.items()}
 
 
-@torch.no_grad()
-def hazard_ratio(
-    windows: TensorDictBase,
-    *,
-    mle_forecaster: TensorDictModuleBase,
-    adv_forecaster: TensorDictModuleBase,
-    nom_planner: TensorDictModuleBase,
-    radius_sum: float = 0.6,
-    epsilon: float = 0.2,
-    batch_size: int = 4096,
-    forecast_key: NestedKey = HUMANS_FORECAST,
-    plan_key: NestedKey = ROBOT_PLAN,
-    robot_mask_key: NestedKey = ROBOT_FUTURE_MASK,
-) -> dict[str, float]:
-    """The paper's O1 on ``windows``, cheap enough to track every game epoch on val.
-
-    The Nom-Planner's plans (fed the MLE forecasts, as in the evaluation matrix) are scored against
-    the adversarial and the MLE forecasts. Means over ``windows``: ``nom_adv_cost`` = C(nom, adv),
-    ``nom_mle_cost`` = C(nom, mle) and ``ratio`` = their quotient (> 1 when O1 holds).
-
-    >>> from gtfp.modules.forecaster import Forecaster
-    >>> from gtfp.modules.planner import Planner
-    >>> from tensordict import TensorDict
-    >>> w = TensorDict({
-    ...     "robot": {"history": torch.randn(4, 8, 2), "goal": torch.randn(4, 2)},
-    ...     "humans": {"history": torch.randn(4, 3, 8, 2), "history_mask": torch.ones(4, 3, 8, dtype=torch.bool),
-    ...                "future_mask": torch.ones(4, 3, 8, dtype=torch.bool)}}, [4])
-    >>> mle = Forecaster()
-    >>> hazard_ratio(w, mle_forecaster=mle, adv_forecaster=mle, nom_planner=Planner())["ratio"]
-    1.0
-    """
-    for name, module in (("mle_forecaster", mle_forecaster), ("adv_forecaster", adv_forecaster),
-                         ("nom_planner", nom_planner)):
-        _check_module(module, name)
-    sums = {"nom_adv_cost": 0.0, "nom_mle_cost": 0.0}
-    with _eval_mode(mle_forecaster, adv_forecaster, nom_planner):
-        for chunk in windows.split(batch_size):
-            nominal = nom_planner(mle_forecaster(chunk.copy()))
-            plan = nominal.get(plan_key)
-            adv = adv_forecaster(chunk.copy()).get(forecast_key)
-            mask = _step_mask(chunk, HUMANS_FUTURE_MASK, robot_mask_key)
-            for name, forecast in (("nom_adv_cost", adv), ("nom_mle_cost", nominal.get(forecast_key))):
-                cost = chomp_cost(plan, forecast, mask=mask, radius_sum=radius_sum, epsilon=epsilon)
-                sums[name] += cost.double().sum().item()
-    out = {k: v / windows.shape[0] for k, v in sums.items()}
-    out["ratio"] = _ratio(out["nom_adv_cost"], out["nom_mle_cost"])
-    return out
-
-
 def game_validation(
     windows: TensorDictBase,
     *,
@@ -372,13 +323,21 @@ def game_validation(
     batch_size: int = 4096,
 ) -> dict[str, float]:
     """A game epoch's val metrics: :func:`performance_gap` of the Safe-Planner fed the
-    Adv-Forecaster (``planner/*``, what the selection rule reads) and :func:`hazard_ratio`
-    (``o1/*``), so each epoch's O1 is on record next to the losses."""
+    Adv-Forecaster (``planner/*``, what the selection rule reads) and the paper's claims on the val
+    windows' plan x forecast matrix (``claims/*``, :func:`gtfp.eval.claims.claim_values`; ``o1/*``:
+    C(nom, adv), C(nom, mle) and their ratio), so each epoch's claims are on record next to the losses.
+    A claim undefined on these windows (a zero denominator) is left out."""
     gap = performance_gap(windows, adv_forecaster, safe_planner, cost_coeff=cost_coeff, mle_coeff=mle_coeff,
                           radius_sum=radius_sum, epsilon=epsilon, batch_size=batch_size)
-    o1 = hazard_ratio(windows, mle_forecaster=mle_forecaster, adv_forecaster=adv_forecaster,
-                      nom_planner=nom_planner, radius_sum=radius_sum, epsilon=epsilon, batch_size=batch_size)
-    return {**{f"planner/{k}": v for k, v in gap.items()}, **{f"o1/{k}": v for k, v in o1.items()}}
+    result, _ = evaluate_open_loop(windows, mle_forecaster=mle_forecaster, adv_forecaster=adv_forecaster,
+                                   nom_planner=nom_planner, safe_planner=safe_planner, radius_sum=radius_sum,
+                                   epsilon=epsilon, batch_size=batch_size)
+    claims = claim_values(result.cost, result.collision_rate, result.ade)
+    o1 = {"nom_adv_cost": result.cost["nom"]["adv"], "nom_mle_cost": result.cost["nom"]["mle"],
+          "ratio": claims["o1_cost"]}
+    return {**{f"planner/{k}": v for k, v in gap.items()},
+            **{f"o1/{k}": v for k, v in o1.items() if v is not None},
+            **{f"claims/{k}": v for k, v in claims.items() if v is not None}}
 
 
 def evaluate_open_loop(

@@ -133,6 +133,7 @@ class MLESection(TrainSection):
 class GameSection(TrainSection):
     """Algorithm 1: the weights of both players' losses and the rule that picks the epoch."""
 
+    planner_lr: float
     cost_coeff: float
     forecaster_cost_coeff: float
     mle_coeff: float
@@ -144,6 +145,7 @@ class GameSection(TrainSection):
 
     def __post_init__(self):
         super().__post_init__()
+        check_number("planner_lr", self.planner_lr, low=0)
         for name in ("cost_coeff", "forecaster_cost_coeff", "mle_coeff", "constraint_tolerance"):
             check_number(name, getattr(self, name), low=0)
         check_field("mle_loss", self.mle_loss in FORECAST_LOSSES, " | ".join(FORECAST_LOSSES), self.mle_loss)

@@ -13,13 +13,14 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from gtfp.atomic import save_json_atomic, save_text_atomic
+from gtfp.eval.claims import CLAIMS, claim_values, claims_block
 from gtfp.eval.open_loop import FORECASTS, MODELS
 from gtfp.eval.stats import summarize
 from gtfp.loggers import log_media
 from gtfp.pipeline.run_folder import relative_to
 
-__all__ = ["CROWDNAV_PAPER_ERRORS", "ETH_UCY_PAPER_ERRORS", "crowdnav_markdown", "eth_ucy_markdown", "fmt", "means",
-           "report_tables", "seed_summary", "write_report"]
+__all__ = ["CROWDNAV_PAPER_ERRORS", "ETH_UCY_PAPER_ERRORS", "claims_markdown", "crowdnav_claims", "crowdnav_markdown",
+           "eth_ucy_claims", "eth_ucy_markdown", "fmt", "means", "report_tables", "seed_summary", "write_report"]
 
 CROWDNAV_PAPER_ERRORS = {"mle_forecaster": (0.268, 0.371), "adv_forecaster": (0.274, 0.383),
                          "nom_planner": (0.184, 0.268), "safe_planner": (0.193, 0.283)}
@@ -37,6 +38,35 @@ def seed_summary(per_seed: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 def means(tree: Mapping[str, Any], field: str = "mean") -> dict:
     """``field`` (``mean`` or ``ci95``) of every summarized leaf of ``tree``, in its shape."""
     return {k: (v[field] if "mean" in v else means(v, field)) for k, v in tree.items()}
+
+
+def _entry(seed: Mapping[str, Any], objective: str, main: str) -> Mapping[str, Any]:
+    return seed if objective == main else seed["ablations"][objective]
+
+
+def crowdnav_claims(per_seed: Sequence[Mapping[str, Any]], main: str, ablations: Sequence[str]) -> dict:
+    """The ``claims`` block of a CrowdNav report: ``claims[objective][claim]`` over the seeds, closed loop included."""
+    return {objective: claims_block([claim_values(e["cost"], e["collision_rate"], e["ade"], e["closed_loop"])
+                                     for e in (_entry(seed, objective, main) for seed in per_seed)])
+            for objective in (main, *ablations)}
+
+
+def eth_ucy_claims(per_seed: Sequence[Mapping[str, Any]], main: str, ablations: Sequence[str],
+                   scenes: Sequence[str]) -> dict:
+    """The ``claims`` block of an ETH-UCY report: ``claims[objective][scene | "average"][claim]`` over the seeds.
+
+    A seed's ``average`` is the mean of its scenes' values (undefined when a scene's is)."""
+    block = {}
+    for objective in (main, *ablations):
+        entries = [_entry(seed, objective, main) for seed in per_seed]
+        values = {scene: [claim_values(e["cost"][scene], e["collision_rate"][scene],
+                                       {m: e["ade"][m][scene] for m in e["ade"]}) for e in entries]
+                  for scene in scenes}
+        average = [{name: (None if any(values[s][i][name] is None for s in scenes)
+                           else sum(values[s][i][name] for s in scenes) / len(scenes))
+                    for name in values[scenes[0]][i]} for i in range(len(entries))]
+        block[objective] = {**{scene: claims_block(v) for scene, v in values.items()}, "average": claims_block(average)}
+    return block
 
 
 def report_tables(report: Mapping[str, Any]) -> dict[str, tuple[list[str], list[list[str]]]]:
@@ -108,6 +138,30 @@ def _checks_md(observations: Mapping[str, Any]) -> list[str]:
     return _table(["check", "value"], [[k, fmt(v)] for k, v in observations.items()])
 
 
+def _claim_cell(entry: Mapping[str, Any]) -> str:
+    if entry["mean"] is None:
+        return "undefined"
+    ci = entry["ci95"]
+    value = f"{entry['mean']:.3f}" + (f" [{ci[0]:.3f}, {ci[1]:.3f}]" if ci else "")
+    one = " (one seed)" if entry["basis"] == "value (one seed)" else ""
+    return f"{value}: **{entry['verdict']}**{one}"
+
+
+def claims_markdown(claims: Mapping[str, Mapping[str, Any]], *, title: str = "## The paper's claims") -> list[str]:
+    """A claims table, claim x objective: value [95 % interval]: verdict."""
+    objectives = list(claims)
+    names = [n for n in CLAIMS if n in claims[objectives[0]]]
+    rows = []
+    for name in names:
+        rows.append([f"`{name}`", CLAIMS[name].description, f"{'>' if CLAIMS[name].side == 'above' else '<'} "
+                     f"{CLAIMS[name].threshold:g}", *(_claim_cell(claims[o][name]) for o in objectives)])
+        if name == "o3_planner_ade":
+            rows.append(["", "ADE safe - nom (m)", "", *(fmt(claims[o][name]["difference_m"]["mean"]) for o in objectives)])
+    return [title, "", "Mean over seeds [95 % Student-t interval]: verdict (holds / fails when the interval lies "
+            "on one side of the threshold, not shown otherwise).", ""] + _table(
+        ["claim", "what", "holds when", *(f"objective {o}" for o in objectives)], rows)
+
+
 def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, cost_coeff: float,
                       epochs: Mapping[str, int], closed_loop_episodes: int) -> str:
     """``results.md`` of the CrowdNav pipeline: the matrices, ADE / FDE with the paper's numbers, closed loop."""
@@ -129,6 +183,7 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
     stages = {**timing["run"], **timing["seeds"][0]}
     lines += [f"Minutes per stage (seed {report['seeds'][0]}; each the time its artifact took to make): "
               + ", ".join(f"{k} {v / 60:.1f}" for k, v in stages.items()) + ".", ""]
+    lines += claims_markdown(report["claims"])
     lines += ["## Paper observations", ""] + _checks_md(report["observations"])
     for name, entry in report.get("ablations", {}).items():
         lines += [f"## Ablation: {name}", ""] + _matrix_md("cost", entry["cost"])
@@ -156,6 +211,8 @@ def eth_ucy_markdown(report: Mapping[str, Any], *, reported: Sequence[str], cost
         rows.append([model, *(f"{fmt(report['ade'][model][s])} / {fmt(report['fde'][model][s])}"
                               for s in [*scenes, "average"]), "-" if paper is None else f"{paper[0]} / {paper[1]}"])
     lines += _table(["model", *scenes, "average", "paper average"], rows)
+    lines += claims_markdown({o: block["average"] for o, block in report["claims"].items()},
+                             title="## The paper's claims (scene average)")
     for scene in scenes:
         lines += [f"## {scene}: CHOMP cost / collision rate (plan x forecast)", ""]
         lines += _table(["plan", "vs gt", "vs mle", "vs adv"], [

@@ -181,7 +181,7 @@ def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, 
                 AdvForecasterLoss(adv, safe, objective=objective, **adv_weights),
                 SafePlannerLoss(safe, adv, **weights), forecaster_params=adv, planner_params=safe,
                 selection_metric=section.selection_metric, constraint_metric="forecaster/ade",
-                constraint_tolerance=section.constraint_tolerance, logger=logger,
+                constraint_tolerance=section.constraint_tolerance, planner_lr=section.planner_lr, logger=logger,
                 **_trainer_kwargs(section, data, run_dir, ctx))
             trainer.register_op("eval", validation)
             return trainer

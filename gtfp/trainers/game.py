@@ -55,6 +55,8 @@ class GameTrainer(EpochTrainer):
             most ``(1 + tolerance)`` times its epoch-0 value are eligible; ``None`` disables.
         selection_min_epoch: the first eligible epoch (earlier ones only as a fallback); 0 lets
             the initialisation compete.
+        planner_lr: the planner's Adam learning rate, when it differs from ``lr`` (0 freezes the
+            planner: the forecaster then plays a best response to a fixed planner).
         lr, optimizer, scheduler, scheduler_on, train_data, val_data, run_dir, epochs, batch_size,
         logger, seed, progress_bar, max_grad_norm, divergence_threshold, resume, val_batch_size,
         drop_last: as for :class:`~gtfp.trainers.SupervisedTrainer`, applied to each player.
@@ -102,6 +104,7 @@ class GameTrainer(EpochTrainer):
         epochs: int = 200,
         batch_size: int = 128,
         lr: float = 1e-3,
+        planner_lr: float | None = None,
         optimizer: OptimizerFactory | None = None,
         scheduler: SchedulerFactory | None = reduce_on_plateau,
         scheduler_on: Literal["train", "val"] = "train",
@@ -121,13 +124,16 @@ class GameTrainer(EpochTrainer):
         val_batch_size: int = 1024,
         drop_last: bool = False,
     ) -> None:
+        if planner_lr is not None and (optimizer is not None or not planner_lr >= 0):
+            raise ValueError(f"planner_lr must be >= 0 and sets the default Adam's rate (no optimizer=), got {planner_lr!r}")
         players = []
-        for name, loss, params, key in (("planner", safe_loss, planner_params, planner_loss_key),
-                                        ("forecaster", adv_loss, forecaster_params, forecaster_loss_key)):
+        for name, loss, params, key, rate in (
+                ("planner", safe_loss, planner_params, planner_loss_key, lr if planner_lr is None else planner_lr),
+                ("forecaster", adv_loss, forecaster_params, forecaster_loss_key, lr)):
             if not key.startswith("loss_"):
                 raise ValueError(f"{name}_loss_key must name a 'loss_*' entry, got {key!r}")
             owned = param_list(params, f"{name}_params", loss)
-            opt = optimizer(owned) if optimizer is not None else torch.optim.Adam(owned, lr=lr)
+            opt = optimizer(owned) if optimizer is not None else torch.optim.Adam(owned, lr=rate)
             players.append(Player(name=name, loss_module=loss, loss_key=key, params=owned, optimizer=opt,
                                   scheduler=scheduler(opt) if scheduler is not None else None, prefix=f"{name}/"))
         super().__init__(

@@ -1,0 +1,149 @@
+"""The paper's claims, measured as its objective defines them, with a verdict over seeds.
+
+With ``C(pi, y)`` the CHOMP cost of plan ``pi`` against forecast set ``y`` (the evaluation matrix of
+:func:`gtfp.eval.open_loop.evaluate_open_loop`) and ``R(pi, y) = C(pi, y) - C(demo, y)`` the plan's
+regret against the demonstrator, each claim is one number per seed:
+
+=========================  ==============================================  ============
+claim                      value                                           holds when
+=========================  ==============================================  ============
+``o1_regret``              R(nom, adv) / R(nom, mle): what the paper's     > 1
+                           objective optimises (the O1 paragraph)
+``o1_cost``                C(nom, adv) / C(nom, mle): Fig. 3               > 1
+``o2_cost_gt``             C(safe, gt) / C(nom, gt)                        < 1
+``o2_collisions_gt``       collision rate vs gt, safe minus nom            < 0
+``o3_forecaster_ade``      ADE Adv-Forecaster / MLE-Forecaster             < 1.1
+``o3_planner_ade``         ADE Safe-Planner / Nom-Planner (and the         < 1.1
+                           difference in metres beside it)
+``closed_loop_collisions`` closed-loop collision rate, safe minus nom      < 0
+=========================  ==============================================  ============
+
+O3's 10 % is the plausibility tolerance of :func:`~gtfp.eval.open_loop.paper_observations`.
+:func:`claims_block` turns per-seed values into entries with the mean, the per-seed values, the
+95 % Student-t interval and a verdict: ``holds`` when the interval lies entirely on the claimed
+side, ``fails`` when it lies entirely on the other, ``not shown`` otherwise. One seed has no
+interval; its verdict is by value, and says so (``basis``). A ratio whose denominator is not
+positive is undefined (``None``) for that seed; ``o1_regret``'s verdict then reads the regret
+difference ``R(nom, adv) - R(nom, mle)`` against 0, which says the same wherever the ratio exists.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Mapping, Sequence
+
+from gtfp.eval.stats import mean_ci
+
+__all__ = ["CLAIMS", "Claim", "claim_values", "claims_block", "spread", "verdict"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Claim:
+    """One claim: what holds means (``value`` ``side`` ``threshold``)."""
+
+    description: str
+    threshold: float
+    side: str  # "above" or "below"
+
+
+CLAIMS = {
+    "o1_regret": Claim("R(nom, adv) / R(nom, mle): adversarial forecasts raise the Nom-Planner's regret", 1.0, "above"),
+    "o1_cost": Claim("C(nom, adv) / C(nom, mle): adversarial forecasts are costlier for the Nom-Planner", 1.0, "above"),
+    "o2_cost_gt": Claim("C(safe, gt) / C(nom, gt): the Safe-Planner is cheaper against what happened", 1.0, "below"),
+    "o2_collisions_gt": Claim("collision rate vs gt, safe minus nom: the Safe-Planner collides less", 0.0, "below"),
+    "o3_forecaster_ade": Claim("ADE adv / mle: the adversarial forecasts stay plausible (within 10 %)", 1.1, "below"),
+    "o3_planner_ade": Claim("ADE safe / nom: the Safe-Planner stays close to the demonstrations (within 10 %)", 1.1,
+                            "below"),
+    "closed_loop_collisions": Claim("closed-loop collision rate, safe minus nom", 0.0, "below"),
+}
+"""Every claim, in report order."""
+
+
+def _ratio(a: float, b: float) -> float | None:
+    return a / b if b > 0 else None
+
+
+def claim_values(cost: Mapping[str, Mapping[str, float]], collision_rate: Mapping[str, Mapping[str, float]],
+                 ade: Mapping[str, float], closed_loop: Mapping[str, Mapping[str, float]] | None = None) -> dict:
+    """One seed's claim values from its open-loop result (``cost[plan][forecast]``, ``collision_rate``,
+    ``ade[model]``) and, on CrowdNav, its closed-loop metrics (``closed_loop[planner]``).
+
+    Besides the claims, ``o1_regret_difference`` = R(nom, adv) - R(nom, mle) and ``o3_planner_ade_m``
+    = ADE(safe) - ADE(nom) in metres.
+
+    >>> grid = {"demo": {"gt": 0.0, "mle": 0.1, "adv": 0.1}, "nom": {"gt": 0.4, "mle": 0.3, "adv": 0.5},
+    ...         "safe": {"gt": 0.2, "mle": 0.3, "adv": 0.3}}
+    >>> v = claim_values(grid, grid, {"mle_forecaster": 1.0, "adv_forecaster": 1.05, "nom_planner": 0.2,
+    ...                               "safe_planner": 0.21})
+    >>> round(v["o1_regret"], 3), round(v["o1_cost"], 3), round(v["o2_cost_gt"], 3), round(v["o3_planner_ade_m"], 3)
+    (2.0, 1.667, 0.5, 0.01)
+    """
+    regret = {f: cost["nom"][f] - cost["demo"][f] for f in ("adv", "mle")}
+    out = {
+        "o1_regret": _ratio(regret["adv"], regret["mle"]),
+        "o1_regret_difference": regret["adv"] - regret["mle"],
+        "o1_cost": _ratio(cost["nom"]["adv"], cost["nom"]["mle"]),
+        "o2_cost_gt": _ratio(cost["safe"]["gt"], cost["nom"]["gt"]),
+        "o2_collisions_gt": collision_rate["safe"]["gt"] - collision_rate["nom"]["gt"],
+        "o3_forecaster_ade": _ratio(ade["adv_forecaster"], ade["mle_forecaster"]),
+        "o3_planner_ade": _ratio(ade["safe_planner"], ade["nom_planner"]),
+        "o3_planner_ade_m": ade["safe_planner"] - ade["nom_planner"],
+    }
+    if closed_loop is not None:
+        out["closed_loop_collisions"] = (closed_loop["safe_planner"]["collision_rate"]
+                                         - closed_loop["nom_planner"]["collision_rate"])
+    return out
+
+
+def spread(values: Sequence[float | None]) -> dict[str, Any]:
+    """``{mean, values, ci95}`` of the defined per-seed values (``ci95`` = the 95 % Student-t interval, None for one)."""
+    defined = [float(v) for v in values if v is not None]
+    if not defined:
+        return {"mean": None, "values": list(values), "ci95": None}
+    mean, half = mean_ci(defined)
+    return {"mean": mean, "values": list(values), "ci95": None if len(defined) == 1 else [mean - half, mean + half]}
+
+
+def verdict(values: Sequence[float | None], claim: Claim) -> dict[str, Any]:
+    """The entry of one claim over seeds: mean, per-seed values, 95 % interval, verdict and its basis.
+
+    >>> verdict([1.2, 1.3, 1.25], CLAIMS["o1_cost"])["verdict"], verdict([0.9, 1.3, 1.1], CLAIMS["o1_cost"])["verdict"]
+    ('holds', 'not shown')
+    >>> one = verdict([0.9], CLAIMS["o1_cost"])
+    >>> one["verdict"], one["basis"], one["ci95"]
+    ('fails', 'value (one seed)', None)
+    """
+    entry = {**spread(values), "verdict": "undefined", "basis": "no seed defines it"}
+    if entry["mean"] is None:
+        return entry
+    low, high = entry["ci95"] or (entry["mean"], entry["mean"])
+    above, threshold = claim.side == "above", claim.threshold
+    holds = low > threshold if above else high < threshold
+    fails = high < threshold if above else low > threshold
+    n = sum(v is not None for v in values)
+    entry["verdict"] = "holds" if holds else "fails" if fails else "not shown"
+    entry["basis"] = "value (one seed)" if n == 1 else f"95 % interval over {n} seeds"
+    return entry
+
+
+def claims_block(per_seed: Sequence[Mapping[str, float | None]]) -> dict[str, dict[str, Any]]:
+    """``{claim: entry}`` (:func:`verdict`) from each seed's :func:`claim_values`.
+
+    ``o1_regret``'s verdict reads the regret difference against 0 when a seed's ratio is undefined;
+    ``o3_planner_ade`` carries the difference in metres as ``difference_m``.
+    """
+    block = {}
+    for name, claim in CLAIMS.items():
+        if not all(name in seed for seed in per_seed):
+            continue
+        entry = verdict([seed[name] for seed in per_seed], claim)
+        if name == "o1_regret" and any(seed[name] is None for seed in per_seed):
+            by_difference = verdict([seed["o1_regret_difference"] for seed in per_seed],
+                                    Claim(claim.description, 0.0, "above"))
+            entry.update(verdict=by_difference["verdict"], basis=f"regret difference: {by_difference['basis']}")
+        if name == "o1_regret":
+            entry["difference"] = spread([seed["o1_regret_difference"] for seed in per_seed])
+        if name == "o3_planner_ade":
+            entry["difference_m"] = spread([seed["o3_planner_ade_m"] for seed in per_seed])
+        block[name] = entry
+    return block
+

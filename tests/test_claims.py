@@ -1,0 +1,49 @@
+"""The claims' verdicts on synthetic per-seed values, and their values on a known matrix."""
+from __future__ import annotations
+
+import pytest
+from scipy import stats
+
+from gtfp.eval.claims import CLAIMS, claim_values, claims_block, verdict
+
+
+@pytest.mark.parametrize("values, side, expected", [
+    ([1.2, 1.3, 1.25, 1.22, 1.28], "above", "holds"),
+    ([0.8, 0.9, 0.85, 0.82, 0.88], "above", "fails"),
+    ([0.9, 1.3, 1.1, 0.95, 1.2], "above", "not shown"),    # the interval straddles 1
+    ([0.8, 0.9, 0.85, 0.82, 0.88], "below", "holds"),
+    ([1.2, 1.3, 1.25, 1.22, 1.28], "below", "fails"),
+    ([0.9, 1.3, 1.1, 0.95, 1.2], "below", "not shown"),
+])
+def test_the_verdict_reads_the_95_percent_interval(values, side, expected):
+    claim = CLAIMS["o1_cost"] if side == "above" else CLAIMS["o2_cost_gt"]
+    entry = verdict(values, claim)
+    mean = sum(values) / len(values)
+    half = stats.t.ppf(0.975, len(values) - 1) * stats.tstd(values) / len(values) ** 0.5
+    assert entry["mean"] == pytest.approx(mean) and entry["ci95"] == pytest.approx([mean - half, mean + half])
+    assert entry["verdict"] == expected and entry["basis"] == "95 % interval over 5 seeds"
+    assert entry["values"] == values
+
+
+def test_a_mean_on_the_claimed_side_is_not_enough():
+    values = [1.01, 0.99, 1.05, 0.98, 1.04]  # mean 1.014 > 1, interval [0.97, 1.05]
+    assert sum(values) / len(values) > 1 and verdict(values, CLAIMS["o1_cost"])["verdict"] == "not shown"
+
+
+def test_one_seed_is_judged_by_value_and_says_so():
+    for value, expected in ((1.2, "holds"), (0.8, "fails"), (1.0, "not shown")):
+        entry = verdict([value], CLAIMS["o1_cost"])
+        assert (entry["verdict"], entry["basis"], entry["ci95"]) == (expected, "value (one seed)", None)
+
+
+def test_an_undefined_regret_ratio_falls_back_to_the_regret_difference():
+    grid = lambda nom_mle: {"demo": {"gt": 0.0, "mle": 0.2, "adv": 0.1},  # noqa: E731
+                            "nom": {"gt": 0.4, "mle": nom_mle, "adv": 0.5}, "safe": {"gt": 0.2, "mle": 0.3, "adv": 0.3}}
+    ade = {"mle_forecaster": 1.0, "adv_forecaster": 1.05, "nom_planner": 0.2, "safe_planner": 0.21}
+    seeds = [claim_values(grid(m), grid(m), ade) for m in (0.2, 0.25, 0.15)]  # R(nom, mle) = 0, 0.05, -0.05
+    assert [s["o1_regret"] for s in seeds] == [None, pytest.approx(8.0), None]
+    block = claims_block(seeds)
+    assert block["o1_regret"]["basis"].startswith("regret difference") and block["o1_regret"]["verdict"] == "holds"
+    assert block["o1_regret"]["difference"]["values"] == pytest.approx([0.4, 0.35, 0.45])
+    assert block["o3_planner_ade"]["difference_m"]["mean"] == pytest.approx(0.01)
+    assert "closed_loop_collisions" not in block  # no closed loop was given
