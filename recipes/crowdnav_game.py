@@ -20,11 +20,12 @@ training from its last checkpoint and reuses whatever is finished):
    Adv-Forecaster ADE stays within ``game.constraint_tolerance`` of the MLE one. With
    ``--ablation released`` a second game uses the released code's forecaster sign.
 4. **Evaluation** on the test windows (the plan x forecast matrix, ADE / FDE with baselines) and in
-   closed loop, where the Nom- and Safe-Planner drive the robot on CrowdNav's fixed test cases,
-   replanning every step, next to the expert.
+   closed loop, where the Nom- and Safe-Planner drive the robot on CrowdNav's fixed test cases and
+   on the stress suite's (``eval.stress_episodes`` each), replanning every step, next to the expert.
 
 Outputs in ``--out``: ``results.json`` (``cost[plan][forecast]``, ``collision_rate[plan][forecast]``,
-``ade[model]``, ``fde[model]``, ``closed_loop[policy]``, ``observations``, ``ablations``; with
+``ade[model]``, ``fde[model]``, ``closed_loop[policy]``, ``closed_loop_stress[scenario][policy]``,
+``observations``, ``claims[objective][claim]``, ``ablations``; with
 several seeds every number is ``{mean, ci95, std, n, values}``; paths relative to ``--out``),
 ``results.md``, ``plots/`` (Fig. 3), ``seed_<n>/`` (checkpoints, histories, per-seed results,
 logger runs and, for the first seed of an invocation, ``plots/`` with Fig. 4-6 and a GIF per
@@ -43,14 +44,13 @@ from pathlib import Path
 import torch
 
 from gtfp.config import config_dict
-from gtfp.envs import crowdnav_cases
 from gtfp.eval.open_loop import paper_observations
 from gtfp.eval.plots import plot_matrix
 from gtfp.loggers import close_logger, make_logger
 from gtfp.pipeline.cli import config_from_args, game_parser
 from gtfp.pipeline.config import CrowdNavGameConfig
-from gtfp.pipeline.crowdnav import (closed_loop_gifs, demonstrations, evaluate_game, expert_closed_loop, make_expert,
-                                    make_forecaster, make_planner, scene_figures)
+from gtfp.pipeline.crowdnav import (case_sets, closed_loop_gifs, demonstrations, evaluate_game, expert_closed_loop,
+                                    make_expert, make_forecaster, make_planner, scene_figures)
 from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, report_tables, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key, save_results
 from gtfp.pipeline.training import (StageContext, stage_loggers, train_game, train_mle_forecaster, train_nom_planner,
@@ -59,7 +59,7 @@ from gtfp.pipeline.training import (StageContext, stage_loggers, train_game, tra
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 
 
-def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, cases, expert_metrics: dict, out: Path,
+def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_metrics: dict, out: Path,
              make_plots: bool) -> dict:
     """Train (or resume) the four models of one seed and test them; reuse a finished test."""
     seed_dir = out / f"seed_{seed}"
@@ -82,14 +82,17 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, cases, expert_metri
                                            objective=objective)
         timing[name] = train_time(seed_dir / name)
         start = time.perf_counter()
-        result, per_window, closed, events, policies = evaluate_game(data["test"], cases, cfg.env, cfg.model, cfg.cost,
-                                                                     cfg.eval, mle, nom, adv, safe)
+        result, per_window, closed, events, policies = evaluate_game(data["test"], sets, cfg.model, cfg.cost, cfg.eval,
+                                                                     mle, nom, adv, safe)
         timing[f"eval_{objective}"] = time.perf_counter() - start
         entry = {**result.to_json(), "observations": paper_observations(result),
                  "selected_epoch": {"mle_forecaster": mle_epoch, "nom_planner": nom_epoch, "game": game_epoch},
-                 "closed_loop": {"expert": expert_metrics, **closed}}
+                 "closed_loop": {"expert": expert_metrics["standard"], **closed["standard"]}}
         entry["observations"]["closed_loop_collision_safe_minus_nom"] = (
-            closed["safe_planner"]["collision_rate"] - closed["nom_planner"]["collision_rate"])
+            closed["standard"]["safe_planner"]["collision_rate"] - closed["standard"]["nom_planner"]["collision_rate"])
+        if len(sets) > 1:
+            entry["closed_loop_stress"] = {name: {"expert": expert_metrics[name], **closed[name]}
+                                           for name in sets if name != "standard"}
         if objective != cfg.game.objective:
             results.setdefault("ablations", {})[objective] = entry
             continue
@@ -99,8 +102,7 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, cases, expert_metri
             results["plots"] = [str(p) for p in scene_figures(data["test"], per_window, result, cfg.eval.scenes,
                                                               cfg.cost, plots)]
             if cfg.eval.gif:
-                results["plots"] += [str(p) for p in closed_loop_gifs(policies, events, cases, cfg.env, cfg.model,
-                                                                      plots)]
+                results["plots"] += [str(p) for p in closed_loop_gifs(policies, events, sets, cfg.model, plots)]
     results["timing_s"] = timing
     save_results(seed_dir / "results.json", key, results)
     return results
@@ -118,11 +120,11 @@ def main(argv: list[str] | None = None) -> dict:
     data = demonstrations(cfg.demo, cfg.model, cfg.env, expert, expert_id, out / "demos",
                           progress_bar=cfg.progress_bar)
     run_timing = {"demos": time.perf_counter() - start}
-    cases = crowdnav_cases(cfg.env.scenario, "test", cfg.eval.closed_loop_episodes, config=cfg.env)
+    sets = case_sets(cfg.env, cfg.eval.closed_loop_episodes, cfg.eval.stress_episodes)
     expert_metrics, run_timing["expert_closed_loop"] = expert_closed_loop(out / "expert_closed_loop.json", expert,
-                                                                          expert_id, cases, cfg.env)
+                                                                          expert_id, sets)
 
-    per_seed = [run_seed(cfg, seed, data, cases, expert_metrics, out, make_plots=(i == 0))
+    per_seed = [run_seed(cfg, seed, data, sets, expert_metrics, out, make_plots=(i == 0))
                 for i, seed in enumerate(cfg.seeds)]
     plots = per_seed[0].pop("plots", [])
     timing = [r.pop("timing_s") for r in per_seed]
@@ -135,6 +137,7 @@ def main(argv: list[str] | None = None) -> dict:
                        title=f"CrowdNav test windows, seeds {cfg.seeds}")
     report = {"seeds": cfg.seeds, "expert": expert_id, "num_windows": {k: int(w.shape[0]) for k, w in data.items()},
               **summary, "claims": crowdnav_claims(per_seed, cfg.game.objective, cfg.ablations),
+              "closed_loop_stress_episodes": cfg.eval.stress_episodes,
               "plots": [fig3, *plots], "timing_s": {"run": run_timing, "seeds": timing},
               "wall_time_s": time.perf_counter() - start}
     markdown = crowdnav_markdown(report, expert=cfg.expert.policy, episodes=cfg.demo.episodes,

@@ -70,6 +70,7 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
 
 eval:
   closed_loop_episodes: 500  # CrowdNav's fixed test cases (500 = all)
+  stress_episodes: 500       # test cases of each stress scenario (gtfp.envs.scenarios; 0 = no stress suite)
   batch_size: 4096           # windows per forward pass in the open-loop matrix
   scenes: 3                  # panels per scene figure (Fig. 4-6)
   gif: true                  # animate one closed-loop episode of each planner
@@ -85,4 +86,5 @@ quick:                       # applied by --quick before command-line overrides:
   nom.epochs: 2
   game.epochs: 2
   eval.closed_loop_episodes: 16
+  eval.stress_episodes: 8
   eval.scenes: 2

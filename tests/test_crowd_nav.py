@@ -285,7 +285,7 @@ def test_compile_keyword_auto_rule_and_signature(monkeypatch):
         monkeypatch.setenv("GTFP_COMPILE", forced)
         assert CrowdNavEnv(compile=not expected).compiled is expected
     params = inspect.signature(CrowdNavEnv).parameters
-    assert list(params) == ["config", "num_envs", "device", "seed", "dtype", "compile"]
+    assert list(params) == ["config", "num_envs", "device", "seed", "dtype", "scripted", "first_index", "compile"]
     assert params["compile"].default == "auto"
 
 

@@ -78,7 +78,7 @@ def test_cli_sarl_and_render(tmp_path, monkeypatch):
 
     calls = []
 
-    def fake_render(rollout, path, *, batch_index, time_step):
+    def fake_render(rollout, path, *, batch_index, time_step, **overlays):
         frames = render.episode_frames(rollout, batch_index)  # the real frame extraction must accept it
         calls.append((path.name, batch_index, len(frames), int(frames["event"][-1])))
         return path
@@ -87,12 +87,12 @@ def test_cli_sarl_and_render(tmp_path, monkeypatch):
     result = main(["--policy", "sarl", "--episodes", "3", "--scenario", "square_crossing", "--cases", "val",
                    "--render", str(tmp_path), "--render-count", "2"])
     assert KEYS <= set(result)
-    assert [c[:2] for c in calls] == [("square_crossing_val_000.gif", 0), ("square_crossing_val_001.gif", 1)]
+    assert [c[:2] for c in calls] == [("sarl_square_crossing_val_000.gif", 0), ("sarl_square_crossing_val_001.gif", 1)]
     assert all(c[2] >= 2 and c[3] != 0 for c in calls)  # each episode shown up to its terminal state
 
 
 def test_cli_rejects_bad_arguments(tmp_path):
-    with pytest.raises(SystemExit, match="neither"):
+    with pytest.raises(SystemExit, match="is none of"):
         main(["--policy", str(tmp_path / "missing.pt"), "--episodes", "1"])
     with pytest.raises(SystemExit):
         main(["--episodes", "501"])

@@ -44,6 +44,7 @@ from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.orca import at_least_two, input_limit
 from gtfp.envs.outcome import RUNNING, TIMEOUT
 from gtfp.envs.scenes import sample_scenes
+from gtfp.envs.scripted import HumanScript
 from gtfp.envs.transition import merge_rows, start_rows, transition
 
 __all__ = ["AUTO_COMPILE_AFTER_S", "MAGNITUDE_LIMIT", "CrowdNavEnv"]
@@ -119,15 +120,23 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
     ``i`` of it is used for env ``i`` when env ``i`` is reset (with a partial ``"_reset"``, only
     those rows read ``td``); it needs ``("humans", "position" | "goal")`` and may give
     ``("humans", "radius" | "v_pref")``. Without ``cases``, env ``i``'s ``k``-th reset draws scene
-    ``(seed, i, k)``. ``set_seed`` restarts every env's episode count.
+    ``(seed, first_index + i, k)``. ``set_seed`` restarts every env's episode count.
 
     Args:
         config: a :class:`~gtfp.envs.config.CrowdNavConfig` (defaults when None).
         num_envs: scenes per batch.
         device: where every tensor lives.
         seed: seeds scene sampling (drawn from torch's global RNG when None).
+        first_index: the index of row 0 among the envs of one run: row ``i`` draws the scenes of
+            env ``first_index + i``, so a batch split over workers (rows ``[a, b)`` in one, with
+            ``first_index=a``) replays the unsplit batch's scenes.
         dtype: float dtype of the state and keys; ``torch.float64`` reproduces CrowdNav's float64
             positions exactly.
+        scripted: play the stress scenarios' scripted humans (:mod:`gtfp.envs.scripted`):
+            ``reset(cases=...)`` reads each case's ``("script", ...)`` entries (a case without them
+            keeps CrowdNav's humans), and the observation gains ``("script", "switched")`` ``[N, 1]``,
+            whether the row's goal switch has fired, and ``("script", "switcher")`` ``[N, 1]``, the
+            human that switched (-1 before). Off, the env is CrowdNav's, bit for bit.
         compile: run the step and reset as compiled graphs (``True``), eagerly (``False``), or
             eagerly until the env has run long enough for a compile to pay (``"auto"``, see
             :data:`AUTO_COMPILE_AFTER_S`); compiled and eager results are bit-equal.
@@ -146,7 +155,8 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
     """
 
     def __init__(self, config: CrowdNavConfig | None = None, *, num_envs: int = 1, device="cpu",
-                 seed: int | None = None, dtype: torch.dtype = torch.float32):
+                 seed: int | None = None, dtype: torch.dtype = torch.float32, scripted: bool = False,
+                 first_index: int = 0):
         config = CrowdNavConfig() if config is None else config
         if not isinstance(config, CrowdNavConfig):
             raise ValueError(f"CrowdNavEnv: config must be a CrowdNavConfig, got {type(config).__name__}")
@@ -156,10 +166,14 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
             raise ValueError(f"CrowdNavEnv: dtype must be torch.float32 or torch.float64, got {dtype}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.config, self.num_envs, self.dtype = config, num_envs, dtype
+        self._script = HumanScript.unscripted(num_envs, config.human_num, self.device) if scripted else None
         self._make_specs()
         self._episodes = torch.zeros(num_envs, dtype=torch.int64, device=self.device)
         self._state: tuple | None = None  # (robot, humans, episode_step, event, dmin): never written in place
         self._set_seed(seed)
+        if isinstance(first_index, bool) or not isinstance(first_index, int) or first_index < 0:
+            raise ValueError(f"CrowdNavEnv: first_index must be an int >= 0, got {first_index!r}")
+        self.first_index = first_index
 
     def _set_compile(self, compile: bool | str) -> None:
         """Apply the ``compile`` keyword (the metaclass calls this right after ``__init__``)."""
@@ -197,6 +211,10 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
             dmin=vec(1),
             shape=(n,), device=dev,
         )
+        if self._script is not None:
+            self.full_observation_spec["script"] = Composite(
+                switched=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
+                switcher=Unbounded(shape=(n, 1), dtype=torch.int64, device=dev), shape=(n,), device=dev)
         v = self.config.robot_v_pref
         action = Bounded(-v, v, shape=(n, 2), dtype=dt, device=dev) if self.config.clip_action else vec(2)
         self.full_action_spec = Composite(robot=Composite(action=action, shape=(n,), device=dev), shape=(n,), device=dev)
@@ -224,6 +242,10 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
                 **entries: Tensor) -> TensorDict:
         """The observation TensorDict of a state, with further root ``entries`` (reward, done, ...)."""
         n, dev = self.num_envs, self.device
+        if self._script is not None:
+            entries["script"] = TensorDict({"switched": self._script.switched.unsqueeze(-1).clone(),
+                                            "switcher": self._script.switcher.unsqueeze(-1).clone()},
+                                           batch_size=[n], device=dev)
         return TensorDict(
             {"robot": TensorDict(robot, batch_size=[n], device=dev),
              "humans": TensorDict(humans, batch_size=[n, self.config.human_num], device=dev),
@@ -247,7 +269,7 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
         if cases is not None:
             scene = self._case_rows(cases, idx)
         else:
-            scene = sample_scenes(cfg, self._seed, idx, episodes)
+            scene = sample_scenes(cfg, self._seed, idx + self.first_index, episodes)
         scene = {k: v.to(device=self.device, dtype=self.dtype) for k, v in scene.items()}
         with self._hot_path():
             robot, humans, dmin = start_rows(scene, cfg, varying_rows=partial)
@@ -257,6 +279,9 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
             else:  # the fresh rows alone, merged into new tensors (earlier outputs share the old ones)
                 state = merge_rows(*self._state, idx, robot, humans, dmin)
         self._episodes[mask.reshape(n)] += 1
+        if self._script is not None:
+            self._script.reset_rows(mask.reshape(n).nonzero().squeeze(-1), cases)
+            state = (state[0], self._script.apply(state[0], state[1], state[2], cfg), *state[2:])
         self._state = state
         return self._output(*state, **{key: torch.zeros(n, 1, dtype=torch.bool, device=self.device)
                                        for key in ("done", "terminated", "truncated")})
@@ -302,6 +327,8 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
         with self._hot_path():
             robot, humans, episode_step, reward, event, dmin = transition(
                 robot, humans, episode_step, action, config=self.config)
+        if self._script is not None:
+            humans = self._script.apply(robot, humans, episode_step, self.config)
         self._state = (robot, humans, episode_step, event, dmin)
         return self._output(*self._state, reward=reward, done=event != RUNNING,
                             terminated=(event != RUNNING) & (event != TIMEOUT), truncated=event == TIMEOUT)

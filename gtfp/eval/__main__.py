@@ -1,10 +1,20 @@
-"""``python -m gtfp.eval``: a robot policy on CrowdNav's fixed cases, with CrowdNav's metrics.
+"""``python -m gtfp.eval``: robot policies on fixed CrowdNav cases or the stress suite, with CrowdNav's metrics.
 
 Examples::
 
     python -m gtfp.eval --policy orca --scenario circle_crossing --cases test --episodes 500
     python -m gtfp.eval --policy sarl --json sarl_test.json
     python -m gtfp.eval --policy runs/sarl/sarl.pt --scenario square_crossing --render renders/
+    python -m gtfp.eval --policy safe --run runs/crowdnav_game --scenario goal_change
+    python -m gtfp.eval --policy sarl orca nom safe --run runs/crowdnav_game --suite stress --json stress.json
+
+Policies: ``orca``, ``linear``, ``sarl`` (the committed expert), the path of a SARL checkpoint, and
+``nom`` / ``safe``: the Nom-Planner (on the MLE-Forecaster) and the Safe-Planner (on the
+Adv-Forecaster) of a pipeline run folder (``--run``), every trained seed of it (or ``--seeds``).
+Scenarios: CrowdNav's ``circle_crossing`` and ``square_crossing``, and the stress scenarios of
+:mod:`gtfp.envs.scenarios`; ``--suite stress`` runs all four stress scenarios. With one policy,
+one scenario and one seed the JSON is the metrics; otherwise it is ``results[policy][scenario]``,
+each a metric, or with several seeds ``{mean, ci95, std, n, values}`` over them (95 % Student-t).
 """
 from __future__ import annotations
 
@@ -13,19 +23,25 @@ import dataclasses
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from tensordict.nn import TensorDictModuleBase
 
 from gtfp.atomic import save_text_atomic
 from gtfp.envs.config import SCENARIOS, CrowdNavConfig
+from gtfp.envs.scenarios import STRESS_SCENARIOS
 from gtfp.envs.scenes import PHASES
-from gtfp.eval.closed_loop import evaluate_policy
+from gtfp.envs.transforms import PositionHistory
+from gtfp.eval.closed_loop import evaluate_scenario
+from gtfp.eval.stats import summarize
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 
 __all__ = ["main", "make_policy"]
 
 BUILTIN = ("orca", "linear", "sarl")
+TRAINED = ("nom", "safe")
+SUITES = {"stress": tuple(STRESS_SCENARIOS)}
 
 
 def make_policy(name: str, config: CrowdNavConfig, *, safety_space: float = 0.0) -> TensorDictModuleBase:
@@ -36,22 +52,59 @@ def make_policy(name: str, config: CrowdNavConfig, *, safety_space: float = 0.0)
         return LinearRobotPolicy()
     path = EXPERT_WEIGHTS if name == "sarl" else Path(name)
     if not path.is_file():
-        raise SystemExit(f"--policy: {name!r} is neither one of {BUILTIN} nor an existing checkpoint file")
+        raise SystemExit(f"--policy: {name!r} is none of {BUILTIN + TRAINED} nor an existing checkpoint file")
     return SARLPolicy.from_checkpoint(path, config=config)
 
 
 def _render(rollout, directory: Path, count: int, prefix: str, time_step: float) -> list[Path]:
     from gtfp.envs.render import render_episode
 
-    return [render_episode(rollout, directory / f"{prefix}_{k:03d}.gif", batch_index=k, time_step=time_step)
-            for k in range(min(count, rollout.shape[0]))]
+    written = []
+    for k in range(min(count, rollout.shape[0])):
+        overlays = {}
+        if ("robot", "plan") in rollout.keys(True):  # a planning policy: its plans and forecasts, at every step
+            overlays = dict(plans={"plan": rollout["robot", "plan"][k]},
+                            forecasts={"forecast": rollout["humans", "forecast"][k]})
+        written.append(render_episode(rollout, directory / f"{prefix}_{k:03d}.gif", batch_index=k,
+                                      time_step=time_step, **overlays))
+    return written
+
+
+def _policies(args, parser, config: CrowdNavConfig) -> dict[str, list[tuple[int | None, Any, int | None]]]:
+    """``name -> [(seed, policy, history window)]``: one entry per seed for ``nom`` / ``safe``, one otherwise."""
+    out = {}
+    for name in args.policy:
+        if name not in TRAINED:
+            try:
+                out[name] = [(None, make_policy(name, config, safety_space=args.safety_space), None)]
+            except ValueError as err:
+                parser.error(f"--policy: {err}")
+            continue
+        from gtfp.pipeline.crowdnav import trained_policy, trained_seeds  # the CLI reads pipeline run folders
+
+        if args.run is None:
+            parser.error(f"--policy {name} needs --run, the pipeline run folder it was trained in")
+        seeds = args.seeds or trained_seeds(args.run)
+        if not seeds:
+            parser.error(f"--run {args.run}: no seed with a trained game (seed_<n>/game/best.pt)")
+        try:
+            runs = [trained_policy(args.run, name, seed) for seed in seeds]
+        except (FileNotFoundError, ValueError, RuntimeError) as err:
+            parser.error(f"--policy {name}: {err}")
+        out[name] = [(seed, policy, cfg.model.history) for seed, (policy, cfg) in zip(seeds, runs)]
+    return out
 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m gtfp.eval", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--policy", default="sarl", help=f"one of {BUILTIN} or a SARL checkpoint path")
-    parser.add_argument("--scenario", default="circle_crossing", choices=SCENARIOS)
+    parser.add_argument("--policy", nargs="+", default=["sarl"],
+                        help=f"one or more of {BUILTIN + TRAINED} or SARL checkpoint paths")
+    parser.add_argument("--run", type=Path, default=None, help="the pipeline run folder of --policy nom / safe")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, help="the --run seeds (default: all trained)")
+    scenarios = parser.add_mutually_exclusive_group()
+    scenarios.add_argument("--scenario", default="circle_crossing", choices=[*SCENARIOS, *STRESS_SCENARIOS])
+    scenarios.add_argument("--suite", choices=sorted(SUITES), default=None, help="every scenario of a suite")
     parser.add_argument("--cases", default="test", choices=[p for p in PHASES if p != "train"])
     parser.add_argument("--episodes", type=int, default=None, help="first N cases (all when omitted: 500 test, 100 val)")
     parser.add_argument("--robot-visible", action="store_true", help="humans react to the robot")
@@ -70,24 +123,33 @@ def main(argv: list[str] | None = None) -> dict:
     if args.render is not None and args.render.exists() and not args.render.is_dir():
         parser.error(f"--render {args.render} is a file; give a directory for the GIFs")
 
-    config = dataclasses.replace(CrowdNavConfig(), scenario=args.scenario, robot_visible=args.robot_visible)
-    try:
-        policy = make_policy(args.policy, config, safety_space=args.safety_space)
-    except ValueError as err:
-        parser.error(f"--policy: {err}")
-    metrics, _, rollout = evaluate_policy(policy, scenario=args.scenario, phase=args.cases, episodes=args.episodes,
-                                          robot_visible=args.robot_visible, config=config,
-                                          record=args.render is not None)
+    base = dataclasses.replace(CrowdNavConfig(), robot_visible=args.robot_visible)
+    names = SUITES[args.suite] if args.suite else (args.scenario,)
+    results: dict[str, dict[str, Any]] = {}
     visibility = "visible" if args.robot_visible else "invisible"
-    print(f"policy {args.policy}, {args.scenario}, {metrics.episodes} {args.cases} cases, robot {visibility}")
-    print(metrics.summary(args.cases.upper()))
-    result = metrics.to_json()
+    policies = _policies(args, parser, base)
+    for name, runs in policies.items():
+        for scenario in names:
+            per_seed = []
+            for seed, policy, history in runs:
+                metrics, _, rollout = evaluate_scenario(
+                    policy, scenario, phase=args.cases, episodes=args.episodes, config=base,
+                    transform=PositionHistory(window=history) if history is not None else None,
+                    record=args.render is not None)
+                tag = "" if seed is None else f", seed {seed}"
+                print(f"policy {name}{tag}, {scenario}, {metrics.episodes} {args.cases} cases, robot {visibility}")
+                print(metrics.summary(args.cases.upper()))
+                per_seed.append(metrics.to_json())
+                if args.render is not None:
+                    label = name if name in BUILTIN + TRAINED else Path(name).stem
+                    prefix = f"{label}{'' if seed is None else f'_seed{seed}'}_{scenario}_{args.cases}"
+                    for path in _render(rollout, args.render, args.render_count, prefix, base.time_step):
+                        print(f"wrote {path}")
+            results.setdefault(name, {})[scenario] = per_seed[0] if len(per_seed) == 1 else summarize(per_seed)
+    single = len(policies) == 1 and len(names) == 1 and all(len(runs) == 1 for runs in policies.values())
+    result = results[args.policy[0]][names[0]] if single else results
     if args.json is not None:
         save_text_atomic(json.dumps(result, indent=2) + "\n", args.json)
-    if args.render is not None:
-        for path in _render(rollout, args.render, args.render_count, f"{args.scenario}_{args.cases}",
-                            config.time_step):
-            print(f"wrote {path}")
     return result
 
 

@@ -19,10 +19,11 @@ from torchrl.envs.utils import step_mdp
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
+from gtfp.envs.scenarios import STRESS_SCENARIOS, scenario_cases, scenario_config
 from gtfp.envs.scenes import crowdnav_cases
 
-__all__ = ["CrowdNavMetrics", "crowdnav_metrics", "evaluate_cases", "evaluate_policy", "max_episode_steps",
-           "policy_evaluator"]
+__all__ = ["CrowdNavMetrics", "crowdnav_metrics", "evaluate_cases", "evaluate_policy", "evaluate_scenario",
+           "max_episode_steps", "policy_evaluator"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,7 +100,8 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
     Args:
         policy: any module reading the env's observation keys (plus those ``transform`` adds) and
             writing ``("robot", "action")``.
-        cases: the scenes, one per episode.
+        cases: the scenes, one per episode; cases with a ``"script"`` (the stress scenarios of
+            :mod:`gtfp.envs.scenarios`) run in a scripted env.
         config: the env config (CrowdNav's defaults when None).
         gamma: discount per second of the reported total reward (CrowdNav: 0.9).
         transform: applied to the env (e.g. :class:`~gtfp.envs.transforms.PositionHistory` for a
@@ -115,7 +117,8 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
     n = cases.batch_size[0] if cases.batch_dims == 1 else None
     if n is None or n < 1:
         raise ValueError(f"evaluate_cases: cases must have batch [E] with E >= 1, got {list(cases.batch_size)}")
-    env = CrowdNavEnv(config, num_envs=n, device=device, seed=0, dtype=dtype, compile=compile)
+    scripted = "script" in cases.keys()
+    env = CrowdNavEnv(config, num_envs=n, device=device, seed=0, dtype=dtype, compile=compile, scripted=scripted)
     env = TransformedEnv(env, transform) if transform is not None else env
     f64 = dict(dtype=torch.float64, device=env.device)
     event = torch.zeros(n, dtype=torch.int64, device=env.device)
@@ -171,3 +174,19 @@ def policy_evaluator(config: CrowdNavConfig | None = None, **kwargs):
                                robot_visible=config.robot_visible, config=config, **kwargs)[0]
 
     return evaluate
+
+
+def evaluate_scenario(policy: TensorDictModuleBase, scenario: str, *, phase: str = "test", episodes: int | None = None,
+                      config: CrowdNavConfig | None = None,
+                      **kwargs) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
+    """:func:`evaluate_cases` on the fixed ``phase`` cases of a CrowdNav scenario (``circle_crossing``,
+    ``square_crossing``) or of a stress scenario of :data:`gtfp.envs.scenarios.STRESS_SCENARIOS`, the first
+    ``episodes``; ``config`` is the base (its ``robot_visible`` included), which a stress scenario adapts."""
+    config = config or CrowdNavConfig()
+    if scenario in STRESS_SCENARIOS:
+        config = scenario_config(scenario, config)
+        cases = scenario_cases(scenario, phase, episodes, config=config)
+    else:
+        config = dataclasses.replace(config, scenario=scenario)
+        cases = crowdnav_cases(scenario, phase, episodes, config=config)
+    return evaluate_cases(policy, cases, config=config, **kwargs)

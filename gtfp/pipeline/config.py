@@ -227,6 +227,7 @@ class CrowdNavEvalSection:
     """Test: the open-loop matrix's chunk size, the closed-loop cases and the pictures."""
 
     closed_loop_episodes: int
+    stress_episodes: int
     batch_size: int
     scenes: int
     gif: bool
@@ -234,6 +235,8 @@ class CrowdNavEvalSection:
     def __post_init__(self):
         check_field("closed_loop_episodes", 1 <= self.closed_loop_episodes <= 500, "in [1, 500]",
                     self.closed_loop_episodes)
+        check_field("stress_episodes", 0 <= self.stress_episodes <= 500, "in [0, 500] (0: no stress suite)",
+                    self.stress_episodes)
         check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
         check_field("scenes", self.scenes >= 0, ">= 0", self.scenes)
 

@@ -6,8 +6,9 @@ each taking the typed sections of :class:`~gtfp.pipeline.config.CrowdNavGameConf
 1. :func:`make_expert` and :func:`demonstrations`: the demonstrator's episodes (cached in the run
    folder) cut into train / val / test windows, split by episode;
 2. :func:`make_forecaster` / :func:`make_planner`: the networks the training stages build;
-3. :func:`expert_closed_loop` and :func:`evaluate_game`: the plan x forecast matrix on the test
-   windows, and the planners driving the robot on CrowdNav's fixed test cases next to the expert;
+3. :func:`case_sets`, :func:`expert_closed_loop` and :func:`evaluate_game`: the plan x forecast
+   matrix on the test windows, and the planners driving the robot on CrowdNav's fixed test cases
+   and on the stress suite's, next to the expert;
 4. :func:`scene_figures` and :func:`closed_loop_gifs`: the paper's Fig. 4-6 and one animated test case.
 """
 from __future__ import annotations
@@ -15,14 +16,16 @@ from __future__ import annotations
 import hashlib
 import time
 from pathlib import Path
+from typing import Mapping
 
 import torch
 from tensordict import TensorDictBase
 
 from gtfp.atomic import DamagedArtifact, load_json, save_json_atomic
-from gtfp.config import digest
+from gtfp.config import digest, load_config
 from gtfp.data.demonstrations import DemoConfig, load_demonstrations, make_windows, split_episodes
-from gtfp.envs import CrowdNavConfig, render_episode
+from gtfp.envs import CrowdNavConfig, crowdnav_cases, render_episode
+from gtfp.envs.scenarios import STRESS_SCENARIOS, scenario_cases, scenario_config
 from gtfp.envs.outcome import SUCCESS
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
@@ -33,9 +36,13 @@ from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.modules.planner import Planner
 from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
-from gtfp.pipeline.config import CostSection, CrowdNavEvalSection, CrowdNavModelSection, DemoSection, ExpertSection
+from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
+from gtfp.pipeline.config import (CostSection, CrowdNavEvalSection, CrowdNavGameConfig, CrowdNavModelSection, DemoSection,
+                                  ExpertSection)
+from gtfp.trainers.checkpoint import load_checkpoint
 
 __all__ = [
+    "case_sets",
     "closed_loop",
     "closed_loop_gifs",
     "demonstrations",
@@ -45,6 +52,8 @@ __all__ = [
     "make_forecaster",
     "make_planner",
     "scene_figures",
+    "trained_policy",
+    "trained_seeds",
 ]
 
 
@@ -98,14 +107,28 @@ def closed_loop(policy, cases: TensorDictBase, env: CrowdNavConfig, history: int
     return metrics.to_json(), outcomes["event"]
 
 
-def expert_closed_loop(path: str | Path, expert, expert_id: str, cases: TensorDictBase,
-                       env: CrowdNavConfig) -> tuple[dict, float]:
-    """The expert's closed-loop metrics on ``cases`` and the seconds they took, computed once and kept at ``path``.
+def case_sets(env: CrowdNavConfig, episodes: int, stress_episodes: int) -> dict[str, tuple[CrowdNavConfig, TensorDictBase]]:
+    """The closed-loop test: ``"standard"`` (CrowdNav's first ``episodes`` test cases under ``env``) and,
+    when ``stress_episodes``, every stress scenario's first ``stress_episodes`` test cases (:mod:`gtfp.envs.scenarios`),
+    each as ``(config, cases)``."""
+    sets = {"standard": (env, crowdnav_cases(env.scenario, "test", episodes, config=env))}
+    if stress_episodes:
+        for name in STRESS_SCENARIOS:
+            config = scenario_config(name, env)
+            sets[name] = (config, scenario_cases(name, "test", stress_episodes, config=config))
+    return sets
+
+
+def expert_closed_loop(path: str | Path, expert, expert_id: str,
+                       sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]]) -> tuple[dict, float]:
+    """The expert's closed-loop metrics on every case set of :func:`case_sets` (``name -> metrics``) and the
+    seconds they took, computed once and kept at ``path``.
 
     A reused result reports the time it took to make (the timing rule of :mod:`gtfp.pipeline.training`).
     """
     path = Path(path)
-    key = digest({"expert": expert_id, "cases": cases.get("seed").tolist(), "env": env.__dict__})
+    key = digest({"expert": expert_id, "sets": {name: {"cases": cases.get("seed").tolist(), "env": config.__dict__}
+                                                for name, (config, cases) in sets.items()}})
     if path.exists() or path.with_name(f".{path.name}.sha256").exists():
         try:
             saved = load_json(path)
@@ -114,30 +137,34 @@ def expert_closed_loop(path: str | Path, expert, expert_id: str, cases: TensorDi
         except DamagedArtifact as err:
             print(f"{err.path} is damaged ({err.why}); recomputing it", flush=True)
     start = time.perf_counter()
-    metrics, _ = closed_loop(expert, cases, env, None)
+    metrics = {name: closed_loop(expert, cases, config, None)[0] for name, (config, cases) in sets.items()}
     seconds = time.perf_counter() - start
     save_json_atomic({"key": key, "metrics": metrics, "time_s": seconds}, path)
     return metrics, seconds
 
 
-def evaluate_game(windows: TensorDictBase, cases: TensorDictBase, env: CrowdNavConfig, model: CrowdNavModelSection,
-                  cost: CostSection, eval_section: CrowdNavEvalSection, mle, nom, adv, safe):
+def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
+                  model: CrowdNavModelSection, cost: CostSection, eval_section: CrowdNavEvalSection, mle, nom, adv,
+                  safe):
     """The test of one game: the open-loop result and per-window values on ``windows``, and both
-    planners driving the robot on ``cases``.
+    planners driving the robot on every closed-loop case set of :func:`case_sets`.
 
     Returns ``(result, per_window, closed, events, policies)``: :class:`OpenLoopResult`, the
-    per-window TensorDict of :func:`evaluate_open_loop`, ``closed[planner]`` metrics,
-    ``events[planner] [E]`` and the two closed-loop policies (for the GIFs).
+    per-window TensorDict of :func:`evaluate_open_loop`, ``closed[set][planner]`` metrics,
+    ``events[set][planner] [E]`` and the two closed-loop policies (for the GIFs).
     """
+    env = sets["standard"][0]
     result, per_window = evaluate_open_loop(
         windows, mle_forecaster=mle, adv_forecaster=adv, nom_planner=nom, safe_planner=safe,
         radius_sum=cost.radius_sum, epsilon=cost.epsilon, goal_step=env.robot_v_pref * env.time_step,
         batch_size=eval_section.batch_size)
     policies = {"nom_planner": PlanningPolicy(mle, nom, time_step=env.time_step),
                 "safe_planner": PlanningPolicy(adv, safe, time_step=env.time_step)}
-    closed, events = {}, {}
-    for name, policy in policies.items():
-        closed[name], events[name] = closed_loop(policy, cases, env, model.history)
+    closed: dict[str, dict] = {name: {} for name in sets}
+    events: dict[str, dict] = {name: {} for name in sets}
+    for name, (config, cases) in sets.items():
+        for planner, policy in policies.items():
+            closed[name][planner], events[name][planner] = closed_loop(policy, cases, config, model.history)
     return result, per_window, closed, events, policies
 
 
@@ -154,19 +181,58 @@ def scene_figures(windows: TensorDictBase, per_window: TensorDictBase, result: O
             for kind in SCENE_KINDS]
 
 
-def closed_loop_gifs(policies: dict, events: dict, cases: TensorDictBase, env: CrowdNavConfig,
+def closed_loop_gifs(policies: dict, events: dict, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
                      model: CrowdNavModelSection, plots: Path) -> list[Path]:
-    """One test case where Nom collides and Safe succeeds (when there is one), animated for both planners."""
-    k = pick_contrast_case(events["nom_planner"], events["safe_planner"])
+    """Per case set, one test case where Nom collides and Safe succeeds (when there is one), animated for
+    both planners with their forecasts and plans: ``closed_loop_<set>_<planner>.gif`` (no set in the name
+    for the standard cases)."""
     forecast_names = {"nom_planner": "mle", "safe_planner": "adv"}
     written = []
-    for name, policy in policies.items():
-        _, _, rollout = evaluate_cases(policy, cases[k:k + 1], config=env, record=True,
-                                       transform=PositionHistory(window=model.history))
-        plan_name = name.removesuffix("_planner")
-        written.append(render_episode(
-            rollout, plots / f"closed_loop_{plan_name}.gif", batch_index=0, time_step=env.time_step,
-            plans={plan_name: rollout["robot", "plan"][0]},
-            forecasts={forecast_names[name]: rollout["humans", "forecast"][0]},
-            title=f"{name}, test case {k}"))
+    for set_name, (config, cases) in sets.items():
+        k = pick_contrast_case(events[set_name]["nom_planner"], events[set_name]["safe_planner"])
+        for name, policy in policies.items():
+            _, _, rollout = evaluate_cases(policy, cases[k:k + 1], config=config, record=True,
+                                           transform=PositionHistory(window=model.history))
+            plan_name = name.removesuffix("_planner")
+            stem = f"closed_loop_{plan_name}" if set_name == "standard" else f"closed_loop_{set_name}_{plan_name}"
+            written.append(render_episode(
+                rollout, plots / f"{stem}.gif", batch_index=0, time_step=config.time_step,
+                plans={plan_name: rollout["robot", "plan"][0]},
+                forecasts={forecast_names[name]: rollout["humans", "forecast"][0]},
+                title=f"{name}, {set_name.replace('_', ' ')} test case {k}"))
     return written
+
+
+def trained_policy(out: str | Path, which: str, seed: int) -> tuple[PlanningPolicy, CrowdNavGameConfig]:
+    """The closed-loop policy of a finished pipeline run: ``"nom"`` (the Nom-Planner on the MLE-Forecaster)
+    or ``"safe"`` (the Safe-Planner on the Adv-Forecaster) of ``seed``, from ``out/seed_<seed>``'s selected
+    checkpoints (verified), and the run's config (``out/config.yaml``)."""
+    out = Path(out)
+    if which not in ("nom", "safe"):
+        raise ValueError(f"trained_policy: which must be 'nom' or 'safe', got {which!r}")
+    if not (out / "config.yaml").is_file():
+        raise FileNotFoundError(f"{out} is not a pipeline run folder (no config.yaml)")
+    cfg = load_config(CrowdNavGameConfig, out / "config.yaml")
+    seed_dir = out / f"seed_{seed}"
+    stages = ("mle_forecaster", "nom_planner") if which == "nom" else ("game",)
+    missing = [s for s in stages if not (seed_dir / s / "best.pt").is_file()]
+    if missing:
+        raise FileNotFoundError(f"{seed_dir} has no trained {', '.join(missing)} (no best.pt); run the pipeline first")
+    forecaster, planner = make_forecaster(cfg.model), make_planner(cfg.model)
+    if which == "nom":
+        MLEForecasterLoss(forecaster, loss=cfg.mle.loss).load_state_dict(
+            load_checkpoint(seed_dir / "mle_forecaster" / "best.pt")["modules"]["forecaster"])
+        NominalPlannerLoss(planner, forecaster).load_state_dict(
+            load_checkpoint(seed_dir / "nom_planner" / "best.pt")["modules"]["planner"])
+    else:
+        weights, adv_weights = cfg.game.weights(cfg.cost)
+        state = load_checkpoint(seed_dir / "game" / "best.pt")["modules"]
+        AdvForecasterLoss(forecaster, planner, objective=cfg.game.objective, **adv_weights).load_state_dict(
+            state["forecaster"])
+        SafePlannerLoss(planner, forecaster, **weights).load_state_dict(state["planner"])
+    return PlanningPolicy(forecaster.eval(), planner.eval(), time_step=cfg.env.time_step), cfg
+
+
+def trained_seeds(out: str | Path) -> list[int]:
+    """The seeds of a pipeline run folder whose game has been trained (``seed_<n>/game/best.pt``)."""
+    return sorted(int(p.parent.parent.name.removeprefix("seed_")) for p in Path(out).glob("seed_*/game/best.pt"))

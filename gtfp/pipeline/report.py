@@ -183,6 +183,11 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
     stages = {**timing["run"], **timing["seeds"][0]}
     lines += [f"Minutes per stage (seed {report['seeds'][0]}; each the time its artifact took to make): "
               + ", ".join(f"{k} {v / 60:.1f}" for k, v in stages.items()) + ".", ""]
+    if "closed_loop_stress" in report:
+        lines += [f"## Closed loop on the stress suite ({report['closed_loop_stress_episodes']} test cases each)", ""]
+        rows = [[scenario, name, *(fmt(m[k], 3) for k in ("success_rate", "collision_rate", "timeout_rate"))]
+                for scenario, policies in report["closed_loop_stress"].items() for name, m in policies.items()]
+        lines += _table(["scenario", "policy", "success", "collision", "timeout"], rows)
     lines += claims_markdown(report["claims"])
     lines += ["## Paper observations", ""] + _checks_md(report["observations"])
     for name, entry in report.get("ablations", {}).items():
