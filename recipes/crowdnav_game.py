@@ -35,6 +35,7 @@ functions of :mod:`gtfp.pipeline`; this script wires config -> factories -> stag
 """
 from __future__ import annotations
 
+import copy
 import functools
 import os
 import sys
@@ -45,12 +46,14 @@ import torch
 
 from gtfp.config import config_dict
 from gtfp.eval.open_loop import paper_observations
-from gtfp.eval.plots import plot_matrix
+from gtfp.eval.plots import plot_matrix, plot_rounds
 from gtfp.loggers import close_logger, make_logger
+from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.pipeline.cli import config_from_args, game_parser
 from gtfp.pipeline.config import CrowdNavGameConfig
-from gtfp.pipeline.crowdnav import (case_sets, closed_loop_gifs, demonstrations, evaluate_game, expert_closed_loop,
-                                    make_expert, make_forecaster, make_planner, scene_figures)
+from gtfp.pipeline.crowdnav import (case_sets, closed_loop_gifs, closed_loop_sets, demonstrations, evaluate_game,
+                                    expert_closed_loop, make_expert, make_forecaster, make_planner, scene_figures)
+from gtfp.pipeline.online import train_online
 from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, report_tables, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key, save_results
 from gtfp.pipeline.training import (StageContext, stage_loggers, train_game, train_mle_forecaster, train_nom_planner,
@@ -97,12 +100,31 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
             results.setdefault("ablations", {})[objective] = entry
             continue
         results.update(entry)
+        offline = {"safe_planner": (adv, safe), "nom_planner": (mle, nom)}
         if make_plots:
             plots = seed_dir / "plots"
             results["plots"] = [str(p) for p in scene_figures(data["test"], per_window, result, cfg.eval.scenes,
                                                               cfg.cost, plots)]
             if cfg.eval.gif:
                 results["plots"] += [str(p) for p in closed_loop_gifs(policies, events, sets, cfg.model, plots)]
+    if cfg.online.rounds:  # the game on-policy, and its control: the Nom-Planner with the same aggregation
+        expert, _ = make_expert(cfg.expert, cfg.env)
+        results["online"] = {}
+        for kind, section in (("safe_planner", cfg.game), ("nom_planner", cfg.nom)):
+            forecaster, planner, record = train_online(
+                kind, *map(copy.deepcopy, offline[kind]), cfg.online, section, cfg.cost, data,
+                seed_dir / f"online_{kind}", ctx, expert=expert, env=cfg.env, history=cfg.model.history,
+                horizon=cfg.model.horizon, objective=cfg.game.objective)
+            policy = PlanningPolicy(forecaster, planner, time_step=cfg.env.time_step)
+            results["online"][kind] = {"selected_round": record["selected_round"],
+                                       "val_rounds": {str(r["round"]): r["val"] for r in record["rounds"]},
+                                       "closed_loop": closed_loop_sets(policy, sets, cfg.model.history)}
+            timing[f"online_{kind}"] = sum(r["time_s"] for r in record["rounds"])
+        if make_plots:
+            results["plots"].append(str(plot_rounds(
+                {k: v["val_rounds"] for k, v in results["online"].items()}, seed_dir / "plots" / "online_rounds.png",
+                selected={k: v["selected_round"] for k, v in results["online"].items()},
+                title=f"On-policy rounds, seed {seed}: CrowdNav val cases")))
     results["timing_s"] = timing
     save_results(seed_dir / "results.json", key, results)
     return results

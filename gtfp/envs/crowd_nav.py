@@ -121,6 +121,10 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
     those rows read ``td``); it needs ``("humans", "position" | "goal")`` and may give
     ``("humans", "radius" | "v_pref")``. Without ``cases``, env ``i``'s ``k``-th reset draws scene
     ``(seed, first_index + i, k)``. ``set_seed`` restarts every env's episode count.
+    ``reset(states=td)`` instead restarts every env from a full state, e.g. one step of a recorded
+    rollout (``td [num_envs]`` with the robot's and humans' observation keys and ``"episode_step"``):
+    the humans then move exactly as they did from there, since they never see the robot, which is
+    how an expert's continuation from a visited state is labelled.
 
     Args:
         config: a :class:`~gtfp.envs.config.CrowdNavConfig` (defaults when None).
@@ -256,9 +260,18 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
     # -- reset
 
     def _reset(self, tensordict: TensorDictBase | None = None, *, cases: TensorDictBase | None = None,
-               **kwargs) -> TensorDict:
+               states: TensorDictBase | None = None, **kwargs) -> TensorDict:
         n, cfg = self.num_envs, self.config
         mask = tensordict.get("_reset", None) if tensordict is not None else None
+        if states is not None:
+            if cases is not None or (mask is not None and not bool(mask.all())):
+                raise ValueError("CrowdNavEnv.reset: states= restarts every env from a given state; it takes no "
+                                 "cases= and no partial '_reset'")
+            self._state = self._state_rows(states)
+            if self._script is not None:
+                self._script.reset_rows(torch.arange(n, device=self.device), None)
+            return self._output(*self._state, **{key: torch.zeros(n, 1, dtype=torch.bool, device=self.device)
+                                                 for key in ("done", "terminated", "truncated")})
         if mask is None or self._state is None:
             mask = torch.ones(n, dtype=torch.bool, device=self.device)
         idx = mask.reshape(n).nonzero().squeeze(-1)
@@ -285,6 +298,38 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
         self._state = state
         return self._output(*state, **{key: torch.zeros(n, 1, dtype=torch.bool, device=self.device)
                                        for key in ("done", "terminated", "truncated")})
+
+    def _state_rows(self, states: TensorDictBase) -> tuple:
+        """The state tuple of ``states`` (observations ``[num_envs]``, e.g. steps of a recorded rollout), checked."""
+        n, h = self.num_envs, self.config.human_num
+        if not isinstance(states, TensorDictBase) or tuple(states.batch_size) != (n,):
+            got = list(states.batch_size) if isinstance(states, TensorDictBase) else type(states).__name__
+            raise ValueError(f"CrowdNavEnv.reset: states must be a TensorDict with batch [{n}], got {got}")
+        shapes = {"robot": {"position": (n, 2), "velocity": (n, 2), "goal": (n, 2), "radius": (n, 1), "v_pref": (n, 1)},
+                  "humans": {"position": (n, h, 2), "velocity": (n, h, 2), "goal": (n, h, 2), "radius": (n, h, 1),
+                             "v_pref": (n, h, 1), "next_velocity": (n, h, 2)}}
+        parts = {}
+        for group, fields in shapes.items():
+            parts[group] = {}
+            for name, shape in fields.items():
+                value = states.get((group, name), None)
+                if value is None or tuple(value.shape) != shape:
+                    got = "absent" if value is None else list(value.shape)
+                    raise ValueError(f"CrowdNavEnv.reset: states({group!r}, {name!r}) must have shape {list(shape)}, "
+                                     f"got {got}")
+                value = value.to(device=self.device, dtype=self.dtype)
+                if not bool((value.abs() <= MAGNITUDE_LIMIT).all()):
+                    raise ValueError(f"CrowdNavEnv.reset: states({group!r}, {name!r}) is not finite or out of range "
+                                     f"in env(s) {_rows(~(value.abs() <= MAGNITUDE_LIMIT).flatten(1).all(-1))}")
+                parts[group][name] = value.clone()
+        step = states.get("episode_step", None)
+        if step is None or tuple(step.shape) != (n, 1):
+            raise ValueError(f"CrowdNavEnv.reset: states('episode_step') must have shape [{n}, 1]")
+        dmin = states.get("dmin", None)
+        dmin = dmin.to(device=self.device, dtype=self.dtype).clone() if dmin is not None else torch.zeros(
+            n, 1, dtype=self.dtype, device=self.device)
+        zeros = torch.zeros(n, 1, dtype=torch.int64, device=self.device)
+        return parts["robot"], parts["humans"], step.to(device=self.device, dtype=torch.int64).clone(), zeros, dmin
 
     def _case_rows(self, cases: TensorDictBase, idx: Tensor) -> dict[str, Tensor]:
         """Rows ``idx`` of the ``cases`` TensorDict ``[num_envs]``, validated, as scene tensors."""

@@ -33,8 +33,8 @@ from gtfp.keys import (
     ROBOT_HISTORY,
 )
 
-__all__ = ["SCENE_KINDS", "pick_contrast_case", "plot_matrix", "plot_scenes", "save_figure", "scene_verdict",
-           "select_scenes"]
+__all__ = ["SCENE_KINDS", "pick_contrast_case", "plot_matrix", "plot_rounds", "plot_scenes", "save_figure",
+           "scene_verdict", "select_scenes"]
 
 FORECAST_COLORS = {"gt": "tab:blue", "mle": "tab:purple", "adv": "tab:pink"}
 PLAN_COLORS = {"demo": "tab:gray", "nom": "tab:orange", "safe": "tab:green"}
@@ -231,3 +231,33 @@ def pick_contrast_case(event_a: Tensor, event_b: Tensor) -> int:
         if bool(candidates.any()):
             return int(candidates.nonzero()[0, 0])
     return 0
+
+
+def plot_rounds(records: Mapping[str, Mapping[str, Mapping[str, float]]], path: str | os.PathLike, *,
+                selected: Mapping[str, int] | None = None, title: str | None = None) -> Path:
+    """Val closed-loop collision and success rate per on-policy round, one line per policy.
+
+    ``records[name][round]`` are the round's val metrics (round ``"0"``: the offline model), as
+    ``results.json`` keeps them under ``online[name]["val_rounds"]``; ``selected[name]`` is marked.
+    """
+    fig = Figure(figsize=(8.0, 3.2))
+    colors = {"safe_planner": PLAN_COLORS["safe"], "nom_planner": PLAN_COLORS["nom"]}
+    for k, (metric, label) in enumerate((("collision_rate", "val collision rate"), ("success_rate", "val success rate"))):
+        ax = fig.add_subplot(1, 2, k + 1)
+        for name, rounds in records.items():
+            x = sorted(int(r) for r in rounds)
+            y = [rounds[str(r)][metric] for r in x]
+            ax.plot(x, y, marker="o", label=name.replace("_", " "), color=colors.get(name))
+            if selected is not None and name in selected:
+                ax.plot([selected[name]], [rounds[str(selected[name])][metric]], marker="*", ms=14, ls="",
+                        color=colors.get(name), mec="black")
+        ax.set_xlabel("on-policy round (0: offline)")
+        ax.set_ylabel(label)
+        ax.set_xticks(sorted({int(r) for rounds in records.values() for r in rounds}))
+        ax.grid(alpha=0.3)
+        if k == 0:
+            ax.legend(fontsize="small")
+    if title is not None:
+        fig.suptitle(title + ("; star: the round selected" if selected else ""))
+    fig.tight_layout()
+    return save_figure(fig, path)

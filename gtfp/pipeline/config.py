@@ -37,6 +37,7 @@ __all__ = [
     "ExpertSection",
     "GameSection",
     "MLESection",
+    "OnlineSection",
     "TrainSection",
     "WindowsSection",
 ]
@@ -242,6 +243,24 @@ class CrowdNavEvalSection:
 
 
 @dataclasses.dataclass
+class OnlineSection:
+    """The game played on-policy (:mod:`gtfp.pipeline.online`): DAgger rounds of the planner's own rollouts."""
+
+    rounds: int
+    envs: int
+    states: int
+    epochs: int
+    val_episodes: int
+
+    def __post_init__(self):
+        check_field("rounds", self.rounds >= 0, ">= 0 (0: no on-policy rounds)", self.rounds)
+        for name in ("envs", "states", "epochs"):
+            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+        check_field("val_episodes", 1 <= self.val_episodes <= 100, "in [1, 100] (CrowdNav's val cases)",
+                    self.val_episodes)
+
+
+@dataclasses.dataclass
 class CrowdNavGameConfig:
     """``recipes/crowdnav_game.yaml``: the paper's CrowdNav pipeline."""
 
@@ -259,6 +278,7 @@ class CrowdNavGameConfig:
     mle: MLESection
     nom: TrainSection
     game: GameSection
+    online: OnlineSection
     eval: CrowdNavEvalSection
     logger: LoggerSection
 

@@ -45,6 +45,7 @@ __all__ = [
     "case_sets",
     "closed_loop",
     "closed_loop_gifs",
+    "closed_loop_sets",
     "demonstrations",
     "evaluate_game",
     "expert_closed_loop",
@@ -119,6 +120,11 @@ def case_sets(env: CrowdNavConfig, episodes: int, stress_episodes: int) -> dict[
     return sets
 
 
+def closed_loop_sets(policy, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]], history: int | None) -> dict:
+    """``policy``'s closed-loop metrics on every case set of :func:`case_sets`, ``{set: metrics}``."""
+    return {name: closed_loop(policy, cases, config, history)[0] for name, (config, cases) in sets.items()}
+
+
 def expert_closed_loop(path: str | Path, expert, expert_id: str,
                        sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]]) -> tuple[dict, float]:
     """The expert's closed-loop metrics on every case set of :func:`case_sets` (``name -> metrics``) and the
@@ -137,7 +143,7 @@ def expert_closed_loop(path: str | Path, expert, expert_id: str,
         except DamagedArtifact as err:
             print(f"{err.path} is damaged ({err.why}); recomputing it", flush=True)
     start = time.perf_counter()
-    metrics = {name: closed_loop(expert, cases, config, None)[0] for name, (config, cases) in sets.items()}
+    metrics = closed_loop_sets(expert, sets, None)
     seconds = time.perf_counter() - start
     save_json_atomic({"key": key, "metrics": metrics, "time_s": seconds}, path)
     return metrics, seconds

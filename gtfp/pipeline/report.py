@@ -188,6 +188,13 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
         rows = [[scenario, name, *(fmt(m[k], 3) for k in ("success_rate", "collision_rate", "timeout_rate"))]
                 for scenario, policies in report["closed_loop_stress"].items() for name, m in policies.items()]
         lines += _table(["scenario", "policy", "success", "collision", "timeout"], rows)
+    if "online" in report:
+        lines += ["## The game on-policy, and its control (the Nom-Planner with the same aggregation)", ""]
+        sets = list(next(iter(report["online"].values()))["closed_loop"])
+        rows = [[kind, fmt(entry["selected_round"]), *(fmt(entry["closed_loop"][s]["collision_rate"]) for s in sets)]
+                for kind, entry in report["online"].items()]
+        lines += ["Closed-loop collision rate on the test cases of each set, at the round selected on val:", ""]
+        lines += _table(["policy", "selected round", *sets], rows)
     lines += claims_markdown(report["claims"])
     lines += ["## Paper observations", ""] + _checks_md(report["observations"])
     for name, entry in report.get("ablations", {}).items():

@@ -1,0 +1,158 @@
+"""The game played on-policy: Algorithm 1 over rounds of the planner's own rollouts (DAgger), and its control.
+
+Each round ``r`` of :func:`train_online`:
+
+1. the current policy (Adv-Forecaster -> Safe-Planner; for the control, MLE-Forecaster ->
+   Nom-Planner) drives ``online.envs`` sampled training scenes through a torchrl collector
+   (:func:`gtfp.data.onpolicy.rollout`; never CrowdNav's val or test cases);
+2. ``online.states`` of the states it visited are labelled by the expert's continuation from each
+   (:func:`~gtfp.data.onpolicy.expert_continuation`) and become windows;
+3. they join a torchrl ``ReplayBuffer`` (``LazyMemmapStorage`` in the stage folder) that aggregates
+   the demonstration windows and every round so far;
+4. the players take ``online.epochs`` epochs of their steps on that buffer: the game's alternating
+   Safe-Planner / Adv-Forecaster steps, or, for the control, the Nom-Planner's imitation steps with
+   the MLE-Forecaster frozen. The control gets the same aggregation and the same labels, so the two
+   differ in what the game adds, not in the data;
+5. the policy drives CrowdNav's ``online.val_episodes`` val cases; that success and collision rate
+   is the round's record, and selects the round (fewest collisions, then most successes; round 0 is
+   the offline model).
+
+Resumable like every stage: the buffer is dumped (``rb.dumps``) with the number of rounds it holds
+right after a round extends it, each round's trainer checkpoints in ``round_<r>/``, and a finished
+round leaves ``round_<r>/round.json`` (verified on load). Every round is a function of the seed, the
+round and the models it starts from, so a killed run resumes into the same result.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import LazyMemmapStorage, ReplayBuffer, SamplerWithoutReplacement
+
+from gtfp.atomic import DamagedArtifact, load_json, save_json_atomic
+from gtfp.config import digest
+from gtfp.data.onpolicy import expert_continuation, relabelled_windows, rollout, visited_states
+from gtfp.envs.config import CrowdNavConfig
+from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.transforms import PositionHistory
+from gtfp.eval.closed_loop import evaluate_cases
+from gtfp.modules.plan_policy import PlanningPolicy
+from gtfp.objectives import AdvForecasterLoss, NominalPlannerLoss, SafePlannerLoss
+from gtfp.pipeline.config import CostSection, GameSection, OnlineSection, TrainSection
+from gtfp.pipeline.training import StageContext
+from gtfp.trainers import GameTrainer, SupervisedTrainer
+from gtfp.trainers.checkpoint import load_checkpoint
+
+__all__ = ["KINDS", "train_online"]
+
+KINDS = ("safe_planner", "nom_planner")
+"""What :func:`train_online` plays: the game, or its control (the Nom-Planner with the same aggregation)."""
+
+
+def _round_seed(seed: int, round_: int) -> int:
+    """The training-scene seed of a round: the same for the game and its control."""
+    return int(digest({"online": seed, "round": round_}), 16) % 2**62
+
+
+def _buffer(data: TensorDictBase, section: OnlineSection, batch_size: int, run_dir: Path) -> ReplayBuffer:
+    storage = LazyMemmapStorage(data.shape[0] + section.rounds * section.states, scratch_dir=run_dir / "buffer",
+                                existsok=True)
+    return ReplayBuffer(storage=storage, sampler=SamplerWithoutReplacement(drop_last=False), batch_size=batch_size)
+
+
+def _trainer(kind: str, forecaster, planner, section: TrainSection, cost: CostSection, objective: str,
+             rb: ReplayBuffer, val: TensorDictBase, run_dir: Path, epochs: int, ctx: StageContext):
+    common = dict(train_data=rb, val_data=val, run_dir=run_dir, epochs=epochs, batch_size=section.batch_size,
+                  lr=section.lr, scheduler=None, seed=ctx.seed, progress_bar=ctx.progress_bar, resume=True)
+    if kind == "nom_planner":
+        return SupervisedTrainer(NominalPlannerLoss(planner, forecaster), planner, **common)
+    weights, adv_weights = section.weights(cost)
+    return GameTrainer(AdvForecasterLoss(forecaster, planner, objective=objective, **adv_weights),
+                       SafePlannerLoss(planner, forecaster, **weights), forecaster_params=forecaster,
+                       planner_params=planner, planner_lr=section.planner_lr, selection_metric="planner/loss_planner",
+                       constraint_metric=None, **common)
+
+
+def _val(policy: PlanningPolicy, cases: TensorDictBase, env: CrowdNavConfig, history: int) -> dict:
+    metrics, _, _ = evaluate_cases(policy, cases, config=env, transform=PositionHistory(window=history))
+    return metrics.to_json()
+
+
+def _selected(records: list[dict]) -> int:
+    return min(records, key=lambda r: (r["val"]["collision_rate"], -r["val"]["success_rate"], r["round"]))["round"]
+
+
+def train_online(kind: str, forecaster, planner, section: OnlineSection, train: TrainSection | GameSection,
+                 cost: CostSection, data: dict[str, TensorDictBase], run_dir: str | Path, ctx: StageContext, *,
+                 expert, env: CrowdNavConfig, history: int, horizon: int,
+                 objective: str = "paper") -> tuple[Any, Any, dict]:
+    """``section.rounds`` on-policy rounds from ``forecaster`` / ``planner`` (the offline game's Adv-Forecaster and
+    Safe-Planner for ``kind="safe_planner"``, the MLE-Forecaster and Nom-Planner for ``"nom_planner"``).
+
+    Trains the modules in place and leaves them at the selected round's weights. Returns them with
+    the record ``{"selected_round", "rounds": [{round, val, windows, time_s}, ...]}``; round 0 is
+    the starting model, its ``val`` the same closed-loop check.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"train_online: kind must be one of {KINDS}, got {kind!r}")
+    run_dir = Path(run_dir)
+    policy = PlanningPolicy(forecaster, planner, time_step=env.time_step)
+    cases = crowdnav_cases(env.scenario, "val", section.val_episodes, config=env)
+    records_path = run_dir / "rounds.json"
+    try:
+        records = load_json(records_path) if records_path.exists() else []
+    except DamagedArtifact as err:
+        print(f"{err.path} is damaged ({err.why}); the online rounds start over", flush=True)
+        records = []
+    if not records:
+        start = time.perf_counter()
+        records = [{"round": 0, "val": _val(policy, cases, env, history), "windows": int(data["train"].shape[0]),
+                    "time_s": time.perf_counter() - start}]
+        save_json_atomic(records, records_path)
+    rb = _buffer(data["train"], section, train.batch_size, run_dir)
+    held = run_dir / "buffer_ckpt"
+    if (held / "rounds.json").exists():
+        rb.loads(held)
+        in_buffer = load_json(held / "rounds.json")["rounds"]
+    else:
+        rb.extend(data["train"])
+        in_buffer = 0
+    for round_ in range(1, section.rounds + 1):
+        round_dir = run_dir / f"round_{round_}"
+        if round_ < len(records):  # finished: its weights are the next round's start
+            _load_last(kind, forecaster, planner, round_dir)
+            continue
+        start = time.perf_counter()
+        if in_buffer < round_:
+            batch = rollout(policy, env, num_envs=section.envs, seed=_round_seed(ctx.seed, round_), history=history)
+            states = visited_states(batch, section.states, torch.Generator().manual_seed(_round_seed(ctx.seed, round_)))
+            windows = relabelled_windows(states, expert_continuation(states, expert, env, horizon), episode=-round_)
+            rb.extend(windows)
+            rb.dumps(held)
+            in_buffer = round_
+            save_json_atomic({"rounds": round_}, held / "rounds.json")
+        trainer = _trainer(kind, forecaster, planner, train, cost, objective, rb, data["val"], round_dir,
+                           section.epochs, ctx)
+        trainer.fit()
+        records.append({"round": round_, "val": _val(policy, cases, env, history), "windows": len(rb),
+                        "time_s": time.perf_counter() - start})
+        save_json_atomic(records, records_path)
+        print(f"{kind} online round {round_}: val collision {records[-1]['val']['collision_rate']:.3f}, "
+              f"success {records[-1]['val']['success_rate']:.3f}, {len(rb)} windows", flush=True)
+    best = _selected(records)
+    if best > 0:
+        _load_last(kind, forecaster, planner, run_dir / f"round_{best}")
+    return forecaster, planner, {"selected_round": best, "rounds": records}
+
+
+def _load_last(kind: str, forecaster, planner, round_dir: Path) -> None:
+    """The weights a finished round left (its trainer's ``last.pt``) into the modules."""
+    modules = load_checkpoint(round_dir / "last.pt")["modules"]
+    if kind == "nom_planner":
+        NominalPlannerLoss(planner, forecaster).load_state_dict(modules["planner"])
+        return
+    AdvForecasterLoss(forecaster, planner).load_state_dict(modules["forecaster"])
+    SafePlannerLoss(planner, forecaster).load_state_dict(modules["planner"])
