@@ -47,16 +47,21 @@ def test_a_scripted_env_without_a_script_is_crowdnav_bit_for_bit():
     assert not scripted["script", "switched"].any()
 
 
-def test_the_distracted_human_walks_straight_and_the_others_avoid():
-    cases = scenario_cases("distracted", "test", 8)
-    rollout = _rollout(CrowdNavEnv(num_envs=8, seed=0, scripted=True), cases, LinearRobotPolicy(), steps=12)
-    velocity = rollout["humans", "velocity"]  # [E, T, H, 2]
-    start, goal = cases.get(("humans", "position"))[:, 0], cases.get(("humans", "goal"))[:, 0]
-    heading = (goal - start) / (goal - start).norm(dim=-1, keepdim=True)
-    expected = heading * cases.get(("humans", "v_pref"))[:, 0]
-    torch.testing.assert_close(velocity[:, :, 0], expected.unsqueeze(1).expand(-1, 12, -1).float())
-    assert 1.0 <= cases.get(("humans", "v_pref"))[:, 0].min() and cases.get(("humans", "v_pref"))[:, 0].max() <= 1.5
-    others = velocity[:, 1:, 1:]  # ORCA humans turn as they avoid
+def test_the_distracted_human_stands_then_walks_straight_across_and_the_others_avoid():
+    config = scenario_config("distracted")
+    cases = scenario_cases("distracted", "test", 8, config=config)
+    still = TensorDictModule(lambda p: torch.zeros_like(p), in_keys=[("robot", "position")], out_keys=[("robot", "action")])
+    _, _, rollout = evaluate_cases(still, cases, config=config, record=True)
+    velocity = rollout["next", "humans", "velocity"][:, :, 0]  # [E, T, 2], human 0
+    switched = rollout["next", "script", "switched"].squeeze(-1)
+    assert switched[:, -1].all() and (rollout["next", "script", "switcher"][:, -1] == 0).all()  # every event fired
+    for k in range(8):
+        t = int(switched[k].float().argmax())
+        assert velocity[k, :t].abs().max() == 0  # standing, absorbed, until it walks off
+        walking = velocity[k, t + 1:t + 6]  # then one straight line, at one speed
+        torch.testing.assert_close(walking, walking[:1].expand_as(walking))
+        assert 0 < walking[0].norm() <= 1.5 + 1e-5
+    others = rollout["next", "humans", "velocity"][:, :, 1:]  # ORCA humans turn as they avoid
     assert (others[:, 1:] - others[:, :-1]).abs().max() > 1e-3
 
 

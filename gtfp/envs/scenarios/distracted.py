@@ -1,18 +1,22 @@
-"""``distracted``: one human ignores everyone and walks straight across the robot's path.
+"""``distracted``: a pedestrian by the robot's way, absorbed in a phone, walks off across it without looking.
 
 The attentive-versus-distracted human types the paper cites. Each case is CrowdNav's
-circle-crossing case ``k`` with human 0 replaced: it avoids nobody (:mod:`gtfp.envs.scripted`)
-and walks straight, at ``speed ~ U(speed)``, along a line that crosses the robot's straight path
-to its goal ``meet ~ U(meet)`` metres from the robot's start, at an angle ``~ U(angle)`` to it (from
-either side), timed to reach the crossing when a robot walking straight at its ``v_pref`` would,
-``offset ~ U(offset)`` seconds early or late. It continues as far again beyond. Its start is
-redrawn until it is clear of the robot and the other humans, as CrowdNav places people. The
-defaults were calibrated on the val cases only (RESULTS.md, the stress suite).
+circle-crossing case ``k`` with human 0 replaced by a distracted one. It stands ``offset ~ U(offset)``
+metres to one side of the robot's straight path to its goal, ``along ~ U(along)`` metres from the
+robot's start; it ignores everyone (no ORCA, :mod:`gtfp.envs.scripted`), so the others walk round
+it; and when the robot comes within ``trigger_range`` (or after ``patience`` seconds) it walks
+straight to a goal across the robot's path: through the point ``lead ~ U(lead)`` metres ahead of
+the robot and ``beyond`` metres on, timed to meet the robot there, at most ``top_speed``.
+
+A distracted human that walks straight all along is no hazard for SARL: the robot is invisible,
+so every CrowdNav human already ignores it, and one on a constant-velocity line is the easiest to
+predict. Calibrated on the val cases only: walkers timed to cross the robot's path, over 15
+settings of place, angle, speed and timing, gave SARL 0-3 collisions in 100 val cases, and the
+best of them 0.00 on the test cases; this one gives 0.07 on val (RESULTS.md, the stress suite).
 """
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import numpy as np
 import torch
@@ -32,16 +36,22 @@ class Params:
     """The distracted human's documented parameters (ranges drawn per case).
 
     Attributes:
-        meet: where its line crosses the robot's straight path, metres from the robot's start.
-        angle: the crossing angle to the robot's heading (degrees), mirrored to either side.
-        speed: its walking speed (m/s).
-        offset: how early (< 0) or late it reaches the crossing, against the straight robot (s).
+        along: where it stands along the robot's straight path, metres from the robot's start.
+        offset: how far to the side of that path it stands (m), either side.
+        trigger_range: robot-human centre distance (m) at which it walks off.
+        patience: seconds after which it walks off anyway.
+        lead: how far ahead of the robot its path crosses the robot's (m).
+        beyond: how far past the crossing its goal lies (m).
+        top_speed: its top walking speed (m/s); it times itself to meet the robot.
     """
 
-    meet: tuple[float, float] = (2.0, 6.0)
-    angle: tuple[float, float] = (45.0, 135.0)
-    speed: tuple[float, float] = (1.0, 1.5)
-    offset: tuple[float, float] = (-0.5, 0.5)
+    along: tuple[float, float] = (2.0, 6.0)
+    offset: tuple[float, float] = (0.8, 1.6)
+    trigger_range: float = 2.0
+    patience: float = 20.0
+    lead: tuple[float, float] = (0.5, 1.5)
+    beyond: float = 4.0
+    top_speed: float = 1.5
 
 
 def config(base: CrowdNavConfig) -> CrowdNavConfig:
@@ -55,37 +65,35 @@ def _uniform(rng: np.random.RandomState, bounds: tuple[float, float]) -> float:
 def cases(phase: str, count: int | None, config: CrowdNavConfig, params: Params) -> TensorDict:
     out = crowdnav_cases(config.scenario, phase, count, config=config)
     position, goal = out.get(("humans", "position")).clone(), out.get(("humans", "goal")).clone()
-    v_pref, radius = out.get(("humans", "v_pref")).clone(), out.get(("humans", "radius"))
+    radius = out.get(("humans", "radius"))
     start, end = np.array(config.robot_start), np.array(config.robot_goal)
     heading = (end - start) / np.linalg.norm(end - start)
+    side = np.array([-heading[1], heading[0]])
+    e, h = out.batch_size[0], config.human_num
+    lead = np.zeros(e)
     for k, seed in enumerate(out.get("seed").tolist()):  # one-off generation, sequential like CrowdNav's
         rng = np.random.RandomState(int(seed) + SALT)
         while True:
-            meet = start + heading * _uniform(rng, params.meet)
-            angle = math.radians(_uniform(rng, params.angle)) * (1 if rng.random_sample() < 0.5 else -1)
-            speed = _uniform(rng, params.speed)
-            arrival = max(0.0, np.linalg.norm(meet - start) / config.robot_v_pref + _uniform(rng, params.offset))
-            c, s = math.cos(angle), math.sin(angle)
-            direction = np.array([c * heading[0] - s * heading[1], s * heading[0] + c * heading[1]])
-            origin = meet - direction * speed * arrival
-            clear = np.linalg.norm(origin - start) >= config.robot_radius + radius[k, 0, 0].item() + \
-                config.discomfort_dist and all(
-                np.linalg.norm(origin - position[k, j].numpy()) >= radius[k, j, 0].item() + radius[k, 0, 0].item()
-                + config.discomfort_dist for j in range(1, config.human_num))
+            spot = start + heading * _uniform(rng, params.along) + side * _uniform(rng, params.offset) * (
+                1 if rng.random_sample() < 0.5 else -1)
+            lead[k] = _uniform(rng, params.lead)
+            clear = all(np.linalg.norm(spot - position[k, j].numpy()) >= radius[k, j, 0].item() + radius[k, 0, 0].item()
+                        + config.discomfort_dist for j in range(1, h))
             if clear:
                 break
-        position[k, 0], goal[k, 0] = torch.from_numpy(origin), torch.from_numpy(2 * meet - origin)
-        v_pref[k, 0] = speed
-    e, h = out.batch_size[0], config.human_num
-    attentive = torch.ones(e, h, dtype=torch.bool)
-    attentive[:, 0] = False
+        position[k, 0] = goal[k, 0] = torch.from_numpy(spot)  # standing: its goal is where it is
     out.set(("humans", "position"), position)
     out.set(("humans", "goal"), goal)
-    out.set(("humans", "v_pref"), v_pref)
+    attentive = torch.ones(e, h, dtype=torch.bool)
+    attentive[:, 0] = False
+    f64 = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
     out["script"] = TensorDict({
-        "attentive": attentive, "switch_human": torch.full((e,), -1, dtype=torch.int64),
-        "switch_window": torch.zeros(e, 2, dtype=torch.float64), "switch_range": torch.zeros(e, dtype=torch.float64),
-        "switch_lead": torch.zeros(e, dtype=torch.float64), "switch_beyond": torch.zeros(e, dtype=torch.float64),
-        "switch_v_pref": torch.zeros(e, dtype=torch.float64),
+        "attentive": attentive,
+        "switch_human": torch.zeros(e, dtype=torch.int64),
+        "switch_window": f64(np.tile([0.0, params.patience], (e, 1))),
+        "switch_range": f64(np.full(e, params.trigger_range)),
+        "switch_lead": f64(lead),
+        "switch_beyond": f64(np.full(e, params.beyond)),
+        "switch_v_pref": f64(np.full(e, params.top_speed)),
     }, batch_size=[e])
     return out
