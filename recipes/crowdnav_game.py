@@ -6,6 +6,8 @@ Usage::
     python recipes/crowdnav_game.py --quick --out /tmp/quick # minute-scale smoke run
     python recipes/crowdnav_game.py --seeds 0 1 2 3 4        # means and 95 % CIs over seeds
     python recipes/crowdnav_game.py --ablation released game.cost_coeff=0.2
+    python recipes/crowdnav_game.py --seeds 0 1 2 3 4 --ray          # each seed a Ray task, local cluster
+    python recipes/crowdnav_game.py --seeds 0 1 2 3 4 --ray auto     # ... on the running cluster of this node
 
 Stages, per seed (every one resumable: re-running with the same ``--out`` continues interrupted
 training from its last checkpoint and reuses whatever is finished):
@@ -32,10 +34,16 @@ logger runs and, for the first seed of an invocation, ``plots/`` with Fig. 4-6 a
 planner) and ``config.yaml``. Seeds may run as separate processes into one ``--out`` once the
 demonstrations are cached; ``--seeds ...`` then only gathers them. The stages are library
 functions of :mod:`gtfp.pipeline`; this script wires config -> factories -> stages -> report.
+
+Scale-out (the ``ray`` extra): ``--ray [ADDRESS]`` runs each seed's :func:`run_seed` as a Ray task
+of ``num_threads`` CPUs (:mod:`gtfp.pipeline.sweep`), the demonstration windows shared through
+Ray's object store, and gathers the same report; ``--demo-workers N`` collects the demonstrations
+through a ``RayCollector`` of N workers, into the same episodes.
 """
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import os
 import sys
@@ -49,13 +57,14 @@ from gtfp.eval.open_loop import paper_observations
 from gtfp.eval.plots import plot_matrix, plot_rounds
 from gtfp.loggers import close_logger, make_logger
 from gtfp.modules.plan_policy import PlanningPolicy
-from gtfp.pipeline.cli import config_from_args, game_parser
+from gtfp.pipeline.cli import config_from_args, game_parser, ray_session, require_ray_for
 from gtfp.pipeline.config import CrowdNavGameConfig
 from gtfp.pipeline.crowdnav import (case_sets, closed_loop_gifs, closed_loop_sets, demonstrations, evaluate_game,
                                     expert_closed_loop, make_expert, make_forecaster, make_planner, scene_figures)
 from gtfp.pipeline.online import train_online
 from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, report_tables, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key, save_results
+from gtfp.pipeline.sweep import SweepTask, run_sweep
 from gtfp.pipeline.training import (StageContext, stage_loggers, train_game, train_mle_forecaster, train_nom_planner,
                                     train_time)
 
@@ -133,21 +142,36 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
 def main(argv: list[str] | None = None) -> dict:
     start = time.perf_counter()
     parser = game_parser("python recipes/crowdnav_game.py", __doc__.splitlines()[0], DEFAULT_CONFIG)
-    cfg = config_from_args(parser, parser.parse_intermixed_args(argv), CrowdNavGameConfig)
+    parser.add_argument("--demo-workers", type=int, default=0, metavar="N",
+                        help="collect the demonstrations through a RayCollector of N workers, into the same "
+                             "episodes (default 0: in this process; needs the ray extra)")
+    args = parser.parse_intermixed_args(argv)
+    cfg = config_from_args(parser, args, CrowdNavGameConfig)
+    if args.demo_workers < 0:
+        parser.error(f"--demo-workers must be >= 0, got {args.demo_workers}")
+    if args.demo_workers:
+        require_ray_for(parser, "--demo-workers")
     torch.set_num_threads(cfg.num_threads)
     os.environ["GTFP_COMPILE"] = "1" if cfg.compile else "0"
     out = open_run_folder(cfg)
 
-    expert, expert_id = make_expert(cfg.expert, cfg.env)
-    data = demonstrations(cfg.demo, cfg.model, cfg.env, expert, expert_id, out / "demos",
-                          progress_bar=cfg.progress_bar)
-    run_timing = {"demos": time.perf_counter() - start}
-    sets = case_sets(cfg.env, cfg.eval.closed_loop_episodes, cfg.eval.stress_episodes)
-    expert_metrics, run_timing["expert_closed_loop"] = expert_closed_loop(out / "expert_closed_loop.json", expert,
-                                                                          expert_id, sets)
-
-    per_seed = [run_seed(cfg, seed, data, sets, expert_metrics, out, make_plots=(i == 0))
-                for i, seed in enumerate(cfg.seeds)]
+    with ray_session(parser, args, needed=args.demo_workers > 0):
+        expert, expert_id = make_expert(cfg.expert, cfg.env)
+        data = demonstrations(cfg.demo, cfg.model, cfg.env, expert, expert_id, out / "demos",
+                              progress_bar=cfg.progress_bar, workers=args.demo_workers)
+        run_timing = {"demos": time.perf_counter() - start}
+        sets = case_sets(cfg.env, cfg.eval.closed_loop_episodes, cfg.eval.stress_episodes)
+        expert_metrics, run_timing["expert_closed_loop"] = expert_closed_loop(out / "expert_closed_loop.json",
+                                                                              expert, expert_id, sets)
+        if args.ray is None:
+            per_seed = [run_seed(cfg, seed, data, sets, expert_metrics, out, make_plots=(i == 0))
+                        for i, seed in enumerate(cfg.seeds)]
+        else:  # the same calls, each a Ray task; what they share goes into the object store once, with the function
+            task_cfg, task_out = dataclasses.replace(cfg, progress_bar=False), out.resolve()
+            per_seed = run_sweep(
+                lambda seed, make_plots: run_seed(task_cfg, seed, data, sets, expert_metrics, task_out, make_plots),
+                [SweepTask(f"seed {seed}", out / f"seed_{seed}", {"seed": seed, "make_plots": i == 0})
+                 for i, seed in enumerate(cfg.seeds)], num_cpus=cfg.num_threads)
     plots = per_seed[0].pop("plots", [])
     timing = [r.pop("timing_s") for r in per_seed]
     summary = seed_summary([{k: v for k, v in r.items() if k != "plots"} for r in per_seed])

@@ -7,6 +7,7 @@ Usage::
     python recipes/eth_ucy_game.py --data ../shared/data/eth_ucy --seeds 0 1 2 3 4 --ablation released
     python recipes/eth_ucy_game.py --data ../shared/data/eth_ucy --scene zara1 --quick --out /tmp/q
     python recipes/eth_ucy_game.py --data ... game.cost_coeff=0.3 mle.epochs=8  # YAML overrides
+    python recipes/eth_ucy_game.py --data /shared/eth_ucy --seeds 0 1 2 3 4 --ray auto  # scene x seed Ray tasks
 
 Per seed and held-out scene (``<data>/<scene>/{train,val,test}``: trained on the other four scenes,
 selected on their val part, tested on the held-out one), every stage resumable (re-running with
@@ -30,6 +31,10 @@ mean, ``cost[scene][plan][forecast]``, ``collision_rate``, ``observations``, ``o
 mean and 95 % CI over seeds when several), ``results.md``, ``plots/<scene>_matrix.png``,
 ``seed_<n>/<scene>/`` (checkpoints, histories, per-scene results, logger runs) and ``config.yaml``.
 
+Scale-out (the ``ray`` extra): ``--ray [ADDRESS]`` runs every scene x seed :func:`run_scene` as
+a Ray task of ``num_threads`` CPUs (:mod:`gtfp.pipeline.sweep`) and gathers the same report; each
+task reads ``--data`` itself, so every node needs it at the same path.
+
 Timing: the shipped YAML (MLE 5, Nom 3, game 2 epochs of 64-window minibatches, 4 humans per
 training window) runs all five scenes in ~25 min on 2 shared CPU cores with one torch thread.
 Each window forecasts every one of its humans, so a window epoch is several passes over the
@@ -37,6 +42,7 @@ pedestrians; the epoch counts are what that budget affords, not convergence.
 """
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import sys
@@ -49,12 +55,13 @@ from gtfp.config import config_dict
 from gtfp.data.eth_ucy import eth_ucy_files
 from gtfp.eval.plots import plot_matrix
 from gtfp.loggers import close_logger, make_logger
-from gtfp.pipeline.cli import config_from_args, game_parser
+from gtfp.pipeline.cli import config_from_args, game_parser, ray_session
 from gtfp.pipeline.config import ETH_UCY_SCENES, EthUcyGameConfig
 from gtfp.pipeline.eth_ucy import (REPORTED, SPLITS, batch_hook, combine_scenes, evaluate_scene, load_scene,
                                    make_forecaster, make_planner, scene_key)
 from gtfp.pipeline.report import eth_ucy_claims, eth_ucy_markdown, means, report_tables, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, save_results
+from gtfp.pipeline.sweep import SweepTask, run_sweep
 from gtfp.pipeline.training import (StageContext, stage_loggers, train_game, train_mle_forecaster, train_nom_planner,
                                     train_time)
 
@@ -114,9 +121,20 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(cfg.num_threads)
     out = open_run_folder(cfg)
 
+    pairs = [(seed, scene) for seed in cfg.seeds for scene in cfg.scenes]
+    if args.ray is None:
+        done = {(seed, scene): run_scene(cfg, seed, scene, out) for seed, scene in pairs}
+    else:  # the same calls, each a Ray task; paths absolute, as the tasks may start anywhere
+        task_cfg = dataclasses.replace(cfg, progress_bar=False, data=str(Path(cfg.data).resolve()))
+        with ray_session(parser, args):
+            results = run_sweep(functools.partial(run_scene, task_cfg, out=out.resolve()),
+                                [SweepTask(f"{scene}, seed {seed}", out / f"seed_{seed}" / scene,
+                                           {"seed": seed, "scene": scene}) for seed, scene in pairs],
+                                num_cpus=cfg.num_threads)
+        done = dict(zip(pairs, results))
     per_seed, timing = [], {}
     for seed in cfg.seeds:
-        per_scene = {scene: run_scene(cfg, seed, scene, out) for scene in cfg.scenes}
+        per_scene = {scene: done[seed, scene] for scene in cfg.scenes}
         timing[f"seed_{seed}"] = {scene: r.pop("timing_s") for scene, r in per_scene.items()}
         per_seed.append(combine_scenes(per_scene))
     summary = seed_summary(per_seed)

@@ -4,12 +4,15 @@ Usage::
 
     python recipes/train_sarl.py [--config recipes/train_sarl.yaml] [section.field=value ...]
     python recipes/train_sarl.py rl.episodes=2000 env.num_envs=32 env.num_collectors=2
+    python recipes/train_sarl.py env.backend=ray env.num_collectors=2   # two Ray workers
 
 The schedule (imitation learning from the ORCA robot, then epsilon-greedy RL), its mapping onto
 parallel envs and its resume are :class:`gtfp.trainers.sarl.SARLTraining`'s. Re-running the same
 command resumes from ``run_dir/checkpoint.pt``; a changed trained setting is refused.
-``env.num_collectors`` is the number of collector worker processes (a torchrl MultiSyncCollector
-when > 1). The shipped YAML keeps CrowdNav's numbers except ``rl.batches_per_episode: 15``
+``env.num_collectors`` is the number of collector workers: processes of a torchrl
+MultiSyncCollector when > 1, or, with ``env.backend=ray``, Ray workers of a
+``torchrl.collectors.distributed.RayCollector`` (the ``ray`` extra; a local Ray cluster, or the
+running one ``RAY_ADDRESS`` names). The shipped YAML keeps CrowdNav's numbers except ``rl.batches_per_episode: 15``
 (CrowdNav: 100, hours on 2 cores), and trains in about 25 min on 2 cores.
 """
 from __future__ import annotations
@@ -19,6 +22,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from gtfp.cluster import require_ray
 from gtfp.config import config_dict, load_config
 from gtfp.eval.closed_loop import policy_evaluator
 from gtfp.loggers import close_logger, make_logger
@@ -34,7 +38,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     try:
         cfg = load_config(SARLConfig, args.config, args.overrides)
-    except ValueError as err:
+        if cfg.env.backend == "ray":
+            require_ray("env.backend=ray")
+    except (ValueError, RuntimeError) as err:
         parser.error(str(err))
     run_dir = Path(cfg.run_dir)
     logger = make_logger(cfg.logger, run_dir, exp_name="train_sarl", group=run_dir.name, job_type="sarl",

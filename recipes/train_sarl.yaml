@@ -16,7 +16,8 @@ progress_bar: true           # tqdm bars per phase
 env:
   num_envs: 64               # parallel sub-envs of one batched CrowdNavEnv
   frames_per_env: 8          # env steps per sub-env per collector batch (the update rhythm, see the recipe)
-  num_collectors: 1          # collector worker processes: > 1 runs a torchrl MultiSyncCollector
+  num_collectors: 1          # collector workers: local > 1 runs a torchrl MultiSyncCollector, ray a RayCollector
+  backend: local             # local (this machine's processes) or ray (Ray workers of num_threads CPUs; pip install -e ".[ray]")
   scenario: circle_crossing  # train_val_sim
   human_num: 5
   robot_visible: false       # the invisible setting of the paper

@@ -54,7 +54,7 @@ def collections(episodes, monkeypatch) -> list:
     """Collection replaced by a copy of the module's episodes; the list records each call's config."""
     calls = []
 
-    def collect(policy, config, env_config=None, *, progress=True):
+    def collect(policy, config, env_config=None, *, progress=True, workers=0):
         calls.append(config)
         return episodes.clone()
 

@@ -7,6 +7,14 @@ caches that on disk as a TensorDict memmap keyed by a hash of everything that de
 second run reuses it; :func:`make_windows` cuts episodes into the history/future windows of the
 key contract (:mod:`gtfp.keys`), and :func:`split_episodes` splits by episode, never through one.
 
+``collect_episodes(..., workers=n)`` collects through ``torchrl.collectors.distributed.RayCollector``
+instead: worker ``w`` runs envs ``[a_w, b_w)`` of the batch as one ``CrowdNavEnv(first_index=a_w)``
+and draws the whole batch's execution noise, keeping its rows, so every env replays exactly the
+episodes it has in the one-process collector; the driver numbers the trajectories as that
+collector would (by start step, then env index) and keeps the same first ``episodes``. The result
+is bit-equal to the local collector's as long as the policy's per-env output does not depend on
+the rows batched with it (true of SARL and ORCA at 1 torch thread, ``tests/test_ray.py``).
+
 Episode layout (``E`` episodes, ``L`` = the longest episode's steps, ``H`` humans):
 
 =====================================  ==================  =====================================
@@ -24,12 +32,14 @@ key                                    shape               meaning
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
 import shutil
 import tempfile
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -41,6 +51,7 @@ from tqdm.auto import tqdm
 
 from gtfp import keys
 from gtfp.atomic import SEAL, DamagedArtifact, seal_directory, verify_directory
+from gtfp.cluster import check_fits, ray_cluster, require_ray
 from gtfp.config import digest
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.crowd_nav import CrowdNavEnv
@@ -63,23 +74,35 @@ class ExecutionNoise(TensorDictModuleBase):
 
     The clean action is kept as ``("robot", "expert_action")``, as in the paper's released data:
     targets follow the noisy executed motion while the recorded action stays the expert's.
+    With ``rows=(start, stop, total)`` the actions ``[stop - start, 2]`` are rows ``[start, stop)``
+    of a ``total``-row batch split over workers: each call draws the whole batch's noise
+    ``[total, 2]`` from ``generator`` and keeps those rows, so the split batch is noised as the
+    unsplit one.
     """
 
     in_keys = [("robot", "action")]
     out_keys = [("robot", "action"), ("robot", "expert_action")]
 
-    def __init__(self, scale: float, generator: torch.Generator | None = None):
+    def __init__(self, scale: float, generator: torch.Generator | None = None, *,
+                 rows: tuple[int, int, int] | None = None):
         super().__init__()
         if scale < 0:
             raise ValueError(f"ExecutionNoise: scale must be >= 0, got {scale}")
+        if rows is not None and not 0 <= rows[0] < rows[1] <= rows[2]:
+            raise ValueError(f"ExecutionNoise: rows must be (start, stop, total) with 0 <= start < stop <= total, "
+                             f"got {rows}")
         self.scale = scale
         self.generator = generator
+        self.rows = rows
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get(("robot", "action"))
         tensordict.set(("robot", "expert_action"), action)
         if self.scale > 0:
-            noise = torch.rand(action.shape, generator=self.generator, dtype=action.dtype)
+            shape = action.shape if self.rows is None else (self.rows[2], *action.shape[1:])
+            noise = torch.rand(shape, generator=self.generator, dtype=action.dtype)
+            if self.rows is not None:
+                noise = noise[self.rows[0]:self.rows[1]]
             action = action + (2 * noise.to(action.device) - 1) * self.scale
         tensordict.set(("robot", "action"), action)
         return tensordict
@@ -109,23 +132,43 @@ class DemoConfig:
             raise ValueError(f"DemoConfig.noise must be >= 0, got {self.noise}")
 
 
+_KEPT = (*_STATE_KEYS, ("robot", "action"), ("robot", "expert_action"), ("robot", "goal"), ("humans", "goal"),
+         "episode_step", ("collector", "traj_ids"), *[("next", k) for k in _STATE_KEYS], ("next", "event"),
+         ("next", "done"))
+"""The collector entries an episode is packed from."""
+
+
+def _max_steps(env_config: CrowdNavConfig) -> int:
+    """The most steps an episode can take (CrowdNav tests its timeout before time advances)."""
+    return math.ceil((env_config.time_limit - 1) / env_config.time_step) + 1
+
+
 def collect_episodes(
     policy: TensorDictModuleBase,
     config: DemoConfig,
     env_config: CrowdNavConfig | None = None,
     *,
     progress: bool = True,
+    workers: int = 0,
+    worker_cpus: int = 1,
 ) -> TensorDict:
     """Roll ``policy`` out with a torchrl ``Collector`` until ``config.episodes`` episodes end.
 
     Episodes are the first ``episodes`` trajectories the collector *starts* (traj ids
     ``0..episodes-1``), not the first to finish, so short episodes are not over-represented.
     Returns the padded episode TensorDict described in the module docstring.
+
+    Args:
+        workers: 0 collects in this process; ``n >= 1`` through a ``RayCollector`` of ``n`` workers
+            (``worker_cpus`` CPUs and torch threads each) on the connected Ray cluster, or on a local
+            one started for the call, into the same episodes (the module docstring says how).
     """
     env_config = env_config or CrowdNavConfig()
+    if workers:
+        return _collect_on_ray(policy, config, env_config, workers, worker_cpus, progress)
     num_envs = min(config.num_envs, config.episodes)
     env = CrowdNavEnv(env_config, num_envs=num_envs, seed=config.seed)
-    max_steps = math.ceil((env_config.time_limit - 1) / env_config.time_step) + 1
+    max_steps = _max_steps(env_config)
     generator = torch.Generator().manual_seed(config.seed)
     actor = TensorDictSequential(policy, ExecutionNoise(config.noise, generator))
     collector = Collector(
@@ -144,10 +187,7 @@ def collect_episodes(
             traj = flat.get(("collector", "traj_ids"))
             keep = traj < config.episodes
             flat = flat[keep]
-            chunks.append(flat.select(*_STATE_KEYS, ("robot", "action"), ("robot", "expert_action"),
-                                      ("robot", "goal"), ("humans", "goal"), "episode_step",
-                                      ("collector", "traj_ids"), *[("next", k) for k in _STATE_KEYS],
-                                      ("next", "event"), ("next", "done")))
+            chunks.append(flat.select(*_KEPT))
             done_ids = flat.get(("collector", "traj_ids"))[flat.get(("next", "done")).reshape(-1)]
             newly = (~finished[done_ids]).sum().item()
             finished[done_ids] = True
@@ -159,6 +199,124 @@ def collect_episodes(
         collector.shutdown()
     steps = torch.cat(chunks)
     return _pack_episodes(steps, config.episodes, max_steps)
+
+
+class _EnvRows(TensorDictModuleBase):
+    """Writes ``"env_index"`` ``[stop - start]``, each row's env in the unsplit batch: it tells the
+    workers' trajectories apart on the driver, where their traj ids (counted per worker) cannot."""
+
+    in_keys: list = []
+    out_keys = ["env_index"]
+
+    def __init__(self, start: int, stop: int):
+        super().__init__()
+        self.start, self.stop = start, stop
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set("env_index", torch.arange(self.start, self.stop))
+        return tensordict
+
+
+def _worker_env(env_config: CrowdNavConfig, seed: int, start: int, stop: int, threads: int) -> CrowdNavEnv:
+    """Envs ``[start, stop)`` of the batch, in a Ray worker holding ``threads`` CPUs."""
+    torch.set_num_threads(threads)
+    return CrowdNavEnv(env_config, num_envs=stop - start, seed=seed, first_index=start)
+
+
+def _worker_actor(policy: TensorDictModuleBase, noise: float, seed: int, start: int, stop: int,
+                  total: int) -> TensorDictSequential:
+    """The expert of envs ``[start, stop)``, noised as rows ``[start, stop)`` of the unsplit batch."""
+    return TensorDictSequential(policy, ExecutionNoise(noise, torch.Generator().manual_seed(seed),
+                                                       rows=(start, stop, total)), _EnvRows(start, stop))
+
+
+class _FirstStarted:
+    """The one-process collector's first ``episodes`` trajectories, out of the workers' batches.
+
+    That collector numbers trajectories in the order they start, ties by env index; each worker
+    steps its envs in the same lockstep, so a trajectory's start step in its worker is its start
+    step there. The first ``episodes`` are settled once every worker has passed the step the last
+    of them started at, and complete once each of them is done.
+    """
+
+    def __init__(self, episodes: int, bounds: list[tuple[int, int]]):
+        self.episodes = episodes
+        self.worker_of = {start: w for w, (start, _) in enumerate(bounds)}
+        self.steps = [0] * len(bounds)  # steps each worker has delivered
+        self.started: dict[tuple[int, int], tuple[int, int]] = {}  # (worker, traj id) -> (start step, env)
+        self.done: set[tuple[int, int]] = set()
+        self.chunks: list[TensorDict] = []
+
+    def add(self, batch: TensorDictBase) -> None:
+        """One worker's batch ``[n, T]``."""
+        worker = self.worker_of[int(batch.get("env_index")[0, 0])]
+        n, steps = batch.shape
+        flat = batch.reshape(-1)
+        ids, env = flat.get(("collector", "traj_ids")), flat.get("env_index")
+        step = (self.steps[worker] + torch.arange(steps)).expand(n, steps).reshape(-1)
+        new = flat.get("episode_step").reshape(-1) == 0
+        for traj, start, row in zip(ids[new].tolist(), step[new].tolist(), env[new].tolist()):
+            self.started[(worker, traj)] = (start, row)
+        self.done.update((worker, traj) for traj in ids[flat.get(("next", "done")).reshape(-1)].tolist())
+        kept = flat.select(*_KEPT)
+        kept.set("worker", torch.full((kept.shape[0],), worker))
+        self.chunks.append(kept)
+        self.steps[worker] += steps
+
+    def first(self) -> tuple[list[tuple[int, int]], int]:
+        """The first ``episodes`` trajectories known so far, in order, and how many of them are done."""
+        horizon = min(self.steps)
+        known = sorted((start, row, key) for key, (start, row) in self.started.items() if start < horizon)
+        first = [key for *_, key in known[:self.episodes]]
+        return first, sum(key in self.done for key in first)
+
+    def steps_of(self, first: list[tuple[int, int]]) -> TensorDict:
+        """The flat steps ``[S]`` of ``first``, their traj ids renumbered to their place in it."""
+        steps = torch.cat(self.chunks)
+        worker, traj = steps.get("worker"), steps.get(("collector", "traj_ids"))
+        number = torch.full((len(self.steps), int(traj.max()) + 1), -1, dtype=torch.long)
+        for place, (w, t) in enumerate(first):
+            number[w, t] = place
+        place = number[worker, traj]
+        steps = steps[place >= 0].exclude("worker")
+        steps.set(("collector", "traj_ids"), place[place >= 0])
+        return steps
+
+
+def _collect_on_ray(policy: TensorDictModuleBase, config: DemoConfig, env_config: CrowdNavConfig, workers: int,
+                    worker_cpus: int, progress: bool) -> TensorDict:
+    """:func:`collect_episodes` through a ``RayCollector`` over ``workers`` contiguous slices of the envs."""
+    require_ray("collect_episodes(workers=...)")
+    from torchrl.collectors.distributed import RayCollector
+
+    num_envs = min(config.num_envs, config.episodes)
+    if not 1 <= workers <= num_envs:
+        raise ValueError(f"collect_episodes: workers must be in [1, {num_envs}] (one env each at least), got {workers}")
+    bounds = [(num_envs * w // workers, num_envs * (w + 1) // workers) for w in range(workers)]
+    max_steps = _max_steps(env_config)
+    selection = _FirstStarted(config.episodes, bounds)
+    bar = tqdm(total=config.episodes, desc=f"demonstrations ({workers} Ray workers)", unit="ep", disable=not progress)
+    with ray_cluster(what="collect_episodes(workers=...)"), warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*weight", category=UserWarning)  # a fixed policy: nothing to sync
+        check_fits(worker_cpus, workers, f"collect_episodes(workers={workers}, worker_cpus={worker_cpus})")
+        collector = RayCollector(
+            [functools.partial(_worker_env, env_config, config.seed, a, b, worker_cpus) for a, b in bounds],
+            policy_factory=[functools.partial(_worker_actor, policy, config.noise, config.seed, a, b, num_envs)
+                            for a, b in bounds],
+            frames_per_batch=max(b - a for a, b in bounds) * max_steps, total_frames=2**62,
+            num_collectors=workers, sync=False, remote_configs={"num_cpus": worker_cpus},
+            collector_kwargs=[{"auto_register_policy_transforms": False} for _ in bounds])
+        try:
+            for batch in collector:
+                selection.add(batch)
+                first, finished = selection.first()
+                bar.update(finished - bar.n)
+                if finished == config.episodes:
+                    break
+        finally:
+            bar.close()
+            collector.shutdown()
+    return _pack_episodes(selection.steps_of(first), config.episodes, max_steps)
 
 
 def _pack_episodes(steps: TensorDict, episodes: int, max_steps: int) -> TensorDict:
@@ -213,6 +371,7 @@ def load_demonstrations(
     *,
     cache_dir: str | os.PathLike,
     progress: bool = True,
+    workers: int = 0,
 ) -> TensorDict:
     """Episodes from the on-disk cache, collecting and writing them atomically on a miss.
 
@@ -225,6 +384,8 @@ def load_demonstrations(
         policy_id: a string that identifies the policy's behaviour (e.g. the hash of its
             checkpoint); it is part of the cache key with both configs.
         cache_dir: where entries ``demos-<hash>`` live (:func:`demonstrations_entry`).
+        workers: collect a missing entry through a ``RayCollector`` of this many workers (0: in this
+            process); the episodes are the same, so the entry's name does not depend on it.
     """
     env_config = env_config or CrowdNavConfig()
     final = demonstrations_entry(cache_dir, policy_id, config, env_config)
@@ -235,9 +396,9 @@ def load_demonstrations(
             print(f"{err.path} is damaged ({err.why}); collecting the demonstrations again", flush=True)
             shutil.rmtree(final)
     start = time.perf_counter()
-    episodes = collect_episodes(policy, config, env_config, progress=progress)
+    episodes = collect_episodes(policy, config, env_config, progress=progress, workers=workers)
     meta = {"policy": policy_id, "demo": asdict(config), "env": asdict(env_config),
-            "collection_s": time.perf_counter() - start}
+            "collection_s": time.perf_counter() - start, "workers": workers}
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=".tmp-demos-"))
     try:

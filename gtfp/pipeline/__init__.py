@@ -6,7 +6,8 @@
 * :mod:`~gtfp.pipeline.crowdnav` and :mod:`~gtfp.pipeline.eth_ucy`: each benchmark's data and test;
 * :mod:`~gtfp.pipeline.run_folder`: ``--out`` tied to one config, finished results under keys;
 * :mod:`~gtfp.pipeline.report`: ``results.json``, ``results.md`` and the plots, on disk and in the logger;
-* :mod:`~gtfp.pipeline.cli`: the command line both recipes share.
+* :mod:`~gtfp.pipeline.cli`: the command line both recipes share;
+* :mod:`~gtfp.pipeline.sweep`: a recipe's seeds (and scenes) as Ray tasks (``--ray``, the ``ray`` extra).
 """
 from gtfp.pipeline.config import CrowdNavGameConfig, EthUcyGameConfig
 from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key, save_results

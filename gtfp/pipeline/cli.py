@@ -1,16 +1,23 @@
 """The command line both game recipes share: ``key=value`` overrides, ``--config``, ``--quick``, ``--seed(s)``,
-``--out`` and ``--ablation``, turned into a validated typed config before any work starts."""
+``--out``, ``--ablation`` and ``--ray [ADDRESS]``, turned into a validated typed config before any work starts."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import re
 from pathlib import Path
 from typing import Sequence, TypeVar
 
+from gtfp.cluster import ray_cluster, require_ray
 from gtfp.config import load_config
 from gtfp.pipeline.config import OBJECTIVES
 
-__all__ = ["config_from_args", "game_parser"]
+__all__ = ["LOCAL_CLUSTER", "config_from_args", "game_parser", "ray_address", "ray_session", "require_ray_for"]
+
+LOCAL_CLUSTER = "local"
+"""``--ray`` alone: start a Ray cluster on this machine for the run."""
+_ADDRESS = re.compile(r"^(auto|(ray://)?[\w.-]+:\d+)$")
 
 T = TypeVar("T")
 
@@ -27,13 +34,51 @@ def game_parser(prog: str, description: str, default_config: Path) -> argparse.A
     parser.add_argument("--out", help="run folder (re-running with the same one resumes)")
     parser.add_argument("--ablation", action="append", choices=OBJECTIVES, default=[],
                         help="also train and report a game with this objective")
+    parser.add_argument("--ray", nargs="?", const=LOCAL_CLUSTER, metavar="ADDRESS",
+                        help="run every seed as a Ray task: alone, on a Ray cluster started on this machine; with "
+                             "ADDRESS (auto, host:port, ray://host:port), on that running cluster "
+                             "(needs the ray extra)")
+    parser.add_argument("--ray-dashboard", action="store_true",
+                        help="start the Ray dashboard with the local cluster of --ray (off by default)")
     return parser
+
+
+def require_ray_for(parser: argparse.ArgumentParser, flag: str) -> None:
+    """Exit through ``parser.error`` at once, with the install command, when ``flag`` needs Ray and it is absent."""
+    try:
+        require_ray(flag)
+    except RuntimeError as err:
+        parser.error(str(err))
+
+
+def ray_address(parser: argparse.ArgumentParser, args: argparse.Namespace) -> str | None:
+    """The cluster ``--ray`` names (None: a local one); exits through ``parser.error`` on a bad one."""
+    if args.ray == LOCAL_CLUSTER:
+        return None
+    if not _ADDRESS.match(args.ray):
+        parser.error(f"--ray ADDRESS must be auto, host:port or ray://host:port, got {args.ray!r}"
+                     + (" (an override? put overrides before --ray, or write --ray local)" if "=" in args.ray else ""))
+    return args.ray
+
+
+def ray_session(parser: argparse.ArgumentParser, args: argparse.Namespace, needed: bool = False):
+    """The Ray cluster of ``--ray`` for the block (:func:`gtfp.cluster.ray_cluster`), also a local one when
+    ``needed`` by another flag; nothing when neither asks for Ray."""
+    if args.ray is None and not needed:
+        return contextlib.nullcontext()
+    address = ray_address(parser, args) if args.ray is not None else None
+    return ray_cluster(address, dashboard=args.ray_dashboard, what="--ray")
 
 
 def config_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace, cls: type[T],
                      extra: Sequence[str] = ()) -> T:
     """The ``cls`` config of ``args`` (the flags become overrides after ``extra`` and the positional ones);
     a bad value exits through ``parser.error`` naming the file, override and field."""
+    if args.ray is not None:
+        require_ray_for(parser, "--ray")
+        ray_address(parser, args)
+    elif args.ray_dashboard:
+        parser.error("--ray-dashboard needs --ray")
     overrides = [*extra, *args.overrides]
     if args.seed is not None or args.seeds is not None:
         overrides.append(f"seeds={json.dumps([args.seed] if args.seed is not None else args.seeds)}")

@@ -83,14 +83,15 @@ def make_planner(model: CrowdNavModelSection) -> Planner:
 
 
 def demonstrations(demo: DemoSection, model: CrowdNavModelSection, env: CrowdNavConfig, expert, expert_id: str,
-                   cache_dir: str | Path, *, progress_bar: bool = True) -> dict[str, TensorDictBase]:
+                   cache_dir: str | Path, *, progress_bar: bool = True, workers: int = 0) -> dict[str, TensorDictBase]:
     """Train / val / test windows ``[W]`` of the expert's demonstration episodes, split by episode.
 
-    The episodes are collected once per ``(expert, demo, env)`` and cached in ``cache_dir``.
+    The episodes are collected once per ``(expert, demo, env)`` and cached in ``cache_dir``, in this
+    process or through a ``RayCollector`` of ``workers`` workers (the same episodes).
     Raises when a split has no window (too few successful episodes).
     """
     episodes = load_demonstrations(expert, expert_id, DemoConfig(demo.episodes, demo.num_envs, demo.noise, demo.seed),
-                                   env, cache_dir=cache_dir, progress=progress_bar)
+                                   env, cache_dir=cache_dir, progress=progress_bar, workers=workers)
     ids = split_episodes(episodes.batch_size[0], tuple(demo.split), seed=demo.split_seed)
     data = {name: make_windows(episodes, idx, history=model.history, horizon=model.horizon,
                                keep_failed=demo.keep_failed) for name, idx in ids.items()}

@@ -21,6 +21,13 @@ next collection (fractions carry over). The update-to-episode ratio is therefore
 configured one; the policy acting lags by at most ``frames_per_env`` steps instead of one
 episode, and epsilon and target syncs advance per batch from the completed-episode count.
 
+Collectors (``env.backend``): ``local`` is one process, or a torchrl ``MultiSyncCollector`` of
+``env.num_collectors`` processes; ``ray`` is a ``torchrl.collectors.distributed.RayCollector`` of
+``env.num_collectors`` workers of ``num_threads`` CPUs each, in sync mode (a batch holds every
+worker's slice, the weights go out after each), on the connected Ray cluster or a local one
+(``RAY_ADDRESS`` names a running cluster). The two backends explore with different random
+streams, so ``env.backend`` is a trained setting.
+
 Resume: ``run_dir/checkpoint.pt`` (written atomically, verified against its checksum when read) holds the network, target network,
 optimizer, memory, the full RNG state (Python, NumPy, torch), counters and the config; it is
 written after IL collection, after every IL epoch and every ``checkpoint_interval`` RL episodes.
@@ -30,9 +37,11 @@ kill are dropped and recollected) after checking that every trained setting is t
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Callable, ClassVar
 
@@ -45,6 +54,7 @@ from torchrl.data.replay_buffers import RandomSampler, SamplerWithoutReplacement
 from tqdm.auto import tqdm
 
 from gtfp.atomic import DamagedArtifact, save_atomic, save_json_atomic, verify
+from gtfp.cluster import check_fits, ray_cluster, require_ray
 from gtfp.config import changed_fields, check_field, check_number, config_dict
 from gtfp.data.episodes import EpisodeAssembler
 from gtfp.envs.config import SCENARIOS, CrowdNavConfig
@@ -56,18 +66,21 @@ from gtfp.modules.sarl import SARLPolicy, SARLValueNet, sarl_checkpoint
 from gtfp.objectives.value import ValueRegressionLoss, monte_carlo_returns
 from gtfp.trainers.checkpoint import capture_rng_state, restore_rng_state
 
-__all__ = ["ILSection", "RLSection", "SARLConfig", "SARLEnvSection", "SARLTraining", "epsilon_at"]
+__all__ = ["BACKENDS", "ILSection", "RLSection", "SARLConfig", "SARLEnvSection", "SARLTraining", "epsilon_at"]
 
 STATE_KEY = ("humans", "joint_state")
+BACKENDS = ("local", "ray")
+"""Where the collector workers run: this machine's processes, or Ray workers (:mod:`gtfp.cluster`)."""
 
 
 @dataclasses.dataclass
 class SARLEnvSection:
-    """The parallel training envs and the collector rhythm."""
+    """The parallel training envs, the collector workers and the collector rhythm."""
 
     num_envs: int
     frames_per_env: int
     num_collectors: int
+    backend: str
     scenario: str
     human_num: int
     robot_visible: bool
@@ -75,6 +88,7 @@ class SARLEnvSection:
     def __post_init__(self):
         for name in ("num_envs", "frames_per_env", "num_collectors", "human_num"):
             check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+        check_field("backend", self.backend in BACKENDS, f"one of {BACKENDS}", self.backend)
         check_field("scenario", self.scenario in SCENARIOS, f"one of {SCENARIOS}", self.scenario)
 
 
@@ -162,9 +176,12 @@ class SARLConfig:
                               robot_visible=self.env.robot_visible)
 
     def trained_settings(self) -> dict:
-        """What a resumed run must share with the saved one (``rl.episodes`` may grow, so it is left out)."""
+        """What a resumed run must share with the saved one (``rl.episodes`` may grow, so it is left out;
+        ``env.backend`` only when not ``local``, so that runs saved before it existed still resume)."""
         values = {k: v for k, v in config_dict(self).items() if k not in self.RUN_LOCAL}
         values["rl"] = {k: v for k, v in values["rl"].items() if k != "episodes"}
+        if values["env"]["backend"] == "local":
+            del values["env"]["backend"]
         return values
 
 
@@ -173,6 +190,12 @@ def epsilon_at(rl: RLSection, episode: int) -> float:
     if episode < rl.epsilon_decay:
         return rl.epsilon_start + (rl.epsilon_end - rl.epsilon_start) * episode / rl.epsilon_decay
     return rl.epsilon_end
+
+
+def _worker_env(config: CrowdNavConfig, num_envs: int, seed: int, threads: int):
+    """One Ray worker's training envs, with as many torch threads as it holds CPUs."""
+    torch.set_num_threads(threads)
+    return joint_state_env(config, num_envs, seed)
 
 
 def _sgd_step(loss: ValueRegressionLoss, optimizer: torch.optim.Optimizer, batch: TensorDict) -> float:
@@ -199,6 +222,8 @@ class SARLTraining:
 
     def __init__(self, cfg: SARLConfig, *, evaluate: Callable[[SARLPolicy, str, int], Any], logger=None):
         self.cfg, self.run_dir, self.evaluate, self.logger = cfg, Path(cfg.run_dir), evaluate, logger
+        if cfg.env.backend == "ray":
+            require_ray("env.backend=ray")
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.ckpt_path = self.run_dir / "checkpoint.pt"
         torch.set_num_threads(cfg.num_threads)
@@ -263,9 +288,12 @@ class SARLTraining:
     def _timed(self, phase: str, start: float) -> None:
         self.state["wall"][phase] = self.state["wall"].get(phase, 0.0) + time.perf_counter() - start
 
-    def _collector(self, policy, seed: int) -> Collector:
-        """``num_envs x frames_per_env`` transitions per batch (a MultiSyncCollector when ``num_collectors > 1``)."""
+    def _collector(self, policy, seed: int):
+        """``num_envs x frames_per_env`` transitions per worker per batch (a MultiSyncCollector when
+        ``num_collectors > 1``, a RayCollector with ``env.backend=ray``)."""
         env = self.cfg.env
+        if env.backend == "ray":
+            return self._ray_collector(policy, seed)
         make_env = functools.partial(joint_state_env, self.env_config, env.num_envs, seed)
         multi = env.num_collectors > 1
         collector = Collector(make_env if multi else make_env(), policy,
@@ -273,6 +301,26 @@ class SARLTraining:
                               total_frames=-1, auto_register_policy_transforms=False,
                               **(dict(num_collectors=env.num_collectors, sync=True) if multi else {}))
         collector.set_seed(seed)
+        return collector
+
+    def _ray_collector(self, policy, seed: int):
+        """A sync ``RayCollector``: ``[num_collectors, num_envs, frames_per_env]`` per batch, seeded as the
+        MultiSyncCollector is (worker ``w`` continues from the seed worker ``w - 1`` returns)."""
+        from torchrl.collectors.distributed import RayCollector
+
+        env, threads = self.cfg.env, self.cfg.num_threads
+        check_fits(threads, env.num_collectors, f"env.num_collectors={env.num_collectors} x num_threads={threads}")
+        make_env = functools.partial(_worker_env, self.env_config, env.num_envs, seed, threads)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*weight", category=UserWarning)  # ORCA has no weights
+            collector = RayCollector([make_env] * env.num_collectors, policy,
+                                     frames_per_batch=env.num_envs * env.frames_per_env * env.num_collectors,
+                                     total_frames=2**62, num_collectors=env.num_collectors, sync=True,
+                                     remote_configs={"num_cpus": threads},
+                                     collector_kwargs=[{"auto_register_policy_transforms": False}
+                                                       for _ in range(env.num_collectors)])
+            collector.set_seed(seed)
+            collector.update_policy_weights_(policy)
         return collector
 
     def _assembler(self) -> EpisodeAssembler:
@@ -414,14 +462,15 @@ class SARLTraining:
 
     def run(self) -> dict[str, Any]:
         """Run (or finish) every phase; write ``sarl.pt`` and ``metrics.json`` atomically; return the summary."""
-        if self.state["phase"] == "il_collect":
-            self.collect_demonstrations()
-        if self.state["phase"] == "il_train":
-            self.imitation_learning()
-        if self.state["phase"] == "done" and self.cfg.rl.episodes > self.state["rl_episodes"]:
-            self.state["phase"] = "rl"  # a longer schedule continues a finished run
-        if self.state["phase"] == "rl" and self.cfg.rl.episodes > self.state["rl_episodes"]:
-            self.reinforcement_learning()
+        with ray_cluster(what="env.backend=ray") if self.cfg.env.backend == "ray" else contextlib.nullcontext():
+            if self.state["phase"] == "il_collect":
+                self.collect_demonstrations()
+            if self.state["phase"] == "il_train":
+                self.imitation_learning()
+            if self.state["phase"] == "done" and self.cfg.rl.episodes > self.state["rl_episodes"]:
+                self.state["phase"] = "rl"  # a longer schedule continues a finished run
+            if self.state["phase"] == "rl" and self.cfg.rl.episodes > self.state["rl_episodes"]:
+                self.reinforcement_learning()
         self.state["phase"] = "done"
         weights = self.run_dir / "sarl.pt"
         save_atomic(sarl_checkpoint(self.greedy, trained_with=config_dict(self.cfg)), weights)
