@@ -55,18 +55,16 @@ import torch
 from gtfp.config import config_dict
 from gtfp.eval.open_loop import paper_observations
 from gtfp.eval.plots import plot_matrix, plot_rounds
-from gtfp.loggers import close_logger, make_logger
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session, require_ray_for
 from gtfp.pipeline.config import CrowdNavGameConfig
 from gtfp.pipeline.crowdnav import (case_sets, closed_loop_gifs, closed_loop_sets, demonstrations, evaluate_game,
                                     expert_closed_loop, make_expert, make_forecaster, make_planner, scene_figures)
 from gtfp.pipeline.online import train_online
-from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, report_tables, seed_summary, write_report
+from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key, save_results
 from gtfp.pipeline.sweep import SweepTask, run_sweep
-from gtfp.pipeline.training import (StageContext, stage_loggers, train_game, train_mle_forecaster, train_nom_planner,
-                                    train_time)
+from gtfp.pipeline.training import StageContext, stage_loggers, trained_games
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 
@@ -82,29 +80,24 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
         return saved
     ctx = StageContext(seed, stage_loggers(cfg.logger, out.name, f"seed{seed}", config_dict(cfg)),
                        cfg.eval.batch_size, cfg.progress_bar)
-    mle, mle_epoch = train_mle_forecaster(functools.partial(make_forecaster, cfg.model), cfg.mle, data,
-                                          seed_dir / "mle_forecaster", ctx)
-    nom, nom_epoch = train_nom_planner(functools.partial(make_planner, cfg.model), mle, cfg.nom, data,
-                                       seed_dir / "nom_planner", ctx)
-    timing = {stage: train_time(seed_dir / stage) for stage in ("mle_forecaster", "nom_planner")}
+    timing: dict = {}
     results: dict = {}
-    for objective in (cfg.game.objective, *cfg.ablations):
-        name = "game" if objective == cfg.game.objective else f"game_{objective}"
-        adv, safe, game_epoch = train_game(mle, nom, cfg.game, cfg.cost, data, seed_dir / name, ctx,
-                                           objective=objective)
-        timing[name] = train_time(seed_dir / name)
+    for game in trained_games(cfg, functools.partial(make_forecaster, cfg.model),
+                              functools.partial(make_planner, cfg.model), data, seed_dir, ctx, timing):
+        objective, mle, nom, adv, safe = game.objective, game.mle, game.nom, game.adv, game.safe
         start = time.perf_counter()
-        result, per_window, closed, events, policies = evaluate_game(data["test"], sets, cfg.model, cfg.cost, cfg.eval,
-                                                                     mle, nom, adv, safe)
+        tested = sets if objective == cfg.game.objective else {"standard": sets["standard"]}  # ablations: no stress
+        result, per_window, closed, events, policies = evaluate_game(data["test"], tested, cfg.model, cfg.cost,
+                                                                     cfg.eval, mle, nom, adv, safe)
         timing[f"eval_{objective}"] = time.perf_counter() - start
         entry = {**result.to_json(), "observations": paper_observations(result),
-                 "selected_epoch": {"mle_forecaster": mle_epoch, "nom_planner": nom_epoch, "game": game_epoch},
+                 "selected_epoch": game.selected_epoch,
                  "closed_loop": {"expert": expert_metrics["standard"], **closed["standard"]}}
         entry["observations"]["closed_loop_collision_safe_minus_nom"] = (
             closed["standard"]["safe_planner"]["collision_rate"] - closed["standard"]["nom_planner"]["collision_rate"])
-        if len(sets) > 1:
+        if len(tested) > 1:
             entry["closed_loop_stress"] = {name: {"expert": expert_metrics[name], **closed[name]}
-                                           for name in sets if name != "standard"}
+                                           for name in tested if name != "standard"}
         if objective != cfg.game.objective:
             results.setdefault("ablations", {})[objective] = entry
             continue
@@ -189,12 +182,7 @@ def main(argv: list[str] | None = None) -> dict:
     markdown = crowdnav_markdown(report, expert=cfg.expert.policy, episodes=cfg.demo.episodes,
                                  cost_coeff=cfg.game.cost_coeff, closed_loop_episodes=cfg.eval.closed_loop_episodes,
                                  epochs={"mle": cfg.mle.epochs, "nom": cfg.nom.epochs, "game": cfg.game.epochs})
-    logger = make_logger(cfg.logger, out / "eval", exp_name="eval", group=out.name, job_type="eval",
-                         config=config_dict(cfg))
-    try:
-        report = write_report(out, report, markdown, logger=logger, tables=report_tables(report))
-    finally:
-        close_logger(logger)
+    report = write_report(out, report, markdown, logger=cfg.logger, config=config_dict(cfg))
     print(markdown)
     return report
 

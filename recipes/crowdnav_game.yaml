@@ -93,5 +93,5 @@ quick:                       # applied by --quick before command-line overrides:
   nom.epochs: 2
   game.epochs: 2
   eval.closed_loop_episodes: 16
-  eval.stress_episodes: 8
+  eval.stress_episodes: 4
   eval.scenes: 2

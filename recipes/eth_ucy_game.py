@@ -54,16 +54,14 @@ import torch
 from gtfp.config import config_dict
 from gtfp.data.eth_ucy import eth_ucy_files
 from gtfp.eval.plots import plot_matrix
-from gtfp.loggers import close_logger, make_logger
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session
 from gtfp.pipeline.config import ETH_UCY_SCENES, EthUcyGameConfig
 from gtfp.pipeline.eth_ucy import (REPORTED, SPLITS, batch_hook, combine_scenes, evaluate_scene, load_scene,
                                    make_forecaster, make_planner, scene_key)
-from gtfp.pipeline.report import eth_ucy_claims, eth_ucy_markdown, means, report_tables, seed_summary, write_report
+from gtfp.pipeline.report import eth_ucy_claims, eth_ucy_markdown, means, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, save_results
 from gtfp.pipeline.sweep import SweepTask, run_sweep
-from gtfp.pipeline.training import (StageContext, stage_loggers, train_game, train_mle_forecaster, train_nom_planner,
-                                    train_time)
+from gtfp.pipeline.training import StageContext, stage_loggers, trained_games
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 
@@ -82,21 +80,13 @@ def run_scene(cfg: EthUcyGameConfig, seed: int, scene: str, out: Path) -> dict:
     print(f"{scene}, seed {seed}: {', '.join(f'{k} {v.shape[0]}' for k, v in data.items())} windows", flush=True)
     ctx = StageContext(seed, stage_loggers(cfg.logger, out.name, f"{scene}-seed{seed}", config_dict(cfg)),
                        cfg.eval.batch_size, cfg.progress_bar, batch_hook(cfg.windows))
-    mle, mle_epoch = train_mle_forecaster(functools.partial(make_forecaster, cfg.model), cfg.mle, data,
-                                          scene_dir / "mle_forecaster", ctx)
-    nom, nom_epoch = train_nom_planner(functools.partial(make_planner, cfg.model), mle, cfg.nom, data,
-                                       scene_dir / "nom_planner", ctx)
-    timing.update({stage: train_time(scene_dir / stage) for stage in ("mle_forecaster", "nom_planner")})
     results: dict = {}
-    for objective in (cfg.game.objective, *cfg.ablations):
-        name = "game" if objective == cfg.game.objective else f"game_{objective}"
-        adv, safe, game_epoch = train_game(mle, nom, cfg.game, cfg.cost, data, scene_dir / name, ctx,
-                                           objective=objective)
-        timing[name] = train_time(scene_dir / name)
-        start = time.perf_counter()
-        entry = evaluate_scene(data["test"], cfg.cost, cfg.eval, mle, nom, adv, safe)
+    for game in trained_games(cfg, functools.partial(make_forecaster, cfg.model),
+                              functools.partial(make_planner, cfg.model), data, scene_dir, ctx, timing):
+        objective, start = game.objective, time.perf_counter()
+        entry = evaluate_scene(data["test"], cfg.cost, cfg.eval, game.mle, game.nom, game.adv, game.safe)
         timing[f"eval_{objective}"] = time.perf_counter() - start
-        entry["selected_epoch"] = {"mle_forecaster": mle_epoch, "nom_planner": nom_epoch, "game": game_epoch}
+        entry["selected_epoch"] = game.selected_epoch
         if objective == cfg.game.objective:
             results.update(entry)
         else:
@@ -152,12 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
               "wall_time_s": time.perf_counter() - start}
     markdown = eth_ucy_markdown(report, reported=REPORTED, cost_coeff=cfg.game.cost_coeff,
                                 epochs={"mle": cfg.mle.epochs, "nom": cfg.nom.epochs, "game": cfg.game.epochs})
-    logger = make_logger(cfg.logger, out / "eval", exp_name="eval", group=out.name, job_type="eval",
-                         config=config_dict(cfg))
-    try:
-        report = write_report(out, report, markdown, logger=logger, tables=report_tables(report))
-    finally:
-        close_logger(logger)
+    report = write_report(out, report, markdown, logger=cfg.logger, config=config_dict(cfg))
     print(markdown)
     return report
 

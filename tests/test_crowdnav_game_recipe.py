@@ -41,8 +41,15 @@ def test_quick_run_resume_and_seeds(tmp_path):
     _check_entry(saved["ablations"]["released"], float)
     assert set(saved["observations"]) >= {"O1", "O2", "O3", "O1_cost_ratio", "O3_adv_ade_ratio"}
     assert saved["cost"]["demo"]["gt"] < saved["cost"]["nom"]["gt"]  # the demonstrator rarely touches anyone
+    gifs = [f"closed_loop_{s}{p}.gif" for s in ("", "goal_change_", "distracted_", "randomized_", "dense_")
+            for p in ("nom", "safe")]
     assert sorted(saved["plots"]) == sorted(["plots/fig3_matrix.png", *(f"seed_0/plots/{n}" for n in (
-        "fig4_o1.png", "fig5_o2.png", "fig6_o3.png", "closed_loop_nom.gif", "closed_loop_safe.gif"))])
+        "fig4_o1.png", "fig5_o2.png", "fig6_o3.png", *gifs))])
+    stress = saved["closed_loop_stress"]
+    assert set(stress) == {"goal_change", "distracted", "randomized", "dense"}
+    assert all(set(m) == set(CLOSED) and m["safe_planner"]["episodes"] == 4 for m in stress.values())
+    assert set(saved["claims"]) == {"paper", "released"} and saved["claims"]["paper"]["o1_cost"]["basis"] == \
+        "value (one seed)"
     assert all((out / p).stat().st_size > 5000 for p in saved["plots"])
     md = (out / "results.md").read_text()
     assert "| nom | " in md and "| mle_forecaster | " in md and "0.268" in md and "Ablation: released" in md

@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from gtfp.loggers import LoggerSection, close_logger, make_logger
 from gtfp.modules.forecaster import Forecaster
 from gtfp.pipeline.config import MLESection
-from gtfp.pipeline.report import report_tables, write_report
+from gtfp.pipeline.report import write_report
 from gtfp.pipeline.run_folder import load_results, save_results
 from gtfp.pipeline.training import StageContext, train_mle_forecaster, train_time
 
@@ -106,9 +106,7 @@ def test_the_report_writer_stores_relative_paths_and_logs_tables(tmp_path):
     plot.write_bytes(b"png")
     grid = {p: {f: 0.1 for f in ("gt", "mle", "adv")} for p in ("demo", "nom", "safe")}
     report = {"cost": grid, "collision_rate": grid, "plots": [str(plot)]}
-    logger = make_logger(LoggerSection(backend="csv", project="gtfp"), tmp_path / "eval", exp_name="eval",
-                         group="run", job_type="eval")
-    written = write_report(tmp_path, report, "# report\n", logger=logger, tables=report_tables(report))
+    written = write_report(tmp_path, report, "# report\n", logger=LoggerSection(backend="csv", project="gtfp"))
     assert written["plots"] == ["plots/fig.png"]
     assert json.loads((tmp_path / "results.json").read_text()) == written
     assert (tmp_path / "results.md").read_text() == "# report\n"

@@ -16,7 +16,7 @@ from gtfp.atomic import save_json_atomic, save_text_atomic
 from gtfp.eval.claims import CLAIMS, claim_values, claims_block
 from gtfp.eval.open_loop import FORECASTS, MODELS
 from gtfp.eval.stats import summarize
-from gtfp.loggers import log_media
+from gtfp.loggers import LoggerSection, close_logger, log_media, make_logger
 from gtfp.pipeline.run_folder import relative_to
 
 __all__ = ["CROWDNAV_PAPER_ERRORS", "ETH_UCY_PAPER_ERRORS", "claims_markdown", "crowdnav_claims", "crowdnav_markdown",
@@ -81,20 +81,25 @@ def report_tables(report: Mapping[str, Any]) -> dict[str, tuple[list[str], list[
     return tables
 
 
-def write_report(out: str | Path, report: dict[str, Any], markdown: str, *, logger=None,
-                 tables: Mapping[str, tuple[Sequence[str], Sequence[Sequence[Any]]]] = ()) -> dict[str, Any]:
-    """Write ``results.json`` and ``results.md`` into the run folder ``out`` and log them.
+def write_report(out: str | Path, report: dict[str, Any], markdown: str, *, logger: LoggerSection,
+                 config: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Write ``results.json`` and ``results.md`` into the run folder ``out``, and log them to the evaluation's run.
 
-    ``report["plots"]`` (paths) are stored relative to ``out``; PNGs are logged as images and GIFs
-    as videos, ``tables`` as tables (name -> (columns, rows)). Returns the report as written.
+    ``report["plots"]`` (paths) are stored relative to ``out``. The evaluation's logger run (``out/eval``,
+    ``job_type`` ``eval``, grouped with the run's stages) gets the report's plan x forecast matrices as
+    tables (:func:`report_tables`), its PNGs as images and its GIFs as videos. Returns the report as written.
     """
     out = Path(out)
     plots = [Path(p) for p in report.get("plots", [])]
     report = {**report, "plots": relative_to(out, plots)}
     save_json_atomic(report, out / "results.json")
     save_text_atomic(markdown, out / "results.md")
-    log_media(logger, images={f"plots/{p.stem}": p for p in plots if p.suffix == ".png"},
-              videos={f"plots/{p.stem}": p for p in plots if p.suffix == ".gif"}, tables=tables)
+    run = make_logger(logger, out / "eval", exp_name="eval", group=out.name, job_type="eval", config=config)
+    try:
+        log_media(run, images={f"plots/{p.stem}": p for p in plots if p.suffix == ".png"},
+                  videos={f"plots/{p.stem}": p for p in plots if p.suffix == ".gif"}, tables=report_tables(report))
+    finally:
+        close_logger(run)
     return report
 
 

@@ -19,7 +19,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 from pathlib import Path
-from typing import Any, Callable, TypeVar
+from typing import Any, Callable, Iterator, TypeVar
 
 import torch
 from tensordict import TensorDictBase
@@ -34,8 +34,8 @@ from gtfp.trainers import GameTrainer, SupervisedTrainer
 
 T = TypeVar("T")
 
-__all__ = ["StageContext", "stage_finished", "stage_loggers", "train_game", "train_mle_forecaster", "train_nom_planner",
-           "train_time"]
+__all__ = ["StageContext", "TrainedGame", "stage_finished", "stage_loggers", "train_game", "train_mle_forecaster",
+           "train_nom_planner", "train_time", "trained_games"]
 
 
 @dataclasses.dataclass
@@ -189,3 +189,44 @@ def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, 
         return adv, safe, _fit(make_trainer, run_dir, section.epochs, stage, ctx)
 
     return _rebuilt(run_dir, stage, train)
+
+
+@dataclasses.dataclass
+class TrainedGame:
+    """The four models of one game of a seed, as :func:`trained_games` hands them on.
+
+    Attributes:
+        objective: the game's ``AdvForecasterLoss`` objective; ``stage`` its folder (``game`` or ``game_<objective>``).
+        mle, nom, adv, safe: the MLE-Forecaster, Nom-Planner, Adv-Forecaster and Safe-Planner.
+        selected_epoch: the epoch each stage kept (``mle_forecaster``, ``nom_planner``, ``game``).
+    """
+
+    objective: str
+    stage: str
+    mle: TensorDictModuleBase
+    nom: TensorDictModuleBase
+    adv: TensorDictModuleBase
+    safe: TensorDictModuleBase
+    selected_epoch: dict[str, int]
+
+
+def trained_games(cfg: Any, make_forecaster: Callable[[], TensorDictModuleBase],
+                  make_planner: Callable[[], TensorDictModuleBase], data: dict[str, TensorDictBase],
+                  run_dir: str | Path, ctx: StageContext, timing: dict[str, float]) -> Iterator[TrainedGame]:
+    """Every training stage of one seed, in order: the MLE-Forecaster, the Nom-Planner, then one game per
+    objective (``cfg.game.objective``, then ``cfg.ablations``), each yielded as soon as it is trained.
+
+    ``cfg`` is a pipeline config (its ``mle``, ``nom``, ``game``, ``cost`` and ``ablations``); each
+    stage's folder is under ``run_dir`` and its time (the timing rule) goes into ``timing``.
+    """
+    run_dir = Path(run_dir)
+    mle, mle_epoch = train_mle_forecaster(make_forecaster, cfg.mle, data, run_dir / "mle_forecaster", ctx)
+    nom, nom_epoch = train_nom_planner(make_planner, mle, cfg.nom, data, run_dir / "nom_planner", ctx)
+    timing.update({stage: train_time(run_dir / stage) for stage in ("mle_forecaster", "nom_planner")})
+    for objective in (cfg.game.objective, *cfg.ablations):
+        stage = "game" if objective == cfg.game.objective else f"game_{objective}"
+        adv, safe, game_epoch = train_game(mle, nom, cfg.game, cfg.cost, data, run_dir / stage, ctx,
+                                           objective=objective)
+        timing[stage] = train_time(run_dir / stage)
+        yield TrainedGame(objective, stage, mle, nom, adv, safe,
+                          {"mle_forecaster": mle_epoch, "nom_planner": nom_epoch, "game": game_epoch})
