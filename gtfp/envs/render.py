@@ -30,7 +30,6 @@ from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import EllipseCollection, LineCollection
 from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
 from tensordict import TensorDictBase
 from torch import Tensor
 
