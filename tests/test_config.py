@@ -105,3 +105,14 @@ def test_run_folder_refuses_changed_trained_settings_naming_each_field(tmp_path)
 
 def test_digest_depends_on_content_not_order():
     assert digest({"a": 1, "b": [1, 2]}) == digest({"b": [1, 2], "a": 1}) != digest({"a": 1, "b": [2, 1]})
+
+
+def test_overrides_may_follow_seeds_on_the_command_line():
+    from gtfp.pipeline.cli import config_from_args, game_parser
+
+    parser = game_parser("recipe", "a recipe", CROWDNAV)
+    cfg = config_from_args(parser, parser.parse_intermixed_args(["--seeds", "0", "1", "game.planner_lr=0"]),
+                           CrowdNavGameConfig)
+    assert cfg.seeds == [0, 1] and cfg.game.planner_lr == 0.0
+    with pytest.raises(SystemExit):
+        config_from_args(parser, parser.parse_intermixed_args(["--seeds", "0", "one"]), CrowdNavGameConfig)

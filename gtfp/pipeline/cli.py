@@ -30,7 +30,8 @@ def game_parser(prog: str, description: str, default_config: Path) -> argparse.A
     parser.add_argument("--quick", action="store_true", help="apply the YAML's quick: overrides (a smoke run)")
     seeds = parser.add_mutually_exclusive_group()
     seeds.add_argument("--seed", type=int, help="run one seed")
-    seeds.add_argument("--seeds", type=int, nargs="+", help="run these seeds and report means with 95 %% CIs")
+    seeds.add_argument("--seeds", nargs="+", metavar="SEED",
+                       help="run these seeds and report means with 95 %% CIs (overrides may follow them)")
     parser.add_argument("--out", help="run folder (re-running with the same one resumes)")
     parser.add_argument("--ablation", action="append", choices=OBJECTIVES, default=[],
                         help="also train and report a game with this objective")
@@ -80,8 +81,15 @@ def config_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace, 
     elif args.ray_dashboard:
         parser.error("--ray-dashboard needs --ray")
     overrides = [*extra, *args.overrides]
-    if args.seed is not None or args.seeds is not None:
-        overrides.append(f"seeds={json.dumps([args.seed] if args.seed is not None else args.seeds)}")
+    seeds = [args.seed] if args.seed is not None else None
+    if args.seeds is not None:  # --seeds takes what follows it: the ints are seeds, the key=value overrides
+        bad = [t for t in args.seeds if not t.lstrip("-").isdigit() and "=" not in t]
+        if bad:
+            parser.error(f"argument --seeds: invalid int value: {bad[0]!r}")
+        seeds = [int(t) for t in args.seeds if "=" not in t]
+        overrides.extend(t for t in args.seeds if "=" in t)
+    if seeds is not None:
+        overrides.append(f"seeds={json.dumps(seeds)}")
     if args.out is not None:
         overrides.append(f"out={json.dumps(args.out)}")
     try:
