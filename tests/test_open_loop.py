@@ -265,6 +265,7 @@ def test_mean_ci_is_the_student_t_interval():
     assert mean == pytest.approx(0.25) and half == pytest.approx(2.7764451051977987 * std / math.sqrt(5))
     out = summarize([{"a": {"x": 1.0, "ok": True, "name": "n"}}, {"a": {"x": 3.0, "ok": False, "name": "n"}}])
     assert out["a"]["x"]["mean"] == 2.0 and out["a"]["ok"]["mean"] == 0.5 and out["a"]["name"] == "n"
+    assert out["a"]["ok"]["count"] == 1 and "count" not in out["a"]["x"]
     assert out["a"]["x"]["ci95"] == pytest.approx(12.706204736174707 * math.sqrt(2) / math.sqrt(2))
     with pytest.raises(ValueError, match="a.name differs"):
         summarize([{"a": {"name": "n"}}, {"a": {"name": "m"}}])

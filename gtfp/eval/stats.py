@@ -53,7 +53,7 @@ def summarize(runs: Sequence[Mapping[str, Any]], _path: str = "") -> dict[str, A
     """One tree with ``{"mean", "ci95", "std", "n", "values"}`` at every number leaf of ``runs`` (95 % t-interval).
 
     Every run must have the same keys. Bools count as 0 / 1, so a verdict's mean is the fraction of
-    runs where it holds; other leaves (strings) must agree across runs and are kept as they are.
+    runs where it holds (and ``count`` the number of them); other leaves (strings) must agree across runs and are kept as they are.
     ``None`` among numbers (e.g. an undefined metric) is left out of the statistics; a leaf that
     is None everywhere stays None.
     """
@@ -76,6 +76,8 @@ def summarize(runs: Sequence[Mapping[str, Any]], _path: str = "") -> dict[str, A
             n = len(numbers)
             std = math.sqrt(math.fsum((v - mean) ** 2 for v in numbers) / (n - 1)) if n > 1 else math.nan
             out[key] = {"mean": mean, "ci95": half, "std": std, "n": n, "values": numbers}
+            if all(isinstance(v, bool) for v in leaves):  # a verdict: also how many runs it holds on
+                out[key]["count"] = sum(leaves)
         elif all(v == value for v in leaves):
             out[key] = value
         else:

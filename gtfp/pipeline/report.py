@@ -140,7 +140,11 @@ def _closed_md(closed: Mapping[str, Mapping], expert: str) -> list[str]:
 
 
 def _checks_md(observations: Mapping[str, Any]) -> list[str]:
-    return _table(["check", "value"], [[k, fmt(v)] for k, v in observations.items()])
+    """Each check's value; a yes / no check over seeds as the seeds it holds on (a mean ± CI of 0 / 1 says less)."""
+    def cell(v: Any) -> str:
+        return f"{v['count']} / {v['n']} seeds" if isinstance(v, Mapping) and "count" in v else fmt(v)
+
+    return _table(["check", "value"], [[k, cell(v)] for k, v in observations.items()])
 
 
 def _claim_cell(entry: Mapping[str, Any]) -> str:
