@@ -5,6 +5,7 @@ import pytest
 from scipy import stats
 
 from gtfp.eval.claims import CLAIMS, claim_values, claims_block, verdict
+from gtfp.pipeline.report import claims_markdown
 
 
 @pytest.mark.parametrize("values, side, expected", [
@@ -45,5 +46,7 @@ def test_an_undefined_regret_ratio_falls_back_to_the_regret_difference():
     block = claims_block(seeds)
     assert block["o1_regret"]["basis"].startswith("regret difference") and block["o1_regret"]["verdict"] == "holds"
     assert block["o1_regret"]["difference"]["values"] == pytest.approx([0.4, 0.35, 0.45])
+    row = next(line for line in claims_markdown({"paper": block}) if "`o1_regret`" in line)
+    assert "ratio undefined; difference 0.4 [" in row and "**holds**" in row  # not the one seed's ratio, 8
     assert block["o3_planner_ade"]["difference_m"]["mean"] == pytest.approx(0.01)
     assert "closed_loop_collisions" not in block  # no closed loop was given

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from conftest import run_recipe
+from gtfp.eval.__main__ import main
 from gtfp.eval.open_loop import FORECASTS, MODELS, PLANS
 
 BASELINES = ("cv_forecaster", "cv_planner", "goal_planner")
@@ -32,7 +33,8 @@ def _check_entry(entry: dict, value) -> None:
 
 def test_quick_run_resume_and_seeds(tmp_path):
     out = tmp_path / "run"
-    args = ["--quick", "expert.policy=orca", "--out", str(out), "--seed", "0", "--ablation", "released"]
+    online = ["online.rounds=1", "online.envs=4", "online.states=20", "online.val_episodes=4"]
+    args = ["--quick", "expert.policy=orca", *online, "--out", str(out), "--seed", "0", "--ablation", "released"]
     first = run_recipe("crowdnav_game.py", *args, tmp=tmp_path)
     assert first.returncode == 0, first.stderr[-3000:]
     saved = json.loads((out / "results.json").read_text())
@@ -44,10 +46,13 @@ def test_quick_run_resume_and_seeds(tmp_path):
     gifs = [f"closed_loop_{s}{p}.gif" for s in ("", "goal_change_", "distracted_", "randomized_", "dense_")
             for p in ("nom", "safe")]
     assert sorted(saved["plots"]) == sorted(["plots/fig3_matrix.png", *(f"seed_0/plots/{n}" for n in (
-        "fig4_o1.png", "fig5_o2.png", "fig6_o3.png", *gifs))])
+        "fig4_o1.png", "fig5_o2.png", "fig6_o3.png", "online_rounds.png", *gifs))])
     stress = saved["closed_loop_stress"]
     assert set(stress) == {"goal_change", "distracted", "randomized", "dense"}
     assert all(set(m) == set(CLOSED) and m["safe_planner"]["episodes"] == 4 for m in stress.values())
+    assert set(saved["online"]) == {"safe_planner", "nom_planner"}
+    assert all(set(e["closed_loop"]) == {"standard", *stress} and set(e["val_rounds"]) == {"0", "1"}
+               for e in saved["online"].values())
     assert set(saved["claims"]) == {"paper", "released"} and saved["claims"]["paper"]["o1_cost"]["basis"] == \
         "value (one seed)"
     assert all((out / p).stat().st_size > 5000 for p in saved["plots"])
@@ -91,6 +96,13 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert cell["values"][0] == pytest.approx(saved["cost"]["nom"]["adv"])
     _check_entry(report, lambda x: x["mean"])
     assert " ± " in (out / "results.md").read_text()
+
+    # The run's planners, before and after the on-policy rounds, on a stress scenario, over both seeds.
+    table = main(["--policy", "nom", "safe", "safe_online", "--run", str(out), "--scenario", "goal_change",
+                  "--episodes", "4", "--json", str(tmp_path / "stress.json")])
+    assert set(table) == {"nom", "safe", "safe_online"} and table["safe"]["goal_change"]["collision_rate"]["n"] == 2
+    assert table["safe_online"]["goal_change"]["collision_rate"]["values"][0] == pytest.approx(
+        saved["online"]["safe_planner"]["closed_loop"]["goal_change"]["collision_rate"])
 
     # A changed trained setting is refused, naming the field; nothing is written.
     refused = run_recipe("crowdnav_game.py", *args, "game.cost_coeff=0.5", tmp=tmp_path)

@@ -104,3 +104,10 @@ def test_the_buffer_aggregates_every_round_and_a_killed_run_resumes_into_the_sam
     assert [r["val"] for r in record2["rounds"]] == [r["val"] for r in rounds]
     assert record2["selected_round"] == record["selected_round"]
     assert all(torch.equal(a, b) for a, b in zip([*f.parameters(), *p.parameters()], [*f2.parameters(), *p2.parameters()]))
+
+    torch.manual_seed(0)  # a finished stage's selected round, loaded onto the offline modules it started from
+    f3, p3 = Forecaster(history_len=TH, horizon=TF, hidden=16), Planner(history_len=TH, horizon=TF, hidden=16)
+    assert online.load_selected("safe_planner", f3, p3, tmp_path / "whole", SECTION.rounds) == record["selected_round"]
+    assert all(torch.equal(a, b) for a, b in zip([*f.parameters(), *p.parameters()], [*f3.parameters(), *p3.parameters()]))
+    with pytest.raises(FileNotFoundError, match="holds 2 of the 3 on-policy rounds"):
+        online.load_selected("safe_planner", f3, p3, tmp_path / "whole", 3)

@@ -10,7 +10,8 @@ Examples::
 
 Policies: ``orca``, ``linear``, ``sarl`` (the committed expert), the path of a SARL checkpoint, and
 ``nom`` / ``safe``: the Nom-Planner (on the MLE-Forecaster) and the Safe-Planner (on the
-Adv-Forecaster) of a pipeline run folder (``--run``), every trained seed of it (or ``--seeds``).
+Adv-Forecaster) of a pipeline run folder (``--run``), every trained seed of it (or ``--seeds``);
+``nom_online`` / ``safe_online``: the same after its on-policy rounds (``online.rounds``).
 Scenarios: CrowdNav's ``circle_crossing`` and ``square_crossing``, and the stress scenarios of
 :mod:`gtfp.envs.scenarios`; ``--suite stress`` runs all four stress scenarios. With one policy,
 one scenario and one seed the JSON is the metrics; otherwise it is ``results[policy][scenario]``,
@@ -40,7 +41,7 @@ from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 __all__ = ["main", "make_policy"]
 
 BUILTIN = ("orca", "linear", "sarl")
-TRAINED = ("nom", "safe")
+TRAINED = ("nom", "safe", "nom_online", "safe_online")  # gtfp.pipeline.crowdnav.TRAINED_POLICIES
 SUITES = {"stress": tuple(STRESS_SCENARIOS)}
 
 
@@ -100,7 +101,7 @@ def main(argv: list[str] | None = None) -> dict:
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--policy", nargs="+", default=["sarl"],
                         help=f"one or more of {BUILTIN + TRAINED} or SARL checkpoint paths")
-    parser.add_argument("--run", type=Path, default=None, help="the pipeline run folder of --policy nom / safe")
+    parser.add_argument("--run", type=Path, default=None, help="the pipeline run folder of --policy nom, safe, ...")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="the --run seeds (default: all trained)")
     scenarios = parser.add_mutually_exclusive_group()
     scenarios.add_argument("--scenario", default="circle_crossing", choices=[*SCENARIOS, *STRESS_SCENARIOS])

@@ -39,6 +39,7 @@ from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
 from gtfp.pipeline.config import (CostSection, CrowdNavEvalSection, CrowdNavGameConfig, CrowdNavModelSection, DemoSection,
                                   ExpertSection)
+from gtfp.pipeline.online import load_selected
 from gtfp.trainers.checkpoint import load_checkpoint
 
 __all__ = [
@@ -53,9 +54,13 @@ __all__ = [
     "make_forecaster",
     "make_planner",
     "scene_figures",
+    "TRAINED_POLICIES",
     "trained_policy",
     "trained_seeds",
 ]
+
+TRAINED_POLICIES = ("nom", "safe", "nom_online", "safe_online")
+"""What :func:`trained_policy` loads from a run folder (``*_online``: after the on-policy rounds)."""
 
 
 def make_expert(expert: ExpertSection, env: CrowdNavConfig):
@@ -213,20 +218,22 @@ def closed_loop_gifs(policies: dict, events: dict, sets: Mapping[str, tuple[Crow
 def trained_policy(out: str | Path, which: str, seed: int) -> tuple[PlanningPolicy, CrowdNavGameConfig]:
     """The closed-loop policy of a finished pipeline run: ``"nom"`` (the Nom-Planner on the MLE-Forecaster)
     or ``"safe"`` (the Safe-Planner on the Adv-Forecaster) of ``seed``, from ``out/seed_<seed>``'s selected
-    checkpoints (verified), and the run's config (``out/config.yaml``)."""
+    checkpoints (verified), and the run's config (``out/config.yaml``). ``"nom_online"`` / ``"safe_online"``
+    are the same after the on-policy rounds (``online.rounds``), at the round selected on val."""
     out = Path(out)
-    if which not in ("nom", "safe"):
-        raise ValueError(f"trained_policy: which must be 'nom' or 'safe', got {which!r}")
+    if which not in TRAINED_POLICIES:
+        raise ValueError(f"trained_policy: which must be one of {TRAINED_POLICIES}, got {which!r}")
     if not (out / "config.yaml").is_file():
         raise FileNotFoundError(f"{out} is not a pipeline run folder (no config.yaml)")
     cfg = load_config(CrowdNavGameConfig, out / "config.yaml")
     seed_dir = out / f"seed_{seed}"
-    stages = ("mle_forecaster", "nom_planner") if which == "nom" else ("game",)
+    base = which.removesuffix("_online")
+    stages = ("mle_forecaster", "nom_planner") if base == "nom" else ("game",)
     missing = [s for s in stages if not (seed_dir / s / "best.pt").is_file()]
     if missing:
         raise FileNotFoundError(f"{seed_dir} has no trained {', '.join(missing)} (no best.pt); run the pipeline first")
     forecaster, planner = make_forecaster(cfg.model), make_planner(cfg.model)
-    if which == "nom":
+    if base == "nom":
         MLEForecasterLoss(forecaster, loss=cfg.mle.loss).load_state_dict(
             load_checkpoint(seed_dir / "mle_forecaster" / "best.pt")["modules"]["forecaster"])
         NominalPlannerLoss(planner, forecaster).load_state_dict(
@@ -237,6 +244,9 @@ def trained_policy(out: str | Path, which: str, seed: int) -> tuple[PlanningPoli
         AdvForecasterLoss(forecaster, planner, objective=cfg.game.objective, **adv_weights).load_state_dict(
             state["forecaster"])
         SafePlannerLoss(planner, forecaster, **weights).load_state_dict(state["planner"])
+    if which.endswith("_online"):
+        kind = f"{base}_planner"
+        load_selected(kind, forecaster, planner, seed_dir / f"online_{kind}", cfg.online.rounds)
     return PlanningPolicy(forecaster.eval(), planner.eval(), time_step=cfg.env.time_step), cfg
 
 

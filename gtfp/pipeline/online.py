@@ -46,7 +46,7 @@ from gtfp.pipeline.training import StageContext
 from gtfp.trainers import GameTrainer, SupervisedTrainer
 from gtfp.trainers.checkpoint import load_checkpoint
 
-__all__ = ["KINDS", "train_online"]
+__all__ = ["KINDS", "load_selected", "train_online"]
 
 KINDS = ("safe_planner", "nom_planner")
 """What :func:`train_online` plays: the game, or its control (the Nom-Planner with the same aggregation)."""
@@ -99,6 +99,7 @@ def train_online(kind: str, forecaster, planner, section: OnlineSection, train: 
     if kind not in KINDS:
         raise ValueError(f"train_online: kind must be one of {KINDS}, got {kind!r}")
     run_dir = Path(run_dir)
+    offline = [{k: v.clone() for k, v in m.state_dict().items()} for m in (forecaster, planner)]
     policy = PlanningPolicy(forecaster, planner, time_step=env.time_step)
     cases = crowdnav_cases(env.scenario, "val", section.val_episodes, config=env)
     records_path = run_dir / "rounds.json"
@@ -145,7 +146,26 @@ def train_online(kind: str, forecaster, planner, section: OnlineSection, train: 
     best = _selected(records)
     if best > 0:
         _load_last(kind, forecaster, planner, run_dir / f"round_{best}")
+    else:  # round 0: the offline weights the rounds started from
+        forecaster.load_state_dict(offline[0])
+        planner.load_state_dict(offline[1])
     return forecaster, planner, {"selected_round": best, "rounds": records}
+
+
+def load_selected(kind: str, forecaster, planner, run_dir: str | Path, rounds: int) -> int:
+    """Load the round a finished :func:`train_online` of ``rounds`` rounds selected into the modules (which hold
+    the offline weights it started from; round 0 leaves them) and return that round."""
+    path = Path(run_dir) / "rounds.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{run_dir} has no on-policy rounds (no rounds.json); run the pipeline with "
+                                f"online.rounds > 0")
+    records = load_json(path)
+    if len(records) < rounds + 1:
+        raise FileNotFoundError(f"{path} holds {len(records) - 1} of the {rounds} on-policy rounds; finish the run")
+    best = _selected(records)
+    if best > 0:
+        _load_last(kind, forecaster, planner, Path(run_dir) / f"round_{best}")
+    return best
 
 
 def _load_last(kind: str, forecaster, planner, round_dir: Path) -> None:

@@ -148,12 +148,17 @@ def _checks_md(observations: Mapping[str, Any]) -> list[str]:
 
 
 def _claim_cell(entry: Mapping[str, Any]) -> str:
-    if entry["mean"] is None:
+    """``mean [interval]: verdict``; a ratio undefined on some seed shows the difference its verdict was read from."""
+    one = " (one seed)" if entry["basis"].endswith("(one seed)") else ""
+    if entry["mean"] is not None and not entry["basis"].startswith("regret difference"):
+        ci = entry["ci95"]
+        return f"{entry['mean']:.3f}" + (f" [{ci[0]:.3f}, {ci[1]:.3f}]" if ci else "") + f": **{entry['verdict']}**{one}"
+    difference = entry.get("difference")
+    if difference is None or difference["mean"] is None:
         return "undefined"
-    ci = entry["ci95"]
-    value = f"{entry['mean']:.3f}" + (f" [{ci[0]:.3f}, {ci[1]:.3f}]" if ci else "")
-    one = " (one seed)" if entry["basis"] == "value (one seed)" else ""
-    return f"{value}: **{entry['verdict']}**{one}"
+    ci = difference["ci95"]
+    return (f"ratio undefined; difference {difference['mean']:.2g}" + (f" [{ci[0]:.2g}, {ci[1]:.2g}]" if ci else "")
+            + f": **{entry['verdict']}**{one}")
 
 
 def claims_markdown(claims: Mapping[str, Mapping[str, Any]], *, title: str = "## The paper's claims") -> list[str]:
