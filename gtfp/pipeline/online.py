@@ -93,7 +93,7 @@ def train_online(kind: str, forecaster, planner, section: OnlineSection, train: 
     Safe-Planner for ``kind="safe_planner"``, the MLE-Forecaster and Nom-Planner for ``"nom_planner"``).
 
     Trains the modules in place and leaves them at the selected round's weights. Returns them with
-    the record ``{"selected_round", "rounds": [{round, val, windows, time_s}, ...]}``; round 0 is
+    the record ``{"selected_round", "rounds": [{round, val, windows, time_s, rollout_s, label_s}, ...]}``; round 0 is
     the starting model, its ``val`` the same closed-loop check.
     """
     if kind not in KINDS:
@@ -127,10 +127,14 @@ def train_online(kind: str, forecaster, planner, section: OnlineSection, train: 
             _load_last(kind, forecaster, planner, round_dir)
             continue
         start = time.perf_counter()
+        parts = {"rollout_s": 0.0, "label_s": 0.0}  # a resumed round's are 0: its windows were already in the buffer
         if in_buffer < round_:
             batch = rollout(policy, env, num_envs=section.envs, seed=_round_seed(ctx.seed, round_), history=history)
             states = visited_states(batch, section.states, torch.Generator().manual_seed(_round_seed(ctx.seed, round_)))
-            windows = relabelled_windows(states, expert_continuation(states, expert, env, horizon), episode=-round_)
+            parts["rollout_s"] = time.perf_counter() - start
+            continuation = expert_continuation(states, expert, env, horizon)
+            parts["label_s"] = time.perf_counter() - start - parts["rollout_s"]
+            windows = relabelled_windows(states, continuation, episode=-round_)
             rb.extend(windows)
             rb.dumps(held)
             in_buffer = round_
@@ -139,10 +143,12 @@ def train_online(kind: str, forecaster, planner, section: OnlineSection, train: 
                            section.epochs, ctx)
         trainer.fit()
         records.append({"round": round_, "val": _val(policy, cases, env, history), "windows": len(rb),
-                        "time_s": time.perf_counter() - start})
+                        "time_s": time.perf_counter() - start, **parts})
         save_json_atomic(records, records_path)
         print(f"{kind} online round {round_}: val collision {records[-1]['val']['collision_rate']:.3f}, "
-              f"success {records[-1]['val']['success_rate']:.3f}, {len(rb)} windows", flush=True)
+              f"success {records[-1]['val']['success_rate']:.3f}, {len(rb)} windows; rollout "
+              f"{parts['rollout_s']:.0f} s, expert labels {parts['label_s']:.0f} s, round {records[-1]['time_s']:.0f} s",
+              flush=True)
     best = _selected(records)
     if best > 0:
         _load_last(kind, forecaster, planner, run_dir / f"round_{best}")
