@@ -36,17 +36,31 @@ from __future__ import annotations
 import dataclasses
 
 import torch
-from tensordict import TensorDictBase
+import numpy as np
+from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.orca import exact_sqrt
 from gtfp.envs.transition import preferred_velocity
 
-__all__ = ["SCRIPT_KEYS", "HumanScript"]
+__all__ = ["SCRIPT_KEYS", "HumanScript", "switch_script"]
 
 SCRIPT_KEYS = ("attentive", "switch_human", "switch_window", "switch_range", "switch_lead", "switch_beyond",
                "switch_v_pref")
+
+
+def switch_script(attentive: Tensor, human: Tensor, window: np.ndarray, *, trigger_range: float, lead: np.ndarray,
+                  beyond: float, top_speed: float) -> TensorDict:
+    """The ``"script"`` of ``E`` cases (the keys above): ``attentive [E, H]``, ``human [E]``, ``window [E, 2]`` and
+    ``lead [E]`` per case, the rest the same for every case."""
+    e = attentive.shape[0]
+    f64 = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
+    return TensorDict({
+        "attentive": attentive, "switch_human": human, "switch_window": f64(window),
+        "switch_range": f64(np.full(e, trigger_range)), "switch_lead": f64(lead),
+        "switch_beyond": f64(np.full(e, beyond)), "switch_v_pref": f64(np.full(e, top_speed)),
+    }, batch_size=[e])
 
 
 @dataclasses.dataclass

@@ -24,6 +24,7 @@ from tensordict import TensorDict
 
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.scripted import switch_script
 
 __all__ = ["SALT", "Params", "cases", "config"]
 
@@ -86,14 +87,7 @@ def cases(phase: str, count: int | None, config: CrowdNavConfig, params: Params)
     out.set(("humans", "goal"), goal)
     attentive = torch.ones(e, h, dtype=torch.bool)
     attentive[:, 0] = False
-    f64 = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
-    out["script"] = TensorDict({
-        "attentive": attentive,
-        "switch_human": torch.zeros(e, dtype=torch.int64),
-        "switch_window": f64(np.tile([0.0, params.patience], (e, 1))),
-        "switch_range": f64(np.full(e, params.trigger_range)),
-        "switch_lead": f64(lead),
-        "switch_beyond": f64(np.full(e, params.beyond)),
-        "switch_v_pref": f64(np.full(e, params.top_speed)),
-    }, batch_size=[e])
+    out["script"] = switch_script(attentive, torch.zeros(e, dtype=torch.int64), np.tile([0.0, params.patience], (e, 1)),
+                                  trigger_range=params.trigger_range, lead=lead, beyond=params.beyond,
+                                  top_speed=params.top_speed)
     return out

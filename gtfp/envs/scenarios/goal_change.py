@@ -20,6 +20,7 @@ from tensordict import TensorDict
 
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.scripted import switch_script
 
 __all__ = ["SALT", "Params", "cases", "config"]
 
@@ -58,14 +59,7 @@ def cases(phase: str, count: int | None, config: CrowdNavConfig, params: Params)
     t0 = params.earliest[0] + (params.earliest[1] - params.earliest[0]) * draws[:, 0]
     lead = params.lead[0] + (params.lead[1] - params.lead[0]) * draws[:, 1]
     e, h = out.batch_size[0], config.human_num
-    f64 = lambda x: torch.as_tensor(x, dtype=torch.float64)  # noqa: E731
-    out["script"] = TensorDict({
-        "attentive": torch.ones(e, h, dtype=torch.bool),
-        "switch_human": torch.full((e,), -2, dtype=torch.int64),
-        "switch_window": f64(np.stack([t0, t0 + params.patience], -1)),
-        "switch_range": f64(np.full(e, params.trigger_range)),
-        "switch_lead": f64(lead),
-        "switch_beyond": f64(np.full(e, params.beyond)),
-        "switch_v_pref": f64(np.full(e, params.top_speed)),
-    }, batch_size=[e])
+    out["script"] = switch_script(torch.ones(e, h, dtype=torch.bool), torch.full((e,), -2, dtype=torch.int64),
+                                  np.stack([t0, t0 + params.patience], -1), trigger_range=params.trigger_range,
+                                  lead=lead, beyond=params.beyond, top_speed=params.top_speed)
     return out
