@@ -69,7 +69,7 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   constraint_tolerance: 0.1  # only epochs whose Adv-Forecaster val ADE is within 10 % of the MLE one
 
 online:                      # the game played on-policy (DAgger rounds), and the Nom-Planner with the same data
-  rounds: 0                  # 0: off (the default keeps the README's command near 20 min); 3 is the measured setting
+  rounds: 0                  # 0: off (the default keeps the README's command near 25 min); 3 is the measured setting
   envs: 100                  # training scenes each round's rollout drives (never the val / test cases)
   states: 1500               # visited states labelled by the expert's continuation per round
   epochs: 1                  # epochs over the aggregated buffer (demonstrations + every round) per round
