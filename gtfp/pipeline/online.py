@@ -149,12 +149,9 @@ def train_online(kind: str, forecaster, planner, section: OnlineSection, train: 
               f"success {records[-1]['val']['success_rate']:.3f}, {len(rb)} windows; rollout "
               f"{parts['rollout_s']:.0f} s, expert labels {parts['label_s']:.0f} s, round {records[-1]['time_s']:.0f} s",
               flush=True)
-    best = _selected(records)
-    if best > 0:
-        _load_last(kind, forecaster, planner, run_dir / f"round_{best}")
-    else:  # round 0: the offline weights the rounds started from
-        forecaster.load_state_dict(offline[0])
-        planner.load_state_dict(offline[1])
+    forecaster.load_state_dict(offline[0])  # the selection starts from the offline weights, as load_selected does
+    planner.load_state_dict(offline[1])
+    best = _apply_selected(kind, forecaster, planner, records, run_dir)
     return forecaster, planner, {"selected_round": best, "rounds": records}
 
 
@@ -168,9 +165,14 @@ def load_selected(kind: str, forecaster, planner, run_dir: str | Path, rounds: i
     records = load_json(path)
     if len(records) < rounds + 1:
         raise FileNotFoundError(f"{path} holds {len(records) - 1} of the {rounds} on-policy rounds; finish the run")
+    return _apply_selected(kind, forecaster, planner, records, Path(run_dir))
+
+
+def _apply_selected(kind: str, forecaster, planner, records: list[dict], run_dir: Path) -> int:
+    """The selected round of ``records``, its weights loaded into the modules (round 0: left as they are)."""
     best = _selected(records)
     if best > 0:
-        _load_last(kind, forecaster, planner, Path(run_dir) / f"round_{best}")
+        _load_last(kind, forecaster, planner, run_dir / f"round_{best}")
     return best
 
 
