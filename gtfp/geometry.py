@@ -1,14 +1,19 @@
-"""The one collision test between a robot trajectory and human trajectories, at discrete steps.
+"""Clearance between a robot trajectory and human trajectories: the one collision test, and CHOMP's penalty.
 
 The evaluation matrix (:func:`gtfp.objectives.chomp.collisions`), the scene figures and the
-closed-loop animations (:mod:`gtfp.envs.render`) all mark a collision with this test, so a red
-ring in a picture is exactly a collision counted in ``results.json``.
+closed-loop animations (:mod:`gtfp.envs.render`) all mark a collision with :func:`step_collisions`,
+so a red ring in a picture is exactly a collision counted in ``results.json``. The CHOMP penalty of
+a clearance (and its slope) lives here too, below both the cost that trains the players
+(:func:`gtfp.objectives.chomp.chomp_cost`) and the test-time plan refinement that optimises it
+(:class:`gtfp.modules.plan_refiner.PlanRefiner`).
 """
 from __future__ import annotations
 
+import math
+
 import torch
 
-__all__ = ["RADIUS_SUM", "step_collisions"]
+__all__ = ["RADIUS_SUM", "chomp_penalty", "chomp_penalty_slope", "step_collisions"]
 
 RADIUS_SUM = 0.6
 """Centre distance below which a robot step collides with a human (robot 0.3 + human 0.3, as the paper)."""
@@ -33,3 +38,34 @@ def step_collisions(plan: torch.Tensor, humans: torch.Tensor, mask: torch.Tensor
     """
     hit = (plan.unsqueeze(-3) - humans).pow(2).sum(-1) < radius_sum**2
     return hit if mask is None else hit & mask
+
+
+def _check_epsilon(epsilon: float) -> None:
+    if not (math.isfinite(epsilon) and epsilon > 0):
+        raise ValueError(f"epsilon must be finite and > 0, got {epsilon}")
+
+
+def chomp_penalty(d: torch.Tensor, epsilon: float = 0.2) -> torch.Tensor:
+    """CHOMP penalty of a clearance ``d`` (any shape): linear inside, quadratic within ``epsilon``.
+
+    ``c(d) = -d + eps/2`` for ``d < 0``, ``(d - eps)^2 / (2 eps)`` for ``0 <= d < eps``, else 0.
+    It is C^1 at both knots, so gradients stay smooth as a plan enters the margin.
+
+    >>> chomp_penalty(torch.tensor([-0.1, 0.0, 0.1, 0.3]), epsilon=0.2)
+    tensor([0.2000, 0.1000, 0.0250, 0.0000])
+    """
+    _check_epsilon(epsilon)
+    inside = -d + 0.5 * epsilon
+    margin = (d - epsilon).pow(2) / (2.0 * epsilon)
+    return torch.where(d < 0, inside, torch.where(d < epsilon, margin, torch.zeros_like(d)))
+
+
+def chomp_penalty_slope(d: torch.Tensor, epsilon: float = 0.2) -> torch.Tensor:
+    """``dc/dd`` of :func:`chomp_penalty`: -1 inside, ``(d - eps) / eps`` within the margin, 0 beyond.
+
+    >>> chomp_penalty_slope(torch.tensor([-0.1, 0.0, 0.1, 0.3]), epsilon=0.2)
+    tensor([-1.0000, -1.0000, -0.5000,  0.0000])
+    """
+    _check_epsilon(epsilon)
+    return torch.where(d < 0, -torch.ones_like(d), torch.where(d < epsilon, (d - epsilon) / epsilon,
+                                                                  torch.zeros_like(d)))

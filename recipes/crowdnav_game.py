@@ -23,7 +23,8 @@ training from its last checkpoint and reuses whatever is finished):
    ``--ablation released`` a second game uses the released code's forecaster sign.
 4. **Evaluation** on the test windows (the plan x forecast matrix, ADE / FDE with baselines) and in
    closed loop, where the Nom- and Safe-Planner drive the robot on CrowdNav's fixed test cases and
-   on the stress suite's (``eval.stress_episodes`` each), replanning every step, next to the expert.
+   on the stress suite's (``eval.stress_episodes`` each), replanning every step, next to the expert;
+   with ``eval.refine.steps``, also as ``<planner>_refined``, refining each plan against its forecasts.
 
 Outputs in ``--out``: ``results.json`` (``cost[plan][forecast]``, ``collision_rate[plan][forecast]``,
 ``ade[model]``, ``fde[model]``, ``closed_loop[policy]``, ``closed_loop_stress[scenario][policy]``,
@@ -55,11 +56,11 @@ import torch
 from gtfp.config import config_dict
 from gtfp.eval.open_loop import paper_observations
 from gtfp.eval.plots import plot_matrix, plot_rounds
-from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session, require_ray_for
 from gtfp.pipeline.config import CrowdNavGameConfig
 from gtfp.pipeline.crowdnav import (case_sets, closed_loop_gifs, closed_loop_sets, demonstrations, evaluate_game,
-                                    expert_closed_loop, make_expert, make_forecaster, make_planner, scene_figures)
+                                    expert_closed_loop, make_expert, make_forecaster, make_planner,
+                                    planning_policies, scene_figures)
 from gtfp.pipeline.online import train_online
 from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key, save_results
@@ -117,10 +118,11 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
                 kind, *map(copy.deepcopy, offline[kind]), cfg.online, section, cfg.cost, data,
                 seed_dir / f"online_{kind}", ctx, expert=expert, env=cfg.env, history=cfg.model.history,
                 horizon=cfg.model.horizon, objective=cfg.game.objective)
-            policy = PlanningPolicy(forecaster, planner, time_step=cfg.env.time_step)
+            policies = planning_policies({kind: (forecaster, planner)}, cfg.env, cfg.eval.refine.refiner(cfg.cost))
             results["online"][kind] = {"selected_round": record["selected_round"],
                                        "val_rounds": {str(r["round"]): r["val"] for r in record["rounds"]},
-                                       "closed_loop": closed_loop_sets(policy, sets, cfg.model.history)}
+                                       **{"closed_loop" + name.removeprefix(kind): closed_loop_sets(
+                                           policy, sets, cfg.model.history) for name, policy in policies.items()}}
             timing[f"online_{kind}"] = sum(r["time_s"] for r in record["rounds"])
         if make_plots:
             results["plots"].append(str(plot_rounds(

@@ -81,6 +81,10 @@ eval:
   batch_size: 4096           # windows per forward pass in the open-loop matrix
   scenes: 3                  # panels per scene figure (Fig. 4-6)
   gif: true                  # animate one closed-loop episode of each planner
+  refine:                    # beyond the paper: the planners again with each plan refined against their own forecasts
+    steps: 10                # gradient steps on CHOMP's cost per plan (0: no refined policies); chosen on val cases
+    step_size: 0.05          # m per unit gradient
+    weight: 1.0              # CHOMP term against staying near the learned plan (each human moves a step weight/2 m at most)
 
 logger:
   backend: wandb             # wandb (offline; one run per stage under <out>/seed_<n>/<stage>, grouped), csv, tensorboard or none

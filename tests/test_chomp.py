@@ -1,4 +1,5 @@
-"""CHOMP cost and collision flags: hand values, masking, a loop reference, gradients, bad inputs."""
+"""CHOMP cost and collision flags: hand values, masking, a loop reference, gradients, bad inputs; the
+test-time refinement that descends the same penalty."""
 from __future__ import annotations
 
 import math
@@ -8,6 +9,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from gtfp.geometry import chomp_penalty_slope
+from gtfp.modules.plan_refiner import PlanRefiner
 from gtfp.objectives.chomp import chomp_cost, chomp_penalty, collisions
 
 EPS = 0.2
@@ -182,3 +185,49 @@ def test_gradient_is_finite_at_coincident_points():
     plan = torch.tensor([[[0.1, 0.0]]], requires_grad=True)
     chomp_cost(plan, torch.zeros(1, 1, 1, 2)).sum().backward()
     assert plan.grad[0, 0, 0] < 0
+
+
+# ----------------------------------------------------------------------------- test-time refinement (PlanRefiner)
+
+
+@settings(max_examples=60, deadline=None)
+@given(batch=st.integers(1, 3), humans=st.integers(0, 3), steps=st.integers(1, 4), seed=st.integers(0, 2**16),
+       weight=st.floats(0.0, 3.0))
+def test_refiner_gradient_is_the_autograd_gradient_of_its_objective(batch, humans, steps, seed, weight):
+    """The closed-form dJ/dplan against autograd of :meth:`PlanRefiner.objective`, masked, in float64."""
+    g = torch.Generator().manual_seed(seed)
+    learned = torch.rand(batch, steps, 2, generator=g, dtype=torch.float64) * 2
+    plan = learned + torch.randn(batch, steps, 2, generator=g, dtype=torch.float64) * 0.3
+    forecasts = torch.rand(batch, humans, steps, 2, generator=g, dtype=torch.float64) * 2
+    mask = torch.rand(batch, humans, steps, generator=g) > 0.3
+    refiner = PlanRefiner(weight=weight, radius_sum=R, epsilon=EPS)
+    plan.requires_grad_(True)
+    expected, = torch.autograd.grad(refiner.objective(plan, learned, forecasts, mask).sum(), plan)
+    got = refiner.gradient(plan.detach(), learned, forecasts, mask)
+    torch.testing.assert_close(got, expected, rtol=1e-9, atol=1e-9)
+    assert torch.equal(chomp_penalty_slope(torch.tensor([-0.3, 0.05, 0.25]), EPS), torch.tensor([-1.0, -0.75, 0.0]))
+
+
+def test_refiner_pushes_plans_out_of_the_forecasts_and_leaves_clear_ones_alone():
+    g = torch.Generator().manual_seed(1)
+    plan = torch.cumsum(torch.full((64, 8, 2), 0.2), dim=1)  # [B, T, 2] straight diagonal plans
+    forecasts = plan.unsqueeze(1) + torch.randn(64, 3, 1, 2, generator=g) * 0.9  # humans walking beside the plan
+    refiner = PlanRefiner(steps=10, step_size=0.05, weight=1.0, radius_sum=R, epsilon=EPS)
+    refined = refiner(plan, forecasts)
+    hits = collisions(plan, forecasts, radius_sum=R)
+    assert 20 < int(hits.sum()) < 64  # the sample has colliding and clear plans
+    before, after = (refiner.objective(p, plan, forecasts) for p in (plan, refined))
+    assert bool((after <= before + 1e-6).all()) and bool((after[hits] < before[hits]).all())
+    clearance = lambda p: ((p.unsqueeze(1) - forecasts).norm(dim=-1) - R).amin((-1, -2))  # noqa: E731
+    assert bool((clearance(refined)[hits] > clearance(plan)[hits]).all())
+    assert (refined - plan).norm(dim=-1).max() <= 3 * 0.5 + 1e-6  # at most weight / 2 per human per step
+    far = forecasts + 100.0
+    assert torch.equal(refiner(plan, far), plan)  # nobody within the margin: bit-identical
+    assert torch.equal(refiner(plan, forecasts, torch.zeros(64, 3, 8, dtype=torch.bool)), plan)  # all masked
+    assert torch.equal(PlanRefiner(steps=0)(plan, forecasts), plan)
+    with torch.inference_mode():
+        assert torch.equal(refiner(plan, forecasts), refined)  # no autograd inside
+    with pytest.raises(ValueError, match=r"forecasts must be \[\*B, H, T, 2\]"):
+        refiner(plan, forecasts[:, :, :4])
+    with pytest.raises(ValueError, match="step_size must be finite and > 0"):
+        PlanRefiner(step_size=0.0)

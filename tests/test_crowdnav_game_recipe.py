@@ -11,7 +11,7 @@ from gtfp.eval.__main__ import main
 from gtfp.eval.open_loop import FORECASTS, MODELS, PLANS
 
 BASELINES = ("cv_forecaster", "cv_planner", "goal_planner")
-CLOSED = ("expert", "nom_planner", "safe_planner")
+CLOSED = ("expert", "nom_planner", "safe_planner", "nom_planner_refined", "safe_planner_refined")
 
 
 def _mtimes(folder: Path) -> dict[str, int]:
@@ -51,8 +51,8 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert set(stress) == {"goal_change", "distracted", "randomized", "dense"}
     assert all(set(m) == set(CLOSED) and m["safe_planner"]["episodes"] == 4 for m in stress.values())
     assert set(saved["online"]) == {"safe_planner", "nom_planner"}
-    assert all(set(e["closed_loop"]) == {"standard", *stress} and set(e["val_rounds"]) == {"0", "1"}
-               for e in saved["online"].values())
+    assert all(set(e["closed_loop"]) == set(e["closed_loop_refined"]) == {"standard", *stress}
+               and set(e["val_rounds"]) == {"0", "1"} for e in saved["online"].values())
     assert set(saved["claims"]) == {"paper", "released"} and saved["claims"]["paper"]["o1_cost"]["basis"] == \
         "value (one seed)"
     assert all((out / p).stat().st_size > 5000 for p in saved["plots"])
@@ -103,6 +103,9 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert set(table) == {"nom", "safe", "safe_online"} and table["safe"]["goal_change"]["collision_rate"]["n"] == 2
     assert table["safe_online"]["goal_change"]["collision_rate"]["values"][0] == pytest.approx(
         saved["online"]["safe_planner"]["closed_loop"]["goal_change"]["collision_rate"])
+    refined = main(["--policy", "safe_online", "--run", str(out), "--seeds", "0", "--refine", "--scenario",
+                    "goal_change", "--episodes", "4"])
+    assert refined == saved["online"]["safe_planner"]["closed_loop_refined"]["goal_change"]
 
     # A changed trained setting is refused, naming the field; nothing is written.
     refused = run_recipe("crowdnav_game.py", *args, "game.cost_coeff=0.5", tmp=tmp_path)

@@ -98,6 +98,12 @@ def test_cli_rejects_bad_arguments(tmp_path):
         main(["--episodes", "501"])
 
 
+def test_cli_refine_needs_a_trained_planner(capsys):
+    with pytest.raises(SystemExit):
+        main(["--policy", "sarl", "--refine", "--episodes", "1"])
+    assert "--refine refines the planners of a --run" in capsys.readouterr().err
+
+
 def test_cli_names_a_garbage_checkpoint_and_a_json_directory(tmp_path, capsys):
     garbage = tmp_path / "sarl.pt"
     garbage.write_bytes(b"not a checkpoint")

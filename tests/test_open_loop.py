@@ -26,8 +26,10 @@ from gtfp.eval.open_loop import (
 )
 from gtfp.eval.plots import pick_contrast_case, plot_matrix, select_scenes
 from gtfp.eval.stats import mean_ci, summarize
+from gtfp.modules.constant_velocity import ConstantVelocityForecaster
 from gtfp.modules.forecaster import Forecaster
 from gtfp.modules.plan_policy import PlanningPolicy
+from gtfp.modules.plan_refiner import PlanRefiner
 from gtfp.modules.planner import Planner
 from gtfp.modules.robot_policies import LinearRobotPolicy
 from gtfp.objectives import chomp_cost, collisions
@@ -240,6 +242,24 @@ def test_planning_policy_with_a_straight_planner_is_crowdnavs_linear_policy():
     torch.testing.assert_close(rollout["next", "robot", "position"][running],
                                ref_rollout["next", "robot", "position"][running], atol=1e-5, rtol=0)
     assert rollout["robot", "plan"].shape[:2] == rollout.shape and rollout["humans", "forecast"].shape[-2:] == (8, 2)
+
+
+def test_a_refined_planning_policy_executes_the_refined_plan_and_collides_less():
+    """A straight-to-goal planner crosses the circle's centre into the humans (every case collides);
+    refining its plans against constant-velocity forecasts steers around some of them."""
+    cases = crowdnav_cases("circle_crossing", "test", 100)
+    _, planner = _straight_to_goal_modules()
+    refiner = PlanRefiner(steps=10, step_size=0.05, weight=1.0)
+    raw, refined = (evaluate_cases(PlanningPolicy(ConstantVelocityForecaster(horizon=8), planner, time_step=0.25,
+                                                  refiner=r), cases, transform=PositionHistory(window=8), record=True)
+                    for r in (None, refiner))
+    assert raw[0].collision_rate == 1.0 and refined[0].collision_rate < 0.9
+    running = torch.arange(refined[2].shape[1]) < refined[1]["steps"].unsqueeze(1)  # [E, T]
+    rollout = refined[2][running]  # every decision taken: the plan written is the refined one
+    straight = planner(rollout.clone())["robot", "plan"]
+    expected = refiner(straight, rollout["humans", "forecast"])
+    torch.testing.assert_close(rollout["robot", "plan"], expected)
+    assert not torch.equal(expected, straight)
 
 
 def test_planning_policy_clips_and_masks():

@@ -6,12 +6,15 @@ Examples::
     python -m gtfp.eval --policy sarl --json sarl_test.json
     python -m gtfp.eval --policy runs/sarl/sarl.pt --scenario square_crossing --render renders/
     python -m gtfp.eval --policy safe --run runs/crowdnav_game --scenario goal_change
+    python -m gtfp.eval --policy safe_online --run runs/crowdnav_5 --refine --suite stress
     python -m gtfp.eval --policy sarl orca nom safe --run runs/crowdnav_game --suite stress --json stress.json
 
 Policies: ``orca``, ``linear``, ``sarl`` (the committed expert), the path of a SARL checkpoint, and
 ``nom`` / ``safe``: the Nom-Planner (on the MLE-Forecaster) and the Safe-Planner (on the
 Adv-Forecaster) of a pipeline run folder (``--run``), every trained seed of it (or ``--seeds``);
-``nom_online`` / ``safe_online``: the same after its on-policy rounds (``online.rounds``).
+``nom_online`` / ``safe_online``: the same after its on-policy rounds (``online.rounds``); with
+``--refine`` these refine each plan against their forecasts by the run's ``eval.refine``
+(:class:`~gtfp.modules.plan_refiner.PlanRefiner`).
 Scenarios: CrowdNav's ``circle_crossing`` and ``square_crossing``, and the stress scenarios of
 :mod:`gtfp.envs.scenarios`; ``--suite stress`` runs all four stress scenarios. With one policy,
 one scenario and one seed the JSON is the metrics; otherwise it is ``results[policy][scenario]``,
@@ -89,7 +92,7 @@ def _policies(args, parser, config: CrowdNavConfig) -> dict[str, list[tuple[int 
         if not seeds:
             parser.error(f"--run {args.run}: no seed with a trained game (seed_<n>/game/best.pt)")
         try:
-            runs = [trained_policy(args.run, name, seed) for seed in seeds]
+            runs = [trained_policy(args.run, name, seed, refine=args.refine) for seed in seeds]
         except (FileNotFoundError, ValueError, RuntimeError) as err:
             parser.error(f"--policy {name}: {err}")
         out[name] = [(seed, policy, cfg.model.history) for seed, (policy, cfg) in zip(seeds, runs)]
@@ -103,6 +106,8 @@ def main(argv: list[str] | None = None) -> dict:
                         help=f"one or more of {BUILTIN + TRAINED} or SARL checkpoint paths")
     parser.add_argument("--run", type=Path, default=None, help="the pipeline run folder of --policy nom, safe, ...")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="the --run seeds (default: all trained)")
+    parser.add_argument("--refine", action="store_true",
+                        help="the --run planners refine each plan against their forecasts (the run's eval.refine)")
     scenarios = parser.add_mutually_exclusive_group()
     scenarios.add_argument("--scenario", default="circle_crossing", choices=[*SCENARIOS, *STRESS_SCENARIOS])
     scenarios.add_argument("--suite", choices=sorted(SUITES), default=None, help="every scenario of a suite")
@@ -117,6 +122,8 @@ def main(argv: list[str] | None = None) -> dict:
     size = PHASES[args.cases][1]
     if args.episodes is not None and not 1 <= args.episodes <= size:
         parser.error(f"--episodes must be in [1, {size}] for --cases {args.cases}, got {args.episodes}")
+    if args.refine and not set(args.policy) & set(TRAINED):
+        parser.error(f"--refine refines the planners of a --run ({', '.join(TRAINED)}); none was given")
     if args.render_count < 1:
         parser.error(f"--render-count must be >= 1, got {args.render_count}")
     if args.json is not None and args.json.is_dir():
@@ -137,7 +144,7 @@ def main(argv: list[str] | None = None) -> dict:
                     policy, scenario, phase=args.cases, episodes=args.episodes, config=base,
                     transform=PositionHistory(window=history) if history is not None else None,
                     record=args.render is not None)
-                tag = "" if seed is None else f", seed {seed}"
+                tag = ("" if seed is None else f", seed {seed}") + (", refined" if args.refine and seed is not None else "")
                 print(f"policy {name}{tag}, {scenario}, {metrics.episodes} {args.cases} cases, robot {visibility}")
                 print(metrics.summary(args.cases.upper()))
                 per_seed.append(metrics.to_json())

@@ -2,6 +2,7 @@
 from gtfp.modules.constant_velocity import ConstantVelocityForecaster, constant_velocity_forecast
 from gtfp.modules.forecaster import Forecaster, ForecasterConfig
 from gtfp.modules.plan_policy import PlanningPolicy
+from gtfp.modules.plan_refiner import PlanRefiner
 from gtfp.modules.planner import Planner, PlannerConfig
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 from gtfp.modules.sarl import SARLPolicy, SARLValueNet, holonomic_action_space
@@ -17,6 +18,7 @@ __all__ = [
     "Planner",
     "PlannerConfig",
     "PlanningPolicy",
+    "PlanRefiner",
     "SARLPolicy",
     "SARLValueNet",
     "holonomic_action_space",

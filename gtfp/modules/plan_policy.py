@@ -8,6 +8,8 @@ repeats the first position and only the steps since the reset are observed.
 """
 from __future__ import annotations
 
+from typing import Callable
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -34,6 +36,9 @@ class PlanningPolicy(TensorDictModuleBase):
 
     Keyword Args:
         time_step: seconds per env step (CrowdNav: 0.25); turns the first plan step into a velocity.
+        refiner: optional ``refiner(plan [*B, Tf, 2], forecast [*B, H, Tf, 2]) -> plan``, applied to every
+            plan before its first step is taken (e.g. :class:`~gtfp.modules.plan_refiner.PlanRefiner`);
+            the refined plan is the one written and executed.
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -55,6 +60,7 @@ class PlanningPolicy(TensorDictModuleBase):
         planner: TensorDictModuleBase,
         *,
         time_step: float = 0.25,
+        refiner: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
         robot_history_key: NestedKey = ROBOT_HISTORY,
         goal_key: NestedKey = ROBOT_GOAL,
         v_pref_key: NestedKey = ("robot", "v_pref"),
@@ -71,7 +77,11 @@ class PlanningPolicy(TensorDictModuleBase):
                 raise TypeError(f"PlanningPolicy: {name} must be a TensorDictModule(Base), got {type(module).__name__}")
         if not time_step > 0:
             raise ValueError(f"PlanningPolicy: time_step must be > 0, got {time_step!r}")
+        if refiner is not None and not callable(refiner):
+            raise TypeError(f"PlanningPolicy: refiner must be callable(plan, forecast), got {type(refiner).__name__}")
         self.forecaster, self.planner, self.time_step = forecaster, planner, float(time_step)
+        self.refiner = refiner
+        self.forecast_key = forecast_key
         self.robot_history_key, self.v_pref_key, self.history_key = robot_history_key, v_pref_key, history_key
         self.mask_key, self.episode_step_key = mask_key, episode_step_key
         self.plan_key, self.action_key = plan_key, action_key
@@ -86,6 +96,9 @@ class PlanningPolicy(TensorDictModuleBase):
         tensordict.set(self.mask_key, observed.unsqueeze(-2).expand(history.shape[:-1]))
         with torch.no_grad():
             tensordict = self.planner(self.forecaster(tensordict))
+            if self.refiner is not None:
+                tensordict.set(self.plan_key, self.refiner(tensordict.get(self.plan_key),
+                                                           tensordict.get(self.forecast_key)))
         first = tensordict.get(self.plan_key)[..., 0, :]
         velocity = (first - tensordict.get(self.robot_history_key)[..., -1, :]) / self.time_step
         v_pref = tensordict.get(self.v_pref_key).to(velocity.dtype)

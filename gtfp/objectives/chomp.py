@@ -12,7 +12,7 @@ import math
 
 import torch
 
-from gtfp.geometry import step_collisions
+from gtfp.geometry import chomp_penalty, step_collisions
 
 __all__ = ["chomp_penalty", "chomp_cost", "collisions"]
 
@@ -53,22 +53,6 @@ def _safe_norm(x: torch.Tensor) -> torch.Tensor:
     sq = x.pow(2).sum(-1)
     positive = sq > 0
     return torch.where(positive, torch.where(positive, sq, 1.0).sqrt(), 0.0)
-
-
-def chomp_penalty(d: torch.Tensor, epsilon: float = 0.2) -> torch.Tensor:
-    """CHOMP penalty of a clearance ``d`` (any shape): linear inside, quadratic within ``epsilon``.
-
-    ``c(d) = -d + eps/2`` for ``d < 0``, ``(d - eps)^2 / (2 eps)`` for ``0 <= d < eps``, else 0.
-    It is C^1 at both knots, so gradients stay smooth as a plan enters the margin.
-
-    >>> chomp_penalty(torch.tensor([-0.1, 0.0, 0.1, 0.3]), epsilon=0.2)
-    tensor([0.2000, 0.1000, 0.0250, 0.0000])
-    """
-    if not (math.isfinite(epsilon) and epsilon > 0):
-        raise ValueError(f"epsilon must be finite and > 0, got {epsilon}")
-    inside = -d + 0.5 * epsilon
-    margin = (d - epsilon).pow(2) / (2.0 * epsilon)
-    return torch.where(d < 0, inside, torch.where(d < epsilon, margin, torch.zeros_like(d)))
 
 
 def chomp_cost(

@@ -18,6 +18,7 @@ import torch
 from gtfp.config import check_field, check_number
 from gtfp.envs.crowd_nav import CrowdNavConfig
 from gtfp.loggers import LoggerSection
+from gtfp.modules.plan_refiner import PlanRefiner
 from gtfp.modules.trajectron import TrajectronConfig
 from gtfp.objectives.errors import FORECAST_LOSSES
 from gtfp.trainers import reduce_on_plateau
@@ -224,14 +225,36 @@ class CrowdNavModelSection:
 
 
 @dataclasses.dataclass
+class RefineSection:
+    """The test-time plan refinement (:class:`~gtfp.modules.plan_refiner.PlanRefiner`) of the refined
+    closed-loop policies, reported next to the raw planners."""
+
+    steps: int
+    step_size: float
+    weight: float
+
+    def __post_init__(self):
+        check_field("steps", self.steps >= 0, ">= 0 (0: no refined policies)", self.steps)
+        check_number("step_size", self.step_size, low=0, low_open=True)
+        check_number("weight", self.weight, low=0)
+
+    def refiner(self, cost: CostSection) -> PlanRefiner | None:
+        """The refiner, on the run's CHOMP radius and margin; None when ``steps`` is 0."""
+        if not self.steps:
+            return None
+        return PlanRefiner(self.steps, self.step_size, self.weight, radius_sum=cost.radius_sum, epsilon=cost.epsilon)
+
+
+@dataclasses.dataclass
 class CrowdNavEvalSection:
-    """Test: the open-loop matrix's chunk size, the closed-loop cases and the pictures."""
+    """Test: the open-loop matrix's chunk size, the closed-loop cases, the refined policies and the pictures."""
 
     closed_loop_episodes: int
     stress_episodes: int
     batch_size: int
     scenes: int
     gif: bool
+    refine: RefineSection
 
     def __post_init__(self):
         check_field("closed_loop_episodes", 1 <= self.closed_loop_episodes <= 500, "in [1, 500]",

@@ -8,7 +8,8 @@ each taking the typed sections of :class:`~gtfp.pipeline.config.CrowdNavGameConf
 2. :func:`make_forecaster` / :func:`make_planner`: the networks the training stages build;
 3. :func:`case_sets`, :func:`expert_closed_loop` and :func:`evaluate_game`: the plan x forecast
    matrix on the test windows, and the planners driving the robot on CrowdNav's fixed test cases
-   and on the stress suite's, next to the expert;
+   and on the stress suite's, next to the expert (and, by :func:`planning_policies`, the same
+   planners refining each plan against their forecasts);
 4. :func:`scene_figures` and :func:`closed_loop_gifs`: the paper's Fig. 4-6 and one animated test case.
 """
 from __future__ import annotations
@@ -16,7 +17,7 @@ from __future__ import annotations
 import hashlib
 import time
 from pathlib import Path
-from typing import Mapping
+from typing import Any, Mapping
 
 import torch
 from tensordict import TensorDictBase
@@ -50,6 +51,7 @@ __all__ = [
     "demonstrations",
     "evaluate_game",
     "expert_closed_loop",
+    "planning_policies",
     "make_expert",
     "make_forecaster",
     "make_planner",
@@ -163,15 +165,15 @@ def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConf
 
     Returns ``(result, per_window, closed, events, policies)``: :class:`OpenLoopResult`, the
     per-window TensorDict of :func:`evaluate_open_loop`, ``closed[set][planner]`` metrics,
-    ``events[set][planner] [E]`` and the two closed-loop policies (for the GIFs).
+    ``events[set][planner] [E]`` and the closed-loop policies of :func:`planning_policies` (for the GIFs).
     """
     env = sets["standard"][0]
     result, per_window = evaluate_open_loop(
         windows, mle_forecaster=mle, adv_forecaster=adv, nom_planner=nom, safe_planner=safe,
         radius_sum=cost.radius_sum, epsilon=cost.epsilon, goal_step=env.robot_v_pref * env.time_step,
         batch_size=eval_section.batch_size)
-    policies = {"nom_planner": PlanningPolicy(mle, nom, time_step=env.time_step),
-                "safe_planner": PlanningPolicy(adv, safe, time_step=env.time_step)}
+    policies = planning_policies({"nom_planner": (mle, nom), "safe_planner": (adv, safe)}, env,
+                                 eval_section.refine.refiner(cost))
     closed: dict[str, dict] = {name: {} for name in sets}
     events: dict[str, dict] = {name: {} for name in sets}
     for name, (config, cases) in sets.items():
@@ -193,16 +195,27 @@ def scene_figures(windows: TensorDictBase, per_window: TensorDictBase, result: O
             for kind in SCENE_KINDS]
 
 
+def planning_policies(pairs: Mapping[str, tuple[Any, Any]], env: CrowdNavConfig, refiner=None) -> dict:
+    """``{planner: PlanningPolicy}`` of each ``planner: (forecaster, planner)`` pair and, with a ``refiner``
+    (:meth:`RefineSection.refiner`), the same pairs refining their plans, as ``<planner>_refined``."""
+    policies = {name: PlanningPolicy(f, p, time_step=env.time_step) for name, (f, p) in pairs.items()}
+    if refiner is not None:
+        policies.update({f"{name}_refined": PlanningPolicy(f, p, time_step=env.time_step, refiner=refiner)
+                         for name, (f, p) in pairs.items()})
+    return policies
+
+
 def closed_loop_gifs(policies: dict, events: dict, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
                      model: CrowdNavModelSection, plots: Path) -> list[Path]:
     """Per case set, one test case where Nom collides and Safe succeeds (when there is one), animated for
-    both planners with their forecasts and plans: ``closed_loop_<set>_<planner>.gif`` (no set in the name
-    for the standard cases)."""
+    both raw planners with their forecasts and plans: ``closed_loop_<set>_<planner>.gif`` (no set in the
+    name for the standard cases)."""
     forecast_names = {"nom_planner": "mle", "safe_planner": "adv"}
     written = []
     for set_name, (config, cases) in sets.items():
         k = pick_contrast_case(events[set_name]["nom_planner"], events[set_name]["safe_planner"])
-        for name, policy in policies.items():
+        for name in forecast_names:
+            policy = policies[name]
             _, _, rollout = evaluate_cases(policy, cases[k:k + 1], config=config, record=True,
                                            transform=PositionHistory(window=model.history))
             plan_name = name.removesuffix("_planner")
@@ -215,11 +228,13 @@ def closed_loop_gifs(policies: dict, events: dict, sets: Mapping[str, tuple[Crow
     return written
 
 
-def trained_policy(out: str | Path, which: str, seed: int) -> tuple[PlanningPolicy, CrowdNavGameConfig]:
+def trained_policy(out: str | Path, which: str, seed: int, *,
+                   refine: bool = False) -> tuple[PlanningPolicy, CrowdNavGameConfig]:
     """The closed-loop policy of a finished pipeline run: ``"nom"`` (the Nom-Planner on the MLE-Forecaster)
     or ``"safe"`` (the Safe-Planner on the Adv-Forecaster) of ``seed``, from ``out/seed_<seed>``'s selected
     checkpoints (verified), and the run's config (``out/config.yaml``). ``"nom_online"`` / ``"safe_online"``
-    are the same after the on-policy rounds (``online.rounds``), at the round selected on val."""
+    are the same after the on-policy rounds (``online.rounds``), at the round selected on val. With
+    ``refine``, the policy refines its plans by the run's ``eval.refine``."""
     out = Path(out)
     if which not in TRAINED_POLICIES:
         raise ValueError(f"trained_policy: which must be one of {TRAINED_POLICIES}, got {which!r}")
@@ -232,6 +247,9 @@ def trained_policy(out: str | Path, which: str, seed: int) -> tuple[PlanningPoli
     missing = [s for s in stages if not (seed_dir / s / "best.pt").is_file()]
     if missing:
         raise FileNotFoundError(f"{seed_dir} has no trained {', '.join(missing)} (no best.pt); run the pipeline first")
+    refiner = cfg.eval.refine.refiner(cfg.cost) if refine else None
+    if refine and refiner is None:
+        raise ValueError(f"{out / 'config.yaml'}: eval.refine.steps is 0, so its planners have no refinement")
     forecaster, planner = make_forecaster(cfg.model), make_planner(cfg.model)
     if base == "nom":
         MLEForecasterLoss(forecaster, loss=cfg.mle.loss).load_state_dict(
@@ -247,7 +265,7 @@ def trained_policy(out: str | Path, which: str, seed: int) -> tuple[PlanningPoli
     if which.endswith("_online"):
         kind = f"{base}_planner"
         load_selected(kind, forecaster, planner, seed_dir / f"online_{kind}", cfg.online.rounds)
-    return PlanningPolicy(forecaster.eval(), planner.eval(), time_step=cfg.env.time_step), cfg
+    return PlanningPolicy(forecaster.eval(), planner.eval(), time_step=cfg.env.time_step, refiner=refiner), cfg
 
 
 def trained_seeds(out: str | Path) -> list[int]:

@@ -205,8 +205,9 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
     if "online" in report:
         lines += ["## The game on-policy, and its control (the Nom-Planner with the same aggregation)", ""]
         sets = list(next(iter(report["online"].values()))["closed_loop"])
-        rows = [[kind, fmt(entry["selected_round"]), *(fmt(entry["closed_loop"][s]["collision_rate"]) for s in sets)]
-                for kind, entry in report["online"].items()]
+        rows = [[kind + key.removeprefix("closed_loop"), fmt(entry["selected_round"]),
+                 *(fmt(entry[key][s]["collision_rate"]) for s in sets)]
+                for kind, entry in report["online"].items() for key in entry if key.startswith("closed_loop")]
         lines += ["Closed-loop collision rate on the test cases of each set, at the round selected on val:", ""]
         lines += _table(["policy", "selected round", *sets], rows)
     lines += claims_markdown(report["claims"])
