@@ -13,7 +13,7 @@ import math
 
 import torch
 
-__all__ = ["RADIUS_SUM", "chomp_penalty", "chomp_penalty_slope", "step_collisions"]
+__all__ = ["RADIUS_SUM", "check_plan_and_forecasts", "chomp_penalty", "chomp_penalty_slope", "step_collisions"]
 
 RADIUS_SUM = 0.6
 """Centre distance below which a robot step collides with a human (robot 0.3 + human 0.3, as the paper)."""
@@ -38,6 +38,26 @@ def step_collisions(plan: torch.Tensor, humans: torch.Tensor, mask: torch.Tensor
     """
     hit = (plan.unsqueeze(-3) - humans).pow(2).sum(-1) < radius_sum**2
     return hit if mask is None else hit & mask
+
+
+def check_plan_and_forecasts(plan: torch.Tensor, forecasts: torch.Tensor, mask: torch.Tensor | None = None) -> None:
+    """Shapes: ``plan [*B, T, 2]``, ``forecasts [*B, H, T, 2]`` with the same ``*B`` (no broadcasting:
+    forecasts missing their human axis would otherwise broadcast against the plan's batch), ``mask
+    [*B, H, T]`` bool. Raises ``ValueError`` naming the shapes."""
+    if plan.ndim < 2 or plan.shape[-1] != 2:
+        raise ValueError(f"plan must be [*B, T, 2], got shape {list(plan.shape)}")
+    if forecasts.ndim != plan.ndim + 1 or forecasts.shape[-1] != 2 or forecasts.shape[:-3] != plan.shape[:-2]:
+        raise ValueError(
+            f"forecasts must be [*B, H, T, 2] with the plan's *B = {list(plan.shape[:-2])}, got shape "
+            f"{list(forecasts.shape)} for a plan of shape {list(plan.shape)}"
+        )
+    if forecasts.shape[-2] != plan.shape[-2]:
+        raise ValueError(f"forecasts must be [*B, H, T, 2] with the plan's T: plan has T={plan.shape[-2]} steps "
+                         f"but forecasts have T={forecasts.shape[-2]}")
+    if mask is not None and (mask.shape != forecasts.shape[:-1] or mask.dtype != torch.bool):
+        raise ValueError(
+            f"mask must be bool [*B, H, T] = {list(forecasts.shape[:-1])}, got {mask.dtype} {list(mask.shape)}"
+        )
 
 
 def _check_epsilon(epsilon: float) -> None:

@@ -14,7 +14,7 @@ import math
 import torch
 from torch import nn
 
-from gtfp.geometry import RADIUS_SUM, chomp_penalty, chomp_penalty_slope
+from gtfp.geometry import RADIUS_SUM, check_plan_and_forecasts, chomp_penalty, chomp_penalty_slope
 
 __all__ = ["PlanRefiner"]
 
@@ -67,17 +67,6 @@ class PlanRefiner(nn.Module):
         return (f"steps={self.steps}, step_size={self.step_size}, weight={self.weight}, "
                 f"radius_sum={self.radius_sum}, epsilon={self.epsilon}")
 
-    @staticmethod
-    def _check(plan: torch.Tensor, forecasts: torch.Tensor, mask: torch.Tensor | None) -> None:
-        if plan.ndim < 2 or plan.shape[-1] != 2:
-            raise ValueError(f"PlanRefiner: plan must be [*B, T, 2], got shape {list(plan.shape)}")
-        if forecasts.shape[:-3] != plan.shape[:-2] or forecasts.shape[-2:] != plan.shape[-2:] or forecasts.ndim != plan.ndim + 1:
-            raise ValueError(f"PlanRefiner: forecasts must be [*B, H, T, 2] = [{', '.join(map(str, plan.shape[:-2]))}, "
-                             f"H, {plan.shape[-2]}, 2] for a plan of shape {list(plan.shape)}, got {list(forecasts.shape)}")
-        if mask is not None and (mask.shape != forecasts.shape[:-1] or mask.dtype != torch.bool):
-            raise ValueError(f"PlanRefiner: mask must be bool {list(forecasts.shape[:-1])}, got {mask.dtype} "
-                             f"{list(mask.shape)}")
-
     def objective(self, plan: torch.Tensor, learned: torch.Tensor, forecasts: torch.Tensor,
                   mask: torch.Tensor | None = None) -> torch.Tensor:
         """``J(plan)`` ``[*B]`` around the ``learned`` plan (what :meth:`forward` descends)."""
@@ -101,7 +90,7 @@ class PlanRefiner(nn.Module):
     def forward(self, plan: torch.Tensor, forecasts: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """The refined plan ``[*B, T, 2]`` from the learned ``plan`` ``[*B, T, 2]`` and ``forecasts``
         ``[*B, H, T, 2]`` (``mask [*B, H, T]``: False steps push nothing)."""
-        self._check(plan, forecasts, mask)
+        check_plan_and_forecasts(plan, forecasts, mask)
         learned, refined = plan.detach(), plan.detach()
         for _ in range(self.steps):
             refined = refined - self.step_size * self.gradient(refined, learned, forecasts, mask)

@@ -12,28 +12,14 @@ import math
 
 import torch
 
-from gtfp.geometry import chomp_penalty, step_collisions
+from gtfp.geometry import check_plan_and_forecasts, chomp_penalty, step_collisions
 
 __all__ = ["chomp_penalty", "chomp_cost", "collisions"]
 
 
 def _check(plan: torch.Tensor, forecasts: torch.Tensor, mask: torch.Tensor | None) -> None:
-    """Shapes: ``plan [*B, T, 2]``, ``forecasts [*B, H, T, 2]`` with the same ``*B`` (no broadcasting:
-    forecasts missing their human axis would otherwise broadcast against the plan's batch), ``mask
-    [*B, H, T]`` bool; then finiteness of every value the mask keeps."""
-    if plan.ndim < 2 or plan.shape[-1] != 2:
-        raise ValueError(f"plan must be [*B, T, 2], got shape {list(plan.shape)}")
-    if forecasts.ndim != plan.ndim + 1 or forecasts.shape[-1] != 2 or forecasts.shape[:-3] != plan.shape[:-2]:
-        raise ValueError(
-            f"forecasts must be [*B, H, T, 2] with the plan's *B = {list(plan.shape[:-2])}, got shape "
-            f"{list(forecasts.shape)} for a plan of shape {list(plan.shape)}"
-        )
-    if forecasts.shape[-2] != plan.shape[-2]:
-        raise ValueError(f"plan has T={plan.shape[-2]} steps but forecasts have T={forecasts.shape[-2]}")
-    if mask is not None and (mask.shape != forecasts.shape[:-1] or mask.dtype != torch.bool):
-        raise ValueError(
-            f"mask must be bool [*B, H, T] = {list(forecasts.shape[:-1])}, got {mask.dtype} {list(mask.shape)}"
-        )
+    """The shapes (:func:`gtfp.geometry.check_plan_and_forecasts`), then finiteness of every value the mask keeps."""
+    check_plan_and_forecasts(plan, forecasts, mask)
     if not bool(torch.isfinite(plan).all()):
         raise ValueError("plan has non-finite values")
     finite = torch.isfinite(forecasts).all(-1)
