@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from conftest import ROOT, run_recipe
+from gtfp.atomic import DamagedArtifact, load_json
 from gtfp.config import load_config
 from gtfp.data.demonstrations import DemoConfig, collect_episodes, make_windows
 from gtfp.envs import CrowdNavEnv
@@ -65,6 +66,15 @@ def _worker_of(task: str, root: int) -> int:
     raise AssertionError(f"no Ray worker runs {task!r}")
 
 
+def _sealed_epochs(history: Path) -> int:
+    """Epochs in ``history.json`` once it is whole with its checksum record (0 before). The record is
+    written just after the file; a kill in between would look like damage and retrain the stage."""
+    try:
+        return len(load_json(history))
+    except (DamagedArtifact, FileNotFoundError, json.JSONDecodeError):
+        return 0
+
+
 @pytest.mark.slow
 @pytest.mark.ray
 @needs_ray
@@ -80,7 +90,7 @@ def test_sweep_on_ray_gathers_the_sequential_results_through_a_killed_worker(tmp
         # Once seed 1's Nom-Planner has an epoch on disk, its worker dies as a lost node's would.
         stage, history = out / "seed_1" / "nom_planner", out / "seed_1" / "nom_planner" / "history.json"
         deadline = time.monotonic() + 600
-        while not (history.is_file() and len(json.loads(history.read_text())) >= 2):
+        while _sealed_epochs(history) < 2:
             assert swept.poll() is None and time.monotonic() < deadline, "the sweep ended before the kill"
             time.sleep(0.05)
         os.kill(_worker_of("gtfp seed 1", swept.pid), signal.SIGKILL)
