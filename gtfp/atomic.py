@@ -6,8 +6,10 @@ file: the previous version stays readable until the new one is complete. Checkpo
 reports, figures and animations all go through :func:`atomic_path`.
 
 Every artifact written with :func:`write_atomic` (and the ``save_*`` helpers) also gets a
-checksum record, a hidden sibling ``.<name>.sha256`` holding its size and SHA-256, written once
-the file is complete; a directory of files written by another library (a TensorDict memmap) is
+checksum record, a hidden sibling ``.<name>.sha256`` (:func:`record_path`) holding its size and
+SHA-256. File and record change as a pair: the record first names both the new content and the
+previous one, then the file is replaced, then the record drops the previous one, so a kill at any
+instant leaves a file that verifies, the old version or the new; a directory of files written by another library (a TensorDict memmap) is
 sealed with :func:`seal_directory`. The ``load_*`` helpers and :func:`verify` refuse a file that is
 missing, truncated, altered or without its record with :class:`DamagedArtifact`, which names the
 path and what to delete; callers that can rebuild the artifact catch it and recompute, so a
@@ -30,6 +32,7 @@ __all__ = [
     "atomic_path",
     "load_json",
     "load_torch",
+    "record_path",
     "save_atomic",
     "save_json_atomic",
     "save_text_atomic",
@@ -90,8 +93,18 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-def _record_path(path: Path) -> Path:
+def record_path(path: str | os.PathLike) -> Path:
+    """The checksum record of the artifact at ``path``: its hidden sibling ``.<name>.sha256``."""
+    path = Path(path)
     return path.with_name(f".{path.name}.sha256")
+
+
+def _read_record(path: Path) -> dict[str, Any] | None:
+    try:
+        record = json.loads(record_path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
 
 
 def _fingerprint(path: Path) -> dict[str, Any]:
@@ -103,35 +116,59 @@ def _fingerprint(path: Path) -> dict[str, Any]:
 
 
 def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> Path:
-    """Call ``write(stream)`` on a binary stream whose bytes replace ``path`` atomically, then record
-    the file's size and checksum next to it (:func:`verify` reads them)."""
+    """Call ``write(stream)`` on a binary stream whose bytes replace ``path`` atomically, with the
+    file's size and checksum recorded next to it (:func:`verify` reads them).
+
+    The record names the new content before the file is replaced, and keeps the previous content's
+    fingerprint until it is, so no instant leaves a whole file that its record disowns.
+
+    Examples:
+        >>> import tempfile
+        >>> target = Path(tempfile.mkdtemp()) / "history.json"
+        >>> _ = write_atomic(target, lambda f: f.write(b"[1]"))
+        >>> _ = write_atomic(target, lambda f: f.write(b"[1, 2]"))
+        >>> verify(target).read_text(), sorted(p.name for p in target.parent.iterdir())
+        ('[1, 2]', ['.history.json.sha256', 'history.json'])
+    """
     path = Path(path)
+    try:
+        previous = _fingerprint(verify(path))  # what is there now, if whole (a write cut off earlier included)
+    except DamagedArtifact:
+        previous = None
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             write(f)
         record = _fingerprint(tmp)
-    with atomic_path(_record_path(path)) as tmp:
-        tmp.write_text(json.dumps(record))
+        _write_record(path, record if previous is None else {**record, "previous": previous})
+    if previous is not None:
+        _write_record(path, record)
     return path
 
 
+def _write_record(path: Path, record: dict[str, Any]) -> None:
+    with atomic_path(record_path(path)) as tmp:
+        tmp.write_text(json.dumps(record))
+
+
 def verify(path: str | os.PathLike, remedy: str | None = None) -> Path:
-    """``path`` if it is whole: present, with its checksum record, of the recorded size and checksum.
+    """``path`` if it is whole: present, with its checksum record, of the recorded size and checksum
+    (or, when a write was cut off before the file was replaced, of the previous ones it recorded).
 
     Raises :class:`DamagedArtifact` otherwise (``remedy`` replaces the default advice to delete it).
     """
     path = Path(path)
     if not path.is_file():
         raise DamagedArtifact(path, "the file is missing", remedy)
-    record_path = _record_path(path)
-    try:
-        record = json.loads(record_path.read_text())
-    except (OSError, ValueError):
-        raise DamagedArtifact(path, f"its checksum record {record_path.name} is missing or unreadable "
-                                    "(the write never completed)", remedy) from None
-    if path.stat().st_size != record.get("size"):
-        raise DamagedArtifact(path, f"{path.stat().st_size} bytes, {record.get('size')} were written", remedy)
-    if _fingerprint(path)["sha256"] != record.get("sha256"):
+    record = _read_record(path)
+    if record is None:
+        raise DamagedArtifact(path, f"its checksum record {record_path(path).name} is missing or unreadable "
+                                    "(the write never completed)", remedy)
+    accepted = [record, *([record["previous"]] if isinstance(record.get("previous"), dict) else [])]
+    size = path.stat().st_size
+    if size not in [r.get("size") for r in accepted]:
+        raise DamagedArtifact(path, f"{size} bytes, {record.get('size')} were written", remedy)
+    sha = _fingerprint(path)["sha256"]
+    if not any(r.get("size") == size and r.get("sha256") == sha for r in accepted):
         raise DamagedArtifact(path, "its content differs from what was written (checksum mismatch)", remedy)
     return path
 

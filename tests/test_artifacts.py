@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -46,6 +47,42 @@ def test_a_file_without_its_checksum_record_was_never_completed(tmp_path):
     path.write_text("[]")
     with pytest.raises(DamagedArtifact, match="checksum record"):
         verify(path)
+
+
+class Killed(BaseException):
+    """A kill -9 between two steps of a write: nothing after it runs."""
+
+
+@pytest.mark.parametrize("kill_at", range(4))
+@pytest.mark.parametrize("first", [True, False])
+def test_a_write_killed_at_any_step_leaves_the_old_or_the_new_file_verified(tmp_path, monkeypatch, kill_at, first):
+    path = tmp_path / "history.json"
+    if not first:
+        save_json_atomic([1], path)
+    replaces, real_replace = [], os.replace
+
+    def replace(src, dst):
+        if len(replaces) == kill_at:
+            raise Killed
+        replaces.append(dst)
+        real_replace(src, dst)
+
+    monkeypatch.setattr(os, "replace", replace)
+    for _ in range(2):  # killed, and killed again at the same step when it resumes
+        replaces.clear()
+        try:
+            save_json_atomic([1, 2], path)
+            killed = False
+        except Killed:
+            killed = True
+    monkeypatch.undo()
+    if first and not path.exists():  # killed before the first version was in place: nothing to resume from
+        with pytest.raises(DamagedArtifact, match="missing"):
+            verify(path)
+    else:
+        assert load_json(path) == [1, 2] if not killed or path in replaces else load_json(path) in ([1], [1, 2])
+    save_json_atomic([1, 2, 3], path)  # the resumed run writes on
+    assert load_json(path) == [1, 2, 3]
 
 
 @pytest.mark.parametrize("damage", DAMAGE)

@@ -22,7 +22,7 @@ from typing import Any, Mapping
 import torch
 from tensordict import TensorDictBase
 
-from gtfp.atomic import DamagedArtifact, load_json, save_json_atomic
+from gtfp.atomic import DamagedArtifact, load_json, record_path, save_json_atomic
 from gtfp.config import digest, load_config
 from gtfp.data.demonstrations import DemoConfig, load_demonstrations, make_windows, split_episodes
 from gtfp.envs import CrowdNavConfig, crowdnav_cases, render_episode
@@ -143,7 +143,7 @@ def expert_closed_loop(path: str | Path, expert, expert_id: str,
     path = Path(path)
     key = digest({"expert": expert_id, "sets": {name: {"cases": cases.get("seed").tolist(), "env": config.__dict__}
                                                 for name, (config, cases) in sets.items()}})
-    if path.exists() or path.with_name(f".{path.name}.sha256").exists():
+    if path.exists() or record_path(path).exists():
         try:
             saved = load_json(path)
             if saved.get("key") == key:

@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from gtfp.atomic import DamagedArtifact, load_json, save_json_atomic
+from gtfp.atomic import DamagedArtifact, load_json, record_path, save_json_atomic
 from gtfp.config import check_run_folder, digest, trained_settings
 
 __all__ = ["load_results", "open_run_folder", "relative_to", "results_key", "save_results"]
@@ -36,7 +36,7 @@ def load_results(path: str | os.PathLike, key: str) -> dict | None:
     """The results saved at ``path`` under ``key``; None when there are none, they belong to another
     key, or they are damaged (then they are recomputed, and a message names the file)."""
     path = Path(path)
-    if not (path.exists() or path.with_name(f".{path.name}.sha256").exists()):
+    if not (path.exists() or record_path(path).exists()):
         return None
     try:
         saved = load_json(path)

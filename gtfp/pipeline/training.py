@@ -25,7 +25,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from gtfp.atomic import DamagedArtifact, load_json
+from gtfp.atomic import DamagedArtifact, load_json, record_path
 from gtfp.eval.open_loop import game_validation
 from gtfp.loggers import LoggerSection, close_logger, make_logger
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
@@ -83,7 +83,7 @@ def _rebuilt(run_dir: Path, stage: str, train: Callable[[], T]) -> T:
     except DamagedArtifact as err:
         print(f"{stage}: {err.path} is damaged ({err.why}); retraining the stage from scratch", flush=True)
         for name in STAGE_FILES:
-            for path in (run_dir / name, run_dir / f".{name}.sha256"):
+            for path in (run_dir / name, record_path(run_dir / name)):
                 path.unlink(missing_ok=True)
         return train()
 
