@@ -192,18 +192,20 @@ def test_gradient_is_finite_at_coincident_points():
 
 @settings(max_examples=60, deadline=None)
 @given(batch=st.integers(1, 3), humans=st.integers(0, 3), steps=st.integers(1, 4), seed=st.integers(0, 2**16),
-       weight=st.floats(0.0, 3.0))
-def test_refiner_gradient_is_the_autograd_gradient_of_its_objective(batch, humans, steps, seed, weight):
-    """The closed-form dJ/dplan against autograd of :meth:`PlanRefiner.objective`, masked, in float64."""
+       weight=st.floats(0.0, 3.0), observed=st.booleans())
+def test_refiner_gradient_is_the_autograd_gradient_of_its_objective(batch, humans, steps, seed, weight, observed):
+    """The closed-form dJ/dplan against autograd of :meth:`PlanRefiner.objective`, masked, in float64,
+    with the nominal contact distance or observed per-human radii."""
     g = torch.Generator().manual_seed(seed)
     learned = torch.rand(batch, steps, 2, generator=g, dtype=torch.float64) * 2
     plan = learned + torch.randn(batch, steps, 2, generator=g, dtype=torch.float64) * 0.3
     forecasts = torch.rand(batch, humans, steps, 2, generator=g, dtype=torch.float64) * 2
     mask = torch.rand(batch, humans, steps, generator=g) > 0.3
+    radii = 0.5 + torch.rand(batch, humans, generator=g, dtype=torch.float64) * 0.3 if observed else None
     refiner = PlanRefiner(weight=weight, radius_sum=R, epsilon=EPS)
     plan.requires_grad_(True)
-    expected, = torch.autograd.grad(refiner.objective(plan, learned, forecasts, mask).sum(), plan)
-    got = refiner.gradient(plan.detach(), learned, forecasts, mask)
+    expected, = torch.autograd.grad(refiner.objective(plan, learned, forecasts, mask, radii).sum(), plan)
+    got = refiner.gradient(plan.detach(), learned, forecasts, mask, radii)
     torch.testing.assert_close(got, expected, rtol=1e-9, atol=1e-9)
     assert torch.equal(chomp_penalty_slope(torch.tensor([-0.3, 0.05, 0.25]), EPS), torch.tensor([-1.0, -0.75, 0.0]))
 
@@ -227,6 +229,16 @@ def test_refiner_pushes_plans_out_of_the_forecasts_and_leaves_clear_ones_alone()
     assert torch.equal(PlanRefiner(steps=0)(plan, forecasts), plan)
     with torch.inference_mode():
         assert torch.equal(refiner(plan, forecasts), refined)  # no autograd inside
+    nominal = torch.full((64, 3), 0.3) + torch.full((64, 3), 0.3)  # CrowdNav's robot + human radius, float32
+    assert torch.equal(refiner(plan, forecasts, radii=nominal), refined)  # bit-identical to the fixed contact
+    large = torch.full((64, 3), 0.8)  # humans of 0.5 m: contact at 0.8 m, which the nominal refinement misses
+    wide = refiner(plan, forecasts, radii=large)
+    contacts = [int(collisions(p, forecasts, radius_sum=0.8).sum()) for p in (plan, refined, wide)]
+    assert contacts[2] < contacts[1] <= contacts[0]
+    assert bool((refiner.objective(wide, plan, forecasts, radii=large)
+                 <= refiner.objective(plan, plan, forecasts, radii=large) + 1e-6).all())
+    with pytest.raises(ValueError, match=r"radii must be \[\*B, H\]"):
+        refiner(plan, forecasts, radii=large[:, :2])
     with pytest.raises(ValueError, match=r"forecasts must be \[\*B, H, T, 2\]"):
         refiner(plan, forecasts[:, :, :4])
     with pytest.raises(ValueError, match="step_size must be finite and > 0"):

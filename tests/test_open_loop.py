@@ -9,6 +9,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
 from gtfp import keys
+from gtfp.envs import CrowdNavConfig
 from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
 from gtfp.envs.scenes import crowdnav_cases
 from gtfp.envs.transforms import PositionHistory
@@ -245,21 +246,27 @@ def test_planning_policy_with_a_straight_planner_is_crowdnavs_linear_policy():
 
 
 def test_a_refined_planning_policy_executes_the_refined_plan_and_collides_less():
-    """A straight-to-goal planner crosses the circle's centre into the humans (every case collides);
-    refining its plans against constant-velocity forecasts steers around some of them."""
-    cases = crowdnav_cases("circle_crossing", "test", 100)
+    """A straight-to-goal planner crosses the circle's centre into the humans (nearly every case
+    collides); refining its plans against constant-velocity forecasts steers around some of them. The humans'
+    radii are CrowdNav's randomized ones (0.3 to 0.5 m), which the refinement reads."""
+    config = CrowdNavConfig(randomize_attributes=True)
+    cases = crowdnav_cases("circle_crossing", "test", 100, config=config)
     _, planner = _straight_to_goal_modules()
     refiner = PlanRefiner(steps=10, step_size=0.05, weight=1.0)
     raw, refined = (evaluate_cases(PlanningPolicy(ConstantVelocityForecaster(horizon=8), planner, time_step=0.25,
-                                                  refiner=r), cases, transform=PositionHistory(window=8), record=True)
+                                                  refiner=r), cases, config=config, transform=PositionHistory(window=8),
+                                   record=True)
                     for r in (None, refiner))
-    assert raw[0].collision_rate == 1.0 and refined[0].collision_rate < 0.9
+    assert raw[0].collision_rate > 0.9 and refined[0].collision_rate < raw[0].collision_rate - 0.1
     running = torch.arange(refined[2].shape[1]) < refined[1]["steps"].unsqueeze(1)  # [E, T]
     rollout = refined[2][running]  # every decision taken: the plan written is the refined one
     straight = planner(rollout.clone())["robot", "plan"]
-    expected = refiner(straight, rollout["humans", "forecast"])
+    radii = (rollout["robot", "radius"].unsqueeze(-2) + rollout["humans", "radius"]).squeeze(-1)  # [N, H]
+    assert float(radii.max()) > 0.75  # some humans are well above the nominal 0.3 m
+    expected = refiner(straight, rollout["humans", "forecast"], radii=radii)
     torch.testing.assert_close(rollout["robot", "plan"], expected)
     assert not torch.equal(expected, straight)
+    assert not torch.equal(expected, refiner(straight, rollout["humans", "forecast"]))  # the radii were used
 
 
 def test_planning_policy_clips_and_masks():

@@ -36,9 +36,11 @@ class PlanningPolicy(TensorDictModuleBase):
 
     Keyword Args:
         time_step: seconds per env step (CrowdNav: 0.25); turns the first plan step into a velocity.
-        refiner: optional ``refiner(plan [*B, Tf, 2], forecast [*B, H, Tf, 2]) -> plan``, applied to every
-            plan before its first step is taken (e.g. :class:`~gtfp.modules.plan_refiner.PlanRefiner`);
-            the refined plan is the one written and executed.
+        refiner: optional ``refiner(plan [*B, Tf, 2], forecast [*B, H, Tf, 2], radii=[*B, H]) -> plan``,
+            applied to every plan before its first step is taken (e.g.
+            :class:`~gtfp.modules.plan_refiner.PlanRefiner`); ``radii`` are the observed robot + human
+            radii (``("robot", "radius")`` ``[*B, 1]`` and ``("humans", "radius")`` ``[*B, H, 1]``, then
+            read too). The refined plan is the one written and executed.
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -60,7 +62,7 @@ class PlanningPolicy(TensorDictModuleBase):
         planner: TensorDictModuleBase,
         *,
         time_step: float = 0.25,
-        refiner: Callable[[torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+        refiner: Callable[..., torch.Tensor] | None = None,
         robot_history_key: NestedKey = ROBOT_HISTORY,
         goal_key: NestedKey = ROBOT_GOAL,
         v_pref_key: NestedKey = ("robot", "v_pref"),
@@ -70,6 +72,8 @@ class PlanningPolicy(TensorDictModuleBase):
         forecast_key: NestedKey = HUMANS_FORECAST,
         plan_key: NestedKey = ROBOT_PLAN,
         action_key: NestedKey = ("robot", "action"),
+        robot_radius_key: NestedKey = ("robot", "radius"),
+        human_radius_key: NestedKey = ("humans", "radius"),
     ) -> None:
         super().__init__()
         for name, module in (("forecaster", forecaster), ("planner", planner)):
@@ -78,14 +82,17 @@ class PlanningPolicy(TensorDictModuleBase):
         if not time_step > 0:
             raise ValueError(f"PlanningPolicy: time_step must be > 0, got {time_step!r}")
         if refiner is not None and not callable(refiner):
-            raise TypeError(f"PlanningPolicy: refiner must be callable(plan, forecast), got {type(refiner).__name__}")
+            raise TypeError(f"PlanningPolicy: refiner must be callable(plan, forecast, radii=...), "
+                            f"got {type(refiner).__name__}")
         self.forecaster, self.planner, self.time_step = forecaster, planner, float(time_step)
         self.refiner = refiner
         self.forecast_key = forecast_key
         self.robot_history_key, self.v_pref_key, self.history_key = robot_history_key, v_pref_key, history_key
         self.mask_key, self.episode_step_key = mask_key, episode_step_key
         self.plan_key, self.action_key = plan_key, action_key
-        self.in_keys = [robot_history_key, goal_key, v_pref_key, history_key, episode_step_key]
+        self.radius_keys = (robot_radius_key, human_radius_key)
+        self.in_keys = [robot_history_key, goal_key, v_pref_key, history_key, episode_step_key,
+                        *(self.radius_keys if refiner is not None else ())]
         self.out_keys = [mask_key, forecast_key, plan_key, action_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -97,8 +104,10 @@ class PlanningPolicy(TensorDictModuleBase):
         with torch.no_grad():
             tensordict = self.planner(self.forecaster(tensordict))
             if self.refiner is not None:
+                robot, humans = (tensordict.get(key) for key in self.radius_keys)  # [*B, 1], [*B, H, 1]
+                radii = (robot.unsqueeze(-2) + humans).squeeze(-1)  # [*B, H]
                 tensordict.set(self.plan_key, self.refiner(tensordict.get(self.plan_key),
-                                                           tensordict.get(self.forecast_key)))
+                                                           tensordict.get(self.forecast_key), radii=radii))
         first = tensordict.get(self.plan_key)[..., 0, :]
         velocity = (first - tensordict.get(self.robot_history_key)[..., -1, :]) / self.time_step
         v_pref = tensordict.get(self.v_pref_key).to(velocity.dtype)

@@ -20,7 +20,7 @@ __all__ = ["PlanRefiner"]
 
 
 class PlanRefiner(nn.Module):
-    """``steps`` gradient steps on ``J(p) = sum_t ||p_t - p0_t||^2 + weight * sum_{h,t} c(||p_t - f_{h,t}|| - r)``.
+    """``steps`` gradient steps on ``J(p) = sum_t ||p_t - p0_t||^2 + weight * sum_{h,t} c(||p_t - f_{h,t}|| - r_h)``.
 
     ``p0`` is the learned plan ``[*B, T, 2]`` and ``f`` the forecasts ``[*B, H, T, 2]``; ``c`` is
     CHOMP's penalty (:func:`gtfp.geometry.chomp_penalty`). The first term keeps the plan near what
@@ -28,6 +28,10 @@ class PlanRefiner(nn.Module):
     training cost (:func:`gtfp.objectives.chomp.chomp_cost`, max over humans), it sums over humans,
     so a plan squeezed between two people is pushed by both. The penalty's slope is at most 1, so each
     human moves a step by at most ``weight / 2`` metres from the learned plan (for ``step_size <= 0.5``).
+
+    The contact distance ``r_h`` is ``radius_sum``, or, given the observed ``radii`` (robot + human,
+    ``[*B, H]``), the larger of the two: CrowdNav's humans can be larger than the nominal 0.3 m
+    (``randomize_attributes``), and a refinement blind to that steers into them.
 
     The gradient is in closed form (no autograd, so it runs under ``torch.no_grad`` /
     ``inference_mode`` inside a policy): batched over every plan, human and step, a Python loop over
@@ -37,7 +41,7 @@ class PlanRefiner(nn.Module):
         steps: gradient steps (0 returns the plan unchanged).
         step_size: the gradient step (m per unit gradient).
         weight: the CHOMP term's weight against the stay-near term.
-        radius_sum: robot + human radius (m), where the clearance is measured from.
+        radius_sum: robot + human radius (m), where the clearance is measured from at least.
         epsilon: CHOMP's margin (m).
 
     Example:
@@ -67,31 +71,41 @@ class PlanRefiner(nn.Module):
         return (f"steps={self.steps}, step_size={self.step_size}, weight={self.weight}, "
                 f"radius_sum={self.radius_sum}, epsilon={self.epsilon}")
 
+    def contact(self, radii: torch.Tensor | None = None) -> torch.Tensor | float:
+        """``r_h``: ``radius_sum``, or ``max(radius_sum, radii)`` ``[*B, H, 1]`` for observed ``radii [*B, H]``."""
+        return self.radius_sum if radii is None else radii.clamp_min(self.radius_sum).unsqueeze(-1)
+
     def objective(self, plan: torch.Tensor, learned: torch.Tensor, forecasts: torch.Tensor,
-                  mask: torch.Tensor | None = None) -> torch.Tensor:
+                  mask: torch.Tensor | None = None, radii: torch.Tensor | None = None) -> torch.Tensor:
         """``J(plan)`` ``[*B]`` around the ``learned`` plan (what :meth:`forward` descends)."""
         diff = plan.unsqueeze(-3) - forecasts  # [*B, H, T, 2]
-        penalty = chomp_penalty(diff.norm(dim=-1) - self.radius_sum, self.epsilon)  # [*B, H, T]
+        penalty = chomp_penalty(diff.norm(dim=-1) - self.contact(radii), self.epsilon)  # [*B, H, T]
         if mask is not None:
             penalty = torch.where(mask, penalty, torch.zeros_like(penalty))
         return (plan - learned).pow(2).sum((-1, -2)) + self.weight * penalty.sum((-1, -2))
 
     def gradient(self, plan: torch.Tensor, learned: torch.Tensor, forecasts: torch.Tensor,
-                 mask: torch.Tensor | None = None) -> torch.Tensor:
+                 mask: torch.Tensor | None = None, radii: torch.Tensor | None = None) -> torch.Tensor:
         """``dJ/dplan`` ``[*B, T, 2]`` in closed form (0 along a step that sits exactly on a forecast)."""
         diff = plan.unsqueeze(-3) - forecasts  # [*B, H, T, 2]
         dist = diff.norm(dim=-1, keepdim=True)  # [*B, H, T, 1]
-        slope = chomp_penalty_slope(dist - self.radius_sum, self.epsilon)
+        contact = self.contact(radii)
+        slope = chomp_penalty_slope(dist - (contact if radii is None else contact.unsqueeze(-1)), self.epsilon)
         if mask is not None:
             slope = torch.where(mask.unsqueeze(-1), slope, torch.zeros_like(slope))
         push = torch.where(dist > 0, slope * diff / dist.clamp_min(1e-12), torch.zeros_like(diff))
         return 2.0 * (plan - learned) + self.weight * push.sum(-3)
 
-    def forward(self, plan: torch.Tensor, forecasts: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, plan: torch.Tensor, forecasts: torch.Tensor, mask: torch.Tensor | None = None,
+                radii: torch.Tensor | None = None) -> torch.Tensor:
         """The refined plan ``[*B, T, 2]`` from the learned ``plan`` ``[*B, T, 2]`` and ``forecasts``
-        ``[*B, H, T, 2]`` (``mask [*B, H, T]``: False steps push nothing)."""
+        ``[*B, H, T, 2]`` (``mask [*B, H, T]``: False steps push nothing; ``radii [*B, H]``: the
+        observed robot + human radii)."""
         check_plan_and_forecasts(plan, forecasts, mask)
+        if radii is not None and radii.shape != forecasts.shape[:-2]:
+            raise ValueError(f"PlanRefiner: radii must be [*B, H] = {list(forecasts.shape[:-2])} like the "
+                             f"forecasts' [*B, H, T, 2], got {list(radii.shape)}")
         learned, refined = plan.detach(), plan.detach()
         for _ in range(self.steps):
-            refined = refined - self.step_size * self.gradient(refined, learned, forecasts, mask)
+            refined = refined - self.step_size * self.gradient(refined, learned, forecasts, mask, radii)
         return refined

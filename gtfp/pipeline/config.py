@@ -239,7 +239,8 @@ class RefineSection:
         check_number("weight", self.weight, low=0)
 
     def refiner(self, cost: CostSection) -> PlanRefiner | None:
-        """The refiner, on the run's CHOMP radius and margin; None when ``steps`` is 0."""
+        """The refiner, on the run's CHOMP margin, clearing the observed radii or the run's CHOMP radius
+        where that is larger; None when ``steps`` is 0."""
         if not self.steps:
             return None
         return PlanRefiner(self.steps, self.step_size, self.weight, radius_sum=cost.radius_sum, epsilon=cost.epsilon)
