@@ -67,8 +67,7 @@ def _worker_of(task: str, root: int) -> int:
 
 
 def _sealed_epochs(history: Path) -> int:
-    """Epochs in ``history.json`` once it is whole with its checksum record (0 before). The record is
-    written just after the file; a kill in between would look like damage and retrain the stage."""
+    """Epochs in ``history.json`` as a resumed run reads it: verified against its checksum record (0 before)."""
     try:
         return len(load_json(history))
     except (DamagedArtifact, FileNotFoundError, json.JSONDecodeError):
