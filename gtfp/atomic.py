@@ -9,11 +9,12 @@ Every artifact written with :func:`write_atomic` (and the ``save_*`` helpers) al
 checksum record, a hidden sibling ``.<name>.sha256`` (:func:`record_path`) holding its size and
 SHA-256. File and record change as a pair: the record first names both the new content and the
 previous one, then the file is replaced, then the record drops the previous one, so a kill at any
-instant leaves a file that verifies, the old version or the new; a directory of files written by another library (a TensorDict memmap) is
-sealed with :func:`seal_directory`. The ``load_*`` helpers and :func:`verify` refuse a file that is
-missing, truncated, altered or without its record with :class:`DamagedArtifact`, which names the
-path and what to delete; callers that can rebuild the artifact catch it and recompute, so a
-damaged cache never turns into a silent wrong result.
+instant leaves a file that verifies, the old version or the new. A directory of files written by
+another library (a TensorDict memmap) is sealed with :func:`seal_directory`. The ``load_*``
+helpers and :func:`verify` refuse a file that is missing, truncated, altered or without its
+record with :class:`DamagedArtifact`, which names the path and what to delete; callers that can
+rebuild the artifact catch it and recompute, so a damaged cache never turns into a silent wrong
+result.
 """
 from __future__ import annotations
 
@@ -107,6 +108,12 @@ def _read_record(path: Path) -> dict[str, Any] | None:
     return record if isinstance(record, dict) else None
 
 
+def _accepted(record: dict[str, Any]) -> list[dict[str, Any]]:
+    """The fingerprints (size, SHA-256) a record accepts: its own, and the previous one mid-write."""
+    records = [record, *([record["previous"]] if isinstance(record.get("previous"), dict) else [])]
+    return [{"size": r.get("size"), "sha256": r.get("sha256")} for r in records]
+
+
 def _fingerprint(path: Path) -> dict[str, Any]:
     sha = hashlib.sha256()
     with open(path, "rb") as f:
@@ -131,9 +138,9 @@ def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> P
         ('[1, 2]', ['.history.json.sha256', 'history.json'])
     """
     path = Path(path)
-    try:
-        previous = _fingerprint(verify(path))  # what is there now, if whole (a write cut off earlier included)
-    except DamagedArtifact:
+    record = _read_record(path)
+    previous = _fingerprint(path) if record is not None and path.is_file() else None
+    if previous not in _accepted(record or {}):  # only a whole file (a write cut off earlier included)
         previous = None
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
@@ -163,12 +170,12 @@ def verify(path: str | os.PathLike, remedy: str | None = None) -> Path:
     if record is None:
         raise DamagedArtifact(path, f"its checksum record {record_path(path).name} is missing or unreadable "
                                     "(the write never completed)", remedy)
-    accepted = [record, *([record["previous"]] if isinstance(record.get("previous"), dict) else [])]
+    accepted = _accepted(record)
     size = path.stat().st_size
-    if size not in [r.get("size") for r in accepted]:
+    if size not in [r["size"] for r in accepted]:
         raise DamagedArtifact(path, f"{size} bytes, {record.get('size')} were written", remedy)
     sha = _fingerprint(path)["sha256"]
-    if not any(r.get("size") == size and r.get("sha256") == sha for r in accepted):
+    if {"size": size, "sha256": sha} not in accepted:
         raise DamagedArtifact(path, "its content differs from what was written (checksum mismatch)", remedy)
     return path
 

@@ -88,11 +88,11 @@ class PlanRefiner(nn.Module):
                  mask: torch.Tensor | None = None, radii: torch.Tensor | None = None) -> torch.Tensor:
         """``dJ/dplan`` ``[*B, T, 2]`` in closed form (0 along a step that sits exactly on a forecast)."""
         diff = plan.unsqueeze(-3) - forecasts  # [*B, H, T, 2]
-        dist = diff.norm(dim=-1, keepdim=True)  # [*B, H, T, 1]
-        contact = self.contact(radii)
-        slope = chomp_penalty_slope(dist - (contact if radii is None else contact.unsqueeze(-1)), self.epsilon)
+        dist = diff.norm(dim=-1)  # [*B, H, T]
+        slope = chomp_penalty_slope(dist - self.contact(radii), self.epsilon)
         if mask is not None:
-            slope = torch.where(mask.unsqueeze(-1), slope, torch.zeros_like(slope))
+            slope = torch.where(mask, slope, torch.zeros_like(slope))
+        dist, slope = dist.unsqueeze(-1), slope.unsqueeze(-1)  # [*B, H, T, 1]
         push = torch.where(dist > 0, slope * diff / dist.clamp_min(1e-12), torch.zeros_like(diff))
         return 2.0 * (plan - learned) + self.weight * push.sum(-3)
 
