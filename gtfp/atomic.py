@@ -15,6 +15,11 @@ helpers and :func:`verify` refuse a file that is missing, truncated, altered or 
 record with :class:`DamagedArtifact`, which names the path and what to delete; callers that can
 rebuild the artifact catch it and recompute, so a damaged cache never turns into a silent wrong
 result.
+
+A write to a symlink replaces the file it points to, not the link; a destination that exists and is
+not a regular file (a directory, a device such as ``/dev/full``, a fifo) is refused by name
+(:func:`write_target`), never replaced. A write that fails (a full disk: torch's zip writer then says
+``unexpected pos ...``) raises an ``OSError`` naming the destination, the writer's error as its cause.
 """
 from __future__ import annotations
 
@@ -22,6 +27,7 @@ import contextlib
 import hashlib
 import json
 import os
+import stat
 import tempfile
 from pathlib import Path
 from typing import Any, BinaryIO, Callable, Iterator
@@ -30,7 +36,9 @@ import torch
 
 __all__ = [
     "DamagedArtifact",
+    "WriteFailed",
     "atomic_path",
+    "blocking_file",
     "load_json",
     "load_torch",
     "record_path",
@@ -41,6 +49,7 @@ __all__ = [
     "verify",
     "verify_directory",
     "write_atomic",
+    "write_target",
 ]
 
 SEAL = "gtfp-seal.json"
@@ -60,12 +69,88 @@ class DamagedArtifact(RuntimeError):
         super().__init__(f"{self.path} is damaged: {why}; {remedy or f'delete {self.path} and re-run to rebuild it'}")
 
 
+_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+          (stat.S_ISFIFO, "a fifo"), (stat.S_ISSOCK, "a socket"))
+
+
+class WriteFailed(OSError):
+    """A write to ``path`` failed (a full disk, a read-only file system, a file where a folder should be);
+    the message names the destination, ``errno`` and ``__cause__`` are the writer's."""
+
+
+def _resolved(path: str | os.PathLike) -> Path:
+    """``path``, or the file its symlinks lead to: a write replaces that file and keeps the link."""
+    path = Path(path)
+    if not path.is_symlink():
+        return path
+    try:
+        return path.resolve()
+    except (OSError, RuntimeError) as err:  # a symlink loop (RuntimeError before Python 3.13)
+        raise ValueError(f"refusing to write {path}: its symlinks do not lead to a file ({err})") from None
+
+
+def write_target(path: str | os.PathLike) -> Path:
+    """The file a write to ``path`` replaces: ``path`` itself, or the file its symlinks point to.
+
+    Raises ``ValueError`` naming ``path`` when that exists and is not a regular file (a directory, a
+    device, a fifo): replacing it would destroy it, and writing into it is not what the caller asked.
+    Call it early to fail before any work; every writer here calls it too.
+
+    >>> write_target("/dev/null")
+    Traceback (most recent call last):
+    ...
+    ValueError: refusing to write /dev/null: it is a character device, not a regular file
+    """
+    target = _resolved(path)
+    try:
+        mode = target.stat().st_mode
+    except OSError:
+        return target  # absent (or unreachable: creating it fails by name)
+    if stat.S_ISREG(mode):
+        return target
+    kind = next((name for test, name in _KINDS if test(mode)), "not a regular file")
+    via = f" (the target of the symlink {path})" if target != Path(path) else ""
+    raise ValueError(f"refusing to write {target}{via}: it is {kind}, not a regular file")
+
+
+def blocking_file(path: str | os.PathLike) -> Path | None:
+    """The nearest existing ancestor of ``path`` that is not a directory (``/etc/passwd`` of
+    ``/etc/passwd/x``): nothing can be created under it. None when there is none."""
+    return next((p for p in Path(path).parents if p.exists() and not p.is_dir()), None)
+
+
+def _write_failed(path: Path, err: BaseException) -> WriteFailed:
+    """``err`` of a writer as an ``OSError`` naming ``path`` (errno kept: ENOSPC stays ENOSPC)."""
+    blocker = blocking_file(path) if isinstance(err, (FileExistsError, NotADirectoryError)) else None
+    if blocker is not None:
+        reason = f"{blocker} is a file, not a directory"
+    elif isinstance(err, OSError) and err.strerror:
+        reason = err.strerror
+    else:
+        reason = (str(err).strip() or type(err).__name__).splitlines()[0]
+        if "unexpected pos" in reason:  # torch's zip writer on a short write
+            reason += " (a short write: is the file system full?)"
+    failed = WriteFailed(f"could not write {path}: {reason}")
+    failed.errno = getattr(err, "errno", None)
+    return failed
+
+
+def _make_parent(path: Path) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise _write_failed(path, err) from err
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """A temporary sibling of ``path`` (same suffix) to write to; it replaces ``path`` on success.
 
     For writers that want a file name rather than a stream (matplotlib's ``savefig``, animation
-    writers). On an exception the temporary file is removed and ``path`` is left as it was.
+    writers). On an exception the temporary file is removed and ``path`` is left as it was. A symlink
+    ``path`` writes through to its file; anything but a regular file is refused (:func:`write_target`);
+    an ``OSError`` or ``RuntimeError`` of the writer (a full disk) is raised as an ``OSError`` naming
+    ``path``, with the writer's error as its cause.
 
     Examples:
         >>> import tempfile
@@ -76,9 +161,12 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         >>> target.read_text(), sorted(p.name for p in target.parent.iterdir())
         ('done', ['note.txt'])
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".tmp")
+    path = write_target(path)
+    _make_parent(path)
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".tmp")
+    except OSError as err:
+        raise _write_failed(path, err) from err
     os.close(fd)
     tmp = Path(tmp)
     umask = os.umask(0)
@@ -89,14 +177,17 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         tmp.unlink(missing_ok=True)
+        if isinstance(err, (OSError, RuntimeError)) and not isinstance(err, (WriteFailed, DamagedArtifact)):
+            raise _write_failed(path, err) from err
         raise
 
 
 def record_path(path: str | os.PathLike) -> Path:
-    """The checksum record of the artifact at ``path``: its hidden sibling ``.<name>.sha256``."""
-    path = Path(path)
+    """The checksum record of the artifact at ``path``: its hidden sibling ``.<name>.sha256`` (beside the
+    file a symlink ``path`` points to, where :func:`write_atomic` wrote it)."""
+    path = _resolved(path)
     return path.with_name(f".{path.name}.sha256")
 
 
@@ -137,7 +228,7 @@ def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> P
         >>> verify(target).read_text(), sorted(p.name for p in target.parent.iterdir())
         ('[1, 2]', ['.history.json.sha256', 'history.json'])
     """
-    path = Path(path)
+    given, path = Path(path), write_target(path)
     record = _read_record(path)
     previous = _fingerprint(path) if record is not None and path.is_file() else None
     if previous not in _accepted(record or {}):  # only a whole file (a write cut off earlier included)
@@ -149,7 +240,7 @@ def write_atomic(path: str | os.PathLike, write: Callable[[BinaryIO], Any]) -> P
         _write_record(path, record if previous is None else {**record, "previous": previous})
     if previous is not None:
         _write_record(path, record)
-    return path
+    return given
 
 
 def _write_record(path: Path, record: dict[str, Any]) -> None:

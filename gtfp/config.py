@@ -9,25 +9,30 @@ overrides all fail before any work starts, with a message that names the file or
 full key (``game.cost_coeff``). Interpolations (``${cost.radius_sum}``) resolve there too;
 ``${add:a,b}`` sums numbers.
 
-:func:`check_run_folder` keeps a run folder tied to the settings that its artifacts depend on, and
-:func:`digest` is the one short hash of a JSON-able value that names caches and result keys.
+:func:`check_run_folder` keeps a run folder tied to the settings that its artifacts depend on,
+:func:`lock_run_folder` keeps it to one run at a time, and :func:`digest` is the one short hash of a
+JSON-able value that names caches and result keys.
 """
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import hashlib
 import json
 import math
+import os
+import socket
 from pathlib import Path
-from typing import Any, Sequence, TypeVar
+from typing import Any, Iterator, Sequence, TypeVar
 
 import yaml
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from gtfp.atomic import DamagedArtifact, save_text_atomic, verify
+from gtfp.atomic import DamagedArtifact, blocking_file, save_text_atomic, verify
 
-__all__ = ["changed_fields", "check_field", "check_number", "check_run_folder", "config_dict", "digest", "load_config",
-           "trained_settings"]
+__all__ = ["LOCK", "changed_fields", "check_field", "check_number", "check_run_folder", "config_dict", "digest",
+           "load_config", "lock_run_folder", "trained_settings"]
 
 T = TypeVar("T")
 
@@ -86,6 +91,19 @@ def _locate(node: DictConfig, path: str) -> str | None:
         OmegaConf.to_object(node)
     except ValueError:
         return path
+    return None
+
+
+def _missing_section(cfg: DictConfig, key: str) -> str | None:
+    """The first section on the way to ``key`` that the YAML leaves out: OmegaConf cannot set a field
+    inside one (it fails with an ``AttributeError``)."""
+    node, parts = cfg, key.split(".")
+    for i, part in enumerate(parts[:-1]):
+        if not isinstance(node, DictConfig):
+            return None
+        if OmegaConf.is_missing(node, part):
+            return ".".join(parts[: i + 1])
+        node = node._get_node(part, validate_access=False)
     return None
 
 
@@ -161,9 +179,14 @@ def load_config(cls: type[T], path: str | Path, overrides: Sequence[str] = (), *
             raise ValueError(f"override {item!r}: malformed value ({_first_line(err)})") from None
         items.append((f"override {item!r}", key, value))
     for where, key, value in items:
+        section = _missing_section(cfg, key)
+        if section is not None:
+            source = "" if where.startswith(str(path)) else f" from {path}"
+            raise ValueError(f"{where}: section {section} is missing{source}, so {key} cannot be set (a --config "
+                             "file gives every section: start from a copy of the recipe's YAML)")
         try:
             OmegaConf.update(cfg, key, value, merge=True)
-        except OmegaConfBaseException as err:
+        except (OmegaConfBaseException, ValueError) as err:  # ValueError: a list index that is not a number
             raise ValueError(f"{where}: {_omegaconf_error(err)}") from None
     return _build(cls, cfg, path, {key: where for where, key, _ in items})
 
@@ -207,32 +230,96 @@ def trained_settings(cfg: Any, run_local: Sequence[str]) -> dict:
     return {k: v for k, v in config_dict(cfg).items() if k not in run_local}
 
 
+LOCK = ".lock"
+"""The lock file of a run folder (:func:`lock_run_folder`): it holds the holder's pid and host."""
+
+
+def _make_folder(folder: Path, flag: str) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ValueError(f"{flag} {folder} is a file, not a run folder") from None
+    except OSError as err:
+        blocker = blocking_file(folder)
+        why = f"{blocker} is a file, not a directory" if blocker is not None else err.strerror or str(err)
+        raise ValueError(f"{flag} {folder}: cannot create the run folder ({why})") from None
+
+
+@contextlib.contextmanager
+def lock_run_folder(folder: str | Path, flag: str = "--out") -> Iterator[Path]:
+    """``folder`` (created if needed) held by this process for the block: two runs into one folder
+    at once would mix their checkpoints, logs and results.
+
+    The lock is ``fcntl.flock`` on ``<folder>/.lock`` (:data:`LOCK`), which names its holder; the
+    kernel drops it when the holder exits, however it exits, so runs one after another need no care.
+    A second process fails at once with a ``ValueError`` naming the folder (``flag``: how the user
+    gave it) and the holder. Only the driver takes it: its Ray tasks and worker processes write into
+    the folder without it.
+    """
+    folder = Path(folder)
+    _make_folder(folder, flag)
+    try:
+        fd = os.open(folder / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as err:
+        raise ValueError(f"{flag} {folder}: cannot open its lock file {folder / LOCK} ({err.strerror})") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 256, 0).decode(errors="replace").strip() or "another process"
+            raise ValueError(f"{flag} {folder} is in use by {holder} (see {folder / LOCK}); wait for that run "
+                             f"to end or give another {flag}") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"pid {os.getpid()} on {socket.gethostname()}\n".encode(), 0)
+        try:
+            yield folder
+        finally:
+            os.ftruncate(fd, 0)
+    finally:
+        os.close(fd)
+
+
 def check_run_folder(cfg: Any, out: str | Path, run_local: Sequence[str]) -> Path:
     """Create ``out`` or check that it holds a run of the same trained settings; write ``config.yaml``.
 
     Top-level fields named in ``run_local`` may differ between runs into one folder (nothing
     trained depends on them); any other difference is an error naming each differing field with
-    its saved and current value.
+    its saved and current value, as is a damaged ``config.yaml``. With ``cfg.retrain`` (the
+    pipelines' opt-in) both are announced instead and ``config.yaml`` takes the current settings.
+    It is a convenience, an early message for the whole run: the guard is each stage, which checks
+    its checkpoint's own record (:mod:`gtfp.trainers.base`) and refuses, or with ``retrain``
+    retrains, one trained under other settings or data, with or without ``config.yaml``.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"--out {out} is a file, not a run folder")
     saved_path = out / "config.yaml"
     now = trained_settings(cfg, run_local)
+    retrain = bool(getattr(cfg, "retrain", False))
     if saved_path.exists():
-        remedy = (f"delete {saved_path} to tie {out} to the current settings (each stage still checks its own "
-                  "checkpoint), or use a new --out")
-        verify(saved_path, remedy)
+        remedy = ("use a new --out, or re-run with retrain=true to write it from the current settings (each stage "
+                  "checks its own checkpoint and then retrains one trained under other settings)")
         try:
-            saved = yaml.safe_load(saved_path.read_text())
-        except yaml.YAMLError as err:
-            raise DamagedArtifact(saved_path, f"not valid YAML ({_first_line(err)})", remedy) from None
-        if not isinstance(saved, dict):
-            raise DamagedArtifact(saved_path, "it does not hold a config", remedy)
+            verify(saved_path, remedy)
+            try:
+                saved = yaml.safe_load(saved_path.read_text())
+            except yaml.YAMLError as err:
+                raise DamagedArtifact(saved_path, f"not valid YAML ({_first_line(err)})", remedy) from None
+            if not isinstance(saved, dict):
+                raise DamagedArtifact(saved_path, "it does not hold a config", remedy)
+        except DamagedArtifact as err:
+            if not retrain:
+                raise
+            print(f"{err.path} is damaged ({err.why}); retrain=true: writing it from the current settings", flush=True)
+            saved = now
         diff = changed_fields({k: v for k, v in saved.items() if k not in run_local}, now)
-        if diff:
+        if diff and not retrain:
             raise ValueError(f"{out} holds a run with different trained settings: {'; '.join(diff)} "
-                             f"(see {saved_path}); use a new --out or the same settings")
+                             f"(see {saved_path}); use a new --out, the same settings, or retrain=true to retrain "
+                             "the stages they change")
+        if diff:
+            print(f"retrain=true: {out} held a run with other trained settings ({'; '.join(diff)}); every stage "
+                  "trained under them is trained again", flush=True)
     save_text_atomic(yaml.safe_dump(config_dict(cfg), sort_keys=False), saved_path)
     return out
 

@@ -43,27 +43,28 @@ through a ``RayCollector`` of N workers, into the same episodes.
 """
 from __future__ import annotations
 
+import argparse
 import copy
 import dataclasses
 import functools
 import os
-import sys
 import time
 from pathlib import Path
 
 import torch
 
 from gtfp.config import config_dict
-from gtfp.eval.open_loop import paper_observations
 from gtfp.eval.plots import plot_matrix, plot_rounds
+from gtfp.command import run_command
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session, require_ray_for
 from gtfp.pipeline.config import CrowdNavGameConfig
-from gtfp.pipeline.crowdnav import (case_sets, closed_loop_gifs, closed_loop_sets, demonstrations, evaluate_game,
-                                    expert_closed_loop, make_expert, make_forecaster, make_planner,
+from gtfp.pipeline.crowdnav import (case_counts, case_sets, closed_loop_gifs, closed_loop_sets, demonstrations,
+                                    evaluate_game, expert_closed_loop, make_expert, make_forecaster, make_planner,
                                     planning_policies, scene_figures)
 from gtfp.pipeline.online import train_online
 from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, seed_summary, write_report
-from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key, save_results
+from gtfp.pipeline.run_folder import (derived_observations, load_results, open_run_folder, relative_to, results_key,
+                                      save_results)
 from gtfp.pipeline.sweep import SweepTask, run_sweep
 from gtfp.pipeline.training import StageContext, stage_loggers, trained_games
 
@@ -72,10 +73,12 @@ DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 
 def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_metrics: dict, out: Path,
              make_plots: bool) -> dict:
-    """Train (or resume) the four models of one seed and test them; reuse a finished test."""
+    """Train (or resume) the four models of one seed and test them; reuse a finished test.
+
+    Plot paths are relative to the run folder ``out`` (which may have moved since)."""
     seed_dir = out / f"seed_{seed}"
     key = results_key(cfg, seed=seed, expert=expert_metrics)
-    saved = load_results(seed_dir / "results.json", key)
+    saved = load_results(seed_dir / "results.json", key, episodes=case_counts(sets, cfg.online), windows=int(data["test"].shape[0]))
     if saved is not None:
         print(f"seed {seed}: reusing {seed_dir / 'results.json'}")
         return saved
@@ -91,11 +94,9 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
         result, per_window, closed, events, policies = evaluate_game(data["test"], tested, cfg.model, cfg.cost,
                                                                      cfg.eval, mle, nom, adv, safe)
         timing[f"eval_{objective}"] = time.perf_counter() - start
-        entry = {**result.to_json(), "observations": paper_observations(result),
-                 "selected_epoch": game.selected_epoch,
+        entry = {**result.to_json(), "selected_epoch": game.selected_epoch,
                  "closed_loop": {"expert": expert_metrics["standard"], **closed["standard"]}}
-        entry["observations"]["closed_loop_collision_safe_minus_nom"] = (
-            closed["standard"]["safe_planner"]["collision_rate"] - closed["standard"]["nom_planner"]["collision_rate"])
+        entry["observations"] = derived_observations(entry)
         if len(tested) > 1:
             entry["closed_loop_stress"] = {name: {"expert": expert_metrics[name], **closed[name]}
                                            for name in tested if name != "standard"}
@@ -129,6 +130,8 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
                 {k: v["val_rounds"] for k, v in results["online"].items()}, seed_dir / "plots" / "online_rounds.png",
                 selected={k: v["selected_round"] for k, v in results["online"].items()},
                 title=f"On-policy rounds, seed {seed}: CrowdNav val cases")))
+    if "plots" in results:
+        results["plots"] = relative_to(out, results["plots"])
     results["timing_s"] = timing
     save_results(seed_dir / "results.json", key, results)
     return results
@@ -148,8 +151,13 @@ def main(argv: list[str] | None = None) -> dict:
         require_ray_for(parser, "--demo-workers")
     torch.set_num_threads(cfg.num_threads)
     os.environ["GTFP_COMPILE"] = "1" if cfg.compile else "0"
-    out = open_run_folder(cfg)
+    with open_run_folder(cfg) as out:
+        return run(cfg, parser, args, out, start)
 
+
+def run(cfg: CrowdNavGameConfig, parser: argparse.ArgumentParser, args: argparse.Namespace, out: Path,
+        start: float) -> dict:
+    """Every stage of every seed into the run folder ``out`` (held by :func:`main`), then the report."""
     with ray_session(parser, args, needed=args.demo_workers > 0):
         expert, expert_id = make_expert(cfg.expert, cfg.env)
         data = demonstrations(cfg.demo, cfg.model, cfg.env, expert, expert_id, out / "demos",
@@ -167,7 +175,7 @@ def main(argv: list[str] | None = None) -> dict:
                 lambda seed, make_plots: run_seed(task_cfg, seed, data, sets, expert_metrics, task_out, make_plots),
                 [SweepTask(f"seed {seed}", out / f"seed_{seed}", {"seed": seed, "make_plots": i == 0})
                  for i, seed in enumerate(cfg.seeds)], num_cpus=cfg.num_threads)
-    plots = per_seed[0].pop("plots", [])
+    plots = [out / p for p in per_seed[0].pop("plots", [])]
     timing = [r.pop("timing_s") for r in per_seed]
     summary = seed_summary([{k: v for k, v in r.items() if k != "plots"} for r in per_seed])
     several = len(per_seed) > 1
@@ -190,7 +198,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    try:
-        main(sys.argv[1:])
-    except (ValueError, FileNotFoundError, RuntimeError) as err:
-        sys.exit(f"crowdnav_game: {err}")
+    run_command("crowdnav_game", main)

@@ -5,6 +5,7 @@ out: runs/crowdnav_game      # run folder: demos cache, per-seed checkpoints, re
 num_threads: 1               # torch intra-op threads (1 is fastest on a shared 2-core machine)
 compile: false               # torch.compile the env's ORCA hot path (eager is faster at this scale)
 progress_bar: true           # tqdm bars for collection and every training stage
+retrain: false               # a stage trained under other settings, data or code: refused naming the field, or (true) retrained
 ablations: []                # extra games from the same Nom/MLE init; "released" = the released code's sign
 
 env:                         # gtfp.envs.CrowdNavConfig: any of its fields; the rest keep CrowdNav's defaults

@@ -42,10 +42,10 @@ pedestrians; the epoch counts are what that budget affords, not convergence.
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import functools
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -54,6 +54,7 @@ import torch
 from gtfp.config import config_dict
 from gtfp.data.eth_ucy import eth_ucy_files
 from gtfp.eval.plots import plot_matrix
+from gtfp.command import run_command
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session
 from gtfp.pipeline.config import ETH_UCY_SCENES, EthUcyGameConfig
 from gtfp.pipeline.eth_ucy import (REPORTED, SPLITS, batch_hook, combine_scenes, evaluate_scene, load_scene,
@@ -109,8 +110,13 @@ def main(argv: list[str] | None = None) -> dict:
         for split in SPLITS:
             eth_ucy_files(cfg.data, scene, split)  # a missing folder fails now, not after hours of training
     torch.set_num_threads(cfg.num_threads)
-    out = open_run_folder(cfg)
+    with open_run_folder(cfg) as out:
+        return run(cfg, parser, args, out, start)
 
+
+def run(cfg: EthUcyGameConfig, parser: argparse.ArgumentParser, args: argparse.Namespace, out: Path,
+        start: float) -> dict:
+    """Every scene x seed into the run folder ``out`` (held by :func:`main`), then the report."""
     pairs = [(seed, scene) for seed in cfg.seeds for scene in cfg.scenes]
     if args.ray is None:
         done = {(seed, scene): run_scene(cfg, seed, scene, out) for seed, scene in pairs}
@@ -148,7 +154,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    try:
-        main(sys.argv[1:])
-    except (ValueError, FileNotFoundError, RuntimeError) as err:
-        sys.exit(f"eth_ucy_game: {err}")
+    run_command("eth_ucy_game", main)

@@ -6,6 +6,7 @@ seeds: [0]                   # one pipeline per seed (model init, minibatch orde
 out: runs/eth_ucy_game       # run folder: per-seed, per-scene checkpoints and results, plots, logger runs (--out)
 num_threads: 1               # torch intra-op threads (1 is fastest on a shared 2-core machine)
 progress_bar: true           # tqdm bars for every training stage
+retrain: false               # a stage trained under other settings, data or code: refused naming the field, or (true) retrained
 ablations: []                # extra games from the same Nom/MLE init; "released" = the released code's sign
 
 windows:

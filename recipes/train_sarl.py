@@ -18,12 +18,12 @@ running one ``RAY_ADDRESS`` names). The shipped YAML keeps CrowdNav's numbers ex
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
 from gtfp.cluster import require_ray
-from gtfp.config import config_dict, load_config
+from gtfp.command import run_command
+from gtfp.config import config_dict, load_config, lock_run_folder
 from gtfp.eval.closed_loop import policy_evaluator
 from gtfp.loggers import close_logger, make_logger
 from gtfp.trainers.sarl import SARLConfig, SARLTraining
@@ -42,17 +42,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             require_ray("env.backend=ray")
     except (ValueError, RuntimeError) as err:
         parser.error(str(err))
-    run_dir = Path(cfg.run_dir)
-    logger = make_logger(cfg.logger, run_dir, exp_name="train_sarl", group=run_dir.name, job_type="sarl",
-                         config=config_dict(cfg))
-    try:
-        return SARLTraining(cfg, evaluate=policy_evaluator(cfg.env_config()), logger=logger).run()
-    finally:
-        close_logger(logger)
+    with lock_run_folder(cfg.run_dir, "run_dir") as run_dir:  # one training at a time in run_dir
+        logger = make_logger(cfg.logger, run_dir, exp_name="train_sarl", group=run_dir.name, job_type="sarl",
+                             config=config_dict(cfg))
+        try:
+            return SARLTraining(cfg, evaluate=policy_evaluator(cfg.env_config()), logger=logger).run()
+        finally:
+            close_logger(logger)
 
 
 if __name__ == "__main__":
-    try:
-        main(sys.argv[1:])
-    except (ValueError, FileNotFoundError, FileExistsError, RuntimeError) as err:
-        sys.exit(f"train_sarl: {err}")
+    run_command("train_sarl", main)

@@ -1,6 +1,7 @@
 """Every stored artifact is verified when read back: damage is rebuilt into the same result, or refused by path."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -123,18 +124,64 @@ def test_a_damaged_training_stage_is_retrained_into_the_same_model(tmp_path, nam
 
 
 @pytest.mark.parametrize("damage", DAMAGE)
-def test_a_damaged_run_config_is_refused_with_what_to_delete(tmp_path, damage):
+def test_a_damaged_run_config_is_refused_with_what_to_do(tmp_path, damage):
+    """Never "delete it": the advice is a new --out or retrain=true, which rewrites it (each stage still checks
+    its own checkpoint's record, so a deleted config.yaml is simply written again)."""
     cfg = load_config(CrowdNavGameConfig, ROOT / "recipes" / "crowdnav_game.yaml", [f"out={tmp_path}"], quick=True)
     check_run_folder(cfg, tmp_path, cfg.RUN_LOCAL)
     DAMAGE[damage](tmp_path / "config.yaml")
-    if damage == "deleted":  # a deleted config.yaml is simply written again
+    if damage == "deleted":
         check_run_folder(cfg, tmp_path, cfg.RUN_LOCAL)
         return
-    with pytest.raises(DamagedArtifact, match=rf"{tmp_path / 'config.yaml'} is damaged.*delete .*config\.yaml"):
+    with pytest.raises(DamagedArtifact, match=rf"{tmp_path / 'config.yaml'} is damaged.*new --out.*retrain=true"):
         check_run_folder(cfg, tmp_path, cfg.RUN_LOCAL)
+    check_run_folder(dataclasses.replace(cfg, retrain=True), tmp_path, cfg.RUN_LOCAL)
+    check_run_folder(cfg, tmp_path, cfg.RUN_LOCAL)  # written again, whole
 
 
 def test_a_non_finite_number_is_never_written_to_json(tmp_path):
     with pytest.raises(ValueError, match=r"observations\.O1_cost_ratio is inf"):
         save_json_atomic({"observations": {"O1_cost_ratio": float("inf")}}, tmp_path / "results.json")
     assert not (tmp_path / "results.json").exists()
+
+
+def test_a_write_goes_through_a_symlink_and_never_replaces_what_is_not_a_file(tmp_path):
+    from gtfp.atomic import save_text_atomic
+
+    target = save_text_atomic("old", tmp_path / "real.json")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    save_text_atomic("new", link)
+    assert link.is_symlink() and target.read_text() == "new" and verify(link).read_text() == "new"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".real.json.sha256", "link.json", "real.json"]
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for path, kind in ((Path("/dev/full"), "a character device"), (fifo, "a fifo"), (tmp_path, "a directory")):
+        with pytest.raises(ValueError, match=rf"refusing to write {path}: it is {kind}, not a regular file"):
+            save_text_atomic("x", path)
+    assert Path("/dev/full").is_char_device() and fifo.is_fifo()
+    loop = tmp_path / "loop"
+    loop.symlink_to(loop)
+    with pytest.raises(ValueError, match=rf"refusing to write {loop}: its symlinks do not lead to a file"):
+        save_text_atomic("x", loop)
+
+
+@pytest.mark.parametrize("error, reason", [
+    (OSError(28, "No space left on device"), "No space left on device"),
+    (RuntimeError("[enforce fail at inline_container.cc:664] . unexpected pos 1023488 vs 1023376"),
+     r"unexpected pos 1023488 vs 1023376 \(a short write: is the file system full\?\)"),
+])
+def test_a_failed_write_names_the_path_and_keeps_the_old_file(tmp_path, error, reason):
+    from gtfp.atomic import WriteFailed, save_atomic, write_atomic
+
+    path = save_atomic({"w": torch.ones(2)}, tmp_path / "last.pt")
+
+    def full_disk(f):
+        f.write(b"partial")
+        raise error
+
+    with pytest.raises(WriteFailed, match=rf"could not write {path}: .*{reason}") as failed:
+        write_atomic(path, full_disk)
+    assert failed.value.__cause__ is error and failed.value.errno == getattr(error, "errno", None)
+    assert torch.equal(torch.load(verify(path), weights_only=True)["w"], torch.ones(2))
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".last.pt.sha256", "last.pt"]

@@ -117,3 +117,56 @@ def test_overrides_may_follow_seeds_on_the_command_line():
     assert cfg.seeds == [0, 1] and cfg.game.planner_lr == 0.0
     with pytest.raises(SystemExit):
         config_from_args(parser, parser.parse_intermixed_args(["--seeds", "0", "one"]), CrowdNavGameConfig)
+
+
+def test_out_of_range_seeds_and_a_partial_config_fail_before_any_work(tmp_path):
+    with pytest.raises(ValueError, match=r"seeds must be .* in \[0, 2\*\*32\), got \[0, 4294967296\]"):
+        crowdnav("seeds=[0,4294967296]")
+    with pytest.raises(ValueError, match=r"demo\.seed must be in \[0, 2\*\*64\)"):
+        crowdnav(f"demo.seed={2**64}")
+    partial = tmp_path / "partial.yaml"
+    partial.write_text("seeds: [0]\nquick:\n  game.epochs: 1\n")
+    with pytest.raises(ValueError, match=rf"{partial} \(quick: game\.epochs\): section game is missing"):
+        load_config(CrowdNavGameConfig, partial, quick=True)
+    with pytest.raises(ValueError, match=rf"override 'mle.lr=0.5': section mle is missing from {partial}"):
+        load_config(CrowdNavGameConfig, partial, ["mle.lr=0.5"])
+
+
+_HOLD = """
+import sys, time
+from gtfp.config import lock_run_folder
+with lock_run_folder(sys.argv[1]):
+    print("locked", flush=True)
+    time.sleep(60)
+"""
+
+
+def test_a_run_folder_is_held_by_one_process_at_a_time(tmp_path):
+    """A second process into a held folder fails at once naming the folder and the holder's pid; the lock
+    goes with its holder, however it ends."""
+    import os
+    import subprocess
+    import sys
+
+    from gtfp.config import LOCK, lock_run_folder
+
+    folder = tmp_path / "run"
+    holder = subprocess.Popen([sys.executable, "-c", _HOLD, str(folder)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(ValueError, match=rf"--out {folder} is in use by pid {holder.pid} on "):
+            with lock_run_folder(folder):
+                pass
+    finally:
+        holder.kill()  # killed: no cleanup ran, the kernel drops the lock
+        holder.wait()
+    with lock_run_folder(folder) as held:
+        assert held == folder and (folder / LOCK).read_text().startswith(f"pid {os.getpid()} ")
+        with pytest.raises(ValueError, match="is in use by"):  # another open file of this process: held too
+            with lock_run_folder(folder):
+                pass
+    (tmp_path / "file").write_text("")
+    with pytest.raises(ValueError, match=rf"--out {tmp_path / 'file' / 'run'}: cannot create the run folder "
+                                         rf"\({tmp_path / 'file'} is a file, not a directory\)"):
+        with lock_run_folder(tmp_path / "file" / "run"):
+            pass

@@ -26,6 +26,7 @@ from gtfp._compile import compile_enabled, compiling
 from gtfp.envs import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
 from gtfp.envs.crowd_nav import MAGNITUDE_LIMIT
 from gtfp.envs.orca import orca_agent_major
+from gtfp.envs.scenarios import scenario_cases
 from gtfp.envs.scenes import sample_scenes
 from gtfp.envs.transition import _agent_major_inputs, orca_inputs, robot_orca_action
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
@@ -177,6 +178,32 @@ def test_cases_out_of_range_are_rejected_naming_the_envs():
         env.reset(cases=cases)
 
 
+@pytest.mark.parametrize("key, value, match", [
+    (("robot", "radius"), 0.0, r"states\('robot', 'radius'\) must be in \(0, .*got 0.0 in env\(s\) \[1\]"),
+    (("humans", "radius"), -0.3, r"states\('humans', 'radius'\) must be in \(0, .*got -0.3"),
+    (("robot", "v_pref"), 0.0, r"states\('robot', 'v_pref'\) must be in \(0, "),
+    (("humans", "v_pref"), float("nan"), r"states\('humans', 'v_pref'\) must be in \(0, .*got nan"),
+    (("humans", "next_velocity"), float("inf"), r"states\('humans', 'next_velocity'\) must be finite"),
+    (("robot", "goal"), 1e10, r"states\('robot', 'goal'\) must be finite, \|x\| <= 4.29e\+09, got 10000000000.0"),
+    ("episode_step", -1, r"states\('episode_step'\) must be a whole number in \[0, 2\*\*62\], got -1 in env\(s\) \[1\]"),
+    ("episode_step", 2.5, r"states\('episode_step'\) must be a whole number .*got 2.5"),
+    ("dmin", float("nan"), r"states\('dmin'\) must be finite"),
+])
+def test_reset_states_rejects_bad_fields_naming_them(key, value, match):
+    """``reset(states=)`` names the bad field, the rule, the value and the envs, and keeps the state it had."""
+    env = CrowdNavEnv(num_envs=3, seed=0)
+    states = env.step(_act(env.reset(), [0.0, 1.0]))["next"]
+    bad = states.clone()
+    if isinstance(value, float) and key == "episode_step":
+        bad["episode_step"] = bad["episode_step"].double()
+    bad.get(key)[1] = value
+    with pytest.raises(ValueError, match=match):
+        env.reset(states=bad)
+    assert env.step(_act(states, [0.0, 1.0]))["next", "episode_step"].squeeze(-1).tolist() == [2, 2, 2]
+    good = states.clone().set("episode_step", states["episode_step"].double())  # a whole float is taken
+    assert env.reset(states=good)["episode_step"].dtype == torch.int64
+
+
 def test_torchrl_step_counter_runs_beside_the_episode_step():
     """``"episode_step"`` leaves TorchRL's ``StepCounter`` its default ``"step_count"``; both count alike."""
     env = TransformedEnv(CrowdNavEnv(num_envs=3, seed=0), StepCounter())
@@ -256,11 +283,12 @@ def test_any_action_gives_a_finite_step_or_raises(actions, clip, dtype):
             continue
         out = env.step(td)["next"]
         assert all(v.isfinite().all() for v in out.values(True, True) if v.is_floating_point())
-        velocity = out["robot", "velocity"]
+        velocity, ended = out["robot", "velocity"], td["event"].squeeze(-1) != 0  # an ended env keeps its state
+        assert torch.equal(velocity[ended], td["robot", "velocity"][ended])
         if clip:
             assert (velocity.norm(dim=-1) <= 1 + 1e-6).all()
         else:
-            assert torch.equal(velocity, action)
+            assert torch.equal(velocity[~ended], action[~ended])
         td = out
 
 
@@ -486,6 +514,63 @@ def test_collision_beats_goal_on_the_same_step():
     assert out["event"].item() == 2
 
 
+def _assert_latched(frames: list[TensorDict]) -> int:
+    """Each env of the step outputs ``frames`` (``[N]`` each) ends once: every frame after its first done
+    equals that done frame but for reward 0 (a collision never becomes a success). Returns the envs stepped
+    after their end."""
+    event = torch.stack([f["event"].squeeze(-1) for f in frames])  # [T, N]
+    done = event != 0
+    first = torch.where(done.any(0), done.to(torch.int64).argmax(0), len(frames))
+    later = 0
+    for k, d in enumerate(first.tolist()):
+        for f in frames[d + 1:]:
+            assert (f[k].exclude("reward") == frames[d][k].exclude("reward")).all()
+            assert f[k]["reward"].item() == 0 and f[k]["done"].item()
+        later += d + 1 < len(frames)
+    return later
+
+
+def test_an_ended_episode_stays_ended_until_reset():
+    """A collision stepped on without a reset never turns into running or success, pays nothing more, and
+    leaves the env's other rows bit for bit as they are alone; a reset restarts it."""
+    cases = TensorDict({("humans", "position"): torch.tensor([[(0.0, -3.0)] + FAR[1:], FAR], dtype=torch.float64),
+                        ("humans", "goal"): torch.tensor([[(0.0, -3.0)] + FAR[1:], FAR], dtype=torch.float64)}, [2])
+    env, alone = CrowdNavEnv(num_envs=2, dtype=torch.float64), CrowdNavEnv(num_envs=1, dtype=torch.float64)
+    td, solo = env.reset(cases=cases), alone.reset(cases=cases[1:])
+    frames = []
+    for _ in range(40):  # env 0 hits the standing human at step 2; on its own it would reach the goal
+        td = env.step(_act(td, [0.0, 1.0]))
+        solo = alone.step(_act(solo, [0.0, 1.0]))
+        frames.append(td["next"].clone())
+        assert (td["next"][1:] == solo["next"]).all()
+        td, solo = td["next"], solo["next"]
+        if solo["done"].item():
+            break
+    assert [int(f["event"][0]) for f in frames[:3]] == [0, 2, 2] and int(frames[-1]["event"][1]) == 1
+    assert _assert_latched(frames) == 1
+    assert frames[-1]["robot", "position"][0].tolist() == [0.0, -3.5]
+    td["_reset"] = torch.tensor([[False], [True]])
+    assert env.reset(td, cases=cases)["done"].squeeze(-1).tolist() == [True, False]  # left out of the reset
+    td = env.reset(cases=cases)
+    assert env.step(_act(td, [0.0, 1.0]))["next", "event"].squeeze(-1).tolist() == [0, 0]
+
+
+@settings(max_examples=8, deadline=None)
+@given(seed=st.integers(0, 2**32), speed=st.floats(0.2, 3.0), scripted=st.booleans())
+def test_random_rollouts_without_resets_end_once(seed, speed, scripted):
+    """Random actions, never a reset: every env (scripted ones included) ends once and stays as it ended."""
+    gen = torch.Generator().manual_seed(seed)
+    cases = scenario_cases("goal_change", "test", 4) if scripted else crowdnav_cases(count=4)
+    env = CrowdNavEnv(num_envs=4, seed=seed, scripted=scripted)
+    td, frames = env.reset(cases=cases), []
+    for _ in range(100):
+        td["robot", "action"] = (torch.rand(4, 2, generator=gen) - 0.5) * 2 * speed
+        td = env.step(td)["next"]
+        frames.append(td.clone())
+    assert all(f["done"].all() for f in frames[97:])  # every episode has ended by its 97th step
+    _assert_latched(frames)
+
+
 @settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 2**32), visible=st.booleans(), square=st.booleans())
 def test_dynamics_match_crowdnav_loop(seed, visible, square):
@@ -574,7 +659,7 @@ def test_orca_robot_parity_on_the_500_test_cases():
 def test_compiled_env_with_partial_resets_equals_eager(monkeypatch):
     """The fused path the benchmarks time (static step kernels, a shape-generic kernel for the rows of
     partial resets, the robot's ORCA for agent 0 only, huge actions clipped), switched on by the
-    ``compile`` keyword, gives the eager env's states bit for bit."""
+    ``compile`` keyword, gives the eager env's states bit for bit, ended envs left unreset for a step included."""
     monkeypatch.delenv("GTFP_COMPILE")
     cases = crowdnav_cases("circle_crossing", "test", 48)
     cases = cases[torch.arange(64) % 48]
@@ -584,24 +669,25 @@ def test_compiled_env_with_partial_resets_equals_eager(monkeypatch):
     def run(compile):
         compiled_before = frames["ok"]
         env, policy = CrowdNavEnv(num_envs=64, seed=3, compile=compile), ORCARobotPolicy()
-        td, states, resets = env.reset(cases=cases), [], 0
+        td, states, resets, latched = env.reset(cases=cases), [], 0, 0
         with compiling(compile):  # the robot's ORCA, outside the env
             for t in range(45):
                 td = policy(td)
                 if t % 7 == 3:
                     td["robot", "action"][:4] = huge
+                latched += int(td["done"].sum())
                 td = env.step(td)["next"]
                 states.append(td.exclude("robot", "action").clone())
-                if td["done"].any():
+                if td["done"].any() and t % 2 == 0:  # after an odd step the ended envs wait one step
                     resets += 1
                     td["_reset"] = td["done"]
                     td = env.reset(td, cases=cases)
-        return torch.stack(states), resets, frames["ok"] - compiled_before
+        return torch.stack(states), resets, latched, frames["ok"] - compiled_before
 
-    eager, resets, eager_graphs = run(False)
-    compiled, _, compiled_graphs = run(True)
+    eager, resets, latched, eager_graphs = run(False)
+    compiled, _, _, compiled_graphs = run(True)
     assert eager_graphs == 0 and compiled_graphs > 0
-    assert resets >= 3  # several partial resets of different sizes
+    assert resets >= 3 and latched >= 3  # several partial resets of different sizes, ended envs stepped
     assert (compiled == eager).all()
 
 

@@ -2,11 +2,13 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
 
 from conftest import run_recipe
+from gtfp.atomic import save_json_atomic
 from gtfp.eval.__main__ import main
 from gtfp.eval.open_loop import FORECASTS, MODELS, PLANS
 
@@ -31,6 +33,7 @@ def _check_entry(entry: dict, value) -> None:
         assert total == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_quick_run_resume_and_seeds(tmp_path):
     out = tmp_path / "run"
     online = ["online.rounds=1", "online.envs=4", "online.states=20", "online.val_episodes=4"]
@@ -69,6 +72,25 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert _mtimes(out) == before and sorted((out / "demos").iterdir()) == demos
     resaved = json.loads((out / "results.json").read_text())
     assert resaved["cost"] == saved["cost"] and resaved["closed_loop"] == saved["closed_loop"]
+
+    # A copy of the folder elsewhere resumes the same: the paths it stores are relative to it.
+    moved = tmp_path / "moved"
+    shutil.copytree(out, moved, symlinks=True)
+    moved_args = [str(moved) if a == str(out) else a for a in args]
+    resumed = run_recipe("crowdnav_game.py", *moved_args, "logger.backend=none", tmp=tmp_path)
+    assert resumed.returncode == 0 and "seed 0: reusing" in resumed.stdout, resumed.stderr[-3000:]
+    report = json.loads((moved / "results.json").read_text())
+    assert report["plots"] == saved["plots"] and all((moved / p).is_file() for p in report["plots"])
+    assert report["closed_loop"] == saved["closed_loop"] and report["claims"] == saved["claims"]
+
+    # A hand-edited seed result, its checksum record recomputed, is refused by file and field, not published.
+    seed_file = moved / "seed_0" / "results.json"
+    edited = json.loads(seed_file.read_text())
+    edited["results"]["closed_loop"]["nom_planner"]["success_rate"] += 0.25
+    save_json_atomic(edited, seed_file)
+    refused = run_recipe("crowdnav_game.py", *moved_args, "logger.backend=none", tmp=tmp_path)
+    assert refused.returncode == 1 and f"{seed_file}: closed_loop.nom_planner: success " in refused.stderr
+    assert "Traceback" not in refused.stderr and json.loads((moved / "results.json").read_text()) == report
 
     # Damaged caches are rebuilt into the same results: the demonstrations are collected again, the
     # game whose best.pt is altered is retrained, the lost expert metrics and seed results recomputed.

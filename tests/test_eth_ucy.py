@@ -2,7 +2,9 @@
 constant-velocity numbers on the real data, rotation invariants and input errors."""
 from __future__ import annotations
 
+import hashlib
 import math
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -215,7 +217,13 @@ GOOD = "".join(f"{10 * t}\t1.0\t{t * 0.3:.2f}\t1.0\n" for t in range(20))
         ("0\t1.5\t0.1\t0.2\n", r"bad\.txt, line 1: frame and pedestrian ids must be integers"),
         (GOOD + "0\t7\t0.0\t0.0\n10\t7\t0.0\t0.0\n30\t7\t0.0\t0.0\n",
          r"bad\.txt, line 23: pedestrian 7 steps from frame 10 \(line 22\) to frame 30: .* got 20"),
-        (GOOD + "190\t1.0\t0.0\t0.0\n", r"bad\.txt, line 21: pedestrian 1 .* got 0"),
+        (GOOD + "190\t1.0\t0.0\t0.0\n",
+         r"bad\.txt, line 21: duplicate row, pedestrian 1 at frame 190 is already on line 20"),
+        ("0\tabc\t0.1\t0.2\n", r"bad\.txt, line 1: non-numeric value 'abc'"),
+        (GOOD + "200\t1\t-inf\t0.2\n", r"bad\.txt, line 21: a value that is not finite in float32"),
+        (GOOD + "200\t1.0000000000000001\t0.1\t0.2\n", r"bad\.txt, line 21: frame and pedestrian ids must be"),
+        ("9223372036854775808\t1\t0.1\t0.2\n", r"bad\.txt, line 1: .* must be integers in int64 range"),
+        ("0\tnan\t0.1\t0.2\n", r"bad\.txt, line 1: frame and pedestrian ids must be integers"),
         (GOOD + "5\t2\t0.0\t0.0\n", r"bad\.txt, line 21: frame 5 is off the file's 10-frame grid"),
     ],
 )
@@ -224,6 +232,72 @@ def test_malformed_files_name_file_and_line(tmp_path, text, match):
     _write(tmp_path, text)
     with pytest.raises(ValueError, match=match):
         load_eth_ucy(tmp_path, "s", "test")
+
+
+def test_a_huge_frame_gap_is_refused_naming_the_line_before_allocating(tmp_path):
+    _write(tmp_path, GOOD, name="a_good.txt")
+    _write(tmp_path, "0\t1\t0.0\t0.0\n10\t1\t0.1\t0.0\n10000000000000.0\t2\t1.0\t1.0\n")
+    tracemalloc.start()
+    try:
+        with pytest.raises(ValueError, match=r"bad\.txt, line 3: frame 10000000000000 follows frame 10 \(line 2\) "
+                                             r"with no frame between; frames 0\.\.10000000000000 .* over the"):
+            load_eth_ucy(tmp_path, "s", "test")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 20 * 2**20, f"{peak / 2**20:.0f} MiB allocated to refuse the file"
+
+
+def test_ids_and_frames_past_2_53_are_read_exactly(tmp_path):
+    """As floats, the two ids would be one pedestrian and frames 2**60 + 10 t would collide."""
+    ids = ("9007199254740992.0", "9007199254740993.000000")  # 2**53 and 2**53 + 1
+    rows = [f"{2**60 + 10 * t}\t{pid}\t{0.3 * t:.2f}\t{float(i)}\n" for t in range(20) for i, pid in enumerate(ids)]
+    _write(tmp_path, "".join(rows))
+    td = load_eth_ucy(tmp_path, "s", "test")
+    assert td["ped_id"].tolist() == [2**53, 2**53 + 1]
+    assert td["humans", "ped_id"][:, 0].tolist() == [2**53 + 1, 2**53]
+    assert td["frame"].tolist() == [2**60 + 70] * 2
+
+
+def test_utm_sized_coordinates_keep_their_relative_precision(tmp_path):
+    """A scene written in UTM metres loads as the same scene near the origin, shifted: no 0.5 m float32 loss."""
+    rnd = np.random.default_rng(0)
+    tracks = [(pid, first, rnd.uniform(0, 20, 2), rnd.uniform(-1, 1, 2)) for pid, first in ((1, 0), (2, 2), (3, 5))]
+    for scene, (dx, dy) in (("near", (0.0, 0.0)), ("utm", (512_345.0, 4_499_876.0))):
+        rows = [f"{10 * (first + t)}\t{pid}\t{x0 + 0.4 * t * vx + dx:.3f}\t{y0 + 0.4 * t * vy + dy:.3f}\n"
+                for pid, first, (x0, y0), (vx, vy) in tracks for t in range(24)]
+        _write(tmp_path, "".join(rows), scene=scene, name="walk.txt")
+    near, utm = load_eth_ucy(tmp_path, "near", "test"), load_eth_ucy(tmp_path, "utm", "test")
+    assert near.shape[0] > 0
+    shift = utm[ROBOT_HISTORY][0, 0] - near[ROBOT_HISTORY][0, 0]
+    for key in (ROBOT_HISTORY, ROBOT_FUTURE, ("robot", "goal"), ("humans", "history"), ("humans", "future")):
+        torch.testing.assert_close(utm[key] - shift, near[key], atol=2e-4, rtol=0)
+    for key in (("robot", "velocity"), ("humans", "velocity")):
+        torch.testing.assert_close(utm[key], near[key], atol=1e-3, rtol=0)
+    for key in (("humans", "history_mask"), ("humans", "future_mask"), ("humans", "ped_id"), "frame", "ped_id"):
+        assert torch.equal(utm[key], near[key])
+
+
+# sha256 of every key of each test split as loaded before ids were parsed exactly and far-off files moved
+REAL_DIGESTS = {
+    "eth": "c879d76a0e0ccd88",
+    "hotel": "afc18dbf40c18128",
+    "univ": "3a338deb16c6b614",
+    "zara1": "d616a6d4b484339d",
+    "zara2": "a6d73b0c396b4d45",
+}
+
+
+@pytest.mark.parametrize("scene", sorted(REAL_DIGESTS))
+def test_real_test_splits_load_bit_identically(eth_ucy_root, scene):
+    td = load_eth_ucy(eth_ucy_root, scene, "test")
+    digest = hashlib.sha256()
+    flat = {"/".join(k if isinstance(k, tuple) else (k,)): v for k, v in td.items(True, True)}
+    for key in sorted(flat):
+        value = flat[key].contiguous()
+        digest.update(f"{key}{value.dtype}{list(value.shape)}".encode())
+        digest.update(value.numpy())
+    assert digest.hexdigest()[:16] == REAL_DIGESTS[scene]
 
 
 def test_a_binary_file_is_named_and_an_empty_one_skipped_with_a_warning(tmp_path):

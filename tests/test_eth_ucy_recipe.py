@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import pytest
 import torch
@@ -64,6 +65,16 @@ def test_second_run_resumes_from_the_saved_results(quick_run):
     assert again.returncode == 0 and "zara1, seed 0: reusing" in again.stdout
     after = json.loads((tmp / "run" / "results.json").read_text())
     assert after["ade"] == before["ade"] and after["cost"] == before["cost"]
+
+
+def test_a_copied_run_folder_resumes_from_its_saved_results(quick_run):
+    tmp, args, _ = quick_run
+    shutil.copytree(tmp / "run", tmp / "copy", symlinks=True)
+    copied = run_recipe("eth_ucy_game.py", *[str(tmp / "copy") if a == str(tmp / "run") else a for a in args],
+                        "logger.backend=none", tmp=tmp)
+    assert copied.returncode == 0 and "zara1, seed 0: reusing" in copied.stdout, copied.stderr[-3000:]
+    before, after = (json.loads((tmp / d / "results.json").read_text()) for d in ("run", "copy"))
+    assert after["plots"] == before["plots"] and after["ade"] == before["ade"] and after["claims"] == before["claims"]
 
 
 def test_bad_invocations_are_rejected(quick_run, eth_ucy_root):

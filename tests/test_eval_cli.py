@@ -113,3 +113,55 @@ def test_cli_names_a_garbage_checkpoint_and_a_json_directory(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--policy", "orca", "--episodes", "1", "--json", str(tmp_path)])
     assert f"--json {tmp_path} is a directory" in capsys.readouterr().err
+
+
+def test_cli_json_to_stdout_and_through_a_symlink_never_over_a_device(tmp_path, capsys):
+    result = main(["--policy", "orca", "--episodes", "2", "--json", "-"])
+    captured = capsys.readouterr()
+    assert json.loads(captured.out) == result and "TEST has success rate" in captured.err
+    target = tmp_path / "metrics.json"
+    target.write_text("{}")
+    (tmp_path / "link.json").symlink_to(target)
+    main(["--policy", "orca", "--episodes", "2", "--json", str(tmp_path / "link.json")])
+    assert (tmp_path / "link.json").is_symlink() and json.loads(target.read_text()) == result
+    with pytest.raises(SystemExit):
+        main(["--policy", "orca", "--episodes", "2", "--json", "/dev/full"])
+    assert "--json: refusing to write /dev/full: it is a character device" in capsys.readouterr().err
+
+
+def test_cli_evaluates_in_the_env_of_the_run(tmp_path, monkeypatch, capsys):
+    """``--run`` evaluates in the run's ``env`` (its humans, its scenario by default), not the default one."""
+    import gtfp.eval.__main__ as cli
+    from gtfp.config import check_run_folder, load_config
+    from gtfp.pipeline.config import CrowdNavGameConfig
+    from conftest import ROOT
+
+    cfg = load_config(CrowdNavGameConfig, ROOT / "recipes" / "crowdnav_game.yaml",
+                      ["env.human_num=1", "env.scenario=square_crossing", f"out={tmp_path}"], quick=True)
+    check_run_folder(cfg, tmp_path, cfg.RUN_LOCAL)
+    seen, evaluate = [], cli.evaluate_scenario
+
+    def spy(policy, scenario, *, config, **kwargs):
+        seen.append((scenario, config.human_num))
+        return evaluate(policy, scenario, config=config, **kwargs)
+
+    monkeypatch.setattr(cli, "evaluate_scenario", spy)
+    main(["--policy", "orca", "--run", str(tmp_path), "--episodes", "2"])
+    main(["--policy", "orca", "--run", str(tmp_path), "--episodes", "2", "--scenario", "circle_crossing"])
+    main(["--policy", "orca", "--episodes", "2"])
+    assert seen == [("square_crossing", 1), ("circle_crossing", 1), ("circle_crossing", 5)]
+    assert f"env of {tmp_path / 'config.yaml'}: " in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--policy", "orca", "--run", str(tmp_path / "nothing")])
+    assert "is not a pipeline run folder (no config.yaml)" in capsys.readouterr().err
+
+
+def test_the_env_demo_names_a_case_out_of_range(capsys):
+    from gtfp.envs.__main__ import main as demo
+
+    for case in ("-1", "500"):
+        with pytest.raises(SystemExit):
+            demo(["--case", case])
+        assert f"--case must be in [0, 500) (CrowdNav's test cases), got {case}" in capsys.readouterr().err
+    demo(["--case", "3"])
+    assert capsys.readouterr().out.startswith("test case 3: success after")

@@ -430,6 +430,27 @@ def test_shape_errors_name_the_key_and_what_it_should_match(nets):
             loss(data)
 
 
+def test_a_future_of_no_step_raises_naming_the_key(nets):
+    forecaster, planner = nets
+    empty = crossing(tf=0)  # ('robot', 'future') [8, 0, 2], ('humans', 'future') [8, 4, 0, 2]
+    with_forecast = empty.clone()
+    with_forecast[HUMANS_FORECAST] = torch.zeros(8, 4, 0, 2)
+    horizon = r"has shape \[8, (4, )?0, 2\]: the future horizon Tf must be >= 1"
+    cases = [(loss, empty, type(loss).__name__ + (r": \('humans', 'future'\) " if isinstance(
+        loss, (MLEForecasterLoss, AdvForecasterLoss)) else r": \('robot', 'future'\) ") + horizon)
+             for loss in _every_loss(forecaster, planner)]
+    cases += [(NominalPlannerLoss(_fixed_planner(0)), with_forecast, r"\('robot', 'future'\) " + horizon),
+              (SafePlannerLoss(_fixed_planner(0)), with_forecast, r"\('robot', 'future'\) " + horizon)]
+    planned = crossing()
+    planned[HUMANS_FORECAST] = torch.zeros(8, 4, 8, 2)
+    cases.append((NominalPlannerLoss(_fixed_planner(0)), planned, r"\('robot', 'plan'\) " + horizon))
+    for loss, data, message in cases:
+        with pytest.raises(ValueError, match=message):
+            loss(data)
+    with pytest.raises(ValueError, match=r"fde: trajectories of shape \(8, 0, 2\) have no final step"):
+        gtfp.objectives.fde(torch.zeros(8, 0, 2), empty[ROBOT_FUTURE])
+
+
 def test_non_finite_inputs_raise_naming_the_key(nets):
     forecaster, planner = nets
     td = crossing()  # NaN in the masked human futures is fine

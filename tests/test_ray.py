@@ -124,6 +124,7 @@ def test_an_env_slice_replays_its_rows_of_the_whole_batch():
         CrowdNavEnv(num_envs=2, first_index=-1)
 
 
+@pytest.mark.slow
 @pytest.mark.ray
 @needs_ray
 def test_ray_collector_gives_the_local_collectors_demonstrations():
@@ -144,6 +145,7 @@ def test_ray_collector_gives_the_local_collectors_demonstrations():
     assert windows.shape[0] > 500 and (ray_windows == windows).all()
 
 
+@pytest.mark.slow
 @pytest.mark.ray
 @needs_ray
 def test_sarl_collects_through_a_ray_collector(tmp_path):
@@ -158,6 +160,7 @@ def test_sarl_collects_through_a_ray_collector(tmp_path):
     assert saved["config"]["env"]["backend"] == "ray"  # a trained setting: a local run may not resume it
 
 
+@pytest.mark.slow
 def test_ray_flags_without_ray_fail_at_once_with_the_install_command(tmp_path, eth_ucy_root):
     hide_ray = ("import runpy, sys; sys.modules['ray'] = None; sys.argv = sys.argv[1:]; "
                 "runpy.run_path(sys.argv[0], run_name='__main__')")

@@ -179,7 +179,7 @@ def test_tiny_training_run_and_resume(tmp_path, monkeypatch):
     monkeypatch.setattr(SARLTraining, "validate", killed)
     with pytest.raises(KeyboardInterrupt):
         _training(*args).run()
-    saved = torch.load(run / "checkpoint.pt", weights_only=False)["train"]
+    saved = torch.load(run / "checkpoint.pt", weights_only=True)["train"]
     assert saved["phase"] == "rl" and 3 <= saved["rl_episodes"] < 6
     assert set(saved["rng"]) >= {"python", "numpy", "torch"}
     monkeypatch.setattr(SARLTraining, "validate", validate)
@@ -194,7 +194,7 @@ def test_tiny_training_run_and_resume(tmp_path, monkeypatch):
     assert json.loads((run / "metrics.json").read_text())["test"] == summary["test"]
     assert (run / "sarl.pt").is_file() and list((run / "train_sarl" / "scalars" / "rl").glob("loss.csv"))
     policy = SARLPolicy.from_checkpoint(run / "sarl.pt")
-    final = torch.load(run / "checkpoint.pt", weights_only=False)
+    final = torch.load(run / "checkpoint.pt", weights_only=True)
     assert final["train"]["phase"] == "done"
     torch.testing.assert_close(policy.value_net.state_dict()["mlp3.6.weight"], final["value_net"]["mlp3.6.weight"])
 
@@ -207,6 +207,7 @@ def test_tiny_training_run_and_resume(tmp_path, monkeypatch):
         _training(*args)
 
 
+@pytest.mark.slow
 def test_tiny_training_run_with_a_multi_process_collector(tmp_path):
     """``env.num_collectors=2`` collects through torchrl's MultiSyncCollector (two worker processes)."""
     summary = _training(f"run_dir={tmp_path / 'multi'}", "env.num_collectors=2", "logger.backend=none").run()

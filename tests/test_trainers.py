@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 
 import pytest
 import torch
@@ -23,6 +24,8 @@ from gtfp.trainers import (
     TrainingDiverged,
     load_checkpoint,
 )
+from gtfp.trainers.base import CheckpointMismatch
+from gtfp.trainers.checkpoint import STAGE_SCHEMA
 
 H, TH, TF = 3, 4, 4
 N_TRAIN, N_VAL, BATCH = 90, 40, 16  # 6 minibatches per epoch, the last one partial
@@ -210,7 +213,9 @@ def test_resume_equals_uninterrupted_bitwise(tmp_path, make, kill):
             first.fit()
 
     torch.rand(1000)  # disturb the global RNG: the resumed run must restore it
-    resumed, resumed_modules = make(tmp_path / "cut", init_seed=99, resume=True)
+    with pytest.raises(CheckpointMismatch, match=r"players\.forecaster\.loss\.state \(saved"):
+        make(tmp_path / "cut", init_seed=99, resume=True)  # other starting weights: another run
+    resumed, resumed_modules = make(tmp_path / "cut", resume=True)  # built as the cut run was, then loaded
     assert resumed.epoch == 2
     history = resumed.fit()
     got = params_of(resumed_modules)
@@ -344,8 +349,98 @@ def test_invalid_configurations_are_rejected(tmp_path):
     supervised(tmp_path / "r", epochs=1)[0].fit()
     with pytest.raises(FileExistsError, match="pass resume=True"):
         supervised(tmp_path / "r", epochs=1)
-    with pytest.raises(ValueError, match="settings differ.*batch_size"):
+    with pytest.raises(CheckpointMismatch, match=r"trainer\.batch_size \(saved 16, now 8\)"):
         supervised(tmp_path / "r", epochs=1, batch_size=8, resume=True)
+
+
+class WeightedMLELoss(MLELoss):
+    """:class:`MLELoss` with a coefficient buffer and a plain setting, as the game losses have."""
+
+    def __init__(self, forecaster: Forecaster, coeff: float = 1.0, objective: str = "paper") -> None:
+        super().__init__(forecaster)
+        self.objective = objective
+        self.register_buffer("coeff", torch.tensor(coeff))
+
+    def forward(self, td):
+        out = super().forward(td)
+        return out.set("loss_forecaster", self.coeff * out["loss_forecaster"])
+
+
+def weighted(run_dir, *, coeff=1.0, objective="paper", train_data=None, **kw):
+    torch.manual_seed(1)
+    forecaster = Forecaster()
+    kw = {"epochs": 2, "batch_size": BATCH, "lr": 1e-2, "selection_metric": "ade", "progress_bar": False, "seed": 7,
+          "settings": {"mle": {"loss": "mse"}}, "resume": True, **kw}
+    trainer = SupervisedTrainer(WeightedMLELoss(forecaster, coeff, objective), forecaster,
+                                train_data=make_windows(N_TRAIN, 0) if train_data is None else train_data,
+                                val_data=make_windows(N_VAL, 1), run_dir=run_dir, **kw)
+    return trainer, [forecaster]
+
+
+def scaled(windows: TensorDict, factor: float) -> TensorDict:
+    return windows.apply(lambda x: x * factor)
+
+
+@pytest.mark.parametrize("change, field", [
+    ({"lr": 0.05}, r"players\.forecaster\.optimizer\.lr \(saved 0\.01, now 0\.05\)"),
+    ({"coeff": 5.0}, r"players\.forecaster\.loss\.coeff \(saved 1\.0, now 5\.0\)"),
+    ({"objective": "released"}, r"players\.forecaster\.loss\.objective \(saved 'paper', now 'released'\)"),
+    ({"settings": {"mle": {"loss": "ade"}}}, r"mle\.loss \(saved 'mse', now 'ade'\)"),
+    ({"train_data": scaled(make_windows(N_TRAIN, 0), 3.0)}, r"data\.train \(saved '\w+', now '\w+'\)"),
+    ({"inputs": {"forecaster": "other"}}, r"inputs\.forecaster \(saved '<absent>', now 'other'\)"),
+])
+def test_a_checkpoint_records_what_it_was_trained_under(tmp_path, change, field):
+    """Every setting, coefficient, objective and data digest is compared on resume and on load_best, naming
+    the field; ``retrain=True`` trains again from scratch into what a fresh run gives."""
+    first, _ = weighted(tmp_path / "run")
+    first.fit()
+    for path in ("last.pt", "best.pt"):
+        assert load_checkpoint(tmp_path / "run" / path)["record"]["schema"] == STAGE_SCHEMA
+    with pytest.raises(CheckpointMismatch, match=rf"{tmp_path / 'run' / 'last.pt'}: .*{field}.*retrain=True"):
+        weighted(tmp_path / "run", **change)
+    with pytest.raises(CheckpointMismatch, match=r"trainer\.epochs \(it has trained 2, now 1\)"):
+        weighted(tmp_path / "run", epochs=1)  # fewer epochs than it trained: its selection saw more
+
+    retrained, modules = weighted(tmp_path / "run", retrain=True, **change)
+    assert retrained.epoch == -1 and retrained.history == []
+    retrained.fit()
+    fresh, fresh_modules = weighted(tmp_path / "fresh", **change)
+    fresh.fit()
+    assert all(torch.equal(a, b) for a, b in zip(params_of(modules), params_of(fresh_modules)))
+    assert without_timing(retrained.history) == without_timing(fresh.history)
+
+    weighted(tmp_path / "orig")[0].fit()
+    for name in ("best.pt", ".best.pt.sha256"):  # the changed run's best.pt beside the original's last.pt
+        shutil.copy(tmp_path / "fresh" / name, tmp_path / "orig" / name)
+    name = field.split(r" \(")[0]  # saved and now the other way round
+    with pytest.raises(CheckpointMismatch, match=rf"{tmp_path / 'orig' / 'best.pt'}: .*{name} \(saved"):
+        weighted(tmp_path / "orig")[0].load_best()
+
+
+def test_a_checkpoint_of_another_schema_or_an_older_gtfp_is_refused(tmp_path, monkeypatch):
+    weighted(tmp_path / "run")[0].fit()
+    import gtfp.trainers.base as base
+
+    monkeypatch.setattr(base, "STAGE_SCHEMA", STAGE_SCHEMA + 1)
+    with pytest.raises(CheckpointMismatch, match=rf"schema \(saved {STAGE_SCHEMA}, now {STAGE_SCHEMA + 1}\)"):
+        weighted(tmp_path / "run")
+    monkeypatch.undo()
+    old = load_checkpoint(tmp_path / "run" / "last.pt")
+    del old["record"]
+    save_atomic(old, tmp_path / "run" / "last.pt")
+    with pytest.raises(CheckpointMismatch, match="written by an older gtfp"):
+        weighted(tmp_path / "run")
+
+
+def test_a_diverged_run_continues_with_a_lower_lr_when_asked(tmp_path):
+    """``allow_changed=("lr",)`` resumes with the new rate in place of the saved one: it is not loaded back."""
+    first, _ = weighted(tmp_path / "run", lr=1e-2, epochs=1)
+    first.fit()
+    resumed, _ = weighted(tmp_path / "run", lr=1e-3, epochs=2, allow_changed=("lr",))
+    assert resumed.epoch == 1
+    assert [g["lr"] for g in resumed.players[0].optimizer.param_groups] == [pytest.approx(1e-3)]
+    with pytest.raises(ValueError, match="allow_changed may name"):
+        weighted(tmp_path / "run", allow_changed=("batch_size",))
 
 
 def test_save_atomic_leaves_previous_file_intact_on_failure(tmp_path):
@@ -382,7 +477,7 @@ def test_replay_buffer_epochs_visit_every_window_once_and_resume_bitwise(tmp_pat
     torch.rand(1000)  # disturb the global RNG, from which the buffer draws its order
     with pytest.raises(ValueError, match="holds 40 windows but held 90 at that checkpoint"):
         make(tmp_path / "cut", train_data=buffer_of(windows[:40]), resume=True)
-    resumed, resumed_modules = make(tmp_path / "cut", init_seed=99, resume=True, train_data=buffer_of(windows))
+    resumed, resumed_modules = make(tmp_path / "cut", resume=True, train_data=buffer_of(windows))
     assert without_timing(resumed.fit()) == without_timing(full_history)
     assert all(torch.equal(a, b) for a, b in zip(params_of(resumed_modules), params_of(modules)))
 

@@ -58,7 +58,7 @@ from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.outcome import SUCCESS
 
 __all__ = ["DemoConfig", "ExecutionNoise", "collect_episodes", "demonstrations_entry", "load_demonstrations",
-           "make_windows", "split_episodes"]
+           "make_windows", "plain_directory", "split_episodes"]
 
 _STATE_KEYS = [
     ("robot", "position"),
@@ -355,6 +355,25 @@ def _pack_episodes(steps: TensorDict, episodes: int, max_steps: int) -> TensorDi
     return out
 
 
+PLAIN_SUFFIXES = (".memmap", ".json", ".sha256")
+"""What a TensorDict memmap gtfp reads may hold: memory-mapped tensors, JSON metadata, checksum records."""
+
+
+def plain_directory(directory: str | os.PathLike, remedy: str) -> Path:
+    """``directory`` if every file under it ends in one of :data:`PLAIN_SUFFIXES`.
+
+    tensordict pickles a non-tensor field it cannot write as JSON (``other.pickle``, ``pickle.pkl``)
+    and unpickles it on load, which can run any code; gtfp writes no such field, so a folder with
+    one (or any other file) is refused with a ValueError naming the file, before anything reads it.
+    """
+    directory = Path(directory)
+    for path in sorted(directory.rglob("*")):
+        if path.is_file() and path.suffix not in PLAIN_SUFFIXES:
+            raise ValueError(f"{path}: not a memory-mapped tensor, JSON or checksum file, refused because a "
+                             f"pickled field could run code when loaded; {remedy}")
+    return directory
+
+
 def demonstrations_entry(cache_dir: str | os.PathLike, policy_id: str, config: DemoConfig,
                          env_config: CrowdNavConfig | None = None) -> Path:
     """The cache folder of one demonstration set: named by the digest of everything that determines it."""
@@ -378,7 +397,8 @@ def load_demonstrations(
     An entry is sealed when complete (every file's size and checksum, :func:`gtfp.atomic.seal_directory`)
     and verified when read: a truncated, altered or half-written entry is collected again, into the
     same episodes (the collection is a function of its key). Its ``gtfp.json`` records what made it
-    and the seconds the collection took (``collection_s``).
+    and the seconds the collection took (``collection_s``). It is read as tensors and JSON only
+    (:func:`plain_directory`, ``allow_pickle=False``): an entry that holds a pickle is refused.
 
     Args:
         policy_id: a string that identifies the policy's behaviour (e.g. the hash of its
@@ -391,7 +411,8 @@ def load_demonstrations(
     final = demonstrations_entry(cache_dir, policy_id, config, env_config)
     if final.exists():
         try:
-            return TensorDict.load_memmap(verify_directory(final)).to_tensordict()
+            entry = plain_directory(verify_directory(final), f"delete {final} to collect the demonstrations again")
+            return TensorDict.load_memmap(entry, allow_pickle=False).to_tensordict()
         except DamagedArtifact as err:
             print(f"{err.path} is damaged ({err.why}); collecting the demonstrations again", flush=True)
             shutil.rmtree(final)

@@ -9,10 +9,19 @@ whitespace separated, metres, frame ids 10 apart per 0.4 s step).
 
 Each file is put on a dense ``[frames, peds]`` occupancy grid with numpy, and all of its windows
 are gathered from that grid at once: the largest splits load in 1-3 s on a busy 2-core CPU
-(mostly writing the ~450 MB of 92-slot padding; about 1 s with ``max_neighbors=16``).
+(mostly writing the ~450 MB of 92-slot padding; about 1 s with ``max_neighbors=16``). The grid
+costs ~25 bytes a cell at its peak, so a file whose grid would exceed ``max(2**24, 1024 * rows)``
+cells is refused before anything is allocated (a mistyped frame 1e13 would ask for terabytes);
+the standard files need at most 107 cells a row and 0.7 M cells.
+
+Frame and pedestrian ids are read as exact int64 (``780``, ``1.0`` and ``780.000000`` alike; ids
+that differ only past 2**53 stay apart), coordinates as float64. Each file is moved in float64,
+before the float32 cast, by the multiple of 1024 m nearest the middle of its coordinate range, per
+axis: UTM-sized coordinates (5e5, 4.5e6 m) keep ~0.1 mm resolution instead of losing up to 0.5 m,
+and files centred within 512 m of their origin, as every standard one, are not moved at all.
 
 Keys (see :mod:`gtfp.keys`), ``B`` windows, ``H`` human slots, all positions world-frame metres
-(each file's own origin, not centred):
+(each file's own origin, moved only as above, not centred):
 
 ==============================  ==================  =============================================
 ``("robot", "history")``        ``[B, Th, 2]``      robot positions t-Th+1..t
@@ -38,6 +47,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from decimal import Decimal, InvalidOperation
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +63,10 @@ HUMANS_PED_ID = (HUMANS, "ped_id")
 SCENE_ID = "scene_id"
 FRAME = "frame"
 PED_ID = "ped_id"
+
+_MIN_GRID_CELLS = 2**24
+_GRID_CELLS_PER_ROW = 1024
+_ORIGIN_STEP = 1024.0
 
 
 def eth_ucy_files(root: str | Path, scene: str, split: str) -> list[Path]:
@@ -87,11 +101,38 @@ class _Grid:
     filled: np.ndarray  # [T, P, 2] float32, clamped in time to the track outside it
 
 
-def _parse(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Rows ``[N, 4]`` (frame, ped, x, y) as float64 and their 1-based line numbers ``[N]``.
+def _integer(text: str) -> int | None:
+    """The int64 that ``text`` writes exactly (``780``, ``780.000000``, ``7.8e2``), else None.
 
-    Every value must be a number that float32 holds (positions are stored in float32; 1e39 is
-    finite as text and infinite there), and a file must be text.
+    Read as a decimal, not a float: ids differing past 2**53 stay distinct, and
+    ``1.0000000000000001`` is no integer.
+    """
+    try:
+        value = Decimal(text)
+    except InvalidOperation:
+        return None
+    if not value.is_finite() or value.adjusted() > 18 or value != value.to_integral_value():
+        return None
+    value = int(value)
+    return value if -(2**63) <= value < 2**63 else None
+
+
+def _reject_non_numeric(path: Path, lines: list[str], line_no: np.ndarray, body: list[list[str]]) -> None:
+    """Raise naming the first line with a value that is no number at all."""
+    for n, row in zip(line_no, body):
+        for tok in row:
+            try:
+                float(tok)
+            except ValueError:
+                raise ValueError(f"{path}, line {n}: non-numeric value {tok!r} in {lines[n - 1]!r}") from None
+
+
+def _parse(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Frames ``[N]`` and pedestrian ids ``[N]`` (int64), positions ``[N, 2]`` (float64) and the
+    rows' 1-based line numbers ``[N]``.
+
+    Every coordinate must be a number that float32 holds (positions are stored in float32; 1e39
+    is finite as text and infinite there), every frame and id an int64, and a file must be text.
     """
     try:
         lines = path.read_text(encoding="utf-8").splitlines()
@@ -104,35 +145,67 @@ def _parse(path: Path) -> tuple[np.ndarray, np.ndarray]:
         i = int(bad[0])
         raise ValueError(f"{path}, line {i + 1}: expected 4 columns (frame ped x y), got {ncols[i]}: {lines[i]!r}")
     line_no = np.flatnonzero(ncols) + 1
+    body = [rows[n - 1] for n in line_no]
+    integers = {tok: _integer(tok) for tok in {tok for row in body for tok in row[:2]}}
     try:
-        values = np.array([tok for row in rows for tok in row], dtype=np.float64).reshape(-1, 4)
+        xy = np.array([tok for row in body for tok in row[2:]], dtype=np.float64).reshape(-1, 2)
     except ValueError:
-        for n in line_no:
-            for tok in rows[n - 1]:
-                try:
-                    float(tok)
-                except ValueError:
-                    raise ValueError(f"{path}, line {n}: non-numeric value {tok!r} in {lines[n - 1]!r}") from None
+        _reject_non_numeric(path, lines, line_no, body)
         raise
-    bad = np.flatnonzero(~(np.abs(values) <= np.finfo(np.float32).max).all(1))
+    if None in integers.values():
+        _reject_non_numeric(path, lines, line_no, body)
+    bad = np.flatnonzero(~(np.abs(xy) <= np.finfo(np.float32).max).all(1))
     if bad.size:
         n = int(line_no[bad[0]])
         raise ValueError(f"{path}, line {n}: a value that is not finite in float32 in {lines[n - 1]!r}")
-    bad = np.flatnonzero((values[:, :2] != np.round(values[:, :2])).any(1))
-    if bad.size:
-        n = int(line_no[bad[0]])
-        raise ValueError(f"{path}, line {n}: frame and pedestrian ids must be integers, got {lines[n - 1]!r}")
-    return values, line_no
+    for n, row in zip(line_no, body):
+        if integers[row[0]] is None or integers[row[1]] is None:
+            raise ValueError(
+                f"{path}, line {n}: frame and pedestrian ids must be integers in int64 range, got {lines[n - 1]!r}"
+            )
+    frame = np.array([integers[row[0]] for row in body], dtype=np.int64)
+    ped = np.array([integers[row[1]] for row in body], dtype=np.int64)
+    return frame, ped, xy, line_no
+
+
+def _check_span(path: Path, frame: np.ndarray, line_no: np.ndarray, frame_step: int, n_peds: int) -> None:
+    """Refuse a file whose dense grid would dwarf the file itself, naming the widest frame gap."""
+    first, last = int(frame.min()), int(frame.max())
+    steps = (last - first) // frame_step + 1
+    limit = max(_MIN_GRID_CELLS, _GRID_CELLS_PER_ROW * len(frame))
+    if steps * n_peds <= limit:
+        return
+    times = np.unique(frame)
+    gaps = np.diff(times).view(np.uint64)  # exact: sorted, so every true gap lies in [0, 2**64)
+    i = int(np.argmax(gaps))
+    before, after = int(times[i]), int(times[i + 1])
+    raise ValueError(
+        f"{path}, line {line_no[np.argmax(frame == after)]}: frame {after} follows frame {before} "
+        f"(line {line_no[np.argmax(frame == before)]}) with no frame between; frames {first}..{last} "
+        f"({steps} steps of {frame_step}) for {n_peds} pedestrians make a grid of {steps * n_peds} cells, "
+        f"over the {limit} allowed for {len(frame)} rows"
+    )
+
+
+def _origin(xy: np.ndarray) -> np.ndarray:
+    """Per axis, the multiple of 1024 m nearest the middle of the coordinates ``[N, 2]``.
+
+    Subtracted in float64 before the float32 cast, it keeps far-off coordinates (UTM) to ~0.1 mm.
+    A power-of-two step makes it +0.0 for any file centred within 512 m of its origin, and
+    ``x - 0.0`` is ``x`` bit for bit, so such files load exactly as without it.
+    """
+    middle = (xy.min(0) + xy.max(0)) / 2
+    return np.round(middle / _ORIGIN_STEP) * _ORIGIN_STEP + 0.0  # + 0.0 turns -0.0 into +0.0
 
 
 def _grid(path: Path, frame_step: int) -> _Grid | None:
     """Validate one file's tracks (gap-free, ``frame_step`` apart) and lay them on a grid."""
-    values, line_no = _parse(path)
-    if not len(values):
+    frame, ped, xy, line_no = _parse(path)
+    if not len(frame):
         warnings.warn(f"{path} holds no observation; it is skipped", stacklevel=3)
         return None
-    frame = values[:, 0].astype(np.int64)
-    ped = values[:, 1].astype(np.int64)
+    ped_ids, p = np.unique(ped, return_inverse=True)
+    _check_span(path, frame, line_no, frame_step, len(ped_ids))
     order = np.lexsort((line_no, frame, ped))
     same = ped[order][1:] == ped[order][:-1]
     step = np.diff(frame[order])
@@ -141,6 +214,11 @@ def _grid(path: Path, frame_step: int) -> _Grid | None:
         a, b = order[bad], order[bad + 1]
         i = int(np.argmin(np.maximum(line_no[a], line_no[b])))
         a, b = int(a[i]), int(b[i])
+        if frame[a] == frame[b]:
+            raise ValueError(
+                f"{path}, line {line_no[b]}: duplicate row, pedestrian {ped[b]} at frame {frame[b]} "
+                f"is already on line {line_no[a]}"
+            )
         raise ValueError(
             f"{path}, line {line_no[b]}: pedestrian {ped[b]} steps from frame {frame[a]} (line {line_no[a]}) "
             f"to frame {frame[b]}: a step of {frame_step} frames expected, got {frame[b] - frame[a]}"
@@ -154,12 +232,11 @@ def _grid(path: Path, frame_step: int) -> _Grid | None:
             f"starting at frame {frame0}"
         )
     t = (frame - frame0) // frame_step
-    ped_ids, p = np.unique(ped, return_inverse=True)
     n_t, n_p = int(t.max()) + 1, len(ped_ids)
     occupied = np.zeros((n_t, n_p), dtype=bool)
     occupied[t, p] = True
     pos = np.zeros((n_t, n_p, 2), dtype=np.float32)
-    pos[t, p] = values[:, 2:]
+    pos[t, p] = xy - _origin(xy)
     first = np.full(n_p, n_t, dtype=np.int64)
     np.minimum.at(first, p, t)
     last = np.zeros(n_p, dtype=np.int64)

@@ -13,10 +13,11 @@ import torch
 from tensordict import TensorDictBase
 
 from gtfp._compile import compiling
+from gtfp.atomic import write_target
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.render import EVENT_NAMES, render_episode
-from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.scenes import PHASES, crowdnav_cases
 from gtfp.envs.transition import robot_orca_action
 
 __all__ = ["main"]
@@ -26,9 +27,17 @@ def main(argv: list[str] | None = None) -> None:
     """One episode of CrowdNav test case ``--case`` with the ORCA robot; optionally an animation."""
     parser = argparse.ArgumentParser(prog="python -m gtfp.envs", description=main.__doc__)
     parser.add_argument("--render", type=Path, default=None, help="write the episode to this .gif/.mp4")
-    parser.add_argument("--case", type=int, default=0, help="CrowdNav test case index (seed 1000 + case)")
+    parser.add_argument("--case", type=int, default=0,
+                        help=f"CrowdNav test case index in [0, {PHASES['test'][1]}) (seed 1000 + case)")
     parser.add_argument("--safety-space", type=float, default=0.0)
     args = parser.parse_args(argv)
+    if not 0 <= args.case < PHASES["test"][1]:
+        parser.error(f"--case must be in [0, {PHASES['test'][1]}) (CrowdNav's test cases), got {args.case}")
+    if args.render is not None:
+        try:
+            write_target(args.render)
+        except ValueError as err:
+            parser.error(f"--render: {err}")
     config = CrowdNavConfig()
     cases = crowdnav_cases(config.scenario, "test", args.case + 1, config=config)[args.case : args.case + 1]
     env = CrowdNavEnv(config, dtype=torch.float64)

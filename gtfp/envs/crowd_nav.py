@@ -114,6 +114,11 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
     given (spec ``Unbounded``) as long as it and the robot's new position stay within
     :data:`MAGNITUDE_LIMIT`. A bad action raises, naming the envs, and leaves the state as it was.
 
+    An ended episode stays ended until its env is reset: stepping it again (as an evaluation that
+    steps the whole batch until every episode has ended does) keeps its state, event, ``dmin`` and
+    ``done``, and pays reward 0, so a collision never turns into a success. TorchRL's collectors
+    reset ended envs (a partial ``"_reset"``) before their next step.
+
     The authoritative state is internal (the last observation); inputs other than the action and
     ``"_reset"`` are ignored. ``reset(cases=td)`` puts the rows being reset onto given scenes:
     ``td`` has batch ``[num_envs]`` (e.g. :func:`~gtfp.envs.scenes.crowdnav_cases` output) and row
@@ -122,9 +127,11 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
     ``("humans", "radius" | "v_pref")``. Without ``cases``, env ``i``'s ``k``-th reset draws scene
     ``(seed, first_index + i, k)``. ``set_seed`` restarts every env's episode count.
     ``reset(states=td)`` instead restarts every env from a full state, e.g. one step of a recorded
-    rollout (``td [num_envs]`` with the robot's and humans' observation keys and ``"episode_step"``):
-    the humans then move exactly as they did from there, since they never see the robot, which is
-    how an expert's continuation from a visited state is labelled.
+    rollout (``td [num_envs]`` with the robot's and humans' observation keys and ``"episode_step"``,
+    optionally ``"dmin"``; each checked by name: all finite, radii and ``v_pref`` > 0, the step a
+    whole number >= 0), running whatever its event was: the humans then move exactly as they did
+    from there, since they never see the robot, which is how an expert's continuation from a
+    visited state is labelled.
 
     Args:
         config: a :class:`~gtfp.envs.config.CrowdNavConfig` (defaults when None).
@@ -270,8 +277,7 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
             self._state = self._state_rows(states)
             if self._script is not None:
                 self._script.reset_rows(torch.arange(n, device=self.device), None)
-            return self._output(*self._state, **{key: torch.zeros(n, 1, dtype=torch.bool, device=self.device)
-                                                 for key in ("done", "terminated", "truncated")})
+            return self._output(*self._state, **_done(self._state[3]))
         if mask is None or self._state is None:
             mask = torch.ones(n, dtype=torch.bool, device=self.device)
         idx = mask.reshape(n).nonzero().squeeze(-1)
@@ -296,8 +302,7 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
             self._script.reset_rows(mask.reshape(n).nonzero().squeeze(-1), cases)
             state = (state[0], self._script.apply(state[0], state[1], state[2], cfg), *state[2:])
         self._state = state
-        return self._output(*state, **{key: torch.zeros(n, 1, dtype=torch.bool, device=self.device)
-                                       for key in ("done", "terminated", "truncated")})
+        return self._output(*state, **_done(state[3]))  # an ended env left out of a partial reset stays done
 
     def _state_rows(self, states: TensorDictBase) -> tuple:
         """The state tuple of ``states`` (observations ``[num_envs]``, e.g. steps of a recorded rollout), checked."""
@@ -318,18 +323,28 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
                     raise ValueError(f"CrowdNavEnv.reset: states({group!r}, {name!r}) must have shape {list(shape)}, "
                                      f"got {got}")
                 value = value.to(device=self.device, dtype=self.dtype)
-                if not bool((value.abs() <= MAGNITUDE_LIMIT).all()):
-                    raise ValueError(f"CrowdNavEnv.reset: states({group!r}, {name!r}) is not finite or out of range "
-                                     f"in env(s) {_rows(~(value.abs() <= MAGNITUDE_LIMIT).flatten(1).all(-1))}")
+                positive = name in ("radius", "v_pref")
+                _check_rows(value, (value > 0 if positive else value >= -MAGNITUDE_LIMIT) & (value <= MAGNITUDE_LIMIT),
+                            f"states({group!r}, {name!r})",
+                            f"in (0, {MAGNITUDE_LIMIT:.3g}]" if positive else f"finite, |x| <= {MAGNITUDE_LIMIT:.3g}")
                 parts[group][name] = value.clone()
         step = states.get("episode_step", None)
         if step is None or tuple(step.shape) != (n, 1):
-            raise ValueError(f"CrowdNavEnv.reset: states('episode_step') must have shape [{n}, 1]")
+            got = "absent" if step is None else list(step.shape)
+            raise ValueError(f"CrowdNavEnv.reset: states('episode_step') must have shape [{n}, 1], got {got}")
+        step = step.to(self.device)
+        whole = (step >= 0) & (step <= 2**62) & (step == step.round() if step.is_floating_point() else True)
+        _check_rows(step, whole, "states('episode_step')", "a whole number in [0, 2**62]")
         dmin = states.get("dmin", None)
-        dmin = dmin.to(device=self.device, dtype=self.dtype).clone() if dmin is not None else torch.zeros(
-            n, 1, dtype=self.dtype, device=self.device)
+        if dmin is None:
+            dmin = torch.zeros(n, 1, dtype=self.dtype, device=self.device)
+        else:
+            if tuple(dmin.shape) != (n, 1):
+                raise ValueError(f"CrowdNavEnv.reset: states('dmin') must have shape [{n}, 1], got {list(dmin.shape)}")
+            dmin = dmin.to(device=self.device, dtype=self.dtype).clone()
+            _check_rows(dmin, dmin.abs() <= MAGNITUDE_LIMIT, "states('dmin')", f"finite, |x| <= {MAGNITUDE_LIMIT:.3g}")
         zeros = torch.zeros(n, 1, dtype=torch.int64, device=self.device)
-        return parts["robot"], parts["humans"], step.to(device=self.device, dtype=torch.int64).clone(), zeros, dmin
+        return parts["robot"], parts["humans"], step.to(torch.int64).clone(), zeros, dmin
 
     def _case_rows(self, cases: TensorDictBase, idx: Tensor) -> dict[str, Tensor]:
         """Rows ``idx`` of the ``cases`` TensorDict ``[num_envs]``, validated, as scene tensors."""
@@ -367,16 +382,13 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
         if self._state is None:
             raise RuntimeError("CrowdNavEnv: call reset() before step()")
-        robot, humans, episode_step = self._state[:3]
-        action = self._action(tensordict, robot["position"])
+        action = self._action(tensordict, self._state[0]["position"])
         with self._hot_path():
-            robot, humans, episode_step, reward, event, dmin = transition(
-                robot, humans, episode_step, action, config=self.config)
-        if self._script is not None:
+            robot, humans, episode_step, reward, event, dmin = transition(*self._state, action, config=self.config)
+        if self._script is not None:  # idempotent on an ended env's kept state: it stays as it ended
             humans = self._script.apply(robot, humans, episode_step, self.config)
         self._state = (robot, humans, episode_step, event, dmin)
-        return self._output(*self._state, reward=reward, done=event != RUNNING,
-                            terminated=(event != RUNNING) & (event != TIMEOUT), truncated=event == TIMEOUT)
+        return self._output(*self._state, reward=reward, **_done(event))
 
     def _action(self, tensordict: TensorDictBase, position: Tensor) -> Tensor:
         """The step's robot action ``[N, 2]`` in the state dtype, or an error naming the key and envs.
@@ -403,6 +415,18 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
             raise ValueError(f"CrowdNavEnv.step: {_ACTION_NAME} or the robot position it leads to exceeds "
                              f"{MAGNITUDE_LIMIT:.3g} in env(s) {_rows(~ok.all(-1))} (clip_action=False applies it as given)")
         return action
+
+
+def _done(event: Tensor) -> dict[str, Tensor]:
+    """The done entries ``[N, 1]`` of the events ``[N, 1]``: a timeout truncates, success and collision terminate."""
+    return {"done": event != RUNNING, "terminated": (event != RUNNING) & (event != TIMEOUT), "truncated": event == TIMEOUT}
+
+
+def _check_rows(value: Tensor, ok: Tensor, name: str, rule: str) -> None:
+    """Raise naming ``name``, its ``rule`` and the envs (rows of ``value [N, ...]``) where ``ok`` fails (NaN fails)."""
+    if not bool(ok.all()):
+        bad = ~ok.flatten(1).all(-1)
+        raise ValueError(f"CrowdNavEnv.reset: {name} must be {rule}, got {value[~ok][0].item()!r} in env(s) {_rows(bad)}")
 
 
 def _rows(index: Tensor, shown: int = 10) -> str:

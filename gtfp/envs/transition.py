@@ -2,7 +2,8 @@
 
 The env's step is :func:`transition`: the outcome of the robot's action
 (:func:`~gtfp.envs.outcome.step_outcome`), every agent's move, then the humans' next ORCA
-velocities, which depend only on the new state, never on the next robot action. Resets build
+velocities, which depend only on the new state, never on the next robot action; an ended
+episode stays as it ended until its reset. Resets build
 fresh rows with :func:`start_rows` and merge them with :func:`merge_rows`. What CrowdNav hands
 RVO2 (:func:`orca_inputs`: preferred velocity ``g - p`` clipped to unit length, every radius
 ``+ 0.01``, float32) is formed once here for the humans and for CrowdNav's ORCA robot
@@ -21,7 +22,7 @@ from torch import Tensor
 from gtfp._compile import maybe_compile
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.orca import exact_sqrt, orca_lines, orca_parameters, orca_resolve, rows_vary
-from gtfp.envs.outcome import step_outcome
+from gtfp.envs.outcome import RUNNING, step_outcome
 
 __all__ = [
     "ORCA_RADIUS_PAD",
@@ -156,41 +157,57 @@ def human_velocity(agents: tuple, humans: dict[str, Tensor], config: CrowdNavCon
 # ----------------------------------------------------------------------------- the step
 
 
-def _transition_agents(robot: dict[str, Tensor], humans: dict[str, Tensor], episode_step: Tensor, action: Tensor,
-                       config: CrowdNavConfig):
-    """Everything of one step up to the humans' ORCA solve: outcome of ``action``, the moves, and
-    the humans' :func:`~gtfp.envs.orca.orca_agent_major` inputs. One compiled graph per batch size."""
+def _transition_agents(robot: dict[str, Tensor], humans: dict[str, Tensor], episode_step: Tensor, event: Tensor,
+                       dmin: Tensor, action: Tensor, config: CrowdNavConfig):
+    """Everything of one step up to the humans' ORCA solve: outcome of ``action``, the moves (an
+    ended env's state kept), and the humans' :func:`~gtfp.envs.orca.orca_agent_major` inputs. One
+    compiled graph per batch size."""
     if config.clip_action:
         action = _clip_speed(action, robot["v_pref"])
-    reward, event, dmin = step_outcome(
+    reward, new_event, new_dmin = step_outcome(
         robot["position"], action, robot["radius"].squeeze(-1), robot["goal"],
         humans["position"], humans["velocity"], humans["radius"].squeeze(-1), episode_step.squeeze(-1),
         time_step=config.time_step, time_limit=config.time_limit, success_reward=config.success_reward,
         collision_penalty=config.collision_penalty, discomfort_dist=config.discomfort_dist,
         discomfort_penalty_factor=config.discomfort_penalty_factor,
     )
+    ended = event != RUNNING  # [N, 1]
+    held = ended.unsqueeze(-1)  # [N, 1, 1], against the humans' [N, H, 2]
     dt = config.time_step
-    robot = dict(robot, position=robot["position"] + action * dt, velocity=action)
     moved = humans["next_velocity"]
-    humans = dict(humans, position=humans["position"] + moved * dt, velocity=moved)
+    robot = dict(robot, position=torch.where(ended, robot["position"], robot["position"] + action * dt),
+                 velocity=torch.where(ended, robot["velocity"], action))
+    humans = dict(humans, position=torch.where(held, humans["position"], humans["position"] + moved * dt),
+                  velocity=torch.where(held, humans["velocity"], moved))
     agents = human_orca_agents(robot, humans, config.robot_visible)
-    return robot, humans, episode_step + 1, reward.unsqueeze(-1), event.unsqueeze(-1), dmin.unsqueeze(-1), agents
+    reward = torch.where(ended, torch.zeros_like(dmin), reward.unsqueeze(-1))
+    return (robot, humans, torch.where(ended, episode_step, episode_step + 1), reward,
+            torch.where(ended, event, new_event.unsqueeze(-1)), torch.where(ended, dmin, new_dmin.unsqueeze(-1)),
+            agents, ended)
 
 
 _transition_agents_compiled = maybe_compile(_transition_agents, dynamic=False)
 
 
-def transition(robot: dict[str, Tensor], humans: dict[str, Tensor], episode_step: Tensor, action: Tensor,
-               *, config: CrowdNavConfig) -> tuple[dict, dict, Tensor, Tensor, Tensor, Tensor]:
-    """One CrowdNav step on ``[N]`` scenes: outcome of ``action [N, 2]`` (finite; its norm clipped
-    to ``v_pref`` when the config says so), then move every agent.
+def transition(robot: dict[str, Tensor], humans: dict[str, Tensor], episode_step: Tensor, event: Tensor,
+               dmin: Tensor, action: Tensor, *, config: CrowdNavConfig) -> tuple[dict, dict, Tensor, Tensor, Tensor, Tensor]:
+    """One CrowdNav step on ``[N]`` scenes in state ``(robot, humans, episode_step, event, dmin)``
+    (``event, dmin [N, 1]``): outcome of ``action [N, 2]`` (finite; its norm clipped to ``v_pref``
+    when the config says so), then move every agent.
+
+    An env whose episode has ended (``event`` not running) and was not reset stays terminal: its
+    state, event and ``dmin`` are kept and its reward is 0, so a batch can step all its envs while
+    some wait for their reset (TorchRL's collectors reset them first; an evaluation steps the whole
+    batch until every episode has ended). Every row is computed either way, with no sync: the
+    running rows come out bit for bit as without the latch.
 
     Returns the new robot and human states (with the humans' next ORCA velocities), the new
     episode step ``[N, 1]`` and ``reward, event, dmin`` ``[N, 1]``.
     """
-    robot, humans, episode_step, reward, event, dmin, agents = _transition_agents_compiled(
-        robot, humans, episode_step, action, config)
-    humans["next_velocity"] = human_velocity(agents, humans, config)
+    robot, humans, episode_step, reward, event, dmin, agents, ended = _transition_agents_compiled(
+        robot, humans, episode_step, event, dmin, action, config)
+    humans["next_velocity"] = torch.where(ended.unsqueeze(-1), humans["next_velocity"],
+                                          human_velocity(agents, humans, config))
     return robot, humans, episode_step, reward, event, dmin
 
 

@@ -18,7 +18,12 @@ Adv-Forecaster) of a pipeline run folder (``--run``), every trained seed of it (
 Scenarios: CrowdNav's ``circle_crossing`` and ``square_crossing``, and the stress scenarios of
 :mod:`gtfp.envs.scenarios`; ``--suite stress`` runs all four stress scenarios. With one policy,
 one scenario and one seed the JSON is the metrics; otherwise it is ``results[policy][scenario]``,
-each a metric, or with several seeds ``{mean, ci95, std, n, values}`` over them (95 % Student-t).
+each a metric, or with several seeds ``{mean, ci95, std, n, values}`` over them (95 % Student-t);
+``--json -`` writes it to stdout (and the progress lines to stderr).
+
+With ``--run`` every policy is evaluated in the run's own env (``env`` of its ``config.yaml``: the
+number of humans, their radii, the scenario as the default ``--scenario``), as it was trained; a
+planner never meets a crowd its run was not configured for without saying so.
 """
 from __future__ import annotations
 
@@ -31,7 +36,7 @@ from typing import Any
 
 from tensordict.nn import TensorDictModuleBase
 
-from gtfp.atomic import save_text_atomic
+from gtfp.atomic import save_text_atomic, write_target
 from gtfp.envs.config import SCENARIOS, CrowdNavConfig
 from gtfp.envs.scenarios import STRESS_SCENARIOS
 from gtfp.envs.scenes import PHASES
@@ -40,6 +45,7 @@ from gtfp.eval.closed_loop import evaluate_scenario
 from gtfp.eval.stats import summarize
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
+from gtfp.command import run_command
 
 __all__ = ["main", "make_policy"]
 
@@ -58,6 +64,26 @@ def make_policy(name: str, config: CrowdNavConfig, *, safety_space: float = 0.0)
     if not path.is_file():
         raise SystemExit(f"--policy: {name!r} is none of {BUILTIN + TRAINED} nor an existing checkpoint file")
     return SARLPolicy.from_checkpoint(path, config=config)
+
+
+def run_env(run: Path, parser: argparse.ArgumentParser) -> CrowdNavConfig:
+    """The env a pipeline run folder was trained in (``env`` of ``run/config.yaml``); a one-line error
+    when ``run`` is no run folder or its config is unreadable."""
+    from gtfp.config import load_config
+    from gtfp.pipeline.config import CrowdNavGameConfig
+
+    path = run / "config.yaml"
+    if not path.is_file():
+        parser.error(f"--run {run} is not a pipeline run folder (no config.yaml)")
+    try:
+        env = load_config(CrowdNavGameConfig, path).env
+    except (OSError, ValueError) as err:
+        parser.error(f"--run: {err}")
+    changed = {f.name: getattr(env, f.name) for f in dataclasses.fields(env)
+               if getattr(env, f.name) != getattr(CrowdNavConfig(), f.name)}
+    if changed:
+        print(f"env of {path}: " + ", ".join(f"{k}={v}" for k, v in changed.items()), file=sys.stderr)
+    return env
 
 
 def _render(rollout, directory: Path, count: int, prefix: str, time_step: float) -> list[Path]:
@@ -109,13 +135,14 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--refine", action="store_true",
                         help="the --run planners refine each plan against their forecasts (the run's eval.refine)")
     scenarios = parser.add_mutually_exclusive_group()
-    scenarios.add_argument("--scenario", default="circle_crossing", choices=[*SCENARIOS, *STRESS_SCENARIOS])
+    scenarios.add_argument("--scenario", default=None, choices=[*SCENARIOS, *STRESS_SCENARIOS],
+                           help="default: the --run's env.scenario, else circle_crossing")
     scenarios.add_argument("--suite", choices=sorted(SUITES), default=None, help="every scenario of a suite")
     parser.add_argument("--cases", default="test", choices=[p for p in PHASES if p != "train"])
     parser.add_argument("--episodes", type=int, default=None, help="first N cases (all when omitted: 500 test, 100 val)")
     parser.add_argument("--robot-visible", action="store_true", help="humans react to the robot")
     parser.add_argument("--safety-space", type=float, default=0.0, help="ORCA robot's extra radius")
-    parser.add_argument("--json", type=Path, default=None, help="write the metrics to this JSON file")
+    parser.add_argument("--json", type=Path, default=None, help="write the metrics to this JSON file ('-': stdout)")
     parser.add_argument("--render", type=Path, default=None, help="write GIFs of the first episodes here")
     parser.add_argument("--render-count", type=int, default=5, help="how many episodes --render writes")
     args = parser.parse_args(argv)
@@ -126,13 +153,21 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--refine refines the planners of a --run ({', '.join(TRAINED)}); none was given")
     if args.render_count < 1:
         parser.error(f"--render-count must be >= 1, got {args.render_count}")
-    if args.json is not None and args.json.is_dir():
-        parser.error(f"--json {args.json} is a directory; give the path of a file to write")
+    to_stdout = args.json == Path("-")
+    if args.json is not None and not to_stdout:
+        if args.json.is_dir():
+            parser.error(f"--json {args.json} is a directory; give the path of a file to write")
+        try:
+            write_target(args.json)
+        except ValueError as err:
+            parser.error(f"--json: {err}")
     if args.render is not None and args.render.exists() and not args.render.is_dir():
         parser.error(f"--render {args.render} is a file; give a directory for the GIFs")
 
-    base = dataclasses.replace(CrowdNavConfig(), robot_visible=args.robot_visible)
-    names = SUITES[args.suite] if args.suite else (args.scenario,)
+    base = run_env(args.run, parser) if args.run is not None else CrowdNavConfig()
+    base = dataclasses.replace(base, robot_visible=args.robot_visible or base.robot_visible)
+    names = SUITES[args.suite] if args.suite else (args.scenario or base.scenario,)
+    report = sys.stderr if to_stdout else sys.stdout
     results: dict[str, dict[str, Any]] = {}
     visibility = "visible" if args.robot_visible else "invisible"
     policies = _policies(args, parser, base)
@@ -145,21 +180,24 @@ def main(argv: list[str] | None = None) -> dict:
                     transform=PositionHistory(window=history) if history is not None else None,
                     record=args.render is not None)
                 tag = ("" if seed is None else f", seed {seed}") + (", refined" if args.refine and seed is not None else "")
-                print(f"policy {name}{tag}, {scenario}, {metrics.episodes} {args.cases} cases, robot {visibility}")
-                print(metrics.summary(args.cases.upper()))
+                print(f"policy {name}{tag}, {scenario}, {metrics.episodes} {args.cases} cases, robot {visibility}",
+                      file=report)
+                print(metrics.summary(args.cases.upper()), file=report)
                 per_seed.append(metrics.to_json())
                 if args.render is not None:
                     label = name if name in BUILTIN + TRAINED else Path(name).stem
                     prefix = f"{label}{'' if seed is None else f'_seed{seed}'}_{scenario}_{args.cases}"
                     for path in _render(rollout, args.render, args.render_count, prefix, base.time_step):
-                        print(f"wrote {path}")
+                        print(f"wrote {path}", file=report)
             results.setdefault(name, {})[scenario] = per_seed[0] if len(per_seed) == 1 else summarize(per_seed)
     single = len(policies) == 1 and len(names) == 1 and all(len(runs) == 1 for runs in policies.values())
     result = results[args.policy[0]][names[0]] if single else results
-    if args.json is not None:
+    if to_stdout:
+        sys.stdout.write(json.dumps(result, indent=2) + "\n")
+    elif args.json is not None:
         save_text_atomic(json.dumps(result, indent=2) + "\n", args.json)
     return result
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    run_command("python -m gtfp.eval", main)

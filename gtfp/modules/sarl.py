@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
+import re
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +25,7 @@ from gtfp.envs.outcome import step_outcome
 from gtfp.envs.transforms import JOINT_STATE_DIM, robot_centric_features
 
 __all__ = ["CHECKPOINT_FORMAT", "EXPERT_WEIGHTS", "SARLPolicy", "SARLValueNet", "holonomic_action_space",
-           "sarl_checkpoint"]
+           "not_plain_data", "sarl_checkpoint"]
 
 SELF_STATE_DIM = 6
 CHECKPOINT_FORMAT = "gtfp.sarl/1"
@@ -230,13 +232,17 @@ class SARLPolicy(TensorDictModuleBase):
         """A policy from any checkpoint written by :func:`sarl_checkpoint` (the training recipe's
         snapshots and final weights, and ``gtfp/assets/sarl_expert.pt``).
 
-        ``privileged``, ``config`` default to the values the network was trained with.
+        ``privileged``, ``config`` default to the values the network was trained with. Only tensors and
+        plain data are unpickled (``weights_only=True``): a file that holds anything else is refused with
+        a ValueError naming it, since unpickling it could run code.
         """
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"SARLPolicy.from_checkpoint: no such file {path}")
         try:
-            ckpt = torch.load(path, map_location=map_location, weights_only=False)
+            ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        except pickle.UnpicklingError as err:
+            raise ValueError(f"{path}: not a SARL checkpoint: {not_plain_data(err)}") from None
         except Exception as err:
             raise ValueError(f"{path}: not a SARL checkpoint (torch.load failed: {err})") from None
         if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
@@ -251,6 +257,13 @@ class SARLPolicy(TensorDictModuleBase):
         return cls(net, privileged=saved["privileged"] if privileged is None else privileged, epsilon=epsilon,
                    gamma=saved["gamma"], config=config or CrowdNavConfig.from_dict(saved["env_config"]),
                    generator=generator)
+
+
+def not_plain_data(err: pickle.UnpicklingError) -> str:
+    """Why ``torch.load(weights_only=True)`` refused a file, without torch's advice to retry unsafely."""
+    found = re.search(r"GLOBAL (\S+) was not an allowed global", str(err))
+    return (f"it holds something other than tensors and plain data{f' ({found.group(1)})' if found else ''}, "
+            "refused because unpickling it could run code")
 
 
 def sarl_checkpoint(policy: SARLPolicy, **extra: Any) -> dict[str, Any]:

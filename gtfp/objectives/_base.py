@@ -137,6 +137,11 @@ class ForecastPlanLoss(LossModule):
         if value.ndim < (3 if humans else 2) or value.shape[-1] != 2:
             raise self._fail(field, f"has shape {list(value.shape)}, expected [*B, {'H, ' if humans else ''}Tf, 2]")
 
+    def _check_horizon(self, value: torch.Tensor, field: str) -> None:
+        """A future ``[..., Tf, 2]`` needs a step: with none there is no final step to score (static shape)."""
+        if value.ndim >= 2 and value.shape[-2] == 0:
+            raise self._fail(field, f"has shape {list(value.shape)}: the future horizon Tf must be >= 1")
+
     def _optional_mask(self, tensordict: TensorDictBase, field: str, expected: Sequence[int], what: str):
         """The bool mask at ``tensor_keys.<field>``, or None when the loss has no such key, it is
         unset (``None``) or the input lacks it."""
@@ -157,8 +162,10 @@ class ForecastPlanLoss(LossModule):
 
     def _forecast_targets(self, td: TensorDictBase, forecast: torch.Tensor):
         """``(human_future, human_future_mask or None)``, checked against the ``forecast [*B, H, Tf, 2]``."""
-        self._check_trajectories(forecast, "forecast", humans=True)
         future = td.get(self.tensor_keys.human_future)
+        self._check_horizon(future, "human_future")
+        self._check_trajectories(forecast, "forecast", humans=True)
+        self._check_horizon(forecast, "forecast")
         self._check_shape(future, "human_future", forecast.shape, "the forecast's [*B, H, Tf, 2]")
         mask = self._optional_mask(td, "human_future_mask", forecast.shape[:-1], "the forecast's [*B, H, Tf]")
         self._check_finite(forecast, "forecast", mask)
@@ -167,8 +174,10 @@ class ForecastPlanLoss(LossModule):
 
     def _plan_targets(self, td: TensorDictBase, plan: torch.Tensor):
         """``(robot_future, robot_future_mask or None)``, checked against the ``plan [*B, Tf, 2]``."""
-        self._check_trajectories(plan, "plan", humans=False)
         demo = td.get(self.tensor_keys.robot_future)
+        self._check_horizon(demo, "robot_future")
+        self._check_trajectories(plan, "plan", humans=False)
+        self._check_horizon(plan, "plan")
         self._check_shape(demo, "robot_future", plan.shape, "the plan's [*B, Tf, 2]")
         robot_mask = self._optional_mask(td, "robot_future_mask", plan.shape[:-1], "the plan's [*B, Tf]")
         self._check_finite(plan, "plan")

@@ -104,6 +104,8 @@ def fde(
     >>> fde(torch.zeros(1, 2, 2), torch.tensor([[[3.0, 4.0], [9.0, 9.0]]]), torch.tensor([[True, False]]))
     tensor(5.)
     """
+    if target.ndim >= 2 and target.shape[-2] == 0:
+        raise ValueError(f"fde: trajectories of shape {tuple(target.shape)} have no final step; T must be >= 1")
     valid = _valid(target, mask)
     steps = torch.arange(1, valid.shape[-1] + 1, device=valid.device)
     last = torch.where(valid, steps, 0).argmax(dim=-1, keepdim=True)

@@ -18,7 +18,6 @@ __all__ = ["LOCAL_CLUSTER", "config_from_args", "game_parser", "ray_address", "r
 LOCAL_CLUSTER = "local"
 """``--ray`` alone: start a Ray cluster on this machine for the run."""
 _ADDRESS = re.compile(r"^(auto|(ray://)?[\w.-]+:\d+)$")
-
 T = TypeVar("T")
 
 
@@ -88,15 +87,20 @@ def config_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace, 
             parser.error(f"argument --seeds: invalid int value: {bad[0]!r}")
         seeds = [int(t) for t in args.seeds if "=" not in t]
         overrides.extend(t for t in args.seeds if "=" in t)
+    flags = {}  # the overrides the flags became -> the flags, as errors name them
     if seeds is not None:
-        overrides.append(f"seeds={json.dumps(seeds)}")
+        flags[f"seeds={json.dumps(seeds)}"] = f"--seed {args.seed}" if args.seed is not None else "--seeds"
     if args.out is not None:
-        overrides.append(f"out={json.dumps(args.out)}")
+        flags[f"out={json.dumps(args.out)}"] = f"--out {args.out}"
+    overrides.extend(flags)
     try:
         cfg = load_config(cls, args.config, overrides, quick=args.quick)
         if args.ablation:
             cfg.ablations = sorted(set(cfg.ablations) | set(args.ablation))
             cfg.validate()
     except ValueError as err:
-        parser.error(str(err))
+        message = str(err)
+        for item, flag in flags.items():
+            message = message.replace(f"override {item!r}", flag)
+        parser.error(message)
     return cfg

@@ -49,9 +49,15 @@ OBJECTIVES = ("paper", "released")
 ETH_UCY_SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 
 
+SEED_LIMIT = 2**32
+"""Seeds are below it: every stage seeds NumPy with the run's seed (``np.random.seed``), which takes [0, 2**32)."""
+DEMO_SEED_LIMIT = 2**64
+"""The demonstration seeds are below it: they seed torch generators and the CrowdNav scenes, which take [0, 2**64)."""
+
+
 def _check_seeds(seeds: list[int]) -> None:
-    check_field("seeds", bool(seeds) and min(seeds) >= 0 and len(set(seeds)) == len(seeds),
-                "a non-empty list of distinct ints >= 0", seeds)
+    check_field("seeds", bool(seeds) and all(0 <= s < SEED_LIMIT for s in seeds) and len(set(seeds)) == len(seeds),
+                "a non-empty list of distinct ints in [0, 2**32)", seeds)
 
 
 def _check_run(out: str, num_threads: int) -> None:
@@ -203,7 +209,7 @@ class DemoSection:
             check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
         check_number("noise", self.noise, low=0)
         for name in ("seed", "split_seed"):
-            check_field(name, getattr(self, name) >= 0, ">= 0", getattr(self, name))
+            check_field(name, 0 <= getattr(self, name) < DEMO_SEED_LIMIT, "in [0, 2**64)", getattr(self, name))
         check_field("split", len(self.split) == 3 and all(math.isfinite(f) and f > 0 for f in self.split)
                     and abs(sum(self.split) - 1) < 1e-6, "three fractions > 0 summing to 1 (train, val, test)",
                     self.split)
@@ -293,6 +299,7 @@ class CrowdNavGameConfig:
     num_threads: int
     compile: bool
     progress_bar: bool
+    retrain: bool
     ablations: list[str]
     env: CrowdNavConfig
     expert: ExpertSection
@@ -306,8 +313,10 @@ class CrowdNavGameConfig:
     eval: CrowdNavEvalSection
     logger: LoggerSection
 
-    RUN_LOCAL: ClassVar[tuple[str, ...]] = ("seeds", "out", "num_threads", "compile", "progress_bar", "logger")
-    """Fields that change no number (eager and compiled runs are bit-equal; a seed's results are its own)."""
+    RUN_LOCAL: ClassVar[tuple[str, ...]] = ("seeds", "out", "num_threads", "compile", "progress_bar", "retrain",
+                                            "logger")
+    """Fields that change no number (eager and compiled runs are bit-equal; a seed's results are its own;
+    ``retrain`` only decides whether a stage trained under other settings is refused or trained again)."""
     EVALUATION: ClassVar[tuple[str, ...]] = ("ablations", "eval")
     """Fields that change what is evaluated, not what is trained (finished results are keyed on them)."""
 
@@ -383,6 +392,7 @@ class EthUcyGameConfig:
     out: str
     num_threads: int
     progress_bar: bool
+    retrain: bool
     ablations: list[str]
     windows: WindowsSection
     model: EthUcyModelSection
@@ -394,9 +404,10 @@ class EthUcyGameConfig:
     logger: LoggerSection
 
     RUN_LOCAL: ClassVar[tuple[str, ...]] = ("data", "scenes", "seeds", "out", "num_threads", "progress_bar",
-                                            "logger")
+                                            "retrain", "logger")
     """Fields that change no number (each scene's results are keyed by its files' names and contents,
-    so ``data`` may move; a scene's and a seed's results are their own)."""
+    so ``data`` may move; a scene's and a seed's results are their own; ``retrain`` only decides whether
+    a stage trained under other settings is refused or trained again)."""
     EVALUATION: ClassVar[tuple[str, ...]] = ("ablations", "eval")
     """Fields that change what is evaluated, not what is trained (finished results are keyed on them)."""
 

@@ -22,8 +22,7 @@ from typing import Any, Mapping
 import torch
 from tensordict import TensorDictBase
 
-from gtfp.atomic import DamagedArtifact, load_json, record_path, save_json_atomic
-from gtfp.config import digest, load_config
+from gtfp.config import load_config
 from gtfp.data.demonstrations import DemoConfig, load_demonstrations, make_windows, split_episodes
 from gtfp.envs import CrowdNavConfig, crowdnav_cases, render_episode
 from gtfp.envs.scenarios import STRESS_SCENARIOS, scenario_cases, scenario_config
@@ -39,11 +38,13 @@ from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
 from gtfp.pipeline.config import (CostSection, CrowdNavEvalSection, CrowdNavGameConfig, CrowdNavModelSection, DemoSection,
-                                  ExpertSection)
+                                  ExpertSection, OnlineSection)
 from gtfp.pipeline.online import load_selected
+from gtfp.pipeline.run_folder import load_results, results_key, save_results
 from gtfp.trainers.checkpoint import load_checkpoint
 
 __all__ = [
+    "case_counts",
     "case_sets",
     "closed_loop",
     "closed_loop_gifs",
@@ -128,6 +129,15 @@ def case_sets(env: CrowdNavConfig, episodes: int, stress_episodes: int) -> dict[
     return sets
 
 
+def case_counts(sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
+                online: OnlineSection | None = None) -> dict[str, int]:
+    """``{set: episodes}`` of :func:`case_sets`: what every closed-loop row of the run must count
+    (:func:`~gtfp.pipeline.run_folder.check_results`); with ``online``, also its rounds' val rows
+    (``val_rounds``: ``online.val_episodes`` val cases each)."""
+    counts = {name: int(cases.shape[0]) for name, (_, cases) in sets.items()}
+    return counts if online is None else {**counts, "val_rounds": online.val_episodes}
+
+
 def closed_loop_sets(policy, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]], history: int | None) -> dict:
     """``policy``'s closed-loop metrics on every case set of :func:`case_sets`, ``{set: metrics}``."""
     return {name: closed_loop(policy, cases, config, history)[0] for name, (config, cases) in sets.items()}
@@ -138,22 +148,18 @@ def expert_closed_loop(path: str | Path, expert, expert_id: str,
     """The expert's closed-loop metrics on every case set of :func:`case_sets` (``name -> metrics``) and the
     seconds they took, computed once and kept at ``path``.
 
-    A reused result reports the time it took to make (the timing rule of :mod:`gtfp.pipeline.training`).
+    A reused result reports the time it took to make (the timing rule of :mod:`gtfp.pipeline.training`),
+    and is checked like every finished result (:func:`~gtfp.pipeline.run_folder.load_results`).
     """
-    path = Path(path)
-    key = digest({"expert": expert_id, "sets": {name: {"cases": cases.get("seed").tolist(), "env": config.__dict__}
-                                                for name, (config, cases) in sets.items()}})
-    if path.exists() or record_path(path).exists():
-        try:
-            saved = load_json(path)
-            if saved.get("key") == key:
-                return saved["metrics"], saved["time_s"]
-        except DamagedArtifact as err:
-            print(f"{err.path} is damaged ({err.why}); recomputing it", flush=True)
+    key = results_key(None, expert=expert_id, sets={name: {"cases": cases.get("seed").tolist(), "env": config.__dict__}
+                                                    for name, (config, cases) in sets.items()})
+    saved = load_results(path, key, episodes=case_counts(sets))
+    if saved is not None:
+        return saved["metrics"], saved["time_s"]
     start = time.perf_counter()
     metrics = closed_loop_sets(expert, sets, None)
     seconds = time.perf_counter() - start
-    save_json_atomic({"key": key, "metrics": metrics, "time_s": seconds}, path)
+    save_results(path, key, {"metrics": metrics, "time_s": seconds})
     return metrics, seconds
 
 

@@ -15,13 +15,13 @@ from pathlib import Path
 import torch
 from tensordict import TensorDictBase
 
-from gtfp.config import digest, trained_settings
 from gtfp.data.augment import augment
 from gtfp.data.eth_ucy import eth_ucy_files, forecastable, load_eth_ucy
-from gtfp.eval.open_loop import evaluate_open_loop, paper_observations
+from gtfp.eval.open_loop import evaluate_open_loop
 from gtfp.eval.protocol import standard_errors
 from gtfp.modules.trajectron import TrajectronForecaster, TrajectronPlanner
 from gtfp.pipeline.config import CostSection, EthUcyEvalSection, EthUcyGameConfig, EthUcyModelSection, WindowsSection
+from gtfp.pipeline.run_folder import derived_observations, results_key
 
 __all__ = ["REPORTED", "SPLITS", "batch_hook", "combine_scenes", "evaluate_scene", "load_scene", "make_forecaster",
            "make_planner", "scene_key"]
@@ -75,21 +75,17 @@ def evaluate_scene(test: TensorDictBase, cost: CostSection, eval_section: EthUcy
         test, {"mle_forecaster": mle, "adv_forecaster": adv},
         {"nom_planner": per_window.get(("plan", "nom")), "safe_planner": per_window.get(("plan", "safe"))},
         eval_section.batch_size)
-    observations = paper_observations(result)
-    observations["O3_adv_ade_ratio_standard"] = errors_ade["adv_forecaster"] / errors_ade["mle_forecaster"]
-    observations["mle_beats_constant_velocity"] = (errors_ade["mle_forecaster"] < errors_ade["constant_velocity"]
-                                                   and errors_fde["mle_forecaster"] < errors_fde["constant_velocity"])
-    return {"ade": {m: errors_ade[m] for m in REPORTED}, "fde": {m: errors_fde[m] for m in REPORTED},
-            "cost": result.cost, "collision_rate": result.collision_rate, "observations": observations,
-            "open_loop": result.to_json()}
+    entry = {"ade": {m: errors_ade[m] for m in REPORTED}, "fde": {m: errors_fde[m] for m in REPORTED},
+             "cost": result.cost, "collision_rate": result.collision_rate, "open_loop": result.to_json()}
+    return {**entry, "observations": derived_observations(entry)}
 
 
 def scene_key(cfg: EthUcyGameConfig, scene: str, seed: int) -> str:
     """What one scene's results depend on: the config (minus what changes no number), the seed and the
-    names and contents of the scene's files."""
+    names and contents of the scene's files (:func:`~gtfp.pipeline.run_folder.results_key`)."""
     files = {split: {p.name: hashlib.sha1(p.read_bytes()).hexdigest()[:16] for p in eth_ucy_files(cfg.data, scene, split)}
              for split in SPLITS}
-    return digest({"config": trained_settings(cfg, cfg.RUN_LOCAL), "scene": scene, "seed": seed, "files": files})
+    return results_key(cfg, scene=scene, seed=seed, files=files)
 
 
 def combine_scenes(per_scene: dict[str, dict]) -> dict:

@@ -17,7 +17,7 @@ Each round ``r`` of :func:`train_online`:
    is the round's record, and selects the round (fewest collisions, then most successes; round 0 is
    the offline model).
 
-Resumable like every stage: the buffer is dumped (``rb.dumps``) with the number of rounds it holds
+Resumable like every stage: the buffer is dumped (``rb.dumps``, sealed) with the number of rounds it holds
 right after a round extends it, each round's trainer checkpoints in ``round_<r>/``, and a finished
 round leaves ``round_<r>/round.json`` (verified on load). Every round is a function of the seed, the
 round and the models it starts from, so a killed run resumes into the same result.
@@ -32,8 +32,10 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer, SamplerWithoutReplacement
 
-from gtfp.atomic import DamagedArtifact, load_json, save_json_atomic
+from gtfp.atomic import (SEAL, DamagedArtifact, load_json, record_path, save_json_atomic, seal_directory,
+                          verify_directory)
 from gtfp.config import digest
+from gtfp.data.demonstrations import plain_directory
 from gtfp.data.onpolicy import expert_continuation, relabelled_windows, rollout, visited_states
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.scenes import crowdnav_cases
@@ -61,6 +63,26 @@ def _buffer(data: TensorDictBase, section: OnlineSection, batch_size: int, run_d
     storage = LazyMemmapStorage(data.shape[0] + section.rounds * section.states, scratch_dir=run_dir / "buffer",
                                 existsok=True)
     return ReplayBuffer(storage=storage, sampler=SamplerWithoutReplacement(drop_last=False), batch_size=batch_size)
+
+
+def _dump_buffer(rb: ReplayBuffer, held: Path, rounds: int) -> None:
+    """``rb.dumps(held)`` with the number of rounds it holds, then sealed (unsealed while it is rewritten, so a
+    dump cut off midway never verifies). torchrl's ``prefetch.pkl`` is dropped: a pickle, and this buffer
+    prefetches nothing."""
+    (held / SEAL).unlink(missing_ok=True)
+    record_path(held / SEAL).unlink(missing_ok=True)
+    rb.dumps(held)
+    (held / "prefetch.pkl").unlink(missing_ok=True)
+    save_json_atomic({"rounds": rounds}, held / "rounds.json")
+    seal_directory(held)
+
+
+def _load_buffer(rb: ReplayBuffer, held: Path) -> int:
+    """Load a :func:`_dump_buffer` dump into ``rb``; return the rounds it holds. torchrl's ``loads`` unpickles any
+    pickle in the folder, so the folder must verify against its seal and hold only tensors and JSON."""
+    remedy = f"delete {held.parent} to run the on-policy rounds again"
+    rb.loads(plain_directory(verify_directory(held, remedy), remedy))
+    return load_json(held / "rounds.json", remedy)["rounds"]
 
 
 def _trainer(kind: str, forecaster, planner, section: TrainSection, cost: CostSection, objective: str,
@@ -116,8 +138,7 @@ def train_online(kind: str, forecaster, planner, section: OnlineSection, train: 
     rb = _buffer(data["train"], section, train.batch_size, run_dir)
     held = run_dir / "buffer_ckpt"
     if (held / "rounds.json").exists():
-        rb.loads(held)
-        in_buffer = load_json(held / "rounds.json")["rounds"]
+        in_buffer = _load_buffer(rb, held)
     else:
         rb.extend(data["train"])
         in_buffer = 0
@@ -136,9 +157,8 @@ def train_online(kind: str, forecaster, planner, section: OnlineSection, train: 
             parts["label_s"] = time.perf_counter() - start - parts["rollout_s"]
             windows = relabelled_windows(states, continuation, episode=-round_)
             rb.extend(windows)
-            rb.dumps(held)
+            _dump_buffer(rb, held, round_)
             in_buffer = round_
-            save_json_atomic({"rounds": round_}, held / "rounds.json")
         trainer = _trainer(kind, forecaster, planner, train, cost, objective, rb, data["val"], round_dir,
                            section.epochs, ctx)
         trainer.fit()

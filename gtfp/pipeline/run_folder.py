@@ -2,39 +2,87 @@
 
 Re-running a pipeline into the same folder resumes it: every trainer continues from its last
 checkpoint, and every finished result whose key still matches is reused. A key is the
-:func:`~gtfp.config.digest` of everything the result depends on: the config minus the settings
-that change no number (the config class's ``RUN_LOCAL``) plus whatever else the caller names (the
-seed, the expert's closed-loop metrics, a scene's files).
+:func:`~gtfp.config.digest` of everything the result depends on: the code's :data:`RESULTS_SCHEMA`,
+the config minus the settings that change no number (the config class's ``RUN_LOCAL``) plus
+whatever else the caller names (the seed, the expert's closed-loop metrics, a scene's files).
+
+A result about to be reused is checked against itself first (:func:`check_results`): a file edited
+by hand, its checksum record recomputed, is refused rather than published.
 """
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import math
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator, Mapping
 
 from gtfp.atomic import DamagedArtifact, load_json, record_path, save_json_atomic
-from gtfp.config import check_run_folder, digest, trained_settings
+from gtfp.config import check_run_folder, digest, lock_run_folder, trained_settings
+from gtfp.eval.open_loop import OpenLoopResult, paper_observations
 
-__all__ = ["load_results", "open_run_folder", "relative_to", "results_key", "save_results"]
+__all__ = ["RESULTS_SCHEMA", "InconsistentResults", "check_results", "derived_observations", "load_results",
+           "open_run_folder", "relative_to", "results_key", "save_results"]
+
+RESULTS_SCHEMA = 2
+"""The version of what finished results hold and how they are computed; part of every result key.
+
+Bump it with every change that would change a saved result (a number, a field, how a path is
+stored): results saved by older code then match no key and are recomputed instead of reused.
+2: plot paths relative to the run folder, the schema in the keys.
+"""
+
+RATES = ("success", "collision", "timeout")
+"""The closed-loop outcomes: every episode ends in exactly one (``<outcome>_rate`` fields)."""
 
 
-def open_run_folder(cfg: Any) -> Path:
-    """Create ``cfg.out``, or check it holds a run of the same trained settings; write its ``config.yaml``.
+class InconsistentResults(ValueError):
+    """A saved result disagrees with itself or with the run (edited by hand, or written by broken code).
+
+    Attributes:
+        path: the results file.
+        field: the dotted field that disagrees.
+        why: how.
+    """
+
+    def __init__(self, path: str | os.PathLike, field: str, why: str) -> None:
+        self.path, self.field, self.why = Path(path), field, why
+        super().__init__(f"{self.path}: {field}: {why}; refusing to reuse it (delete {self.path} to recompute it)")
+
+    def __reduce__(self):  # Ray sends a task's exception back pickled
+        return type(self), (self.path, self.field, self.why)
+
+
+@contextlib.contextmanager
+def open_run_folder(cfg: Any) -> Iterator[Path]:
+    """``cfg.out`` for the block (``with open_run_folder(cfg) as out:``), held against other processes:
+    created, or checked to hold a run of the same trained settings; its ``config.yaml`` written.
 
     The settings that may differ are the config's ``RUN_LOCAL`` (change no number) and
     ``EVALUATION`` (change what is evaluated, not what is trained: finished results are keyed on them).
+    A second process into the same folder while the block runs fails at once, naming the holder
+    (:func:`~gtfp.config.lock_run_folder`); the block's own Ray tasks write into it freely.
     """
-    return check_run_folder(cfg, cfg.out, (*cfg.RUN_LOCAL, *cfg.EVALUATION))
+    with lock_run_folder(cfg.out) as out:
+        yield check_run_folder(cfg, out, (*cfg.RUN_LOCAL, *cfg.EVALUATION))
 
 
-def results_key(cfg: Any, **parts: Any) -> str:
-    """The key of a result that depends on ``cfg`` (minus its ``RUN_LOCAL`` settings) and ``parts``."""
-    return digest({"config": trained_settings(cfg, cfg.RUN_LOCAL), **parts})
+def results_key(cfg: Any | None, **parts: Any) -> str:
+    """The key of a result made by this code (:data:`RESULTS_SCHEMA`) that depends on ``cfg`` (minus its
+    ``RUN_LOCAL`` settings; None: on no config) and ``parts``."""
+    config = {} if cfg is None else {"config": trained_settings(cfg, cfg.RUN_LOCAL)}
+    return digest({"schema": RESULTS_SCHEMA, **config, **parts})
 
 
-def load_results(path: str | os.PathLike, key: str) -> dict | None:
-    """The results saved at ``path`` under ``key``; None when there are none, they belong to another
-    key, or they are damaged (then they are recomputed, and a message names the file)."""
+def load_results(path: str | os.PathLike, key: str, *, episodes: Mapping[str, int] | None = None,
+                 windows: int | None = None) -> dict | None:
+    """The results saved at ``path`` under ``key``, checked by :func:`check_results` (``episodes``,
+    ``windows``: what the run asks for); None when there are none, they belong to another key, or
+    they are damaged (then they are recomputed, and a message names the file).
+
+    Raises :class:`InconsistentResults` when they disagree with themselves or the run.
+    """
     path = Path(path)
     if not (path.exists() or record_path(path).exists()):
         return None
@@ -43,7 +91,10 @@ def load_results(path: str | os.PathLike, key: str) -> dict | None:
     except DamagedArtifact as err:
         print(f"{err.path} is damaged ({err.why}); recomputing it", flush=True)
         return None
-    return saved["results"] if isinstance(saved, dict) and saved.get("key") == key else None
+    if not (isinstance(saved, dict) and saved.get("key") == key):
+        return None
+    check_results(saved["results"], path, episodes=episodes, windows=windows)
+    return saved["results"]
 
 
 def save_results(path: str | os.PathLike, key: str, results: dict) -> Path:
@@ -55,3 +106,104 @@ def relative_to(out: str | os.PathLike, paths: list[str | os.PathLike]) -> list[
     """``paths`` relative to the run folder ``out``, as ``results.json`` stores them (the folder may move)."""
     root = Path(out).resolve()
     return [str(Path(p).resolve().relative_to(root)) for p in paths]
+
+
+def derived_observations(entry: Mapping[str, Any]) -> dict[str, Any]:
+    """The observations of one test entry (a seed's or a scene's, or an ablation's), from its stored values.
+
+    The pipelines store these and :func:`check_results` derives them again, so stored observations are
+    exactly what the stored numbers give. An ETH-UCY entry (with ``open_loop``) adds the ADE ratio by the
+    standard protocol and whether the MLE-Forecaster beats constant velocity; a CrowdNav entry (with
+    ``closed_loop``), the closed-loop collision rate of the Safe- minus the Nom-Planner.
+    """
+    if "open_loop" in entry:
+        out = paper_observations(OpenLoopResult(**entry["open_loop"]))
+        ade, fde = entry["ade"], entry["fde"]
+        out["O3_adv_ade_ratio_standard"] = ade["adv_forecaster"] / ade["mle_forecaster"]
+        out["mle_beats_constant_velocity"] = (ade["mle_forecaster"] < ade["constant_velocity"]
+                                              and fde["mle_forecaster"] < fde["constant_velocity"])
+        return out
+    out = paper_observations(OpenLoopResult(**{f.name: entry[f.name] for f in dataclasses.fields(OpenLoopResult)}))
+    if "closed_loop" in entry:
+        closed = entry["closed_loop"]
+        out["closed_loop_collision_safe_minus_nom"] = (closed["safe_planner"]["collision_rate"]
+                                                       - closed["nom_planner"]["collision_rate"])
+    return out
+
+
+def _closed_loop_rows(tree: Any, field: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...], Mapping]]:
+    """Every closed-loop metrics row of ``tree`` (a mapping with ``success_rate``) and its field."""
+    if isinstance(tree, Mapping):
+        if "success_rate" in tree:
+            yield field, tree
+            return
+        for key, value in tree.items():
+            yield from _closed_loop_rows(value, (*field, str(key)))
+
+
+def _same(stored: Any, derived: Any) -> bool:
+    if isinstance(stored, bool) or isinstance(derived, bool):
+        return stored is derived
+    return isinstance(stored, (int, float)) and math.isclose(stored, derived, rel_tol=1e-9, abs_tol=1e-12)
+
+
+def check_results(results: Mapping[str, Any], path: str | os.PathLike, *, episodes: Mapping[str, int] | None = None,
+                  windows: int | None = None) -> None:
+    """Refuse results that disagree with themselves or with the run (:class:`InconsistentResults`).
+
+    * every closed-loop row (a mapping with ``success_rate``): its outcome rates are whole numbers of
+      its episodes that sum to 1, and with ``episodes`` (``{case set: count}``) its episode count is
+      its case set's (the last key of its field that names a set; ``standard`` when none does);
+    * every test entry (the results and each ablation, when they hold ``observations``): the
+      observations are what its values give (:func:`derived_observations`), an ETH-UCY entry's
+      ``cost`` and ``collision_rate`` are its open-loop result's, and its test windows number
+      ``windows`` (by default the results' ``num_windows.test``, when they have one);
+    * every plot path lies inside the run folder (relative, as :func:`relative_to` stores it).
+    """
+    for field, row in _closed_loop_rows(results):
+        name = ".".join(field)
+        missing = [k for k in (*(f"{r}_rate" for r in RATES), "episodes") if k not in row]
+        if missing:
+            raise InconsistentResults(path, name, f"no {', '.join(missing)}")
+        rates, count = [row[f"{r}_rate"] for r in RATES], row["episodes"]
+        if not (all(isinstance(v, (int, float)) for v in rates) and isinstance(count, int) and count > 0):
+            raise InconsistentResults(path, name, f"rates {rates} of {count!r} episodes are not numbers and a count")
+        total = sum(rates)
+        if not math.isclose(total, 1.0, abs_tol=1e-6):
+            raise InconsistentResults(path, name, " + ".join(f"{r} {v}" for r, v in zip(RATES, rates))
+                                      + f" = {total}, not 1")
+        for outcome, rate in zip(RATES, rates):
+            if not (0 <= rate <= 1 and math.isclose(rate * count, round(rate * count), abs_tol=1e-6)):
+                raise InconsistentResults(path, name, f"{outcome} {rate} is not a whole number of its {count} episodes")
+        case_set = next((k for k in reversed(field) if k in (episodes or {})), "standard")
+        if episodes and case_set in episodes and count != episodes[case_set]:
+            raise InconsistentResults(path, name, f"{count} episodes, but the run's {case_set} case set has "
+                                      f"{episodes[case_set]}")
+    expected = windows if windows is not None else results.get("num_windows", {}).get("test")
+    entries = {"": results, **{f"ablations.{n}.": e for n, e in results.get("ablations", {}).items()}}
+    for prefix, entry in entries.items():
+        if "observations" not in entry:
+            continue
+        try:
+            derived = derived_observations(entry)
+            count = entry["open_loop"]["windows"] if "open_loop" in entry else entry["windows"]
+        except (KeyError, TypeError, ZeroDivisionError) as err:
+            raise InconsistentResults(path, prefix.rstrip(".") or "results", f"lacks a field or holds a wrong one "
+                                      f"({type(err).__name__}: {err})") from None
+        stored = entry["observations"]
+        if set(stored) != set(derived):
+            raise InconsistentResults(path, f"{prefix}observations", f"holds {sorted(stored)}, but its values give "
+                                      f"{sorted(derived)}")
+        for name, value in derived.items():
+            if not _same(stored[name], value):
+                raise InconsistentResults(path, f"{prefix}observations.{name}", f"{stored[name]!r}, but its values "
+                                          f"give {value!r}")
+        if "open_loop" in entry:
+            for field in ("cost", "collision_rate"):
+                if entry[field] != entry["open_loop"][field]:
+                    raise InconsistentResults(path, f"{prefix}{field}", f"differs from {prefix}open_loop.{field}")
+        if expected is not None and count != expected:
+            raise InconsistentResults(path, f"{prefix}windows", f"{count} test windows, but the run has {expected}")
+    for plot in results.get("plots", []):
+        if Path(plot).is_absolute() or ".." in Path(plot).parts:
+            raise InconsistentResults(path, "plots", f"{plot} is not a path inside the run folder")

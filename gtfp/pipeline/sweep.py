@@ -11,7 +11,9 @@ A task whose worker dies (a node lost, a killed process) is run again, up to :da
 times, and resumes from what its folder holds: every stage continues from its ``last.pt`` and
 every finished result is reused by key (:mod:`gtfp.pipeline.run_folder`). That needs the run
 folder on a file system the nodes share; a Python exception in a task is not retried (it would
-fail again) and stops the sweep. Progress is one line per task whenever its stage or epoch
+fail again) and stops the sweep. The driver holds the run folder's lock for the whole sweep
+(:func:`~gtfp.pipeline.run_folder.open_run_folder`); tasks write into the folder without taking it,
+so a sweep never waits on itself while another invocation into the same folder is refused. Progress is one line per task whenever its stage or epoch
 changes, read from the ``history.json`` its stages write.
 """
 from __future__ import annotations

@@ -12,12 +12,19 @@ selected epoch. Three rules hold for every stage of every pipeline:
 * **logging**: a stage that still has epochs to train gets its own logger run from ``logger``
   (``job_type`` = the stage); a finished stage is only loaded;
 * **damage**: a stage whose checkpoint or history fails its checksum is retrained from scratch
-  (by the seeding rule, into the very model it held), never trained on.
+  (by the seeding rule, into the very model it held), never trained on;
+* **provenance**: a stage's checkpoints record its config section, its batch hook, the digests of its
+  windows and of the upstream models it starts from (the Nom-Planner: the MLE-Forecaster; the game:
+  both) and the code's :data:`~gtfp.trainers.checkpoint.STAGE_SCHEMA` (:mod:`gtfp.trainers.base`).
+  A stage trained under anything else is refused, naming each field saved and now, before anything
+  is loaded, whether it would be resumed or reused; with ``retrain`` it is trained again from scratch.
+  More ``epochs`` than a stage has trained extend it.
 """
 from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
 from pathlib import Path
 from typing import Any, Callable, Iterator, TypeVar
 
@@ -25,17 +32,23 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from gtfp.atomic import DamagedArtifact, load_json, record_path
+from gtfp.atomic import DamagedArtifact, load_json
 from gtfp.eval.open_loop import game_validation
 from gtfp.loggers import LoggerSection, close_logger, make_logger
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
 from gtfp.pipeline.config import CostSection, GameSection, MLESection, TrainSection
 from gtfp.trainers import GameTrainer, SupervisedTrainer
+from gtfp.trainers.base import CheckpointMismatch, discard_run
+from gtfp.trainers.checkpoint import tensor_digest
 
 T = TypeVar("T")
 
-__all__ = ["StageContext", "TrainedGame", "stage_finished", "stage_loggers", "train_game", "train_mle_forecaster",
-           "train_nom_planner", "train_time", "trained_games"]
+__all__ = ["StageContext", "TrainedGame", "stage_loggers", "train_game", "train_mle_forecaster", "train_nom_planner",
+           "train_time", "trained_games"]
+
+RETRAIN = ("re-run with retrain=true to train each stage that changed again from scratch (those that did not "
+           "are reused), or use a new --out")
+"""The remedy a refused stage names: the pipelines' opt-in (their config's ``retrain``)."""
 
 
 @dataclasses.dataclass
@@ -67,10 +80,6 @@ def stage_loggers(section: LoggerSection, group: str, run_name: str,
     return make
 
 
-STAGE_FILES = ("last.pt", "best.pt", "history.json")
-"""What an epoch trainer writes into its stage folder (each with its checksum record)."""
-
-
 def _history(run_dir: Path) -> list[dict]:
     return load_json(run_dir / "history.json")
 
@@ -82,16 +91,8 @@ def _rebuilt(run_dir: Path, stage: str, train: Callable[[], T]) -> T:
         return train()
     except DamagedArtifact as err:
         print(f"{stage}: {err.path} is damaged ({err.why}); retraining the stage from scratch", flush=True)
-        for name in STAGE_FILES:
-            for path in (run_dir / name, record_path(run_dir / name)):
-                path.unlink(missing_ok=True)
+        discard_run(run_dir)
         return train()
-
-
-def stage_finished(run_dir: str | Path, epochs: int) -> bool:
-    """Whether the stage in ``run_dir`` has trained its ``epochs`` (its history verified first)."""
-    run_dir = Path(run_dir)
-    return (run_dir / "history.json").is_file() and _history(run_dir)[-1]["epoch"] >= epochs
 
 
 def train_time(run_dir: str | Path) -> float:
@@ -99,75 +100,102 @@ def train_time(run_dir: str | Path) -> float:
     return sum(record["time/epoch_s"] for record in _history(Path(run_dir)))
 
 
-def _fit(make_trainer: Callable[[Any], Any], run_dir: Path, epochs: int, stage: str, ctx: StageContext) -> int:
-    """Build the trainer (with a logger unless the stage is done), fit, load the selected epoch."""
-    logger = None if stage_finished(run_dir, epochs) else ctx.logger(stage, run_dir)
+def _fit(make_trainer: Callable[[], Any], stage: str, ctx: StageContext) -> int:
+    """Build the trainer (which checks the stage's checkpoint against its record first), give it a
+    logger when it has epochs left to train, fit, load the selected epoch."""
     try:
-        trainer = make_trainer(logger)
+        trainer = make_trainer()
         if ctx.batch_hook is not None:
             trainer.register_op("batch", ctx.batch_hook)
-        trainer.fit()
-    finally:
-        close_logger(logger)
-    return trainer.load_best()
+        if trainer.epoch < trainer.epochs:
+            trainer.logger = ctx.logger(stage, trainer.run_dir)
+        try:
+            trainer.fit()
+        finally:
+            close_logger(trainer.logger)
+        return trainer.load_best()
+    except CheckpointMismatch as err:
+        raise CheckpointMismatch(err.path, err.changed, remedy=RETRAIN) from None
 
 
-def _trainer_kwargs(section: TrainSection, data: dict[str, TensorDictBase], run_dir: Path,
-                    ctx: StageContext) -> dict:
+def _described(hook: Callable | None) -> Any:
+    """A batch hook as plain data: a ``functools.partial``'s function and arguments, else its name."""
+    if hook is None:
+        return None
+    if isinstance(hook, functools.partial):
+        return {"function": f"{hook.func.__module__}.{hook.func.__qualname__}", "args": list(hook.args),
+                **hook.keywords}
+    return f"{getattr(hook, '__module__', '')}.{getattr(hook, '__qualname__', type(hook).__qualname__)}"
+
+
+def _trainer_kwargs(section: TrainSection, data: dict[str, TensorDictBase], run_dir: Path, ctx: StageContext,
+                    settings: dict, retrain: bool) -> dict:
+    """The stage's trainer arguments; ``settings`` (its config sections) go into its checkpoints' record."""
     return dict(train_data=data["train"], val_data=data["val"], run_dir=run_dir, epochs=section.epochs,
                 batch_size=section.batch_size, lr=section.lr, scheduler=section.make_scheduler(), seed=ctx.seed,
-                progress_bar=ctx.progress_bar, resume=True)
+                progress_bar=ctx.progress_bar, resume=True, retrain=retrain,
+                settings={**settings, "batch_hook": _described(ctx.batch_hook)})
 
 
 def train_mle_forecaster(make_forecaster: Callable[[], TensorDictModuleBase], section: MLESection,
                          data: dict[str, TensorDictBase], run_dir: str | Path,
-                         ctx: StageContext) -> tuple[TensorDictModuleBase, int]:
+                         ctx: StageContext, *, retrain: bool = False) -> tuple[TensorDictModuleBase, int]:
     """Eq. 2: the forecaster's likelihood (``section.loss``) of the observed human futures; best val loss.
 
     ``section.min_steps`` stretches the epochs on a small training set (:meth:`MLESection.for_windows`).
+    ``retrain``: train a stage recorded under other settings, data or code again instead of refusing it.
     """
     section, run_dir = section.for_windows(data["train"].shape[0]), Path(run_dir)
+    settings = {"mle": dataclasses.asdict(section)}
 
     def train():
         torch.manual_seed(ctx.seed)
         forecaster = make_forecaster()
-        return forecaster, _fit(lambda logger: SupervisedTrainer(
-            MLEForecasterLoss(forecaster, loss=section.loss), forecaster, logger=logger,
-            **_trainer_kwargs(section, data, run_dir, ctx)), run_dir, section.epochs, "mle_forecaster", ctx)
+        return forecaster, _fit(lambda: SupervisedTrainer(
+            MLEForecasterLoss(forecaster, loss=section.loss), forecaster,
+            **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain)), "mle_forecaster", ctx)
 
     return _rebuilt(run_dir, "mle_forecaster", train)
 
 
 def train_nom_planner(make_planner: Callable[[], TensorDictModuleBase], forecaster: TensorDictModuleBase,
                       section: TrainSection, data: dict[str, TensorDictBase], run_dir: str | Path,
-                      ctx: StageContext) -> tuple[TensorDictModuleBase, int]:
-    """Eq. 3 as trained in the released code: MSE to the demonstrated future, on frozen MLE forecasts."""
+                      ctx: StageContext, *, retrain: bool = False) -> tuple[TensorDictModuleBase, int]:
+    """Eq. 3 as trained in the released code: MSE to the demonstrated future, on frozen MLE forecasts.
+
+    Its checkpoints record the MLE-Forecaster's digest; ``retrain`` as for :func:`train_mle_forecaster`.
+    """
     run_dir = Path(run_dir)
+    settings, inputs = {"nom": dataclasses.asdict(section)}, {"mle_forecaster": tensor_digest(forecaster.state_dict())}
 
     def train():
         torch.manual_seed(ctx.seed)
         planner = make_planner()
-        return planner, _fit(lambda logger: SupervisedTrainer(
-            NominalPlannerLoss(planner, forecaster), planner, logger=logger,
-            **_trainer_kwargs(section, data, run_dir, ctx)), run_dir, section.epochs, "nom_planner", ctx)
+        return planner, _fit(lambda: SupervisedTrainer(
+            NominalPlannerLoss(planner, forecaster), planner, inputs=inputs,
+            **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain)), "nom_planner", ctx)
 
     return _rebuilt(run_dir, "nom_planner", train)
 
 
 def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, section: GameSection,
                cost: CostSection, data: dict[str, TensorDictBase], run_dir: str | Path, ctx: StageContext, *,
-               objective: str | None = None) -> tuple[TensorDictModuleBase, TensorDictModuleBase, int]:
+               objective: str | None = None,
+               retrain: bool = False) -> tuple[TensorDictModuleBase, TensorDictModuleBase, int]:
     """Algorithm 1 from copies of the MLE-Forecaster and Nom-Planner; the val-selected epoch.
 
     Every epoch's val record holds the Safe-Planner's gap to the demonstrator on the true futures
     (``planner/*``, which the selection rule reads) and the paper's O1 on val (``o1/*``), from
     :func:`gtfp.eval.open_loop.game_validation`. ``objective`` overrides ``section.objective``
-    (the ablation games).
+    (the ablation games; the record holds the one played). Its checkpoints record both upstream
+    models' digests; ``retrain`` as for :func:`train_mle_forecaster`.
     """
     weights, adv_weights = section.weights(cost)
     objective = section.objective if objective is None else objective
     stage = "game" if objective == section.objective else f"game_{objective}"
     run_dir = Path(run_dir)
+    settings = {"game": {**dataclasses.asdict(section), "objective": objective}, "cost": dataclasses.asdict(cost)}
+    inputs = {"mle_forecaster": tensor_digest(forecaster.state_dict()), "nom_planner": tensor_digest(planner.state_dict())}
 
     def train():
         adv, safe = copy.deepcopy(forecaster), copy.deepcopy(planner)
@@ -176,17 +204,17 @@ def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, 
             return game_validation(data["val"], mle_forecaster=forecaster, nom_planner=planner,
                                    adv_forecaster=adv, safe_planner=safe, batch_size=ctx.eval_batch_size, **weights)
 
-        def make_trainer(logger):
+        def make_trainer():
             trainer = GameTrainer(
                 AdvForecasterLoss(adv, safe, objective=objective, **adv_weights),
                 SafePlannerLoss(safe, adv, **weights), forecaster_params=adv, planner_params=safe,
                 selection_metric=section.selection_metric, constraint_metric="forecaster/ade",
-                constraint_tolerance=section.constraint_tolerance, planner_lr=section.planner_lr, logger=logger,
-                **_trainer_kwargs(section, data, run_dir, ctx))
+                constraint_tolerance=section.constraint_tolerance, planner_lr=section.planner_lr, inputs=inputs,
+                **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain))
             trainer.register_op("eval", validation)
             return trainer
 
-        return adv, safe, _fit(make_trainer, run_dir, section.epochs, stage, ctx)
+        return adv, safe, _fit(make_trainer, stage, ctx)
 
     return _rebuilt(run_dir, stage, train)
 
@@ -216,17 +244,19 @@ def trained_games(cfg: Any, make_forecaster: Callable[[], TensorDictModuleBase],
     """Every training stage of one seed, in order: the MLE-Forecaster, the Nom-Planner, then one game per
     objective (``cfg.game.objective``, then ``cfg.ablations``), each yielded as soon as it is trained.
 
-    ``cfg`` is a pipeline config (its ``mle``, ``nom``, ``game``, ``cost`` and ``ablations``); each
-    stage's folder is under ``run_dir`` and its time (the timing rule) goes into ``timing``.
+    ``cfg`` is a pipeline config (its ``mle``, ``nom``, ``game``, ``cost``, ``ablations`` and ``retrain``);
+    each stage's folder is under ``run_dir`` and its time (the timing rule) goes into ``timing``.
     """
-    run_dir = Path(run_dir)
-    mle, mle_epoch = train_mle_forecaster(make_forecaster, cfg.mle, data, run_dir / "mle_forecaster", ctx)
-    nom, nom_epoch = train_nom_planner(make_planner, mle, cfg.nom, data, run_dir / "nom_planner", ctx)
+    run_dir, retrain = Path(run_dir), cfg.retrain
+    mle, mle_epoch = train_mle_forecaster(make_forecaster, cfg.mle, data, run_dir / "mle_forecaster", ctx,
+                                          retrain=retrain)
+    nom, nom_epoch = train_nom_planner(make_planner, mle, cfg.nom, data, run_dir / "nom_planner", ctx,
+                                       retrain=retrain)
     timing.update({stage: train_time(run_dir / stage) for stage in ("mle_forecaster", "nom_planner")})
     for objective in (cfg.game.objective, *cfg.ablations):
         stage = "game" if objective == cfg.game.objective else f"game_{objective}"
         adv, safe, game_epoch = train_game(mle, nom, cfg.game, cfg.cost, data, run_dir / stage, ctx,
-                                           objective=objective)
+                                           objective=objective, retrain=retrain)
         timing[stage] = train_time(run_dir / stage)
         yield TrainedGame(objective, stage, mle, nom, adv, safe,
                           {"mle_forecaster": mle_epoch, "nom_planner": nom_epoch, "game": game_epoch})

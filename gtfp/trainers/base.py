@@ -23,6 +23,18 @@ state, so it ends with bitwise the same parameters as an uninterrupted one. Each
 carries a checksum record (:mod:`gtfp.atomic`), and a resume verifies all three first: a truncated
 or altered one stops with :class:`gtfp.atomic.DamagedArtifact` naming it, never trains on.
 
+``last.pt`` and ``best.pt`` also carry the run's *record*, taken when the trainer is built, before
+anything is loaded: the :data:`~gtfp.trainers.checkpoint.STAGE_SCHEMA`, the caller's ``settings``
+(e.g. a pipeline stage's config section), the loop's own settings, per player its loss (type, plain
+attributes such as ``objective``, scalar buffers such as ``cost_coeff``, and the digest of its whole
+state: the starting weights, frozen upstream models included), optimizer and scheduler
+hyperparameters, the digests of the train / val windows, and the caller's ``inputs`` digests. A
+resume or reuse compares it field by field: a checkpoint trained under anything else (or written
+by an older gtfp, without a record) is refused with :class:`CheckpointMismatch` naming each field,
+saved and now, or, with ``retrain=True``, deleted and trained again from scratch. Loading would
+otherwise bring back the old coefficients and learning rates unseen. Only :data:`MAY_CHANGE` may
+differ freely; :data:`MAY_CHANGE_ON_REQUEST` when the caller names it in ``allow_changed``.
+
 The training windows may instead come from a torchrl ``ReplayBuffer`` with a
 ``SamplerWithoutReplacement`` (e.g. one that DAgger-style rounds extend between calls to ``fit``):
 an epoch is then one ``for batch in buffer`` pass over whatever it holds at that time, in the
@@ -35,12 +47,13 @@ uninterrupted one, as long as the buffer draws from the global RNG; a buffer bui
 """
 from __future__ import annotations
 
+import json
 import math
 import random
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Literal, Sequence
+from typing import Any, Callable, Iterable, Iterator, Literal, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -51,14 +64,26 @@ from torch.optim.lr_scheduler import ReduceLROnPlateau
 from torchrl.data import ReplayBuffer, SamplerWithoutReplacement
 from tqdm.auto import tqdm
 
-from gtfp.atomic import DamagedArtifact, save_atomic, save_json_atomic, verify
-from gtfp.trainers.checkpoint import capture_rng_state, load_checkpoint, restore_rng_state
+from gtfp.atomic import DamagedArtifact, record_path, save_atomic, save_json_atomic, verify
+from gtfp.config import changed_fields
+from gtfp.trainers.checkpoint import STAGE_SCHEMA, capture_rng_state, load_checkpoint, restore_rng_state, tensor_digest
 from gtfp.trainers.hooks import HookRegistry
 from gtfp.trainers.selection import SelectionRule
 
-__all__ = ["EpochTrainer", "Player", "TrainingDiverged", "reduce_on_plateau", "param_list"]
+__all__ = ["CheckpointMismatch", "EpochTrainer", "MAY_CHANGE", "MAY_CHANGE_ON_REQUEST", "Player", "RUN_FILES",
+           "TrainingDiverged", "discard_run", "reduce_on_plateau", "param_list"]
 
 CHECKPOINT_VERSION = 1
+RUN_FILES = ("last.pt", "best.pt", "history.json")
+"""What a trainer writes into its ``run_dir``, each with its checksum record."""
+MAY_CHANGE = ("epochs", "divergence_threshold")
+"""Recorded settings a resume may change: more epochs extend the run (it may not have trained more
+than it is now asked to), and the divergence threshold only decides when a run stops."""
+MAY_CHANGE_ON_REQUEST = ("lr", "max_grad_norm")
+"""Recorded settings a resume may change when the caller names them in ``allow_changed``: a diverged
+run continued from its last good epoch with a lower lr or a gradient clip. A new lr replaces the
+saved one in proportion, keeping the decay its schedule has applied so far."""
+_SCHEDULE_COUNTERS = ("last_epoch", "best", "num_bad_epochs", "cooldown_counter", "mode_worse", "base_lrs")
 OptimizerFactory = Callable[[list[torch.Tensor]], Optimizer]
 SchedulerFactory = Callable[[Optimizer], Any]
 
@@ -67,7 +92,9 @@ class TrainingDiverged(RuntimeError):
     """A loss became NaN/inf or exceeded the divergence threshold; the run stopped before saving it.
 
     The diverged step is never applied and never checkpointed: recover by building a new trainer
-    with ``resume=True`` (e.g. with a lower lr or ``max_grad_norm``), which starts from ``last.pt``.
+    with ``resume=True``, a lower ``lr`` or a ``max_grad_norm`` and ``allow_changed=("lr",)`` (or
+    ``("max_grad_norm",)``), which continues from ``last.pt``; or train again from scratch with
+    ``retrain=True``.
     """
 
     def __init__(self, *, loss_key: str, value: float, epoch: int, step: int | None,
@@ -78,6 +105,60 @@ class TrainingDiverged(RuntimeError):
         kept = (f"the last good checkpoint (epoch {last_epoch}) is intact at {last_good}"
                 if last_good is not None else "no checkpoint had been written yet")
         super().__init__(f"training diverged: {loss_key} = {value} {why} at epoch {epoch}, {where}; {kept}")
+
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint was trained under other settings, data, starting models or code than the trainer has now.
+
+    ``changed`` holds one entry per differing field, ``name (saved x, now y)``; ``remedy`` says what to do.
+    """
+
+    def __init__(self, path: Path, changed: Sequence[str],
+                 remedy: str = "pass retrain=True to train it again from scratch, or use a new run_dir") -> None:
+        self.path, self.changed = Path(path), list(changed)
+        super().__init__(f"cannot resume or reuse {path}: {'; '.join(self.changed)}; {remedy}")
+
+
+def discard_run(run_dir: str | Path) -> None:
+    """Delete a run's files and their checksum records, so a trainer on ``run_dir`` starts from scratch."""
+    for name in RUN_FILES:
+        for path in (Path(run_dir) / name, record_path(Path(run_dir) / name)):
+            path.unlink(missing_ok=True)
+
+
+def _plain(value: Any) -> Any:
+    """``value`` as a checkpoint stores it and JSON reads it: dicts, lists and scalars only."""
+    return json.loads(json.dumps(value, default=lambda v: v.tolist() if isinstance(v, torch.Tensor) else str(v)))
+
+
+def _without(tree: dict, names: Iterable[str]) -> dict:
+    """``tree`` without the leaves whose own name is in ``names``, at any depth."""
+    names = set(names)
+    return {k: _without(v, names) if isinstance(v, dict) else v for k, v in tree.items()
+            if isinstance(v, dict) or k not in names}
+
+
+def _scalars_of(values: dict, skip: Iterable[str] = ()) -> dict:
+    """The public entries of ``values`` that are plain scalars or lists of them (hyperparameters, not state)."""
+    simple = (bool, int, float, str, type(None))
+    return {k: v for k, v in values.items() if not k.startswith("_") and k not in skip
+            and (isinstance(v, simple) or isinstance(v, (list, tuple)) and all(isinstance(x, simple) for x in v))}
+
+
+def _player_record(player: Player) -> dict:
+    """What a player trains under: its loss's type, plain settings, coefficients and whole state, its
+    optimizer's and its scheduler's hyperparameters."""
+    loss = player.loss_module
+    return {
+        "loss": {"type": type(loss).__name__, "key": player.loss_key,
+                 **_scalars_of(vars(loss), skip=("training",)),
+                 **{name: buffer.item() for name, buffer in loss.named_buffers() if buffer.numel() == 1},
+                 "state": tensor_digest(loss.state_dict())},
+        "optimizer": {"type": type(player.optimizer).__name__, **player.optimizer.defaults},
+        "scheduler": None if player.scheduler is None else {
+            "type": type(player.scheduler).__name__,
+            **_scalars_of(player.scheduler.state_dict(), skip=_SCHEDULE_COUNTERS)},
+    }
 
 
 @dataclass
@@ -158,7 +239,9 @@ class EpochTrainer:
     ``best_epoch``, ``optim_steps`` (optimizer steps so far; no metric is named ``step``, the
     loggers' step key) and ``time/epoch_s``. ``fit()`` seeds the global RNGs with ``seed`` on
     a fresh run (and restores them on a resumed one) so dropout or sampling inside the losses is
-    reproducible too.
+    reproducible too. ``trainer.record`` is what the checkpoints record (module docstring); ``settings``
+    and ``inputs`` add the caller's fields to it, and ``allow_changed`` / ``retrain`` decide what a
+    resume does with a checkpoint whose record differs.
     """
 
     def __init__(
@@ -180,6 +263,10 @@ class EpochTrainer:
         max_grad_norm: float | None,
         divergence_threshold: float | None,
         resume: bool,
+        settings: Mapping[str, Any] | None = None,
+        inputs: Mapping[str, str] | None = None,
+        allow_changed: Iterable[str] = (),
+        retrain: bool = False,
     ) -> None:
         for name, value in (("epochs", epochs), ("batch_size", batch_size), ("val_batch_size", val_batch_size)):
             if not isinstance(value, int) or value < 1:
@@ -195,8 +282,14 @@ class EpochTrainer:
         for name, value in (("max_grad_norm", max_grad_norm), ("divergence_threshold", divergence_threshold)):
             if value is not None and not value > 0:
                 raise ValueError(f"{name} must be None or > 0, got {value!r}")
-        if logger is not None and not callable(getattr(logger, "log_metrics", None)):
-            raise TypeError(f"logger must be a torchrl Logger (with log_metrics), got {type(logger).__name__}")
+        allow_changed = tuple(allow_changed)
+        unknown = [name for name in allow_changed if name not in MAY_CHANGE_ON_REQUEST]
+        if unknown:
+            raise ValueError(f"allow_changed may name {MAY_CHANGE_ON_REQUEST}, got {unknown}: any other change "
+                             "needs retrain=True (loading would bring the saved value back)")
+        clash = sorted(set(settings or {}) & {"schema", "trainer", "players", "data", "inputs"})
+        if clash:
+            raise ValueError(f"settings may not use the record's own keys {clash}")
         seen: dict[int, str] = {}
         for player in players:
             for p in player.params:
@@ -207,6 +300,7 @@ class EpochTrainer:
         self.players = list(players)
         self.epochs, self.batch_size, self.val_batch_size, self.drop_last = epochs, batch_size, val_batch_size, drop_last
         self.scheduler_on, self.selection, self.logger, self.seed = scheduler_on, selection, logger, seed
+        self.allow_changed = allow_changed
         self.progress_bar, self.max_grad_norm, self.divergence_threshold = progress_bar, max_grad_norm, divergence_threshold
         self.run_dir = Path(run_dir)
         self.last_path, self.best_path = self.run_dir / "last.pt", self.run_dir / "best.pt"
@@ -217,21 +311,46 @@ class EpochTrainer:
         self._generator = torch.Generator().manual_seed(seed)
         self._pending_rng: dict | None = None
         self._stop = False
-        self._config = {
-            "players": [[p.name, p.loss_key, type(p.optimizer).__name__, type(p.scheduler).__name__] for p in players],
-            "num_train": "replay_buffer" if self.buffer is not None else int(num_train),
-            "num_val": int(self.val_data.shape[0]),
-            "batch_size": batch_size, "val_batch_size": val_batch_size, "drop_last": drop_last, "seed": seed,
-            "scheduler_on": scheduler_on, "selection": asdict(selection), "max_grad_norm": max_grad_norm,
-        }
+        self.record = _plain({
+            **(settings or {}),
+            "schema": STAGE_SCHEMA,
+            "trainer": {"epochs": epochs, "batch_size": batch_size, "val_batch_size": val_batch_size,
+                        "drop_last": drop_last, "seed": seed, "scheduler_on": scheduler_on,
+                        "selection": asdict(selection), "max_grad_norm": max_grad_norm,
+                        "divergence_threshold": divergence_threshold},
+            "players": {p.name: _player_record(p) for p in players},
+            "data": {**({"train": "replay_buffer"} if self.buffer is not None else  # its owner keeps the contents
+                        {"train": tensor_digest(self.train_data), "train_windows": int(num_train)}),
+                     "val": tensor_digest(self.val_data), "val_windows": int(self.val_data.shape[0])},
+            "inputs": dict(inputs or {}),
+        })
         if self.last_path.exists():
             if not resume:
                 raise FileExistsError(f"{self.last_path} exists; pass resume=True to continue that run or use a new run_dir")
-            self._load(load_checkpoint(self.last_path))
-            verify(self.best_path)
-            verify(self.run_dir / "history.json")
+            state = load_checkpoint(self.last_path)
+            changed = self._changes(state)
+            if changed and not retrain:
+                raise CheckpointMismatch(self.last_path, changed)
+            if changed:
+                print(f"{self.last_path}: {'; '.join(changed)}; retraining from scratch (retrain=True)", flush=True)
+                discard_run(self.run_dir)
+            else:
+                self._load(state)
+                verify(self.best_path)
+                verify(self.run_dir / "history.json")
         elif self.best_path.exists() or (self.run_dir / "history.json").exists():
             raise DamagedArtifact(self.last_path, "the file is missing but the run's best.pt or history.json is there")
+
+    @property
+    def logger(self) -> Any:
+        """The torchrl ``Logger`` of every epoch's record (``None``: none); may be set before ``fit``."""
+        return self._logger
+
+    @logger.setter
+    def logger(self, logger: Any) -> None:
+        if logger is not None and not callable(getattr(logger, "log_metrics", None)):
+            raise TypeError(f"logger must be a torchrl Logger (with log_metrics), got {type(logger).__name__}")
+        self._logger = logger
 
     def register_op(self, stage: str, op: Callable, **kwargs: Any) -> None:
         """Register ``op`` at a named hook point (see :mod:`gtfp.trainers.hooks`)."""
@@ -247,8 +366,14 @@ class EpochTrainer:
         return self.history[-1]["best_epoch"] if self.history else None
 
     def load_best(self) -> int:
-        """Load the selected epoch's weights into the loss modules; returns that epoch."""
+        """Load the selected epoch's weights into the loss modules; returns that epoch.
+
+        Refuses (:class:`CheckpointMismatch`) a ``best.pt`` recorded under anything else than this trainer.
+        """
         state = load_checkpoint(self.best_path)
+        changed = self._changes(state)
+        if changed:
+            raise CheckpointMismatch(self.best_path, changed)
         for player in self.players:
             player.loss_module.load_state_dict(state["modules"][player.name])
         return int(state["epoch"])
@@ -369,7 +494,8 @@ class EpochTrainer:
         self.history.append(record)
         self.epoch = epoch
         if record["best_epoch"] == epoch:
-            save_atomic({"epoch": epoch, "metric": self.selection.metric, "value": record["val/" + self.selection.metric],
+            save_atomic({"version": CHECKPOINT_VERSION, "record": self.record, "epoch": epoch,
+                         "metric": self.selection.metric, "value": record["val/" + self.selection.metric],
                          "modules": self._module_states()}, self.best_path)
         save_atomic(self._state_dict(), self.last_path)
         save_json_atomic(self.history, self.run_dir / "history.json")
@@ -416,7 +542,7 @@ class EpochTrainer:
             "buffer": {"len": len(self.buffer), "sampler": self.buffer.sampler.state_dict()}}
         return {
             "version": CHECKPOINT_VERSION,
-            "config": self._config,
+            "record": self.record,
             "epoch": self.epoch,
             "step": self.step,
             "history": self.history,
@@ -428,19 +554,35 @@ class EpochTrainer:
             **buffer,
         }
 
-    def _load(self, state: dict[str, Any]) -> None:
+    def _changes(self, state: dict[str, Any]) -> list[str]:
+        """Each way ``state``'s record differs from this trainer's, beyond what may change on resume."""
         if state.get("version") != CHECKPOINT_VERSION:
-            raise ValueError(f"{self.last_path} has checkpoint version {state.get('version')}, expected {CHECKPOINT_VERSION}")
-        saved = state["config"]
-        diff = {k: (saved.get(k), v) for k, v in self._config.items() if saved.get(k) != v}
-        if diff:
-            raise ValueError(f"cannot resume {self.last_path}: settings differ (saved, now): {diff}")
+            return [f"checkpoint version {state.get('version')} (this gtfp reads {CHECKPOINT_VERSION})"]
+        saved = state.get("record")
+        if not isinstance(saved, dict):
+            return ["it was written by an older gtfp and records nothing of what it was trained under"]
+        if saved.get("schema") != STAGE_SCHEMA:
+            return [f"schema (saved {saved.get('schema')!r}, now {STAGE_SCHEMA!r}): a gtfp whose runs train "
+                    "something else wrote it"]
+        free = (*MAY_CHANGE, *self.allow_changed)
+        changed = changed_fields(_without(saved, free), _without(self.record, free))
+        if int(state["epoch"]) > self.epochs:
+            changed.append(f"trainer.epochs (it has trained {state['epoch']}, now {self.epochs}): its selection "
+                           "saw epochs beyond the ones asked for")
+        return changed
+
+    def _load(self, state: dict[str, Any]) -> None:
         if self.buffer is not None and len(self.buffer) != state["buffer"]["len"]:
             raise ValueError(f"cannot resume {self.last_path}: the ReplayBuffer holds {len(self.buffer)} windows but "
                              f"held {state['buffer']['len']} at that checkpoint; restore its contents first")
         for player in self.players:
             player.loss_module.load_state_dict(state["modules"][player.name])
             player.optimizer.load_state_dict(state["optimizers"][player.name])
+            saved_lr = state["record"]["players"][player.name]["optimizer"].get("lr")
+            lr = self.record["players"][player.name]["optimizer"].get("lr")
+            if saved_lr != lr:  # an allowed change: the new rate, scaled by the schedule's decay so far
+                for group in player.optimizer.param_groups:
+                    group["lr"] = group["lr"] * lr / saved_lr if saved_lr else lr
             if player.scheduler is not None:
                 player.scheduler.load_state_dict(state["schedulers"][player.name])
         if self.buffer is not None:

@@ -3,19 +3,31 @@
 Checkpoints are written with :func:`gtfp.atomic.save_atomic` (a crash never leaves a half-written
 file) and verified against their checksum record when loaded. RNG states are stored as tensors and plain Python values so every file loads with
 ``torch.load(weights_only=True)``.
+
+Each checkpoint also records what its run was trained under (:mod:`gtfp.trainers.base`): the code's
+:data:`STAGE_SCHEMA`, plain settings, and the :func:`tensor_digest` of its data and starting models.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import random
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 import torch
+from tensordict import TensorDictBase
 
 from gtfp.atomic import load_torch
+from gtfp.config import digest
 
-__all__ = ["load_checkpoint", "capture_rng_state", "restore_rng_state"]
+__all__ = ["STAGE_SCHEMA", "load_checkpoint", "capture_rng_state", "restore_rng_state", "tensor_digest"]
+
+STAGE_SCHEMA = 1
+"""What a training run trains, as this code defines it. Bump it whenever the same settings, data and
+starting models would train something else (a loss, a network or the loop changed): every checkpoint
+records it, and one written under another schema is never resumed or reused."""
 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | None = "cpu") -> dict:
@@ -61,3 +73,25 @@ def restore_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def _leaf(tensor: torch.Tensor) -> list:
+    flat = tensor.detach().cpu().contiguous().reshape(-1)
+    return [str(flat.dtype), list(tensor.shape), hashlib.sha1(flat.view(torch.uint8).numpy()).hexdigest()]
+
+
+def tensor_digest(obj: torch.Tensor | TensorDictBase | Mapping[str, torch.Tensor]) -> str:
+    """The :func:`gtfp.config.digest` of tensor contents: each tensor's dtype, shape and bytes, under its key
+    for a TensorDict (with its batch size) or a state dict. How a checkpoint names its data and models.
+
+    >>> w = torch.arange(6.0).reshape(2, 3)
+    >>> tensor_digest({"w": w}) == tensor_digest({"w": w.clone()}) != tensor_digest({"w": 3 * w})
+    True
+    """
+    if isinstance(obj, torch.Tensor):
+        return digest(_leaf(obj))
+    if isinstance(obj, TensorDictBase):
+        leaves = {"/".join(key) if isinstance(key, tuple) else key: _leaf(value)
+                  for key, value in obj.items(include_nested=True, leaves_only=True)}
+        return digest({"batch_size": list(obj.batch_size), "leaves": leaves})
+    return digest({str(key): _leaf(value) if isinstance(value, torch.Tensor) else value for key, value in obj.items()})

@@ -17,7 +17,7 @@ imitation term would otherwise often hand back the untouched Nom-Planner.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Iterable, Literal
+from typing import Any, Iterable, Literal, Mapping
 
 import torch
 from tensordict import TensorDictBase
@@ -59,7 +59,8 @@ class GameTrainer(EpochTrainer):
             planner: the forecaster then plays a best response to a fixed planner).
         lr, optimizer, scheduler, scheduler_on, train_data, val_data, run_dir, epochs, batch_size,
         logger, seed, progress_bar, max_grad_norm, divergence_threshold, resume, val_batch_size,
-        drop_last: as for :class:`~gtfp.trainers.SupervisedTrainer`, applied to each player.
+        drop_last, settings, inputs, allow_changed, retrain: as for :class:`~gtfp.trainers.SupervisedTrainer`,
+        applied to each player.
 
     History keys are namespaced per player: ``train/planner/loss_planner``,
     ``val/forecaster/ade``, ``lr/planner``, ...
@@ -123,6 +124,10 @@ class GameTrainer(EpochTrainer):
         resume: bool = False,
         val_batch_size: int = 1024,
         drop_last: bool = False,
+        settings: Mapping[str, Any] | None = None,
+        inputs: Mapping[str, str] | None = None,
+        allow_changed: Iterable[str] = (),
+        retrain: bool = False,
     ) -> None:
         if planner_lr is not None and (optimizer is not None or not planner_lr >= 0):
             raise ValueError(f"planner_lr must be >= 0 and sets the default Adam's rate (no optimizer=), got {planner_lr!r}")
@@ -142,5 +147,6 @@ class GameTrainer(EpochTrainer):
             selection=SelectionRule(selection_metric, mode=selection_mode, constraint=constraint_metric,
                                     tolerance=constraint_tolerance, min_epoch=selection_min_epoch),
             logger=logger, seed=seed, progress_bar=progress_bar, max_grad_norm=max_grad_norm,
-            divergence_threshold=divergence_threshold, resume=resume,
+            divergence_threshold=divergence_threshold, resume=resume, settings=settings, inputs=inputs,
+            allow_changed=allow_changed, retrain=retrain,
         )

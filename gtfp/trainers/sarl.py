@@ -40,6 +40,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import pickle
 import time
 import warnings
 from pathlib import Path
@@ -62,7 +63,7 @@ from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
 from gtfp.envs.transforms import joint_state_env
 from gtfp.loggers import LoggerSection
 from gtfp.modules.robot_policies import ORCARobotPolicy
-from gtfp.modules.sarl import SARLPolicy, SARLValueNet, sarl_checkpoint
+from gtfp.modules.sarl import SARLPolicy, SARLValueNet, not_plain_data, sarl_checkpoint
 from gtfp.objectives.value import ValueRegressionLoss, monte_carlo_returns
 from gtfp.trainers.checkpoint import capture_rng_state, restore_rng_state
 
@@ -256,7 +257,9 @@ class SARLTraining:
         remedy = f"delete {self.ckpt_path} to train from scratch"
         verify(self.ckpt_path, remedy)
         try:
-            train = torch.load(self.ckpt_path, map_location="cpu", weights_only=False)["train"]
+            train = torch.load(self.ckpt_path, map_location="cpu", weights_only=True)["train"]
+        except pickle.UnpicklingError as err:
+            raise DamagedArtifact(self.ckpt_path, not_plain_data(err), remedy) from None
         except Exception as err:
             raise DamagedArtifact(self.ckpt_path, f"torch.load failed ({err})", remedy) from None
         diff = changed_fields(train["config"], self.cfg.trained_settings())

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Iterable, Literal
+from typing import Any, Iterable, Literal, Mapping
 
 import torch
 from tensordict import TensorDictBase
@@ -59,7 +59,17 @@ class SupervisedTrainer(EpochTrainer):
         divergence_threshold: stop with :class:`TrainingDiverged` when ``|loss|`` exceeds it (NaN/inf
             always stop); ``None`` checks finiteness only.
         resume: continue from ``run_dir/last.pt`` if it exists (otherwise start fresh); without
-            it an existing checkpoint is an error rather than silently overwritten.
+            it an existing checkpoint is an error rather than silently overwritten. A checkpoint
+            whose record differs from this trainer's (:mod:`gtfp.trainers.base`) is refused with
+            :class:`~gtfp.trainers.base.CheckpointMismatch` naming each field.
+        settings: what else the run is trained under, as plain data recorded in its checkpoints and
+            compared on resume (e.g. a pipeline stage's config section, ``{"mle": {...}}``).
+        inputs: digests of what the run depends on beyond its data and losses (e.g. upstream models,
+            :func:`~gtfp.trainers.checkpoint.tensor_digest`), recorded and compared the same way.
+        allow_changed: names from :data:`~gtfp.trainers.base.MAY_CHANGE_ON_REQUEST` that this resume
+            may change (e.g. ``("lr",)`` to continue a diverged run with a lower lr).
+        retrain: with ``resume``, delete a checkpoint whose record differs and train from scratch
+            instead of refusing it.
 
     Examples:
         >>> import tempfile, torch
@@ -110,6 +120,10 @@ class SupervisedTrainer(EpochTrainer):
         resume: bool = False,
         val_batch_size: int = 1024,
         drop_last: bool = False,
+        settings: Mapping[str, Any] | None = None,
+        inputs: Mapping[str, str] | None = None,
+        allow_changed: Iterable[str] = (),
+        retrain: bool = False,
     ) -> None:
         loss_key = _infer_loss_key(loss_module) if loss_key is None else loss_key
         if not loss_key.startswith("loss_"):
@@ -123,5 +137,5 @@ class SupervisedTrainer(EpochTrainer):
             batch_size=batch_size, val_batch_size=val_batch_size, drop_last=drop_last, scheduler_on=scheduler_on,
             selection=SelectionRule(selection_metric or loss_key, mode=selection_mode), logger=logger, seed=seed,
             progress_bar=progress_bar, max_grad_norm=max_grad_norm, divergence_threshold=divergence_threshold,
-            resume=resume,
+            resume=resume, settings=settings, inputs=inputs, allow_changed=allow_changed, retrain=retrain,
         )

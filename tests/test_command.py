@@ -1,0 +1,55 @@
+"""How a command ends: a user error in one line (exit 1), Ctrl-C as an interruption (exit 130), however a
+library reported it."""
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from gtfp.command import INTERRUPTED, run_command
+
+
+def _wrapped_interrupt(argv):
+    """What tensordict's ``to_module`` does with a KeyboardInterrupt raised inside it."""
+    try:
+        raise KeyboardInterrupt
+    except KeyboardInterrupt as err:
+        raise RuntimeError("Converting a tensordict to boolean value is not permitted") from err
+
+
+def _bad_input(argv):
+    raise ValueError(f"{argv[0]}: line 3: not a number")
+
+
+def test_errors_end_in_one_line_and_an_interruption_in_130(capsys):
+    with pytest.raises(SystemExit) as done:
+        run_command("prog", _wrapped_interrupt, [])
+    assert done.value.code == INTERRUPTED == 130
+    assert capsys.readouterr().err == "prog: interrupted; run the same command to resume\n"
+    with pytest.raises(SystemExit) as done:
+        run_command("prog", _bad_input, ["data.txt"])
+    assert done.value.code == "prog: data.txt: line 3: not a number"
+    with pytest.raises(TypeError):  # a bug is not a user error: its traceback stays
+        run_command("prog", lambda argv: None + 1, [])
+
+
+_SIGINT_SWALLOWED = """
+import os, signal, time
+from gtfp.command import run_command
+
+def main(argv):
+    try:
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(5)
+    except KeyboardInterrupt:
+        pass  # a library that catches it and fails in its own words, the interrupt lost
+    raise RuntimeError("Converting a tensordict to boolean value is not permitted")
+
+run_command("prog", main)
+"""
+
+
+def test_a_real_sigint_ends_as_interrupted_even_when_a_library_swallows_it():
+    done = subprocess.run([sys.executable, "-c", _SIGINT_SWALLOWED], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 130 and done.stderr == "prog: interrupted; run the same command to resume\n"
