@@ -29,7 +29,7 @@ def child(num_envs: int) -> dict[str, float]:
     from gtfp.envs import CrowdNavEnv
 
     torch.set_num_threads(1)
-    env = CrowdNavEnv(num_envs=num_envs, seed=0, compile=True)
+    env = CrowdNavEnv(num_envs=num_envs, seed=0, compile_step=True)
     action = torch.tensor([[0.0, 1.0]]).expand(num_envs, 2)
     times = {}
     t0 = time.perf_counter()

@@ -5,7 +5,7 @@ case when it ends) with the robot walking straight at its goal, so the work is t
 ``env.step`` plus the partial resets of the envs that finish. Compilation is excluded (``--warmup``
 untimed steps first); eager and compiled are then timed in alternating slices over the same
 window, so a load change on a shared machine hits both. The ratio compiled / eager, with the
-compile's own price (``benchmarks/compile_cache.py``), is what ``CrowdNavEnv(compile="auto")`` is
+compile's own price (``benchmarks/compile_cache.py``), is what ``CrowdNavEnv(compile_step="auto")`` is
 set from: with no crossover in num_envs, ``"auto"`` compiles once an env has spent
 ``AUTO_COMPILE_AFTER_S`` seconds stepping eagerly.
 
@@ -28,7 +28,7 @@ from gtfp.envs.crowd_nav import AUTO_COMPILE_AFTER_S
 def stepper(cases, num_envs: int, compile: bool):
     """A function running one loop step (step, then reset whoever finished) of a fresh env."""
     tiled = cases[torch.arange(num_envs) % cases.shape[0]]
-    env = CrowdNavEnv(CrowdNavConfig(), num_envs=num_envs, seed=0, compile=compile)
+    env = CrowdNavEnv(CrowdNavConfig(), num_envs=num_envs, seed=0, compile_step=compile)
     action = torch.tensor([[0.0, 1.0]]).expand(num_envs, 2)
     state = {"td": env.reset(cases=tiled)}
 

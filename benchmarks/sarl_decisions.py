@@ -87,7 +87,7 @@ def crowdnav_action_values(policy: SARLPolicy, td: TensorDictBase, i: int) -> Te
 
 def scenes(num_envs: int, steps: int = 6) -> TensorDictBase:
     """Mid-episode states (humans moving) of ``num_envs`` train scenes."""
-    env = CrowdNavEnv(num_envs=num_envs, seed=0, compile=False)
+    env = CrowdNavEnv(num_envs=num_envs, seed=0, compile_step=False)
     td = env.reset()
     for _ in range(steps):
         td["robot", "action"] = torch.tensor([0.0, 0.5]).expand(num_envs, 2)

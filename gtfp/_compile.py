@@ -12,7 +12,8 @@ applies:
 * compiled (callers outside an env, e.g. the ORCA robot policy).
 
 Compiled graphs persist across processes (:func:`persistent_cache`): a second process reuses
-the first one's kernels instead of rebuilding them.
+the first one's kernels instead of rebuilding them. gtfp's compile settings hold only inside its
+own compiled calls (:func:`compile_settings`): the user's process keeps its own.
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ from typing import Callable, Iterator, TypeVar
 
 import torch
 
-__all__ = ["compile_enabled", "compiling", "maybe_compile", "persistent_cache"]
+__all__ = ["compile_enabled", "compile_settings", "compiling", "maybe_compile", "persistent_cache", "require"]
 
 F = TypeVar("F", bound=Callable)
 
@@ -51,38 +52,71 @@ def compiling(enabled: bool) -> Iterator[None]:
         _CONTEXT.reset(token)
 
 
-def persistent_cache() -> Path:
-    """Point inductor's cache at a persistent directory and make it self-contained; returns it.
+def _cache_dir() -> tuple[Path, bool]:
+    """Inductor's cache directory for gtfp's compiles, and whether it is the user's own.
 
-    Unless ``TORCHINDUCTOR_CACHE_DIR`` names a directory of the user's, it becomes
+    The user's when ``TORCHINDUCTOR_CACHE_DIR`` names a directory of theirs; otherwise
     ``$XDG_CACHE_HOME/gtfp/inductor`` (``~/.cache/gtfp/inductor`` without an absolute
-    ``XDG_CACHE_HOME``), absolute so processes started from any directory share it; torch's own
-    default, a temp dir that importing ``torch._dynamo`` writes into the environment, does not
-    count as the user's. Precompiled headers are turned off unless
-    ``TORCHINDUCTOR_CPP_CACHE_PRECOMPILE_HEADERS`` is set: they go to the temp dir whatever the
-    cache dir says, and a warm cache without them rebuilds the header (seconds) in every new
-    process. Must run before the process's first compile (:func:`maybe_compile` calls it).
+    ``XDG_CACHE_HOME``), absolute so processes started from any directory share it. torch's own
+    default, a temp dir that importing ``torch._dynamo`` writes into the environment, does not count
+    as the user's.
     """
     from torch._inductor.runtime.cache_dir_utils import default_cache_dir
 
     current = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
-    if current is None or os.path.abspath(current) == os.path.abspath(default_cache_dir()):
-        xdg = os.environ.get("XDG_CACHE_HOME", "")
-        base = Path(xdg) if os.path.isabs(xdg) else Path.home() / ".cache"
-        os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(base / "gtfp" / "inductor")
-    if "TORCHINDUCTOR_CPP_CACHE_PRECOMPILE_HEADERS" not in os.environ:
-        import torch._inductor.config
+    if current is not None and os.path.abspath(current) != os.path.abspath(default_cache_dir()):
+        return Path(current), True
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    return (Path(xdg) if os.path.isabs(xdg) else Path.home() / ".cache") / "gtfp" / "inductor", False
 
-        torch._inductor.config.cpp_cache_precompile_headers = False
-    return Path(os.environ["TORCHINDUCTOR_CACHE_DIR"])
+
+def persistent_cache() -> Path:
+    """The directory gtfp's compiled graphs persist in across processes (:func:`compile_settings`)."""
+    return _cache_dir()[0]
+
+
+@contextlib.contextmanager
+def compile_settings() -> Iterator[Path]:
+    """gtfp's settings for its own compiled calls, in force only inside the block; returns the cache dir.
+
+    * inductor's cache is :func:`persistent_cache`, so a second process reuses the first one's
+      kernels (``TORCHINDUCTOR_CACHE_DIR`` is set for the block and then restored);
+    * precompiled headers are off unless ``TORCHINDUCTOR_CPP_CACHE_PRECOMPILE_HEADERS`` is set:
+      they go to the temp dir whatever the cache dir says, and a warm cache without them rebuilds
+      the header (seconds) in every new process;
+    * dynamo's ``recompile_limit`` is at least 32: one static graph per batch size and agent count
+      adds up (a benchmark sweeping five env counts needs ten for ORCA alone), and the default of 8
+      would drop to eager.
+
+    Nothing of it outlives the block, so a user's own ``torch.compile`` in the same process runs
+    under the user's settings, not gtfp's.
+    """
+    import torch._dynamo.config as dynamo_config
+    import torch._inductor.config as inductor_config
+
+    directory, users = _cache_dir()
+    previous = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    patches = {} if "TORCHINDUCTOR_CPP_CACHE_PRECOMPILE_HEADERS" in os.environ else \
+        {"cpp_cache_precompile_headers": False}
+    if not users:
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(directory)
+    try:
+        with inductor_config.patch(patches), \
+                dynamo_config.patch(recompile_limit=max(dynamo_config.recompile_limit, 32)):
+            yield directory
+    finally:
+        if previous is None:
+            os.environ.pop("TORCHINDUCTOR_CACHE_DIR", None)
+        else:
+            os.environ["TORCHINDUCTOR_CACHE_DIR"] = previous
 
 
 def maybe_compile(fn: F, **compile_kwargs) -> F:
     """``fn``, run compiled or eagerly per call as :func:`compile_enabled` says.
 
     The compiled version is built on the first compiled call, so importing gtfp stays cheap; it
-    is keyed on nothing but the function, so shapes are left to dynamo. ``wrapper.eager`` is
-    ``fn`` itself.
+    is keyed on nothing but the function, so shapes are left to dynamo. Every compiled call runs
+    under :func:`compile_settings`. ``wrapper.eager`` is ``fn`` itself.
     """
     compiled = None
 
@@ -92,12 +126,27 @@ def maybe_compile(fn: F, **compile_kwargs) -> F:
         if not compile_enabled():
             return fn(*args, **kwargs)
         if compiled is None:
-            persistent_cache()
-            # One static graph per batch size and agent count adds up (a benchmark sweeping five
-            # env counts needs ten for ORCA alone); dynamo's default of 8 would drop to eager.
-            torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 32)
             compiled = torch.compile(fn, **compile_kwargs)
-        return compiled(*args, **kwargs)
+        with compile_settings():
+            return compiled(*args, **kwargs)
 
     wrapper.eager = fn  # type: ignore[attr-defined]
     return wrapper  # type: ignore[return-value]
+
+
+def require(condition: torch.Tensor, message: str, error: type[Exception] = ValueError) -> None:
+    """Raise ``error(message)`` unless every element of ``condition`` holds: an input check that compiles.
+
+    In eager code it is ``if not bool(condition.all())``. Under ``torch.compile`` that data-dependent
+    branch would split the graph (and ``fullgraph=True`` would fail), so there it is an in-graph
+    assertion, ``torch._assert_async``, which raises a ``RuntimeError`` with the same message.
+
+    >>> require(torch.tensor([True, False]), "x has non-finite values")
+    Traceback (most recent call last):
+    ...
+    ValueError: x has non-finite values
+    """
+    if torch.compiler.is_compiling():
+        torch._assert_async(condition.all(), message)
+    elif not bool(condition.all()):
+        raise error(message)

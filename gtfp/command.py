@@ -2,16 +2,30 @@
 Ctrl-C as an interruption with exit status 130, never as a traceback or an error."""
 from __future__ import annotations
 
+import argparse
 import signal
 import sys
 from typing import Any, Callable, Sequence
 
-__all__ = ["INTERRUPTED", "USER_ERRORS", "run_command"]
+__all__ = ["INTERRUPTED", "USER_ERRORS", "DefaultsHelpFormatter", "run_command"]
 
 INTERRUPTED = 130
 """The exit status of a run stopped by Ctrl-C (128 + SIGINT, as a shell reports it)."""
 USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, RuntimeError)
 """What a recipe reports in one line: bad input, a file it cannot read or write (a full disk), a failed stage."""
+
+
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with each option's default, once: not where its help already says it, and not for
+    an option whose default is "not given" (``None``, ``False``, empty)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        help = action.help or ""
+        unset = action.default is None or action.default is False or action.default == [] \
+            or action.default == argparse.SUPPRESS
+        if "default" in help.lower() or unset:
+            return help
+        return super()._get_help_string(action)
 
 
 def _interrupted(err: BaseException) -> bool:

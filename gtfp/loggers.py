@@ -11,6 +11,7 @@ Scalars go through ``log_metrics``; :func:`log_media` adds figures, animations a
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import os
 import uuid
 from pathlib import Path
@@ -39,6 +40,10 @@ class LoggerSection:
 
     def __post_init__(self):
         check_field("backend", self.backend in BACKENDS, " | ".join(BACKENDS), self.backend)
+        package = {"wandb": "wandb", "tensorboard": "tensorboard"}.get(self.backend)
+        check_field("backend", package is None or importlib.util.find_spec(package) is not None,
+                    f"a backend whose package is installed ({package} is not: pip install {package}, or use "
+                    f"{' | '.join(b for b in BACKENDS if b != self.backend)})", self.backend)
         check_field("project", bool(self.project), "a non-empty name", self.project)
 
 

@@ -53,3 +53,31 @@ run_command("prog", main)
 def test_a_real_sigint_ends_as_interrupted_even_when_a_library_swallows_it():
     done = subprocess.run([sys.executable, "-c", _SIGINT_SWALLOWED], capture_output=True, text=True, timeout=60)
     assert done.returncode == 130 and done.stderr == "prog: interrupted; run the same command to resume\n"
+
+
+def test_help_states_each_default_once_and_never_none(capsys):
+    from gtfp.eval.__main__ import main
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default: None)" not in text and "(default: False)" not in text
+    assert "the --run seeds (default: all trained) --" in text and "extra radius (default: 0.0)" in text
+
+
+def test_the_package_is_typed_and_exports_its_main_classes_lazily():
+    from pathlib import Path
+
+    import gtfp
+
+    assert (Path(gtfp.__file__).parent / "py.typed").is_file()
+    done = subprocess.run([sys.executable, "-c", "import sys, gtfp; print('torch' in sys.modules)"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.stdout.strip() == "False"  # importing gtfp loads nothing heavy
+    import importlib
+
+    for name in gtfp.__all__[1:]:
+        module = importlib.import_module(gtfp._WHERE[name])
+        assert getattr(gtfp, name) is getattr(module, name) and name in module.__all__
+    with pytest.raises(AttributeError, match="no attribute 'Nope'"):
+        gtfp.Nope

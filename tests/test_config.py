@@ -170,3 +170,15 @@ def test_a_run_folder_is_held_by_one_process_at_a_time(tmp_path):
                                          rf"\({tmp_path / 'file'} is a file, not a directory\)"):
         with lock_run_folder(tmp_path / "file" / "run"):
             pass
+
+
+def test_a_logger_backend_whose_package_is_missing_fails_before_any_work(monkeypatch):
+    """TensorBoard absent was reported after the demonstrations and the expert closed loop (13 min)."""
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "tensorboard" else real(name, *a))
+    with pytest.raises(ValueError, match=r"override 'logger.backend=tensorboard': logger\.backend must be a backend "
+                                         r"whose package is installed \(tensorboard is not: pip install tensorboard"):
+        crowdnav("logger.backend=tensorboard")
+    assert crowdnav("logger.backend=csv").logger.backend == "csv"

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from tensordict import TensorDict
 from torchrl.data import Bounded, Unbounded
-from torchrl.envs import StepCounter, TransformedEnv
+from torchrl.envs import EnvBase, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 import gtfp.envs.crowd_nav as crowd_nav
@@ -305,16 +305,16 @@ def test_compile_keyword_auto_rule_and_signature(monkeypatch):
         td = env.step(td.set(("robot", "action"), torch.zeros(2, 2)))["next"]
         steps += 1
     assert steps >= 1 and env._eager_s >= 0.05
-    assert CrowdNavEnv(compile=True).compiled and not CrowdNavEnv(num_envs=8, compile=False).compiled
+    assert CrowdNavEnv(compile_step=True).compiled and not CrowdNavEnv(num_envs=8, compile_step=False).compiled
     for bad in ("yes", 1, None):
-        with pytest.raises(ValueError, match="compile must be True, False or 'auto'"):
-            CrowdNavEnv(compile=bad)
+        with pytest.raises(ValueError, match="compile_step must be True, False or 'auto'"):
+            CrowdNavEnv(compile_step=bad)
     for forced, expected in (("0", False), ("1", True)):
         monkeypatch.setenv("GTFP_COMPILE", forced)
-        assert CrowdNavEnv(compile=not expected).compiled is expected
+        assert CrowdNavEnv(compile_step=not expected).compiled is expected
     params = inspect.signature(CrowdNavEnv).parameters
-    assert list(params) == ["config", "num_envs", "device", "seed", "dtype", "scripted", "first_index", "compile"]
-    assert params["compile"].default == "auto"
+    assert list(params) == ["config", "num_envs", "device", "seed", "dtype", "scripted", "first_index", "compile_step"]
+    assert params["compile_step"].default == "auto" and type(CrowdNavEnv) is type(EnvBase)  # no metaclass of its own
 
 
 def test_steps_and_resets_run_under_the_envs_own_switch(monkeypatch):
@@ -332,7 +332,7 @@ def test_steps_and_resets_run_under_the_envs_own_switch(monkeypatch):
     monkeypatch.setattr(crowd_nav, "transition", spy(crowd_nav.transition))
     monkeypatch.setattr(crowd_nav, "start_rows", spy(crowd_nav.start_rows))
     for compile in (True, False):
-        env = CrowdNavEnv(num_envs=2, seed=0, compile=compile)
+        env = CrowdNavEnv(num_envs=2, seed=0, compile_step=compile)
         with compiling(not compile):
             env.step(_act(env.reset(), [0.0, 1.0]))
         assert seen == [compile, compile]
@@ -668,7 +668,7 @@ def test_compiled_env_with_partial_resets_equals_eager(monkeypatch):
 
     def run(compile):
         compiled_before = frames["ok"]
-        env, policy = CrowdNavEnv(num_envs=64, seed=3, compile=compile), ORCARobotPolicy()
+        env, policy = CrowdNavEnv(num_envs=64, seed=3, compile_step=compile), ORCARobotPolicy()
         td, states, resets, latched = env.reset(cases=cases), [], 0, 0
         with compiling(compile):  # the robot's ORCA, outside the env
             for t in range(45):

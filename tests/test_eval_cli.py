@@ -48,7 +48,7 @@ def test_closed_loop_matches_single_episode_rollouts():
     from gtfp.envs import CrowdNavEnv
 
     for k in range(4):
-        env = CrowdNavEnv(cfg, num_envs=1, seed=0, compile=False)
+        env = CrowdNavEnv(cfg, num_envs=1, seed=0, compile_step=False)
         td = env.rollout(100, LinearRobotPolicy(), auto_reset=False, tensordict=env.reset(cases=cases[k : k + 1]))
         last = td[0, -1]["next"]
         assert outcomes["event"][k] == last["event"].item() and outcomes["steps"][k] == last["episode_step"].item()
@@ -165,3 +165,28 @@ def test_the_env_demo_names_a_case_out_of_range(capsys):
         assert f"--case must be in [0, 500) (CrowdNav's test cases), got {case}" in capsys.readouterr().err
     demo(["--case", "3"])
     assert capsys.readouterr().out.startswith("test case 3: success after")
+
+
+def test_the_policy_compiles_when_the_env_does(monkeypatch):
+    """An evaluation's policy (the ORCA robot's hot path) follows its env's ``compile_step``: the default
+    ``"auto"`` keeps a short evaluation eager (a cold compile took 69 s of a 20-episode CLI call)."""
+    from gtfp._compile import compile_enabled
+
+    monkeypatch.delenv("GTFP_COMPILE", raising=False)
+    seen = []
+
+    class Spy(LinearRobotPolicy):
+        def forward(self, td):
+            seen.append(compile_enabled())
+            return super().forward(td)
+
+    cases = crowdnav_cases("circle_crossing", "test", 2)
+    for compile_step in ("auto", False):
+        evaluate_cases(Spy(), cases, compile_step=compile_step)
+        assert set(seen) == {False}, compile_step
+        seen.clear()
+    from gtfp.envs import crowd_nav
+
+    monkeypatch.setattr(crowd_nav.CrowdNavEnv, "compiled", property(lambda env: True))  # as once "auto" switched
+    evaluate_cases(Spy(), cases)
+    assert set(seen) == {True}

@@ -381,7 +381,9 @@ def test_robot_future_mask_is_read_only_once_its_key_is_set(nets):
             torch.testing.assert_close(masked["cost_plan"], chomp_cost(plan, forecast, mask=steps).mean())
         masked["loss_planner"].backward()
         assert all(torch.isfinite(g).all() for g in grads(planner))
-        torch.testing.assert_close(loss(td.exclude(ROBOT_FUTURE_MASK)), default)  # absent: every step counts
+        with pytest.raises(KeyError, match=r"robot_future_mask was set to \('robot', 'future_mask'\) \(set_keys\), "
+                                           r"but the input has no such key"):
+            loss(td.exclude(ROBOT_FUTURE_MASK))  # set, so the caller said the data holds it
         planner.zero_grad(set_to_none=True)
     adv = AdvForecasterLoss(forecaster, planner)  # the adversary's costs: the same steps as the planner's
     with pytest.raises(ValueError, match=r"\('robot', 'future'\) has non-finite values"):
@@ -389,6 +391,21 @@ def test_robot_future_mask_is_read_only_once_its_key_is_set(nets):
     adv.set_keys(robot_future_mask=ROBOT_FUTURE_MASK)
     torch.testing.assert_close(adv(padded)["cost_demo"], chomp_cost(demo, forecast, mask=steps).mean())
     torch.testing.assert_close(adv(padded)["cost_plan"], chomp_cost(plan, forecast, mask=steps).mean())
+
+
+def test_a_mask_key_set_but_absent_is_an_error_naming_it(nets):
+    """A mistyped mask key would score every padded step (an MSE of 5e5 instead of 1e-4): it is refused."""
+    forecaster, planner = nets
+    td = crossing()
+    for loss in _every_loss(forecaster, planner):
+        if not hasattr(loss.tensor_keys, "human_future_mask"):  # the Nom-Planner scores no forecast
+            continue
+        loss.set_keys(human_future_mask="typo")
+        with pytest.raises(KeyError, match=r"human_future_mask was set to 'typo' \(set_keys\).*only the default mask "
+                                           r"key \('humans', 'future_mask'\) may be absent"):
+            loss(td)
+        loss.set_keys(human_future_mask=HUMANS_FUTURE_MASK)
+        loss(td.exclude(HUMANS_FUTURE_MASK).apply(torch.nan_to_num))  # the default key may be absent
 
 
 def _fixed_planner(horizon):
@@ -629,3 +646,29 @@ def test_readme_loss_example_runs_as_written():
     torch.testing.assert_close(adv_out["cost_demo"], cost(expert))
     torch.testing.assert_close(adv_out["mse"], (pred - data["peds", "next"]).pow(2)[valid].mean())
     torch.testing.assert_close(safe_out["loss_planner"], F.mse_loss(plan, expert) + 0.1 * (cost(plan) - cost(expert)))
+
+
+def test_the_losses_compile_into_one_graph_and_still_check_their_inputs():
+    """``torch.compile(loss, fullgraph=True)`` on foreign modules: the input checks compile (no graph break),
+    values and gradients are the eager ones, and a non-finite target still stops the compiled loss. The
+    Adv-Forecaster's loss runs every check the others do (forecasts, both futures, masks, the cost). The
+    ``aot_eager`` backend traces the same single graph as inductor, without the minute of C++ codegen."""
+    torch.manual_seed(0)
+    forecaster = TensorDictModule(nn.Sequential(nn.Flatten(-2), nn.Linear(TH * 2, TF * 2), nn.Unflatten(-1, (TF, 2))),
+                                  in_keys=[("peds", "past")], out_keys=["pred"])
+    planner = TensorDictModule(_EgoPlanner(), in_keys=[("ego", "past"), "pred"], out_keys=[("ego", "route")])
+    loss = AdvForecasterLoss(forecaster, planner, cost_coeff=1.0)
+    loss.set_keys(forecast="pred", plan=("ego", "route"), robot_future=("ego", "expert"), human_future=("peds", "next"),
+                  human_future_mask=("peds", "next_valid"))
+    td = _foreign_data()
+    compiled = torch.compile(loss, fullgraph=True, backend="aot_eager")  # dynamo's whole trace, without codegen
+    got, want = compiled(td), loss(td)
+    for name in loss.out_keys:
+        torch.testing.assert_close(got[name], want[name])
+    params = list(loss.forecaster_params.flatten_keys().values())
+    torch.testing.assert_close(torch.autograd.grad(got["loss_forecaster"], params),
+                               torch.autograd.grad(want["loss_forecaster"], params))
+    bad = td.clone()
+    bad["ego", "expert"][0, 0, 0] = float("nan")
+    with pytest.raises(RuntimeError, match=r"\('ego', 'expert'\) has non-finite values"):
+        compiled(bad)

@@ -30,7 +30,7 @@ def data():
 
 
 def test_a_label_is_the_experts_own_rollout_from_that_state():
-    env = CrowdNavEnv(num_envs=6, seed=0, compile=False)
+    env = CrowdNavEnv(num_envs=6, seed=0, compile_step=False)
     td, frames = env.reset(cases=crowdnav_cases("circle_crossing", "test", 6)), []
     for _ in range(24):
         td = env.step(EXPERT(td))

@@ -48,7 +48,7 @@ def test_matches_the_torchrl_env_step_for_step():
     """Driving the robot straight at its goal gives the same states, rewards and end as CrowdNavEnv."""
     env = CrowdNavParallelEnv(CONFIG)
     obs, _ = env.reset(seed=5)
-    ref = CrowdNavEnv(CONFIG, num_envs=1, seed=5, compile=False)
+    ref = CrowdNavEnv(CONFIG, num_envs=1, seed=5, compile_step=False)
     state = ref.reset()
     action = torch.tensor([[0.0, 1.0]])
     steps = 0
@@ -105,10 +105,10 @@ def test_bad_actions_and_calls_are_rejected():
 def test_compile_keyword_and_action_space_follow_the_env(monkeypatch):
     monkeypatch.delenv("GTFP_COMPILE")
     assert CrowdNavParallelEnv(CONFIG).env.compiled is CrowdNavEnv(CONFIG).compiled  # the env's "auto"
-    assert not CrowdNavParallelEnv(CONFIG, compile=False).env.compiled
-    assert CrowdNavParallelEnv(CONFIG, compile=True).env.compiled
-    with pytest.raises(ValueError, match="compile must be True, False or 'auto'"):
-        CrowdNavParallelEnv(CONFIG, compile="sometimes")
+    assert not CrowdNavParallelEnv(CONFIG, compile_step=False).env.compiled
+    assert CrowdNavParallelEnv(CONFIG, compile_step=True).env.compiled
+    with pytest.raises(ValueError, match="compile_step must be True, False or 'auto'"):
+        CrowdNavParallelEnv(CONFIG, compile_step="sometimes")
     assert CrowdNavParallelEnv(CONFIG).action_space("robot").high.tolist() == [1.0, 1.0]
     free = CrowdNavParallelEnv(CrowdNavConfig(human_num=3, clip_action=False))
     assert np.isinf(free.action_space("robot").high).all()  # applied as given, like the env's Unbounded spec

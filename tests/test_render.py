@@ -73,7 +73,7 @@ def test_crowdnav_rollout_renders_up_to_its_first_end(tmp_path):
         td["robot", "action"] = d / d.norm(dim=-1, keepdim=True).clamp_min(1.0)
         return td
 
-    env = CrowdNavEnv(num_envs=2, seed=0, compile=False)
+    env = CrowdNavEnv(num_envs=2, seed=0, compile_step=False)
     rollout = env.rollout(40, toward_goal, break_when_any_done=False)  # [2, 40], sub-envs auto-reset
     end = rollout["next", "done"][1].reshape(-1).nonzero()[0, 0].item()
     out = render_episode(rollout, tmp_path / "ep.gif", batch_index=1, trail=8, title="toward goal")

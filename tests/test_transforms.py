@@ -79,7 +79,7 @@ def test_features_broadcast_candidates():
 
 
 def test_joint_state_transform_in_env():
-    env = TransformedEnv(CrowdNavEnv(num_envs=3, seed=1, compile=False), JointStateTransform())
+    env = TransformedEnv(CrowdNavEnv(num_envs=3, seed=1, compile_step=False), JointStateTransform())
     check_env_specs(env)
     td = env.reset()
     td["robot", "action"] = torch.tensor([[0.0, 1.0], [0.5, 0.5], [-0.3, 0.0]])
@@ -92,7 +92,7 @@ def test_joint_state_transform_in_env():
 
 
 def test_position_history_window_and_partial_reset():
-    env = TransformedEnv(CrowdNavEnv(num_envs=3, seed=2, compile=False), PositionHistory(window=8))
+    env = TransformedEnv(CrowdNavEnv(num_envs=3, seed=2, compile_step=False), PositionHistory(window=8))
     check_env_specs(env)
     td = env.reset()
     assert td["robot", "history"].shape == (3, 8, 2) and td["humans", "history"].shape == (3, 5, 8, 2)

@@ -1,7 +1,9 @@
-"""gtfp.data: CrowdNav expert demonstrations and ETH-UCY windows, both in the :mod:`gtfp.keys` contract."""
+"""gtfp.data: CrowdNav expert demonstrations and ETH-UCY windows, both in the :mod:`gtfp.keys` contract, and a
+prioritized replay sampler that needs no TorchRL C++ extension."""
 from gtfp.data.demonstrations import DemoConfig, collect_episodes, load_demonstrations, make_windows, split_episodes
 from gtfp.data.augment import augment, jitter_histories, random_rotation
 from gtfp.data.eth_ucy import eth_ucy_files, forecastable, load_eth_ucy
+from gtfp.data.prioritized import TensorPrioritizedSampler
 
 __all__ = [
     "DemoConfig",
@@ -15,4 +17,5 @@ __all__ = [
     "jitter_histories",
     "load_eth_ucy",
     "random_rotation",
+    "TensorPrioritizedSampler",
 ]

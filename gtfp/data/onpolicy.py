@@ -43,7 +43,7 @@ def rollout(policy: TensorDictModuleBase, config: CrowdNavConfig, *, num_envs: i
     sub-envs restart on fresh scenes, so every row is a stream of whole and partial episodes.
     """
     steps = math.ceil((config.time_limit - 1) / config.time_step) + 1
-    env = TransformedEnv(CrowdNavEnv(config, num_envs=num_envs, seed=seed, compile=False),
+    env = TransformedEnv(CrowdNavEnv(config, num_envs=num_envs, seed=seed, compile_step=False),
                          PositionHistory(window=history))
     collector = Collector(env, policy, frames_per_batch=num_envs * steps, total_frames=num_envs * steps,
                           auto_register_policy_transforms=False)
@@ -74,7 +74,7 @@ def expert_continuation(states: TensorDictBase, expert: TensorDictModuleBase, co
     True while the continuation's episode has not ended before that step.
     """
     m = states.batch_size[0]
-    env = CrowdNavEnv(config, num_envs=m, seed=0, compile=False)
+    env = CrowdNavEnv(config, num_envs=m, seed=0, compile_step=False)
     td = env.reset(states=states)
     frames, alive = [], torch.ones(m, dtype=torch.bool)
     for _ in range(horizon):

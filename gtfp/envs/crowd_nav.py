@@ -50,7 +50,7 @@ from gtfp.envs.transition import merge_rows, start_rows, transition
 __all__ = ["AUTO_COMPILE_AFTER_S", "MAGNITUDE_LIMIT", "CrowdNavEnv"]
 
 AUTO_COMPILE_AFTER_S = 10.0
-"""``compile="auto"``: an env steps eagerly until it has spent this many seconds in eager steps and
+"""``compile_step="auto"``: an env steps eagerly until it has spent this many seconds in eager steps and
 resets, then compiles. A compiled step beats an eager one at every size measured (2.7x to 4.7x
 from 1 to 4096 envs, ``benchmarks/compile_crossover.py``), so there is no crossover in the batch
 size; what decides whether compiling pays is how long the env will run, which it cannot know, and
@@ -69,33 +69,7 @@ _ACTION = ("robot", "action")
 _ACTION_NAME = '("robot", "action")'
 
 
-class _CrowdNavEnvType(type(EnvBase)):
-    """Gives ``CrowdNavEnv`` its own ``compile`` keyword and its real signature.
-
-    TorchRL's env metaclass reads ``compile=`` as its own switch (``EnvBase.compile``: one
-    ``torch.compile`` of the whole ``step_and_maybe_reset``) and pops it before ``__init__`` runs,
-    which is why ``CrowdNavEnv(compile=False)`` used to be accepted and silently dropped. Here
-    the keyword is taken first and handed to the env once it is built. TorchRL's whole-env compile
-    stays reachable as ``env.compile(...)``. The base metaclass's ``__call__(*args, **kwargs)``
-    is also what ``inspect.signature`` and ``help`` showed for the class; ``__signature__`` is
-    ``__init__``'s plus ``compile``.
-    """
-
-    def __call__(cls, *args, compile: bool | str = "auto", **kwargs):
-        env = super().__call__(*args, **kwargs)
-        getattr(env, "base_env", env)._set_compile(compile)  # TorchRL wraps the env when asked (auto_reset=True)
-        return env
-
-    @property
-    def __signature__(cls) -> inspect.Signature:
-        init = inspect.signature(cls.__init__, eval_str=True)
-        params = list(init.parameters.values())[1:]
-        params.append(inspect.Parameter("compile", inspect.Parameter.KEYWORD_ONLY, default="auto",
-                                        annotation=bool | str))
-        return init.replace(parameters=params)
-
-
-class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
+class CrowdNavEnv(EnvBase):
     """``num_envs`` CrowdNav scenes stepped together; TorchRL ``EnvBase`` with ``batch_size=[num_envs]``.
 
     Observation keys (float keys in ``dtype``): ``("robot", "position" | "velocity" | "goal")``
@@ -148,11 +122,12 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
             keeps CrowdNav's humans), and the observation gains ``("script", "switched")`` ``[N, 1]``,
             whether the row's goal switch has fired, and ``("script", "switcher")`` ``[N, 1]``, the
             human that switched (-1 before). Off, the env is CrowdNav's, bit for bit.
-        compile: run the step and reset as compiled graphs (``True``), eagerly (``False``), or
+        compile_step: run the step and reset as compiled graphs (``True``), eagerly (``False``), or
             eagerly until the env has run long enough for a compile to pay (``"auto"``, see
             :data:`AUTO_COMPILE_AFTER_S`); compiled and eager results are bit-equal.
             ``GTFP_COMPILE=0`` / ``1`` in the environment overrides it (:mod:`gtfp._compile`);
-            :attr:`compiled` says what runs now.
+            :attr:`compiled` says what runs now. (``compile=`` is TorchRL's own ``EnvBase``
+            keyword, a ``torch.compile`` of the whole ``step_and_maybe_reset``, and stays TorchRL's.)
 
     Example:
         >>> env = CrowdNavEnv(num_envs=3, seed=0)
@@ -167,7 +142,7 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
 
     def __init__(self, config: CrowdNavConfig | None = None, *, num_envs: int = 1, device="cpu",
                  seed: int | None = None, dtype: torch.dtype = torch.float32, scripted: bool = False,
-                 first_index: int = 0):
+                 first_index: int = 0, compile_step: bool | str = "auto"):
         config = CrowdNavConfig() if config is None else config
         if not isinstance(config, CrowdNavConfig):
             raise ValueError(f"CrowdNavEnv: config must be a CrowdNavConfig, got {type(config).__name__}")
@@ -185,16 +160,13 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
         if isinstance(first_index, bool) or not isinstance(first_index, int) or first_index < 0:
             raise ValueError(f"CrowdNavEnv: first_index must be an int >= 0, got {first_index!r}")
         self.first_index = first_index
-
-    def _set_compile(self, compile: bool | str) -> None:
-        """Apply the ``compile`` keyword (the metaclass calls this right after ``__init__``)."""
-        if not (isinstance(compile, bool) or (isinstance(compile, str) and compile == "auto")):
-            raise ValueError(f"CrowdNavEnv: compile must be True, False or 'auto', got {compile!r}")
-        self._compile, self._auto, self._eager_s = compile is True, compile == "auto", 0.0
+        if not (isinstance(compile_step, bool) or (isinstance(compile_step, str) and compile_step == "auto")):
+            raise ValueError(f"CrowdNavEnv: compile_step must be True, False or 'auto', got {compile_step!r}")
+        self._compile, self._auto, self._eager_s = compile_step is True, compile_step == "auto", 0.0
 
     @property
     def compiled(self) -> bool:
-        """Whether this env's next step and reset run compiled (its ``compile``, or ``GTFP_COMPILE``)."""
+        """Whether this env's next step and reset run compiled (its ``compile_step``, or ``GTFP_COMPILE``)."""
         with compiling(self._compile):
             return compile_enabled()
 
@@ -415,6 +387,11 @@ class CrowdNavEnv(EnvBase, metaclass=_CrowdNavEnvType):
             raise ValueError(f"CrowdNavEnv.step: {_ACTION_NAME} or the robot position it leads to exceeds "
                              f"{MAGNITUDE_LIMIT:.3g} in env(s) {_rows(~ok.all(-1))} (clip_action=False applies it as given)")
         return action
+
+
+# TorchRL's env metaclass has ``__call__(*args, **kwargs)``, which is what ``help`` and ``inspect`` would show.
+CrowdNavEnv.__signature__ = inspect.signature(CrowdNavEnv.__init__).replace(
+    parameters=list(inspect.signature(CrowdNavEnv.__init__).parameters.values())[1:])
 
 
 def _done(event: Tensor) -> dict[str, Tensor]:

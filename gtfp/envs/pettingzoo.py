@@ -78,7 +78,7 @@ class CrowdNavParallelEnv(ParallelEnv):
         config: the :class:`CrowdNavConfig` (defaults when None).
         seed: seeds the scene sampling; ``reset(seed=s)`` reseeds (same ``s``, same scenes).
         render_mode: None or ``"rgb_array"`` (``render()`` returns ``[height, width, 3]`` uint8).
-        compile: ``True``, ``False`` or ``"auto"``, passed to :class:`CrowdNavEnv` (``"auto"``
+        compile_step: ``True``, ``False`` or ``"auto"``, passed to :class:`CrowdNavEnv` (``"auto"``
             compiles once the view has stepped long enough for a compile to pay).
 
     ``reset(options={"cases": td})`` starts from a given scene (``td`` with batch ``[1]``, e.g. a
@@ -89,11 +89,11 @@ class CrowdNavParallelEnv(ParallelEnv):
     metadata = {"name": "crowd_nav_v0", "render_modes": ["rgb_array"], "is_parallelizable": True}
 
     def __init__(self, config: CrowdNavConfig | None = None, *, seed: int | None = None,
-                 render_mode: str | None = None, compile: bool | str = "auto"):
+                 render_mode: str | None = None, compile_step: bool | str = "auto"):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"CrowdNavParallelEnv: render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
-        self.env = CrowdNavEnv(config, num_envs=1, seed=seed, compile=compile)
+        self.env = CrowdNavEnv(config, num_envs=1, seed=seed, compile_step=compile_step)
         self.config = self.env.config
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_fps": 1.0 / self.config.time_step}

@@ -39,7 +39,7 @@ class PositionHistory(Transform):
     Example:
         >>> from torchrl.envs import TransformedEnv
         >>> from gtfp.envs import CrowdNavEnv
-        >>> env = TransformedEnv(CrowdNavEnv(num_envs=2, seed=0, compile=False), PositionHistory(window=3))
+        >>> env = TransformedEnv(CrowdNavEnv(num_envs=2, seed=0, compile_step=False), PositionHistory(window=3))
         >>> td = env.reset()
         >>> td["robot", "history"][0].tolist()
         [[0.0, -4.0], [0.0, -4.0], [0.0, -4.0]]
@@ -163,7 +163,7 @@ class JointStateTransform(Transform):
     Example:
         >>> from torchrl.envs import TransformedEnv
         >>> from gtfp.envs import CrowdNavEnv
-        >>> env = TransformedEnv(CrowdNavEnv(num_envs=2, seed=0, compile=False), JointStateTransform())
+        >>> env = TransformedEnv(CrowdNavEnv(num_envs=2, seed=0, compile_step=False), JointStateTransform())
         >>> env.reset()["humans", "joint_state"].shape
         torch.Size([2, 5, 13])
     """

@@ -45,7 +45,7 @@ from gtfp.eval.closed_loop import evaluate_scenario
 from gtfp.eval.stats import summarize
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
-from gtfp.command import run_command
+from gtfp.command import DefaultsHelpFormatter, run_command
 
 __all__ = ["main", "make_policy"]
 
@@ -127,7 +127,7 @@ def _policies(args, parser, config: CrowdNavConfig) -> dict[str, list[tuple[int 
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m gtfp.eval", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     formatter_class=DefaultsHelpFormatter)
     parser.add_argument("--policy", nargs="+", default=["sarl"],
                         help=f"one or more of {BUILTIN + TRAINED} or SARL checkpoint paths")
     parser.add_argument("--run", type=Path, default=None, help="the pipeline run folder of --policy nom, safe, ...")
@@ -138,7 +138,8 @@ def main(argv: list[str] | None = None) -> dict:
     scenarios.add_argument("--scenario", default=None, choices=[*SCENARIOS, *STRESS_SCENARIOS],
                            help="default: the --run's env.scenario, else circle_crossing")
     scenarios.add_argument("--suite", choices=sorted(SUITES), default=None, help="every scenario of a suite")
-    parser.add_argument("--cases", default="test", choices=[p for p in PHASES if p != "train"])
+    parser.add_argument("--cases", default="test", choices=[p for p in PHASES if p != "train"],
+                        help="which of CrowdNav's fixed case sets")
     parser.add_argument("--episodes", type=int, default=None, help="first N cases (all when omitted: 500 test, 100 val)")
     parser.add_argument("--robot-visible", action="store_true", help="humans react to the robot")
     parser.add_argument("--safety-space", type=float, default=0.0, help="ORCA robot's extra radius")

@@ -16,6 +16,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Transform, TransformedEnv
 from torchrl.envs.utils import step_mdp
 
+from gtfp._compile import compiling
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
@@ -94,7 +95,7 @@ def crowdnav_metrics(outcomes: TensorDictBase, config: CrowdNavConfig) -> CrowdN
 def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, config: CrowdNavConfig | None = None,
                    gamma: float = 0.9, transform: Transform | None = None, dtype: torch.dtype = torch.float32,
                    device: Any = "cpu", record: bool = False,
-                   compile: bool = False) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
+                   compile_step: bool | str = "auto") -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
     """Run ``policy`` once on each scene of ``cases [E]`` (e.g. :func:`~gtfp.envs.crowdnav_cases`), all at once.
 
     Args:
@@ -107,8 +108,11 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
         transform: applied to the env (e.g. :class:`~gtfp.envs.transforms.PositionHistory` for a
             planner that reads histories).
         record: also return the stacked rollout ``[E, T]`` (for rendering).
-        compile: compile the env step (off by default: one 97-step evaluation does not pay back
-            the compile time).
+        compile_step: the env's ``compile_step``, which the policy follows too (the ORCA robot's hot
+            path compiles with it): ``"auto"`` (the default) stays eager until the env has spent
+            :data:`~gtfp.envs.crowd_nav.AUTO_COMPILE_AFTER_S` in eager steps, so a short evaluation
+            never pays a compile (cold, 35 s or more) and a long one does; compiled and eager
+            results are bit-equal.
 
     Returns:
         ``(metrics, outcomes [E], rollout or None)``.
@@ -118,7 +122,8 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
     if n is None or n < 1:
         raise ValueError(f"evaluate_cases: cases must have batch [E] with E >= 1, got {list(cases.batch_size)}")
     scripted = "script" in cases.keys()
-    env = CrowdNavEnv(config, num_envs=n, device=device, seed=0, dtype=dtype, compile=compile, scripted=scripted)
+    env = CrowdNavEnv(config, num_envs=n, device=device, seed=0, dtype=dtype, compile_step=compile_step, scripted=scripted)
+    base = env
     env = TransformedEnv(env, transform) if transform is not None else env
     f64 = dict(dtype=torch.float64, device=env.device)
     event = torch.zeros(n, dtype=torch.int64, device=env.device)
@@ -131,7 +136,8 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
     discount = torch.pow(torch.tensor(gamma, **f64), config.time_step * td["robot", "v_pref"].squeeze(-1).double())
     with torch.no_grad():
         for t in range(max_episode_steps(config)):
-            td = env.step(policy(td))
+            with compiling(base.compiled):  # the policy compiles when the env does
+                td = env.step(policy(td))
             nxt = td["next"]
             running = event == RUNNING
             now = nxt["event"].squeeze(-1)

@@ -139,7 +139,7 @@ class SARLPolicy(TensorDictModuleBase):
 
     Example:
         >>> from gtfp.envs import CrowdNavEnv
-        >>> env = CrowdNavEnv(num_envs=3, seed=0, compile=False)
+        >>> env = CrowdNavEnv(num_envs=3, seed=0, compile_step=False)
         >>> td = SARLPolicy(SARLValueNet())(env.reset())
         >>> td["robot", "action"].shape, td["robot", "action_index"].shape
         (torch.Size([3, 2]), torch.Size([3, 1]))

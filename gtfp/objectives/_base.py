@@ -18,6 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey, unravel_key
 from torchrl.objectives.common import LossModule
 
+from gtfp._compile import require
 from gtfp.objectives.errors import masked_mse
 
 __all__ = ["REDUCTIONS", "ForecastPlanLoss"]
@@ -144,9 +145,17 @@ class ForecastPlanLoss(LossModule):
 
     def _optional_mask(self, tensordict: TensorDictBase, field: str, expected: Sequence[int], what: str):
         """The bool mask at ``tensor_keys.<field>``, or None when the loss has no such key, it is
-        unset (``None``) or the input lacks it."""
+        unset (``None``), or it is the default key and the input lacks it (every step exists).
+
+        A key given through ``set_keys`` is the caller's statement that the data holds it: absent, it
+        is a ``KeyError`` naming it (a typo would otherwise silently score every padded step)."""
         key = getattr(self.tensor_keys, field, None)
         mask = None if key is None else tensordict.get(key, None)
+        default = getattr(self._AcceptedKeys(), field, None)
+        if mask is None and key is not None and (default is None or unravel_key(key) != unravel_key(default)):
+            raise KeyError(f"{type(self).__name__}: {field} was set to {key!r} (set_keys), but the input has no "
+                           f"such key; only the default mask key{'' if default is None else f' {default!r}'} may be "
+                           "absent")
         if mask is not None:
             if mask.dtype != torch.bool:
                 raise self._fail(field, f"has dtype {mask.dtype}, expected torch.bool")
@@ -156,9 +165,8 @@ class ForecastPlanLoss(LossModule):
     def _check_finite(self, value: torch.Tensor, field: str, mask: torch.Tensor | None = None) -> None:
         """Every value of ``value [..., 2]`` the ``mask [...]`` keeps (all without one) must be finite."""
         finite = torch.isfinite(value).all(-1)
-        if not bool((finite if mask is None else finite | ~mask).all()):
-            where = " at steps its mask keeps" if mask is not None else ""
-            raise self._fail(field, f"has non-finite values{where}")
+        where = " at steps its mask keeps" if mask is not None else ""
+        require(finite if mask is None else finite | ~mask, str(self._fail(field, f"has non-finite values{where}")))
 
     def _forecast_targets(self, td: TensorDictBase, forecast: torch.Tensor):
         """``(human_future, human_future_mask or None)``, checked against the ``forecast [*B, H, Tf, 2]``."""

@@ -12,6 +12,7 @@ import math
 
 import torch
 
+from gtfp._compile import require
 from gtfp.geometry import check_plan_and_forecasts, chomp_penalty, step_collisions
 
 __all__ = ["chomp_penalty", "chomp_cost", "collisions"]
@@ -20,11 +21,9 @@ __all__ = ["chomp_penalty", "chomp_cost", "collisions"]
 def _check(plan: torch.Tensor, forecasts: torch.Tensor, mask: torch.Tensor | None) -> None:
     """The shapes (:func:`gtfp.geometry.check_plan_and_forecasts`), then finiteness of every value the mask keeps."""
     check_plan_and_forecasts(plan, forecasts, mask)
-    if not bool(torch.isfinite(plan).all()):
-        raise ValueError("plan has non-finite values")
+    require(torch.isfinite(plan), "plan has non-finite values")
     finite = torch.isfinite(forecasts).all(-1)
-    if not bool((finite if mask is None else finite | ~mask).all()):
-        raise ValueError("forecasts have non-finite values at steps the mask keeps")
+    require(finite if mask is None else finite | ~mask, "forecasts have non-finite values at steps the mask keeps")
 
 
 def _check_parameters(radius_sum: float, epsilon: float) -> None:

@@ -8,6 +8,8 @@
 * :mod:`~gtfp.pipeline.report`: ``results.json``, ``results.md`` and the plots, on disk and in the logger;
 * :mod:`~gtfp.pipeline.cli`: the command line both recipes share;
 * :mod:`~gtfp.pipeline.sweep`: a recipe's seeds (and scenes) as Ray tasks (``--ray``, the ``ray`` extra).
+* :mod:`~gtfp.pipeline.online`: the game on-policy (DAgger-style rounds of the planners' own states,
+  labelled by the expert, ``online.rounds``).
 """
 from gtfp.pipeline.config import CrowdNavGameConfig, EthUcyGameConfig
 from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key, save_results

@@ -2,7 +2,7 @@
 
 Each stage takes a factory of its network, its typed config section and the train / val windows,
 trains (or resumes, or reuses) in its own folder and returns the val-selected module with the
-selected epoch. Three rules hold for every stage of every pipeline:
+selected epoch. Five rules hold for every stage of every pipeline:
 
 * **seeding**: the network is built right after ``torch.manual_seed(seed)`` and its trainer runs
   with ``seed`` (minibatch order and the global RNGs of a fresh run), so a stage's result depends
