@@ -20,7 +20,7 @@ from typing import Any, Mapping, Sequence
 from gtfp.atomic import DamagedArtifact, load_json, save_json_atomic
 from gtfp.config import check_field
 
-__all__ = ["BACKENDS", "LoggerSection", "close_logger", "log_media", "make_logger"]
+__all__ = ["BACKENDS", "LoggerSection", "close_logger", "log_media", "make_logger", "run_group", "summary_scalars"]
 
 BACKENDS = ("wandb", "csv", "tensorboard", "none")
 
@@ -93,6 +93,29 @@ def make_logger(section: LoggerSection, log_dir: str | os.PathLike, *, exp_name:
     if config is not None:
         logger.log_hparams(dict(config))
     return logger
+
+
+def run_group(out: str | os.PathLike) -> str:
+    """The logger group of the run folder ``out``: its name and an id made once and kept in it
+    (``out/logger.json``), so two folders of one name never share a group and a moved folder keeps its own."""
+    out = Path(out)
+    return f"{out.name}-{_run_id(out).removeprefix('gtfp-')[:8]}"
+
+
+def summary_scalars(tree: Mapping[str, Any], prefix: str) -> dict[str, float]:
+    """The numbers of a nested result as flat scalars ``<prefix>/<key>/...``: a ``{mean, ci95, ...}`` summary
+    as its mean (and ``.../ci95``), a bool as 0 / 1; strings, lists and ``None`` are left out."""
+    out: dict[str, float] = {}
+    for key, value in tree.items():
+        name = f"{prefix}/{key}"
+        if isinstance(value, Mapping) and "mean" in value and "ci95" in value:
+            out.update({f"{name}{suffix}": float(value[field]) for field, suffix in (("mean", ""), ("ci95", "/ci95"))
+                        if isinstance(value[field], (int, float))})
+        elif isinstance(value, Mapping):
+            out.update(summary_scalars(value, name))
+        elif isinstance(value, (bool, int, float)):
+            out[name] = float(value)
+    return out
 
 
 def log_media(logger, *, images: Mapping[str, str | os.PathLike] = (), videos: Mapping[str, str | os.PathLike] = (),

@@ -53,9 +53,10 @@ from pathlib import Path
 
 import torch
 
+from gtfp.command import run_command
 from gtfp.config import config_dict
 from gtfp.eval.plots import plot_matrix, plot_rounds
-from gtfp.command import run_command
+from gtfp.loggers import run_group
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session, require_ray_for
 from gtfp.pipeline.config import CrowdNavGameConfig
 from gtfp.pipeline.crowdnav import (case_counts, case_sets, closed_loop_gifs, closed_loop_sets, demonstrations,
@@ -82,7 +83,7 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
     if saved is not None:
         print(f"seed {seed}: reusing {seed_dir / 'results.json'}")
         return saved
-    ctx = StageContext(seed, stage_loggers(cfg.logger, out.name, f"seed{seed}", config_dict(cfg)),
+    ctx = StageContext(seed, stage_loggers(cfg.logger, run_group(out), f"seed{seed}", config_dict(cfg)),
                        cfg.eval.batch_size, cfg.progress_bar)
     timing: dict = {}
     results: dict = {}
@@ -92,7 +93,8 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
         start = time.perf_counter()
         tested = sets if objective == cfg.game.objective else {"standard": sets["standard"]}  # ablations: no stress
         result, per_window, closed, events, policies = evaluate_game(data["test"], tested, cfg.model, cfg.cost,
-                                                                     cfg.eval, mle, nom, adv, safe)
+                                                                     cfg.eval, mle, nom, adv, safe,
+                                                                     progress_bar=cfg.progress_bar)
         timing[f"eval_{objective}"] = time.perf_counter() - start
         entry = {**result.to_json(), "selected_epoch": game.selected_epoch,
                  "closed_loop": {"expert": expert_metrics["standard"], **closed["standard"]}}
@@ -110,7 +112,8 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
             results["plots"] = [str(p) for p in scene_figures(data["test"], per_window, result, cfg.eval.scenes,
                                                               cfg.cost, plots)]
             if cfg.eval.gif:
-                results["plots"] += [str(p) for p in closed_loop_gifs(policies, events, sets, cfg.model, plots)]
+                results["plots"] += [str(p) for p in closed_loop_gifs(policies, events, sets, cfg.model, plots,
+                                                                              progress_bar=cfg.progress_bar)]
     if cfg.online.rounds:  # the game on-policy, and its control: the Nom-Planner with the same aggregation
         expert, _ = make_expert(cfg.expert, cfg.env)
         results["online"] = {}
@@ -123,7 +126,9 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
             results["online"][kind] = {"selected_round": record["selected_round"],
                                        "val_rounds": {str(r["round"]): r["val"] for r in record["rounds"]},
                                        **{"closed_loop" + name.removeprefix(kind): closed_loop_sets(
-                                           policy, sets, cfg.model.history) for name, policy in policies.items()}}
+                                           policy, sets, cfg.model.history,
+                                           f"{name} closed loop" if cfg.progress_bar else None)
+                                          for name, policy in policies.items()}}
             timing[f"online_{kind}"] = sum(r["time_s"] for r in record["rounds"])
         if make_plots:
             results["plots"].append(str(plot_rounds(
@@ -165,7 +170,8 @@ def run(cfg: CrowdNavGameConfig, parser: argparse.ArgumentParser, args: argparse
         run_timing = {"demos": time.perf_counter() - start}
         sets = case_sets(cfg.env, cfg.eval.closed_loop_episodes, cfg.eval.stress_episodes)
         expert_metrics, run_timing["expert_closed_loop"] = expert_closed_loop(out / "expert_closed_loop.json",
-                                                                              expert, expert_id, sets)
+                                                                              expert, expert_id, sets,
+                                                                              progress_bar=cfg.progress_bar)
         if args.ray is None:
             per_seed = [run_seed(cfg, seed, data, sets, expert_metrics, out, make_plots=(i == 0))
                         for i, seed in enumerate(cfg.seeds)]

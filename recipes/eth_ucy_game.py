@@ -51,10 +51,11 @@ from pathlib import Path
 
 import torch
 
+from gtfp.command import run_command
 from gtfp.config import config_dict
 from gtfp.data.eth_ucy import eth_ucy_files
 from gtfp.eval.plots import plot_matrix
-from gtfp.command import run_command
+from gtfp.loggers import run_group
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session
 from gtfp.pipeline.config import ETH_UCY_SCENES, EthUcyGameConfig
 from gtfp.pipeline.eth_ucy import (REPORTED, SPLITS, batch_hook, combine_scenes, evaluate_scene, load_scene,
@@ -79,7 +80,7 @@ def run_scene(cfg: EthUcyGameConfig, seed: int, scene: str, out: Path) -> dict:
     data = load_scene(cfg.data, scene, cfg.windows, cfg.model)
     timing = {"load": time.perf_counter() - start}
     print(f"{scene}, seed {seed}: {', '.join(f'{k} {v.shape[0]}' for k, v in data.items())} windows", flush=True)
-    ctx = StageContext(seed, stage_loggers(cfg.logger, out.name, f"{scene}-seed{seed}", config_dict(cfg)),
+    ctx = StageContext(seed, stage_loggers(cfg.logger, run_group(out), f"{scene}-seed{seed}", config_dict(cfg)),
                        cfg.eval.batch_size, cfg.progress_bar, batch_hook(cfg.windows))
     results: dict = {}
     for game in trained_games(cfg, functools.partial(make_forecaster, cfg.model),

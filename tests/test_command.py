@@ -56,7 +56,7 @@ def test_a_real_sigint_ends_as_interrupted_even_when_a_library_swallows_it():
 
 
 def test_help_states_each_default_once_and_never_none(capsys):
-    from gtfp.eval.__main__ import main
+    from gtfp.pipeline.eval_command import main
 
     with pytest.raises(SystemExit):
         main(["--help"])

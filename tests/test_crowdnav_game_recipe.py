@@ -9,7 +9,7 @@ import pytest
 
 from conftest import run_recipe
 from gtfp.atomic import save_json_atomic
-from gtfp.eval.__main__ import main
+from gtfp.pipeline.eval_command import main
 from gtfp.eval.open_loop import FORECASTS, MODELS, PLANS
 
 BASELINES = ("cv_forecaster", "cv_planner", "goal_planner")

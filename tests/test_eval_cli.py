@@ -10,7 +10,7 @@ from tensordict import TensorDict
 
 from gtfp.envs import CrowdNavConfig, crowdnav_cases
 from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
-from gtfp.eval.__main__ import main
+from gtfp.pipeline.eval_command import main
 from gtfp.eval.closed_loop import crowdnav_metrics, evaluate_cases, max_episode_steps
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 
@@ -131,7 +131,7 @@ def test_cli_json_to_stdout_and_through_a_symlink_never_over_a_device(tmp_path, 
 
 def test_cli_evaluates_in_the_env_of_the_run(tmp_path, monkeypatch, capsys):
     """``--run`` evaluates in the run's ``env`` (its humans, its scenario by default), not the default one."""
-    import gtfp.eval.__main__ as cli
+    import gtfp.pipeline.eval_command as cli
     from gtfp.config import check_run_folder, load_config
     from gtfp.pipeline.config import CrowdNavGameConfig
     from conftest import ROOT
@@ -190,3 +190,13 @@ def test_the_policy_compiles_when_the_env_does(monkeypatch):
     monkeypatch.setattr(crowd_nav.CrowdNavEnv, "compiled", property(lambda env: True))  # as once "auto" switched
     evaluate_cases(Spy(), cases)
     assert set(seen) == {True}
+
+
+def test_an_evaluation_shows_its_progress_when_asked(capsys):
+    """The expert closed loop took 7 silent minutes: with a label, each evaluation has a bar."""
+    cases = crowdnav_cases("circle_crossing", "test", 3)
+    quiet, _, _ = evaluate_cases(LinearRobotPolicy(), cases)
+    assert capsys.readouterr().err == ""
+    shown, _, _ = evaluate_cases(LinearRobotPolicy(), cases, progress="expert closed loop: standard")
+    err = capsys.readouterr().err
+    assert "expert closed loop: standard" in err and "/97 " in err and shown.to_json() == quiet.to_json()

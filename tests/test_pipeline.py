@@ -112,3 +112,30 @@ def test_the_report_writer_stores_relative_paths_and_logs_tables(tmp_path):
     assert (tmp_path / "results.md").read_text() == "# report\n"
     texts = sorted(p.name for p in Path(tmp_path / "eval").rglob("*.txt"))
     assert any("cost" in t for t in texts) and any("fig" in t for t in texts)
+    run = tmp_path / "eval" / f"eval-{tmp_path.name}"  # the eval run is named after its run folder
+    scalars = {p.relative_to(run / "scalars").as_posix(): p.read_text() for p in (run / "scalars").rglob("*.csv")}
+    assert len(scalars) == 18 and scalars["eval/cost/nom/adv.csv"].strip().endswith("0.1")
+
+
+def test_summary_scalars_and_run_groups():
+    from gtfp.loggers import summary_scalars
+
+    tree = {"closed_loop": {"safe": {"collision_rate": {"mean": 0.1, "ci95": 0.02, "n": 2, "values": [0.08, 0.12]},
+                                     "episodes": 500}},
+            "claims": {"o2": {"verdict": "holds", "holds": True}}, "plots": ["a.png"]}
+    assert summary_scalars(tree, "eval") == {"eval/closed_loop/safe/collision_rate": 0.1,
+                                             "eval/closed_loop/safe/collision_rate/ci95": 0.02,
+                                             "eval/closed_loop/safe/episodes": 500.0, "eval/claims/o2/holds": 1.0}
+
+
+def test_two_run_folders_of_one_name_get_two_groups_and_a_moved_one_keeps_its_own(tmp_path):
+    import shutil
+
+    from gtfp.loggers import run_group
+
+    a, b = tmp_path / "x" / "run", tmp_path / "y" / "run"
+    a.mkdir(parents=True), b.mkdir(parents=True)
+    group = run_group(a)
+    assert group.startswith("run-") and group == run_group(a) != run_group(b)
+    shutil.copytree(a, tmp_path / "moved")
+    assert run_group(tmp_path / "moved") == f"moved-{group.removeprefix('run-')}"

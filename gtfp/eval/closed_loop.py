@@ -11,6 +11,7 @@ import math
 from typing import Any
 
 import torch
+from tqdm.auto import tqdm
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Transform, TransformedEnv
@@ -94,8 +95,8 @@ def crowdnav_metrics(outcomes: TensorDictBase, config: CrowdNavConfig) -> CrowdN
 
 def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, config: CrowdNavConfig | None = None,
                    gamma: float = 0.9, transform: Transform | None = None, dtype: torch.dtype = torch.float32,
-                   device: Any = "cpu", record: bool = False,
-                   compile_step: bool | str = "auto") -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
+                   device: Any = "cpu", record: bool = False, compile_step: bool | str = "auto",
+                   progress: str | None = None) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
     """Run ``policy`` once on each scene of ``cases [E]`` (e.g. :func:`~gtfp.envs.crowdnav_cases`), all at once.
 
     Args:
@@ -113,6 +114,7 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
             :data:`~gtfp.envs.crowd_nav.AUTO_COMPILE_AFTER_S` in eager steps, so a short evaluation
             never pays a compile (cold, 35 s or more) and a long one does; compiled and eager
             results are bit-equal.
+        progress: a tqdm bar of this label over the steps, with the episodes still running (None: silent).
 
     Returns:
         ``(metrics, outcomes [E], rollout or None)``.
@@ -134,7 +136,8 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
     frames = []
     td = env.reset(cases=cases.to(env.device))
     discount = torch.pow(torch.tensor(gamma, **f64), config.time_step * td["robot", "v_pref"].squeeze(-1).double())
-    with torch.no_grad():
+    bar = tqdm(total=max_episode_steps(config), desc=progress, unit="step", disable=progress is None, leave=False)
+    with torch.no_grad(), bar:
         for t in range(max_episode_steps(config)):
             with compiling(base.compiled):  # the policy compiles when the env does
                 td = env.step(policy(td))
@@ -151,7 +154,10 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
             steps = torch.where(ended, nxt["episode_step"].squeeze(-1), steps)
             if record:
                 frames.append(td.clone())
-            if not bool((event == RUNNING).any()):
+            running_now = int((event == RUNNING).sum())
+            bar.set_postfix(running=running_now, refresh=False)
+            bar.update()
+            if running_now == 0:
                 break
             td = step_mdp(td)
     outcomes = TensorDict({"event": event, "steps": steps, "reward": total, "danger_steps": danger_steps,

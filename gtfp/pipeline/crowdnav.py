@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import torch
+from tqdm.auto import tqdm
 from tensordict import TensorDictBase
 
 from gtfp.config import load_config
@@ -110,10 +111,12 @@ def demonstrations(demo: DemoSection, model: CrowdNavModelSection, env: CrowdNav
     return data
 
 
-def closed_loop(policy, cases: TensorDictBase, env: CrowdNavConfig, history: int | None) -> tuple[dict, torch.Tensor]:
-    """CrowdNav's metrics of ``policy`` on ``cases`` and each case's event (position histories when ``history``)."""
+def closed_loop(policy, cases: TensorDictBase, env: CrowdNavConfig, history: int | None,
+                progress: str | None = None) -> tuple[dict, torch.Tensor]:
+    """CrowdNav's metrics of ``policy`` on ``cases`` and each case's event (position histories when ``history``;
+    a progress bar of label ``progress``)."""
     transform = PositionHistory(window=history) if history is not None else None
-    metrics, outcomes, _ = evaluate_cases(policy, cases, config=env, transform=transform)
+    metrics, outcomes, _ = evaluate_cases(policy, cases, config=env, transform=transform, progress=progress)
     return metrics.to_json(), outcomes["event"]
 
 
@@ -138,15 +141,18 @@ def case_counts(sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
     return counts if online is None else {**counts, "val_rounds": online.val_episodes}
 
 
-def closed_loop_sets(policy, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]], history: int | None) -> dict:
-    """``policy``'s closed-loop metrics on every case set of :func:`case_sets`, ``{set: metrics}``."""
-    return {name: closed_loop(policy, cases, config, history)[0] for name, (config, cases) in sets.items()}
+def closed_loop_sets(policy, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]], history: int | None,
+                     progress: str | None = None) -> dict:
+    """``policy``'s closed-loop metrics on every case set of :func:`case_sets`, ``{set: metrics}`` (a
+    progress bar per set, ``<progress>: <set>``, when ``progress`` is given)."""
+    return {name: closed_loop(policy, cases, config, history, progress and f"{progress}: {name}")[0]
+            for name, (config, cases) in sets.items()}
 
 
-def expert_closed_loop(path: str | Path, expert, expert_id: str,
-                       sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]]) -> tuple[dict, float]:
+def expert_closed_loop(path: str | Path, expert, expert_id: str, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
+                       *, progress_bar: bool = False) -> tuple[dict, float]:
     """The expert's closed-loop metrics on every case set of :func:`case_sets` (``name -> metrics``) and the
-    seconds they took, computed once and kept at ``path``.
+    seconds they took, computed once and kept at ``path`` (with ``progress_bar``, a bar per set).
 
     A reused result reports the time it took to make (the timing rule of :mod:`gtfp.pipeline.training`),
     and is checked like every finished result (:func:`~gtfp.pipeline.run_folder.load_results`).
@@ -157,7 +163,7 @@ def expert_closed_loop(path: str | Path, expert, expert_id: str,
     if saved is not None:
         return saved["metrics"], saved["time_s"]
     start = time.perf_counter()
-    metrics = closed_loop_sets(expert, sets, None)
+    metrics = closed_loop_sets(expert, sets, None, "expert closed loop" if progress_bar else None)
     seconds = time.perf_counter() - start
     save_results(path, key, {"metrics": metrics, "time_s": seconds})
     return metrics, seconds
@@ -165,7 +171,7 @@ def expert_closed_loop(path: str | Path, expert, expert_id: str,
 
 def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
                   model: CrowdNavModelSection, cost: CostSection, eval_section: CrowdNavEvalSection, mle, nom, adv,
-                  safe):
+                  safe, *, progress_bar: bool = False):
     """The test of one game: the open-loop result and per-window values on ``windows``, and both
     planners driving the robot on every closed-loop case set of :func:`case_sets`.
 
@@ -184,7 +190,8 @@ def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConf
     events: dict[str, dict] = {name: {} for name in sets}
     for name, (config, cases) in sets.items():
         for planner, policy in policies.items():
-            closed[name][planner], events[name][planner] = closed_loop(policy, cases, config, model.history)
+            closed[name][planner], events[name][planner] = closed_loop(
+                policy, cases, config, model.history, f"{planner} closed loop: {name}" if progress_bar else None)
     return result, per_window, closed, events, policies
 
 
@@ -212,13 +219,13 @@ def planning_policies(pairs: Mapping[str, tuple[Any, Any]], env: CrowdNavConfig,
 
 
 def closed_loop_gifs(policies: dict, events: dict, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
-                     model: CrowdNavModelSection, plots: Path) -> list[Path]:
+                     model: CrowdNavModelSection, plots: Path, *, progress_bar: bool = False) -> list[Path]:
     """Per case set, one test case where Nom collides and Safe succeeds (when there is one), animated for
     both raw planners with their forecasts and plans: ``closed_loop_<set>_<planner>.gif`` (no set in the
     name for the standard cases)."""
     forecast_names = {"nom_planner": "mle", "safe_planner": "adv"}
     written = []
-    for set_name, (config, cases) in sets.items():
+    for set_name, (config, cases) in tqdm(sets.items(), desc="closed-loop GIFs", unit="set", disable=not progress_bar):
         k = pick_contrast_case(events[set_name]["nom_planner"], events[set_name]["safe_planner"])
         for name in forecast_names:
             policy = policies[name]

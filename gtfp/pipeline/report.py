@@ -16,11 +16,12 @@ from gtfp.atomic import save_json_atomic, save_text_atomic
 from gtfp.eval.claims import CLAIMS, claim_values, claims_block
 from gtfp.eval.open_loop import FORECASTS, MODELS
 from gtfp.eval.stats import summarize
-from gtfp.loggers import LoggerSection, close_logger, log_media, make_logger
+from gtfp.loggers import LoggerSection, close_logger, log_media, make_logger, run_group, summary_scalars
 from gtfp.pipeline.run_folder import relative_to
 
 __all__ = ["CROWDNAV_PAPER_ERRORS", "ETH_UCY_PAPER_ERRORS", "claims_markdown", "crowdnav_claims", "crowdnav_markdown",
-           "eth_ucy_claims", "eth_ucy_markdown", "fmt", "means", "report_tables", "seed_summary", "write_report"]
+           "eth_ucy_claims", "eth_ucy_markdown", "fmt", "means", "report_tables", "seed_summary", "write_report",
+           "SCALAR_FIELDS"]
 
 CROWDNAV_PAPER_ERRORS = {"mle_forecaster": (0.268, 0.371), "adv_forecaster": (0.274, 0.383),
                          "nom_planner": (0.184, 0.268), "safe_planner": (0.193, 0.283)}
@@ -69,16 +70,28 @@ def eth_ucy_claims(per_seed: Sequence[Mapping[str, Any]], main: str, ablations: 
     return block
 
 
-def report_tables(report: Mapping[str, Any]) -> dict[str, tuple[list[str], list[list[str]]]]:
-    """The report's plan x forecast matrices as logger tables: ``eval/<metric>`` or ``eval/<scene>/<metric>``."""
+SCALAR_FIELDS = ("cost", "collision_rate", "ade", "fde", "closed_loop", "closed_loop_stress", "online", "claims",
+                 "ablations")
+"""The report's fields whose numbers the evaluation's logger run gets as scalars."""
+
+
+def report_tables(report: Mapping[str, Any]) -> dict[str, tuple[list[str], list[list[Any]]]]:
+    """The report's plan x forecast matrices as logger tables of numbers (a seed summary as its mean):
+    ``eval/<metric>`` or ``eval/<scene>/<metric>``."""
     tables = {}
     for metric in ("cost", "collision_rate"):
         values = report[metric]
         per_scene = values if not set(values) & {"demo", "nom", "safe"} else {"": values}
         for scene, grid in per_scene.items():
             name = f"eval/{scene}/{metric}" if scene else f"eval/{metric}"
-            tables[name] = (["plan", *(f"vs {f}" for f in FORECASTS)], matrix_rows(grid))
+            tables[name] = (["plan", *(f"vs {f}" for f in FORECASTS)],
+                            [[plan, *(_number(row[f]) for f in FORECASTS)] for plan, row in grid.items()])
     return tables
+
+
+def _number(x: Any) -> float | None:
+    """A value, or a ``{mean, ci95, ...}`` summary's mean, as a table cell."""
+    return x["mean"] if isinstance(x, Mapping) and "mean" in x else x
 
 
 def write_report(out: str | Path, report: dict[str, Any], markdown: str, *, logger: LoggerSection,
@@ -86,16 +99,22 @@ def write_report(out: str | Path, report: dict[str, Any], markdown: str, *, logg
     """Write ``results.json`` and ``results.md`` into the run folder ``out``, and log them to the evaluation's run.
 
     ``report["plots"]`` (paths) are stored relative to ``out``. The evaluation's logger run (``out/eval``,
-    ``job_type`` ``eval``, grouped with the run's stages) gets the report's plan x forecast matrices as
-    tables (:func:`report_tables`), its PNGs as images and its GIFs as videos. Returns the report as written.
+    named ``eval-<run folder>``, ``job_type`` ``eval``, grouped with the run's stages by
+    :func:`~gtfp.loggers.run_group`) gets every number of the report as a scalar (``eval/closed_loop/...``,
+    ``eval/ade/...``, ``eval/claims/...``: :func:`~gtfp.loggers.summary_scalars`, a seed summary as its
+    mean and ``.../ci95``), the plan x forecast matrices as tables of numbers (:func:`report_tables`), its
+    PNGs as images and its GIFs as videos. Returns the report as written.
     """
     out = Path(out)
     plots = [Path(p) for p in report.get("plots", [])]
     report = {**report, "plots": relative_to(out, plots)}
     save_json_atomic(report, out / "results.json")
     save_text_atomic(markdown, out / "results.md")
-    run = make_logger(logger, out / "eval", exp_name="eval", group=out.name, job_type="eval", config=config)
+    run = make_logger(logger, out / "eval", exp_name=f"eval-{out.name}", group=run_group(out), job_type="eval",
+                      config=config)
     try:
+        if run is not None:
+            run.log_metrics(summary_scalars({k: v for k, v in report.items() if k in SCALAR_FIELDS}, "eval"), step=0)
         log_media(run, images={f"plots/{p.stem}": p for p in plots if p.suffix == ".png"},
                   videos={f"plots/{p.stem}": p for p in plots if p.suffix == ".gif"}, tables=report_tables(report))
     finally:

@@ -21,6 +21,7 @@ from typing import Any, Iterator, Mapping
 from gtfp.atomic import DamagedArtifact, load_json, record_path, save_json_atomic
 from gtfp.config import check_run_folder, digest, lock_run_folder, trained_settings
 from gtfp.eval.open_loop import OpenLoopResult, paper_observations
+from gtfp.loggers import run_group
 
 __all__ = ["RESULTS_SCHEMA", "InconsistentResults", "check_results", "derived_observations", "load_results",
            "open_run_folder", "relative_to", "results_key", "save_results"]
@@ -62,10 +63,13 @@ def open_run_folder(cfg: Any) -> Iterator[Path]:
     The settings that may differ are the config's ``RUN_LOCAL`` (change no number) and
     ``EVALUATION`` (change what is evaluated, not what is trained: finished results are keyed on them).
     A second process into the same folder while the block runs fails at once, naming the holder
-    (:func:`~gtfp.config.lock_run_folder`); the block's own Ray tasks write into it freely.
+    (:func:`~gtfp.config.lock_run_folder`); the block's own Ray tasks write into it freely. The folder's
+    logger group (:func:`~gtfp.loggers.run_group`) is made here, by the holder, so every task reads the same.
     """
     with lock_run_folder(cfg.out) as out:
-        yield check_run_folder(cfg, out, (*cfg.RUN_LOCAL, *cfg.EVALUATION))
+        check_run_folder(cfg, out, (*cfg.RUN_LOCAL, *cfg.EVALUATION))
+        run_group(out)
+        yield out
 
 
 def results_key(cfg: Any | None, **parts: Any) -> str:

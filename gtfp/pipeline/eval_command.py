@@ -1,0 +1,200 @@
+"""``python -m gtfp.eval``: robot policies on fixed CrowdNav cases or the stress suite, with CrowdNav's metrics.
+
+It lives in the pipeline layer because it reads pipeline run folders (``--run``); ``gtfp/eval/__main__.py``
+only runs it.
+
+Examples::
+
+    python -m gtfp.eval --policy orca --scenario circle_crossing --cases test --episodes 500
+    python -m gtfp.eval --policy sarl --json sarl_test.json
+    python -m gtfp.eval --policy runs/sarl/sarl.pt --scenario square_crossing --render renders/
+    python -m gtfp.eval --policy safe --run runs/crowdnav_game --scenario goal_change
+    python -m gtfp.eval --policy safe_online --run runs/crowdnav_5 --refine --suite stress
+    python -m gtfp.eval --policy sarl orca nom safe --run runs/crowdnav_game --suite stress --json stress.json
+
+Policies: ``orca``, ``linear``, ``sarl`` (the committed expert), the path of a SARL checkpoint, and
+``nom`` / ``safe``: the Nom-Planner (on the MLE-Forecaster) and the Safe-Planner (on the
+Adv-Forecaster) of a pipeline run folder (``--run``), every trained seed of it (or ``--seeds``);
+``nom_online`` / ``safe_online``: the same after its on-policy rounds (``online.rounds``); with
+``--refine`` these refine each plan against their forecasts by the run's ``eval.refine``
+(:class:`~gtfp.modules.plan_refiner.PlanRefiner`).
+Scenarios: CrowdNav's ``circle_crossing`` and ``square_crossing``, and the stress scenarios of
+:mod:`gtfp.envs.scenarios`; ``--suite stress`` runs all four stress scenarios. With one policy,
+one scenario and one seed the JSON is the metrics; otherwise it is ``results[policy][scenario]``,
+each a metric, or with several seeds ``{mean, ci95, std, n, values}`` over them (95 % Student-t);
+``--json -`` writes it to stdout (and the progress lines to stderr).
+
+With ``--run`` every policy is evaluated in the run's own env (``env`` of its ``config.yaml``: the
+number of humans, their radii, the scenario as the default ``--scenario``), as it was trained; a
+planner never meets a crowd its run was not configured for without saying so.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from tensordict.nn import TensorDictModuleBase
+
+from gtfp.atomic import save_text_atomic, write_target
+from gtfp.command import DefaultsHelpFormatter
+from gtfp.config import load_config
+from gtfp.envs.config import SCENARIOS, CrowdNavConfig
+from gtfp.envs.scenarios import STRESS_SCENARIOS
+from gtfp.envs.scenes import PHASES
+from gtfp.envs.transforms import PositionHistory
+from gtfp.eval.closed_loop import evaluate_scenario
+from gtfp.eval.stats import summarize
+from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
+from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
+from gtfp.pipeline.config import CrowdNavGameConfig
+from gtfp.pipeline.crowdnav import TRAINED_POLICIES, trained_policy, trained_seeds
+
+__all__ = ["main", "make_policy"]
+
+BUILTIN = ("orca", "linear", "sarl")
+SUITES = {"stress": tuple(STRESS_SCENARIOS)}
+
+
+def make_policy(name: str, config: CrowdNavConfig, *, safety_space: float = 0.0) -> TensorDictModuleBase:
+    """``orca`` / ``linear`` / ``sarl`` (the committed expert) or the path of a SARL checkpoint."""
+    if name == "orca":
+        return ORCARobotPolicy(safety_space, time_step=config.time_step)
+    if name == "linear":
+        return LinearRobotPolicy()
+    path = EXPERT_WEIGHTS if name == "sarl" else Path(name)
+    if not path.is_file():
+        raise SystemExit(f"--policy: {name!r} is none of {BUILTIN + TRAINED_POLICIES} nor an existing checkpoint file")
+    return SARLPolicy.from_checkpoint(path, config=config)
+
+
+def run_env(run: Path, parser: argparse.ArgumentParser) -> CrowdNavConfig:
+    """The env a pipeline run folder was trained in (``env`` of ``run/config.yaml``); a one-line error
+    when ``run`` is no run folder or its config is unreadable."""
+    path = run / "config.yaml"
+    if not path.is_file():
+        parser.error(f"--run {run} is not a pipeline run folder (no config.yaml)")
+    try:
+        env = load_config(CrowdNavGameConfig, path).env
+    except (OSError, ValueError) as err:
+        parser.error(f"--run: {err}")
+    changed = {f.name: getattr(env, f.name) for f in dataclasses.fields(env)
+               if getattr(env, f.name) != getattr(CrowdNavConfig(), f.name)}
+    if changed:
+        print(f"env of {path}: " + ", ".join(f"{k}={v}" for k, v in changed.items()), file=sys.stderr)
+    return env
+
+
+def _render(rollout, directory: Path, count: int, prefix: str, time_step: float) -> list[Path]:
+    from gtfp.envs.render import render_episode
+
+    written = []
+    for k in range(min(count, rollout.shape[0])):
+        overlays = {}
+        if ("robot", "plan") in rollout.keys(True):  # a planning policy: its plans and forecasts, at every step
+            overlays = dict(plans={"plan": rollout["robot", "plan"][k]},
+                            forecasts={"forecast": rollout["humans", "forecast"][k]})
+        written.append(render_episode(rollout, directory / f"{prefix}_{k:03d}.gif", batch_index=k,
+                                      time_step=time_step, **overlays))
+    return written
+
+
+def _policies(args, parser, config: CrowdNavConfig) -> dict[str, list[tuple[int | None, Any, int | None]]]:
+    """``name -> [(seed, policy, history window)]``: one entry per seed for ``nom`` / ``safe``, one otherwise."""
+    out = {}
+    for name in args.policy:
+        if name not in TRAINED_POLICIES:
+            try:
+                out[name] = [(None, make_policy(name, config, safety_space=args.safety_space), None)]
+            except ValueError as err:
+                parser.error(f"--policy: {err}")
+            continue
+        if args.run is None:
+            parser.error(f"--policy {name} needs --run, the pipeline run folder it was trained in")
+        seeds = args.seeds or trained_seeds(args.run)
+        if not seeds:
+            parser.error(f"--run {args.run}: no seed with a trained game (seed_<n>/game/best.pt)")
+        try:
+            runs = [trained_policy(args.run, name, seed, refine=args.refine) for seed in seeds]
+        except (FileNotFoundError, ValueError, RuntimeError) as err:
+            parser.error(f"--policy {name}: {err}")
+        out[name] = [(seed, policy, cfg.model.history) for seed, (policy, cfg) in zip(seeds, runs)]
+    return out
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(prog="python -m gtfp.eval", description=__doc__.splitlines()[0],
+                                     formatter_class=DefaultsHelpFormatter)
+    parser.add_argument("--policy", nargs="+", default=["sarl"],
+                        help=f"one or more of {BUILTIN + TRAINED_POLICIES} or SARL checkpoint paths")
+    parser.add_argument("--run", type=Path, default=None, help="the pipeline run folder of --policy nom, safe, ...")
+    parser.add_argument("--seeds", type=int, nargs="+", default=None, help="the --run seeds (default: all trained)")
+    parser.add_argument("--refine", action="store_true",
+                        help="the --run planners refine each plan against their forecasts (the run's eval.refine)")
+    scenarios = parser.add_mutually_exclusive_group()
+    scenarios.add_argument("--scenario", default=None, choices=[*SCENARIOS, *STRESS_SCENARIOS],
+                           help="default: the --run's env.scenario, else circle_crossing")
+    scenarios.add_argument("--suite", choices=sorted(SUITES), default=None, help="every scenario of a suite")
+    parser.add_argument("--cases", default="test", choices=[p for p in PHASES if p != "train"],
+                        help="which of CrowdNav's fixed case sets")
+    parser.add_argument("--episodes", type=int, default=None, help="first N cases (all when omitted: 500 test, 100 val)")
+    parser.add_argument("--robot-visible", action="store_true", help="humans react to the robot")
+    parser.add_argument("--safety-space", type=float, default=0.0, help="ORCA robot's extra radius")
+    parser.add_argument("--json", type=Path, default=None, help="write the metrics to this JSON file ('-': stdout)")
+    parser.add_argument("--render", type=Path, default=None, help="write GIFs of the first episodes here")
+    parser.add_argument("--render-count", type=int, default=5, help="how many episodes --render writes")
+    args = parser.parse_args(argv)
+    size = PHASES[args.cases][1]
+    if args.episodes is not None and not 1 <= args.episodes <= size:
+        parser.error(f"--episodes must be in [1, {size}] for --cases {args.cases}, got {args.episodes}")
+    if args.refine and not set(args.policy) & set(TRAINED_POLICIES):
+        parser.error(f"--refine refines the planners of a --run ({', '.join(TRAINED_POLICIES)}); none was given")
+    if args.render_count < 1:
+        parser.error(f"--render-count must be >= 1, got {args.render_count}")
+    to_stdout = args.json == Path("-")
+    if args.json is not None and not to_stdout:
+        if args.json.is_dir():
+            parser.error(f"--json {args.json} is a directory; give the path of a file to write")
+        try:
+            write_target(args.json)
+        except ValueError as err:
+            parser.error(f"--json: {err}")
+    if args.render is not None and args.render.exists() and not args.render.is_dir():
+        parser.error(f"--render {args.render} is a file; give a directory for the GIFs")
+
+    base = run_env(args.run, parser) if args.run is not None else CrowdNavConfig()
+    base = dataclasses.replace(base, robot_visible=args.robot_visible or base.robot_visible)
+    names = SUITES[args.suite] if args.suite else (args.scenario or base.scenario,)
+    report = sys.stderr if to_stdout else sys.stdout
+    results: dict[str, dict[str, Any]] = {}
+    visibility = "visible" if args.robot_visible else "invisible"
+    policies = _policies(args, parser, base)
+    for name, runs in policies.items():
+        for scenario in names:
+            per_seed = []
+            for seed, policy, history in runs:
+                metrics, _, rollout = evaluate_scenario(
+                    policy, scenario, phase=args.cases, episodes=args.episodes, config=base,
+                    transform=PositionHistory(window=history) if history is not None else None,
+                    record=args.render is not None)
+                tag = ("" if seed is None else f", seed {seed}") + (", refined" if args.refine and seed is not None else "")
+                print(f"policy {name}{tag}, {scenario}, {metrics.episodes} {args.cases} cases, robot {visibility}",
+                      file=report)
+                print(metrics.summary(args.cases.upper()), file=report)
+                per_seed.append(metrics.to_json())
+                if args.render is not None:
+                    label = name if name in BUILTIN + TRAINED_POLICIES else Path(name).stem
+                    prefix = f"{label}{'' if seed is None else f'_seed{seed}'}_{scenario}_{args.cases}"
+                    for path in _render(rollout, args.render, args.render_count, prefix, base.time_step):
+                        print(f"wrote {path}", file=report)
+            results.setdefault(name, {})[scenario] = per_seed[0] if len(per_seed) == 1 else summarize(per_seed)
+    single = len(policies) == 1 and len(names) == 1 and all(len(runs) == 1 for runs in policies.values())
+    result = results[args.policy[0]][names[0]] if single else results
+    if to_stdout:
+        sys.stdout.write(json.dumps(result, indent=2) + "\n")
+    elif args.json is not None:
+        save_text_atomic(json.dumps(result, indent=2) + "\n", args.json)
+    return result
