@@ -20,6 +20,9 @@ A write to a symlink replaces the file it points to, not the link; a destination
 not a regular file (a directory, a device such as ``/dev/full``, a fifo) is refused by name
 (:func:`write_target`), never replaced. A write that fails (a full disk: torch's zip writer then says
 ``unexpected pos ...``) raises an ``OSError`` naming the destination, the writer's error as its cause.
+
+:func:`plain_directory` refuses a folder another library wrote (a TensorDict memmap, a replay-buffer
+dump) that holds anything but tensors, JSON and checksum records: a pickle there would run code on load.
 """
 from __future__ import annotations
 
@@ -39,6 +42,7 @@ __all__ = [
     "WriteFailed",
     "atomic_path",
     "blocking_file",
+    "plain_directory",
     "load_json",
     "load_torch",
     "record_path",
@@ -354,4 +358,23 @@ def verify_directory(directory: str | os.PathLike, remedy: str | None = None) ->
             raise DamagedArtifact(path, "the file is missing", remedy)
         if path.stat().st_size != record["size"] or _fingerprint(path)["sha256"] != record["sha256"]:
             raise DamagedArtifact(path, "its size or content differs from what was sealed", remedy)
+    return directory
+
+
+PLAIN_SUFFIXES = (".memmap", ".json", ".sha256")
+"""What a TensorDict memmap gtfp reads may hold: memory-mapped tensors, JSON metadata, checksum records."""
+
+
+def plain_directory(directory: str | os.PathLike, remedy: str) -> Path:
+    """``directory`` if every file under it ends in one of :data:`PLAIN_SUFFIXES`.
+
+    tensordict pickles a non-tensor field it cannot write as JSON (``other.pickle``, ``pickle.pkl``)
+    and unpickles it on load, which can run any code; gtfp writes no such field, so a folder with
+    one (or any other file) is refused with a ValueError naming the file, before anything reads it.
+    """
+    directory = Path(directory)
+    for path in sorted(directory.rglob("*")):
+        if path.is_file() and path.suffix not in PLAIN_SUFFIXES:
+            raise ValueError(f"{path}: not a memory-mapped tensor, JSON or checksum file, refused because a "
+                             f"pickled field could run code when loaded; {remedy}")
     return directory

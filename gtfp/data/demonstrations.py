@@ -50,7 +50,7 @@ from torchrl.collectors import Collector
 from tqdm.auto import tqdm
 
 from gtfp import keys
-from gtfp.atomic import SEAL, DamagedArtifact, seal_directory, verify_directory
+from gtfp.atomic import SEAL, DamagedArtifact, plain_directory, seal_directory, verify_directory
 from gtfp.cluster import check_fits, ray_cluster, require_ray
 from gtfp.config import digest
 from gtfp.envs.config import CrowdNavConfig
@@ -58,7 +58,7 @@ from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.outcome import SUCCESS
 
 __all__ = ["DemoConfig", "ExecutionNoise", "collect_episodes", "demonstrations_entry", "load_demonstrations",
-           "make_windows", "plain_directory", "split_episodes"]
+           "make_windows", "split_episodes"]
 
 _STATE_KEYS = [
     ("robot", "position"),
@@ -353,25 +353,6 @@ def _pack_episodes(steps: TensorDict, episodes: int, max_steps: int) -> TensorDi
     if (length > max_steps).any() or (event == 0).any():
         raise RuntimeError("collect_episodes: an episode did not end within the env's time limit")
     return out
-
-
-PLAIN_SUFFIXES = (".memmap", ".json", ".sha256")
-"""What a TensorDict memmap gtfp reads may hold: memory-mapped tensors, JSON metadata, checksum records."""
-
-
-def plain_directory(directory: str | os.PathLike, remedy: str) -> Path:
-    """``directory`` if every file under it ends in one of :data:`PLAIN_SUFFIXES`.
-
-    tensordict pickles a non-tensor field it cannot write as JSON (``other.pickle``, ``pickle.pkl``)
-    and unpickles it on load, which can run any code; gtfp writes no such field, so a folder with
-    one (or any other file) is refused with a ValueError naming the file, before anything reads it.
-    """
-    directory = Path(directory)
-    for path in sorted(directory.rglob("*")):
-        if path.is_file() and path.suffix not in PLAIN_SUFFIXES:
-            raise ValueError(f"{path}: not a memory-mapped tensor, JSON or checksum file, refused because a "
-                             f"pickled field could run code when loaded; {remedy}")
-    return directory
 
 
 def demonstrations_entry(cache_dir: str | os.PathLike, policy_id: str, config: DemoConfig,

@@ -32,10 +32,9 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import LazyMemmapStorage, ReplayBuffer, SamplerWithoutReplacement
 
-from gtfp.atomic import (SEAL, DamagedArtifact, load_json, record_path, save_json_atomic, seal_directory,
-                          verify_directory)
+from gtfp.atomic import (SEAL, DamagedArtifact, load_json, plain_directory, record_path, save_json_atomic,
+                          seal_directory, verify_directory)
 from gtfp.config import digest
-from gtfp.data.demonstrations import plain_directory
 from gtfp.data.onpolicy import expert_continuation, relabelled_windows, rollout, visited_states
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.scenes import crowdnav_cases
