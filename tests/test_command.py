@@ -38,6 +38,8 @@ _SIGINT_SWALLOWED = """
 import os, signal, time
 from gtfp.command import run_command
 
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as from a terminal: a background job inherits SIG_IGN
+
 def main(argv):
     try:
         os.kill(os.getpid(), signal.SIGINT)
