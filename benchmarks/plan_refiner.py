@@ -16,7 +16,7 @@ import time
 
 import torch
 
-from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.cases import crowdnav_cases
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
 from gtfp.pipeline.crowdnav import trained_policy

@@ -28,7 +28,7 @@ training from its last checkpoint and reuses whatever is finished):
 
 Outputs in ``--out``: ``results.json`` (``cost[plan][forecast]``, ``collision_rate[plan][forecast]``,
 ``ade[model]``, ``fde[model]``, ``closed_loop[policy]``, ``closed_loop_stress[scenario][policy]``,
-``observations``, ``claims[objective][claim]``, ``ablations``; with
+``claims[objective][claim]``, ``ablations``; with
 several seeds every number is ``{mean, ci95, std, n, values}``; paths relative to ``--out``),
 ``results.md``, ``plots/`` (Fig. 3), ``seed_<n>/`` (checkpoints, histories, per-seed results,
 logger runs and, for the first seed of an invocation, ``plots/`` with Fig. 4-6 and a GIF per
@@ -61,10 +61,10 @@ from gtfp.pipeline.cli import config_from_args, game_parser, ray_session, requir
 from gtfp.pipeline.config import CrowdNavGameConfig
 from gtfp.pipeline.crowdnav import (case_counts, case_sets, closed_loop_gifs, closed_loop_sets, demonstrations,
                                     evaluate_game, expert_closed_loop, make_expert, make_forecaster, make_planner,
-                                    planning_policies, scene_figures)
+                                    planning_policies, panel_figures)
 from gtfp.pipeline.online import train_online
 from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, seed_summary, write_report
-from gtfp.pipeline.run_folder import (derived_observations, load_results, open_run_folder, relative_to, results_key,
+from gtfp.pipeline.run_folder import (load_results, open_run_folder, relative_to, results_key,
                                       save_results)
 from gtfp.pipeline.sweep import SweepTask, run_sweep
 from gtfp.pipeline.training import StageContext, stage_loggers, trained_games
@@ -98,7 +98,6 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
         timing[f"eval_{objective}"] = time.perf_counter() - start
         entry = {**result.to_json(), "selected_epoch": game.selected_epoch,
                  "closed_loop": {"expert": expert_metrics["standard"], **closed["standard"]}}
-        entry["observations"] = derived_observations(entry)
         if len(tested) > 1:
             entry["closed_loop_stress"] = {name: {"expert": expert_metrics[name], **closed[name]}
                                            for name in tested if name != "standard"}
@@ -109,7 +108,7 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
         offline = {"safe_planner": (adv, safe), "nom_planner": (mle, nom)}
         if make_plots:
             plots = seed_dir / "plots"
-            results["plots"] = [str(p) for p in scene_figures(data["test"], per_window, result, cfg.eval.scenes,
+            results["plots"] = [str(p) for p in panel_figures(data["test"], per_window, result, cfg.eval.panels,
                                                               cfg.cost, plots)]
             if cfg.eval.gif:
                 results["plots"] += [str(p) for p in closed_loop_gifs(policies, events, sets, cfg.model, plots,

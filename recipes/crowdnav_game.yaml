@@ -22,7 +22,7 @@ demo:
   episodes: 5000             # demonstration episodes (paper: 5000)
   num_envs: 500              # parallel envs of the collector
   noise: 0.2                 # uniform execution noise per axis, m/s (released data: 0.2)
-  seed: 0                    # scene and noise stream; fixed across --seeds so every seed sees the same data
+  seed: 0                    # case and noise stream; fixed across --seeds so every seed sees the same data
   split: [0.4, 0.1, 0.5]     # train / val / test fractions of episodes (paper: half to train, half to test)
   split_seed: 0
   keep_failed: false         # keep frames of collided / timed-out episodes (released code: successes only)
@@ -31,7 +31,7 @@ model:
   history: 8                 # Th: observed steps, ending now (2 s)
   horizon: 8                 # Tf: forecast and plan steps (2 s)
   hidden: 64                 # LSTM / attention width of forecaster and planner
-  forecaster_robot_context: false  # the forecasters also see the robot's history (the scene's shared context)
+  forecaster_robot_context: false  # the forecasters also see the robot's history (the case's shared context)
 
 cost:                        # CHOMP cost (Eq. 7) and collision test, in training and evaluation
   radius_sum: ${add:${env.robot_radius},${env.human_radius}}  # robot radius + human radius (m): 0.6
@@ -71,7 +71,7 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
 
 online:                      # the game played on-policy (DAgger rounds), and the Nom-Planner with the same data
   rounds: 0                  # 0: off (the default keeps the README's command near 25 min); 3 is the measured setting
-  envs: 100                  # training scenes each round's rollout drives (never the val / test cases)
+  num_envs: 100              # training cases each round's rollout drives (never the val / test cases)
   states: 1500               # visited states labelled by the expert's continuation per round
   epochs: 1                  # epochs over the aggregated buffer (demonstrations + every round) per round
   val_episodes: 100          # CrowdNav val cases of the per-round closed-loop check that selects the round
@@ -80,7 +80,7 @@ eval:
   closed_loop_episodes: 500  # CrowdNav's fixed test cases (500 = all)
   stress_episodes: 500       # test cases of each stress scenario (gtfp.envs.scenarios; 0 = no stress suite)
   batch_size: 4096           # windows per forward pass in the open-loop matrix
-  scenes: 3                  # panels per scene figure (Fig. 4-6)
+  panels: 3                  # test windows drawn in each of Fig. 4-6
   gif: true                  # animate one closed-loop episode of each planner
   refine:                    # beyond the paper: the planners again with each plan refined against their own forecasts
     steps: 10                # gradient steps on CHOMP's cost per plan (0: no refined policies); chosen on val cases
@@ -99,4 +99,4 @@ quick:                       # applied by --quick before command-line overrides:
   game.epochs: 2
   eval.closed_loop_episodes: 16
   eval.stress_episodes: 4
-  eval.scenes: 2
+  eval.panels: 2

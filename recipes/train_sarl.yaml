@@ -1,6 +1,6 @@
 # SARL expert from scratch: CrowdNav's train.config schedule (imitation learning, then RL) in parallel envs.
 # Every field can be overridden on the command line: `python recipes/train_sarl.py rl.episodes=2000 env.num_envs=32`.
-seed: 0                      # torch seed (weights, exploration, replay sampling) and env scene streams
+seed: 0                      # torch seed (weights, exploration, replay sampling) and env case streams
 run_dir: runs/train_sarl     # checkpoints, final weights, metrics and the offline wandb run
 resume: true                 # continue from run_dir/checkpoint.pt when it exists
 num_threads: 1               # torch intra-op threads (1 is fastest on a shared 2-core machine)

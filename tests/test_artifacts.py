@@ -140,8 +140,8 @@ def test_a_damaged_run_config_is_refused_with_what_to_do(tmp_path, damage):
 
 
 def test_a_non_finite_number_is_never_written_to_json(tmp_path):
-    with pytest.raises(ValueError, match=r"observations\.O1_cost_ratio is inf"):
-        save_json_atomic({"observations": {"O1_cost_ratio": float("inf")}}, tmp_path / "results.json")
+    with pytest.raises(ValueError, match=r"claims\.o1_cost is inf"):
+        save_json_atomic({"claims": {"o1_cost": float("inf")}}, tmp_path / "results.json")
     assert not (tmp_path / "results.json").exists()
 
 

@@ -94,7 +94,7 @@ def test_a_bad_or_missing_value_in_the_yaml_names_the_file_and_field(tmp_path):
 def test_run_folder_refuses_changed_trained_settings_naming_each_field(tmp_path):
     cfg = crowdnav(f"out={tmp_path}", quick=True)
     check_run_folder(cfg, cfg.out, (*cfg.RUN_LOCAL, *cfg.EVALUATION))
-    again = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, scenes=1), seeds=[3], num_threads=2)
+    again = dataclasses.replace(cfg, eval=dataclasses.replace(cfg.eval, panels=1), seeds=[3], num_threads=2)
     check_run_folder(again, cfg.out, (*cfg.RUN_LOCAL, *cfg.EVALUATION))  # run-local and evaluation fields may change
     changed = dataclasses.replace(cfg, game=dataclasses.replace(cfg.game, cost_coeff=0.5))
     with pytest.raises(ValueError, match=r"game\.cost_coeff \(saved 0\.1, now 0\.5\)"):

@@ -27,7 +27,7 @@ from gtfp.envs import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
 from gtfp.envs.crowd_nav import MAGNITUDE_LIMIT
 from gtfp.envs.orca import orca_agent_major
 from gtfp.envs.scenarios import scenario_cases
-from gtfp.envs.scenes import sample_scenes
+from gtfp.envs.cases import sample_cases
 from gtfp.envs.transition import _agent_major_inputs, orca_inputs, robot_orca_action
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 
@@ -106,15 +106,15 @@ def test_crowdnav_cases_reproduce_the_reference_vectors():
     np.testing.assert_allclose(test["humans", "position"][1, :2].numpy(),
                                [(-1.618984, 3.448980), (-4.101756, 1.387031)], atol=5e-7)
     assert test["seed"].tolist() == [1000, 1001]
-    for phase, first in (("val", (-3.598146, -1.104910)), ("train", (-3.549225, -1.726430))):
-        np.testing.assert_allclose(crowdnav_cases("circle_crossing", phase, 1)["humans", "position"][0, 0].numpy(), first, atol=5e-7)
-    assert crowdnav_cases(phase="test").batch_size == torch.Size([500])
-    assert crowdnav_cases(phase="val").batch_size == torch.Size([100])
+    for split, first in (("val", (-3.598146, -1.104910)), ("train", (-3.549225, -1.726430))):
+        np.testing.assert_allclose(crowdnav_cases("circle_crossing", split, 1)["humans", "position"][0, 0].numpy(), first, atol=5e-7)
+    assert crowdnav_cases(split="test").batch_size == torch.Size([500])
+    assert crowdnav_cases(split="val").batch_size == torch.Size([100])
 
 
 @pytest.mark.parametrize("kwargs, match", [
-    (dict(phase="dev"), "phase"), (dict(scenario="mixed"), "scenario"), (dict(phase="val", count=101), "count"),
-    (dict(phase="train"), "count"),
+    (dict(split="dev"), "split"), (dict(scenario="mixed"), "scenario"), (dict(split="val", count=101), "count"),
+    (dict(split="train"), "count"),
 ])
 def test_crowdnav_cases_rejects_bad_arguments(kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -408,7 +408,7 @@ def test_same_seed_same_episodes_independent_of_other_envs_resets():
 def test_sampled_scenes_obey_crowdnav_rejection_rules(seed, episode, square, randomize):
     cfg = CrowdNavConfig(scenario="square_crossing" if square else "circle_crossing", randomize_attributes=randomize)
     m = 64
-    s = sample_scenes(cfg, seed, torch.arange(m), torch.full((m,), episode))
+    s = sample_cases(cfg, seed, torch.arange(m), torch.full((m,), episode))
     pos = torch.cat([torch.tensor(cfg.robot_start, dtype=torch.float64).expand(m, 1, 2), s["position"]], 1)
     goal = torch.cat([torch.tensor(cfg.robot_goal, dtype=torch.float64).expand(m, 1, 2), s["goal"]], 1)
     r = torch.cat([torch.full((m, 1), cfg.robot_radius, dtype=torch.float64), s["radius"][..., 0]], 1)
@@ -442,7 +442,7 @@ def test_sampled_scenes_follow_crowdnav_distribution(scenario):
     """Torch training scenes vs CrowdNav's own generator: per-human start angle/x and the crowding."""
     cfg = CrowdNavConfig(scenario=scenario)
     ref = crowdnav_cases(scenario, "train", 1500, config=cfg)
-    ours = sample_scenes(cfg, 11, torch.arange(3000), torch.zeros(3000, dtype=torch.int64))
+    ours = sample_cases(cfg, 11, torch.arange(3000), torch.zeros(3000, dtype=torch.int64))
     crit = 1.95 * ((1500 + 3000) / (1500 * 3000)) ** 0.5  # alpha = 0.001
     for name, stat in [
         ("angle", lambda p, g: torch.atan2(p[..., 1], p[..., 0])),

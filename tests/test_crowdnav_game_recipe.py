@@ -10,7 +10,7 @@ import pytest
 from conftest import run_recipe
 from gtfp.atomic import save_json_atomic
 from gtfp.pipeline.eval_command import main
-from gtfp.eval.open_loop import FORECASTS, MODELS, PLANS
+from gtfp.model_ids import FORECASTS, MODELS, PLANS
 
 BASELINES = ("cv_forecaster", "cv_planner", "goal_planner")
 CLOSED = ("expert", "nom_planner", "safe_planner", "nom_planner_refined", "safe_planner_refined")
@@ -36,7 +36,7 @@ def _check_entry(entry: dict, value) -> None:
 @pytest.mark.slow
 def test_quick_run_resume_and_seeds(tmp_path):
     out = tmp_path / "run"
-    online = ["online.rounds=1", "online.envs=4", "online.states=20", "online.val_episodes=4"]
+    online = ["online.rounds=1", "online.num_envs=4", "online.states=20", "online.val_episodes=4"]
     args = ["--quick", "expert.policy=orca", *online, "--out", str(out), "--seed", "0", "--ablation", "released"]
     first = run_recipe("crowdnav_game.py", *args, tmp=tmp_path)
     assert first.returncode == 0, first.stderr[-3000:]
@@ -44,7 +44,7 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert saved["seeds"] == [0] and saved["num_windows"]["test"] > 0
     _check_entry(saved, float)
     _check_entry(saved["ablations"]["released"], float)
-    assert set(saved["observations"]) >= {"O1", "O2", "O3", "O1_cost_ratio", "O3_adv_ade_ratio"}
+    assert "observations" not in saved and set(saved["claims"]["paper"]) >= {"o1_regret", "o2_cost_gt", "o3_planner_ade"}
     assert saved["cost"]["demo"]["gt"] < saved["cost"]["nom"]["gt"]  # the demonstrator rarely touches anyone
     gifs = [f"closed_loop_{s}{p}.gif" for s in ("", "goal_change_", "distracted_", "randomized_", "dense_")
             for p in ("nom", "safe")]
@@ -104,7 +104,7 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert repaired.returncode == 0, repaired.stderr[-3000:]
     assert "collecting the demonstrations again" in repaired.stdout and "retraining the stage" in repaired.stdout
     rebuilt = json.loads((out / "results.json").read_text())
-    for field in ("cost", "collision_rate", "ade", "fde", "closed_loop", "observations", "ablations"):
+    for field in ("cost", "collision_rate", "ade", "fde", "closed_loop", "claims", "ablations"):
         assert rebuilt[field] == saved[field], field
     before = _mtimes(out)
 

@@ -73,12 +73,12 @@ def test_parameter_counts():
 )
 def test_shapes_any_batch_and_number_of_humans(batch, humans, th, tf):
     td = scene(batch, humans, th, tf)
-    out = Forecaster(history_len=th, horizon=tf, gaussian=True)(td.clone())
+    out = Forecaster(history=th, horizon=tf, gaussian=True)(td.clone())
     assert out[HUMANS_FORECAST].shape == (*batch, humans, tf, 2)
     scale = out[HUMANS_FORECAST_SCALE]
     assert scale.shape == (*batch, humans, tf, 2)
     assert (scale > 0).all() and (scale.diff(dim=-2) >= 0).all()  # independent steps: std grows
-    plan = Planner(history_len=th, horizon=tf)(td.clone())[ROBOT_PLAN]
+    plan = Planner(history=th, horizon=tf)(td.clone())[ROBOT_PLAN]
     assert plan.shape == (*batch, tf, 2) and torch.isfinite(plan).all()
 
 
@@ -169,7 +169,7 @@ def test_custom_keys():
 
 def test_bad_inputs_and_configs_are_rejected(forecaster, planner):
     td = scene((2,), 3, th=6)
-    with pytest.raises(ValueError, match=r"\('humans', 'history'\).*history_len=8"):
+    with pytest.raises(ValueError, match=r"\('humans', 'history'\).*history=8"):
         forecaster(td.clone())
     td = scene((2,), 3)
     td[HUMANS_HISTORY_MASK] = td[HUMANS_HISTORY_MASK].float()
@@ -180,7 +180,7 @@ def test_bad_inputs_and_configs_are_rejected(forecaster, planner):
         planner(td)
     with pytest.raises(ValueError, match="horizon"):
         ForecasterConfig(horizon=0)
-    with pytest.raises(ValueError, match="history_len"):
-        PlannerConfig(history_len=1)
+    with pytest.raises(ValueError, match="history"):
+        PlannerConfig(history=1)
     with pytest.raises(TypeError):
         Forecaster(hiden=32)

@@ -51,7 +51,7 @@ def test_a_label_is_the_experts_own_rollout_from_that_state():
 
 
 def test_rollout_windows_have_the_demonstrations_keys_and_masks(data):
-    policy = PlanningPolicy(Forecaster(history_len=TH, horizon=TF), Planner(history_len=TH, horizon=TF))
+    policy = PlanningPolicy(Forecaster(history=TH, horizon=TF), Planner(history=TH, horizon=TF))
     batch = rollout(policy, ENV, num_envs=4, seed=5, history=TH)
     states = visited_states(batch, 40, torch.Generator().manual_seed(0))
     windows = relabelled_windows(states, expert_continuation(states, EXPERT, ENV, TF), episode=-2)
@@ -64,7 +64,7 @@ def test_rollout_windows_have_the_demonstrations_keys_and_masks(data):
     assert torch.equal(windows["humans", "future_mask"], ~ended.unsqueeze(1).expand_as(windows["humans", "future_mask"]))
 
 
-SECTION = OnlineSection(rounds=2, envs=3, states=30, epochs=1, val_episodes=3)
+SECTION = OnlineSection(rounds=2, num_envs=3, states=30, epochs=1, val_episodes=3)
 GAME = GameSection(epochs=1, batch_size=32, lr=1e-3, scheduler="none", lr_decay=1.0, planner_lr=1e-3, cost_coeff=0.1,
                    forecaster_cost_coeff=0.1, mle_coeff=1.0, mle_loss="mse", objective="paper", through_planner=True,
                    selection_metric="planner/gt_loss", constraint_tolerance=0.1)
@@ -74,7 +74,7 @@ def _run(data, run_dir):
     from gtfp.pipeline.config import CostSection
 
     torch.manual_seed(0)
-    f, p = Forecaster(history_len=TH, horizon=TF, hidden=16), Planner(history_len=TH, horizon=TF, hidden=16)
+    f, p = Forecaster(history=TH, horizon=TF, hidden=16), Planner(history=TH, horizon=TF, hidden=16)
     ctx = StageContext(seed=1, logger=lambda s, d: None, eval_batch_size=256, progress_bar=False)
     return online.train_online("safe_planner", f, p, SECTION, GAME, CostSection(0.6, 0.2), data, run_dir, ctx,
                                expert=EXPERT, env=ENV, history=TH, horizon=TF)
@@ -106,7 +106,7 @@ def test_the_buffer_aggregates_every_round_and_a_killed_run_resumes_into_the_sam
     assert all(torch.equal(a, b) for a, b in zip([*f.parameters(), *p.parameters()], [*f2.parameters(), *p2.parameters()]))
 
     torch.manual_seed(0)  # a finished stage's selected round, loaded onto the offline modules it started from
-    f3, p3 = Forecaster(history_len=TH, horizon=TF, hidden=16), Planner(history_len=TH, horizon=TF, hidden=16)
+    f3, p3 = Forecaster(history=TH, horizon=TF, hidden=16), Planner(history=TH, horizon=TF, hidden=16)
     assert online.load_selected("safe_planner", f3, p3, tmp_path / "whole", SECTION.rounds) == record["selected_round"]
     assert all(torch.equal(a, b) for a, b in zip([*f.parameters(), *p.parameters()], [*f3.parameters(), *p3.parameters()]))
     with pytest.raises(FileNotFoundError, match="holds 2 of the 3 on-policy rounds"):

@@ -11,21 +11,20 @@ from tensordict.nn import TensorDictModule
 from gtfp import keys
 from gtfp.envs import CrowdNavConfig
 from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
-from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.cases import crowdnav_cases
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
 from gtfp.eval.open_loop import (
-    FORECASTS,
-    MODELS,
     PLANS,
     evaluate_open_loop,
     game_validation,
-    paper_observations,
     performance_gap,
     predict,
     straight_to_goal,
 )
-from gtfp.eval.plots import pick_contrast_case, plot_matrix, select_scenes
+from gtfp.eval.claims import claim_values, claims_block
+from gtfp.model_ids import FORECASTS, MODELS
+from gtfp.eval.plots import PANEL_CLAIMS, panel_title, pick_contrast_case, plot_matrix, select_panels
 from gtfp.eval.stats import mean_ci, summarize
 from gtfp.modules.constant_velocity import ConstantVelocityForecaster
 from gtfp.modules.forecaster import Forecaster
@@ -131,9 +130,9 @@ def test_predict_is_batch_size_invariant_and_leaves_the_windows_alone():
     torch.manual_seed(0)
     w = _windows()
     w[keys.HUMANS_FUTURE] = torch.nan_to_num(w[keys.HUMANS_FUTURE])
-    models = dict(mle_forecaster=Forecaster(history_len=TH, horizon=TF),
-                  adv_forecaster=Forecaster(history_len=TH, horizon=TF),
-                  nom_planner=Planner(history_len=TH, horizon=TF), safe_planner=Planner(history_len=TH, horizon=TF))
+    models = dict(mle_forecaster=Forecaster(history=TH, horizon=TF),
+                  adv_forecaster=Forecaster(history=TH, horizon=TF),
+                  nom_planner=Planner(history=TH, horizon=TF), safe_planner=Planner(history=TH, horizon=TF))
     before = w.clone()
     whole = predict(w, **models, batch_size=4096)
     parts = predict(w, **models, batch_size=3)
@@ -179,7 +178,7 @@ def test_performance_gap_is_the_safe_planner_loss_on_the_true_futures():
     w = _windows()
     w[keys.HUMANS_FUTURE] = torch.where(w[keys.HUMANS_FUTURE_MASK].unsqueeze(-1), w[keys.HUMANS_FUTURE], torch.nan)
     w[keys.ROBOT_FUTURE] = w[keys.ROBOT_FUTURE] + 0.3 * torch.randn(W, TF, 2)
-    forecaster, planner = Forecaster(history_len=TH, horizon=TF), Planner(history_len=TH, horizon=TF)
+    forecaster, planner = Forecaster(history=TH, horizon=TF), Planner(history=TH, horizon=TF)
     planner.eval()  # performance_gap puts them in eval mode; the reference runs them as they are
     forecaster.eval()
     for batch_size in (3, 4096):
@@ -199,7 +198,7 @@ def test_game_validation_tracks_the_claims_of_the_matrix_each_epoch():
     gap = performance_gap(w, oracle["adv_forecaster"], oracle["safe_planner"], cost_coeff=0.1)
     assert {k: v for k, v in val.items() if k.startswith("planner/")} == {f"planner/{k}": v for k, v in gap.items()}
     assert val["o1/nom_adv_cost"] == pytest.approx(result.cost["nom"]["adv"], rel=1e-6)
-    assert val["o1/ratio"] == pytest.approx(paper_observations(result)["O1_cost_ratio"], rel=1e-6)
+    assert val["o1/ratio"] == pytest.approx(result.cost["nom"]["adv"] / result.cost["nom"]["mle"], rel=1e-6)
     regret = {f: result.cost["nom"][f] - result.cost["demo"][f] for f in ("adv", "mle")}
     assert val["claims/o1_regret_difference"] == pytest.approx(regret["adv"] - regret["mle"], rel=1e-6)
     assert regret["mle"] <= 0 and "claims/o1_regret" not in val  # no regret to compare against: undefined
@@ -210,14 +209,6 @@ def test_game_validation_tracks_the_claims_of_the_matrix_each_epoch():
                                in_keys=[keys.ROBOT_FUTURE, keys.HUMANS_FUTURE_MASK], out_keys=[keys.HUMANS_FORECAST])
     hazardous = game_validation(w, **{**oracle, "adv_forecaster": on_plan}, cost_coeff=0.1)
     assert hazardous["o1/ratio"] > 5 and hazardous["claims/o1_cost"] == hazardous["o1/ratio"]
-
-
-def test_paper_observations_verdicts():
-    result, _ = evaluate_open_loop(_windows(), **_oracles())
-    obs = paper_observations(result, tolerance=0.1)
-    assert obs["O3_adv_ade_ratio"] == math.inf and obs["O3"] is False  # 0.5 m against a perfect MLE forecaster
-    assert obs["O1_cost_ratio"] == pytest.approx(result.cost["nom"]["adv"] / result.cost["nom"]["mle"])
-    assert obs["O2_gt"] == (result.cost["safe"]["gt"] < result.cost["nom"]["gt"])
 
 
 # ----------------------------------------------------------------------------- closed loop
@@ -235,7 +226,7 @@ def test_planning_policy_with_a_straight_planner_is_crowdnavs_linear_policy():
     """Replanning straight at the goal at v_pref and taking the first step is CrowdNav's Linear robot."""
     cases = crowdnav_cases("circle_crossing", "test", 40)
     policy = PlanningPolicy(*_straight_to_goal_modules(), time_step=0.25)
-    ours, ours_out, rollout = evaluate_cases(policy, cases, transform=PositionHistory(window=8), record=True)
+    ours, ours_out, rollout = evaluate_cases(policy, cases, transform=PositionHistory(history=8), record=True)
     ref, ref_out, ref_rollout = evaluate_cases(LinearRobotPolicy(), cases, record=True)
     assert torch.equal(ours_out["event"], ref_out["event"]) and torch.equal(ours_out["steps"], ref_out["steps"])
     assert ours.collision_rate == ref.collision_rate and len(set(ref_out["steps"].tolist())) > 5
@@ -254,7 +245,7 @@ def test_a_refined_planning_policy_executes_the_refined_plan_and_collides_less()
     _, planner = _straight_to_goal_modules()
     refiner = PlanRefiner(steps=10, step_size=0.05, weight=1.0)
     raw, refined = (evaluate_cases(PlanningPolicy(ConstantVelocityForecaster(horizon=8), planner, time_step=0.25,
-                                                  refiner=r), cases, config=config, transform=PositionHistory(window=8),
+                                                  refiner=r), cases, config=config, transform=PositionHistory(history=8),
                                    record=True)
                     for r in (None, refiner))
     assert raw[0].collision_rate > 0.9 and refined[0].collision_rate < raw[0].collision_rate - 0.1
@@ -310,10 +301,10 @@ def test_select_scenes_prefers_the_condition_and_distinct_episodes():
     per_window["cost", "safe", "adv"] = torch.zeros(W)
     # Qualifying (Nom hits the adversary but not the truth, Safe avoids it): windows 0, 1, 4, ranked 1, 0, 4;
     # then the rest by score. One window per episode: window 1 stands for episode 0, window 2 for episode 1.
-    assert select_scenes(per_window, "o2", 3, episode=w["episode"]).tolist() == [1, 4, 2]
-    assert select_scenes(per_window, "o2", 7).tolist() == [1, 0, 4, 2, 3, 6, 5]
+    assert select_panels(per_window, "o2", 3, episode=w["episode"]).tolist() == [1, 4, 2]
+    assert select_panels(per_window, "o2", 7).tolist() == [1, 0, 4, 2, 3, 6, 5]
     eligible = torch.tensor([True, False, True, True, True, True, True])  # e.g. window 1's history is partial
-    assert select_scenes(per_window, "o2", 3, episode=w["episode"], eligible=eligible).tolist() == [0, 4, 2]
+    assert select_panels(per_window, "o2", 3, episode=w["episode"], eligible=eligible).tolist() == [0, 4, 2]
 
 
 def test_plot_matrix_and_contrast_case(tmp_path):
@@ -324,3 +315,17 @@ def test_plot_matrix_and_contrast_case(tmp_path):
         plot_matrix({"demo": {}}, grid, tmp_path / "bad.png")
     a, b = torch.tensor([SUCCESS, COLLISION, COLLISION]), torch.tensor([SUCCESS, TIMEOUT, SUCCESS])
     assert pick_contrast_case(a, b) == 2 and pick_contrast_case(b, a) == 0
+
+
+def test_a_figure_title_states_the_claims_as_the_report_does():
+    """Fig. 4-6's titles read the one encoding of the claims: the same values and verdicts as ``results.md``."""
+    result, _ = evaluate_open_loop(_windows(), **_oracles())
+    values = claim_values(result.cost, result.collision_rate, result.ade)
+    for kind, names in PANEL_CLAIMS.items():
+        title = panel_title(kind, result)
+        for name in names:
+            if values[name] is None:
+                assert f"{name} undefined" in title
+                continue
+            assert f"{name} {values[name]:.3f} ({claims_block([values])[name]['verdict']}:" in title
+    assert "o2_cost_gt" in panel_title("o2", result) and "C(safe, adv)" not in panel_title("o2", result)

@@ -31,7 +31,7 @@ MLE = MLESection(epochs=3, batch_size=16, lr=1e-2, scheduler="none", lr_decay=1.
 
 
 def _forecaster() -> Forecaster:
-    return Forecaster(history_len=TH, horizon=TF, hidden=8)
+    return Forecaster(history=TH, horizon=TF, hidden=8)
 
 
 def _ctx(**kwargs) -> StageContext:

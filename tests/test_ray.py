@@ -26,7 +26,7 @@ from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 from gtfp.trainers.sarl import SARLConfig, SARLTraining
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason='the ray extra: pip install -e ".[ray]"')
-QUICK = ["--quick", "expert.policy=orca", "logger.backend=none", "eval.gif=false", "eval.scenes=0", "--seeds", "0", "1"]
+QUICK = ["--quick", "expert.policy=orca", "logger.backend=none", "eval.gif=false", "eval.panels=0", "--seeds", "0", "1"]
 TIMING = ("timing_s", "wall_time_s", "pipeline_time_s")
 
 

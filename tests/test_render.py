@@ -12,7 +12,7 @@ from PIL import Image
 from tensordict import TensorDict
 
 from gtfp.envs import render
-from gtfp.envs.render import episode_frames, plot_scene, render_episode
+from gtfp.envs.render import episode_frames, plot_panel, render_episode
 from gtfp.geometry import step_collisions
 
 H = 3
@@ -147,7 +147,7 @@ def test_plot_scene_marks_collisions_in_red():
     history = torch.tensor([[[0.0, 3.0], [0.0, 2.0]], [[9.0, 9.0], [9.0, 9.0]]])  # [2, 2, 2]
     gt = torch.tensor([[0.0, 2.0]]).expand(2, 4, 2)  # never near the plan
     adv = torch.tensor([[-0.6, 0.1]]).expand(2, 4, 2)  # within 0.6 m of step 1 only ...
-    hits = plot_scene(ax, torch.tensor([[-2.0, 0.0]]), {"nom": plan}, history, gt, {"adv": adv},
+    hits = plot_panel(ax, torch.tensor([[-2.0, 0.0]]), {"nom": plan}, history, gt, {"adv": adv},
                       mask=torch.tensor([True, False]), robot_goal=torch.tensor([2.0, 0.0]))
     assert set(hits) == {("nom", "gt"), ("nom", "adv")}
     assert not hits["nom", "gt"].any()
@@ -166,8 +166,8 @@ def test_plot_scene_marks_collisions_in_red():
 def test_plot_scene_rejects_bad_shapes():
     ax = Figure().add_subplot()
     with pytest.raises(ValueError, match=r"robot_history: expected shape \[Th,2\]"):
-        plot_scene(ax, torch.zeros(3))
+        plot_panel(ax, torch.zeros(3))
     with pytest.raises(ValueError, match=r"forecasts\['adv'\]: 1 humans, human_history has 2"):
-        plot_scene(ax, torch.zeros(1, 2), None, torch.zeros(2, 1, 2), forecasts={"adv": torch.zeros(1, 3, 2)})
+        plot_panel(ax, torch.zeros(1, 2), None, torch.zeros(2, 1, 2), forecasts={"adv": torch.zeros(1, 3, 2)})
     with pytest.raises(ValueError, match=r"robot_plans\['nom'\] has 2 steps, 'gt' has 3"):
-        plot_scene(ax, torch.zeros(1, 2), {"nom": torch.zeros(2, 2)}, torch.zeros(1, 1, 2), torch.zeros(1, 3, 2))
+        plot_panel(ax, torch.zeros(1, 2), {"nom": torch.zeros(2, 2)}, torch.zeros(1, 1, 2), torch.zeros(1, 3, 2))

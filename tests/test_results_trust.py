@@ -16,7 +16,7 @@ from gtfp.pipeline import crowdnav, run_folder
 from gtfp.pipeline.config import CrowdNavGameConfig, EthUcyGameConfig
 from gtfp.pipeline.crowdnav import case_counts, case_sets, expert_closed_loop
 from gtfp.pipeline.eth_ucy import scene_key
-from gtfp.pipeline.run_folder import (InconsistentResults, check_results, derived_observations, load_results,
+from gtfp.pipeline.run_folder import (InconsistentResults, check_results, load_results,
                                       results_key, save_results)
 
 COST = {"demo": {"gt": 0.001, "mle": 0.36, "adv": 0.29}, "nom": {"gt": 0.068, "mle": 0.376, "adv": 0.26},
@@ -40,7 +40,6 @@ def crowdnav_seed() -> dict:
              "selected_epoch": {"game": 2}, "closed_loop": {"expert": _row(1.0, 0.0, 0.0, 16),
                                                             "nom_planner": _row(0.75, 0.0, 0.25, 16),
                                                             "safe_planner": _row(0.5, 0.25, 0.25, 16)}}
-    entry["observations"] = derived_observations(entry)
     results = {**copy.deepcopy(entry), "closed_loop_stress": {"goal_change": {"nom_planner": _row(0.0, 1.0, 0.0, 4)}},
                "ablations": {"released": entry},
                "online": {"safe_planner": {"selected_round": 1, "closed_loop": {"standard": _row(0.5, 0.5, 0.0, 16),
@@ -55,7 +54,6 @@ def eth_ucy_scene() -> dict:
            "constant_velocity": 0.41}
     entry = {"ade": ade, "fde": ade, "cost": COST, "collision_rate": COLLISIONS,
              "open_loop": {"cost": COST, "collision_rate": COLLISIONS, "ade": ERRORS, "fde": ERRORS, "windows": 160}}
-    entry["observations"] = derived_observations(entry)
     return json.loads(json.dumps({**entry, "num_windows": {"train": 160, "val": 160, "test": 160}}))
 
 
@@ -114,11 +112,9 @@ EDITS = {  # field = value, and what the refusal says
                         "has 4"),
     "online episodes": ({"online.safe_planner.closed_loop.goal_change.episodes": 8},
                         "online.safe_planner.closed_loop.goal_change: 8 episodes, but the run's goal_change"),
-    "claim and its value": ({"closed_loop.safe_planner.collision_rate": 0.0, "closed_loop.safe_planner.success_rate": 0.75},
-                            "observations.closed_loop_collision_safe_minus_nom: 0.25, but its values give 0.0"),
-    "verdict": ({"ablations.released.observations.O2_gt": False},
-                "ablations.released.observations.O2_gt: False, but its values give True"),
-    "cost under its ratio": ({"cost.nom.adv": 0.5}, "observations.O1_cost_ratio: "),
+    "matrix entry": ({"ablations.released.cost.safe": {"gt": 0.1, "mle": 0.2}}, "ablations.released: lacks a field "
+                     "or holds a wrong one (KeyError: 'adv')"),
+    "not a number": ({"collision_rate.nom.gt": "0.1 %"}, "results: lacks a field or holds a wrong one (ValueError"),
     "windows": ({"windows": 1000}, "windows: 1000 test windows, but the run has 1326"),
     "absolute plot": ({"plots": ["/elsewhere/seed_0/plots/fig4_o1.png"]},
                       "plots: /elsewhere/seed_0/plots/fig4_o1.png is not a path inside the run folder"),
@@ -138,7 +134,7 @@ def test_an_edited_crowdnav_result_is_refused_naming_the_field(edit):
 
 @pytest.mark.parametrize("field, value, message", [
     ("cost.safe.gt", 0.01, "cost: differs from open_loop.cost"),
-    ("observations.mle_beats_constant_velocity", True, "observations.mle_beats_constant_velocity: True, but"),
+    ("ade.nom_planner", None, "results: lacks a field or holds a wrong one"),
     ("num_windows.test", 200, "windows: 160 test windows, but the run has 200"),
 ])
 def test_an_edited_eth_ucy_result_is_refused_naming_the_field(field, value, message):

@@ -251,7 +251,7 @@ def test_mle_training_beats_constant_velocity_on_a_batch(windows):
 
 def test_bad_inputs_and_configs_are_rejected(forecaster, planner):
     td = scene((2,), 3, th=6)
-    with pytest.raises(ValueError, match=r"\('humans', 'history'\).*history_len=8"):
+    with pytest.raises(ValueError, match=r"\('humans', 'history'\).*history=8"):
         forecaster(td.clone())
     td = scene((2,), 3)
     td[HUMANS_HISTORY_MASK] = td[HUMANS_HISTORY_MASK].float()
@@ -264,7 +264,7 @@ def test_bad_inputs_and_configs_are_rejected(forecaster, planner):
     td = scene((2,), 3, tf=8)
     with pytest.raises(ValueError, match=r"\('humans', 'forecast'\).*horizon=12"):
         planner(td)
-    for bad in (dict(horizon=0), dict(history_len=1), dict(dt=0.0), dict(attention_radius=-1.0)):
+    for bad in (dict(horizon=0), dict(history=1), dict(dt=0.0), dict(attention_radius=-1.0)):
         with pytest.raises(ValueError, match=next(iter(bad))):
             TrajectronConfig(**bad)
     with pytest.raises(TypeError):

@@ -92,7 +92,7 @@ def test_joint_state_transform_in_env():
 
 
 def test_position_history_window_and_partial_reset():
-    env = TransformedEnv(CrowdNavEnv(num_envs=3, seed=2, compile_step=False), PositionHistory(window=8))
+    env = TransformedEnv(CrowdNavEnv(num_envs=3, seed=2, compile_step=False), PositionHistory(history=8))
     check_env_specs(env)
     td = env.reset()
     assert td["robot", "history"].shape == (3, 8, 2) and td["humans", "history"].shape == (3, 5, 8, 2)

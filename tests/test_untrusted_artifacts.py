@@ -212,9 +212,9 @@ def test_train_online_loads_the_buffer_through_the_checks(tmp_path, marker, monk
     """``train_online`` resumes its buffer with :func:`~gtfp.pipeline.online._load_buffer`, before anything else."""
     held = _buffer_with_payload(tmp_path, marker)
     monkeypatch.setattr(online, "_val", lambda *args: {"collision_rate": 0.0, "success_rate": 1.0})
-    section = OnlineSection(rounds=1, envs=1, states=1, epochs=1, val_episodes=1)
+    section = OnlineSection(rounds=1, num_envs=1, states=1, epochs=1, val_episodes=1)
     train = type("Train", (), {"batch_size": 4})()
-    modules = Forecaster(history_len=2, horizon=2, hidden=4), Planner(history_len=2, horizon=2, hidden=4)
+    modules = Forecaster(history=2, horizon=2, hidden=4), Planner(history=2, horizon=2, hidden=4)
     with pytest.raises(ValueError, match=rf"{_named(held / 'prefetch.pkl')}: not a memory-mapped tensor"):
         online.train_online("nom_planner", *modules, section, train, None, {"train": _windows()}, tmp_path, None,
                             expert=None, env=CrowdNavConfig(), history=2, horizon=2)

@@ -40,7 +40,7 @@ import shutil
 import tempfile
 import time
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -52,7 +52,7 @@ from tqdm.auto import tqdm
 from gtfp import keys
 from gtfp.atomic import SEAL, DamagedArtifact, plain_directory, seal_directory, verify_directory
 from gtfp.cluster import check_fits, ray_cluster, require_ray
-from gtfp.config import digest
+from gtfp.config import check_field, check_number, digest
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.outcome import SUCCESS
@@ -110,26 +110,45 @@ class ExecutionNoise(TensorDictModuleBase):
 
 @dataclass
 class DemoConfig:
-    """What determines a demonstration set; its hash names the cache entry.
+    """The demonstration episodes and their split by episode into train / val / test (the pipelines' ``demo``
+    section). The first four fields determine the episodes (:meth:`collection`, whose hash names the cache
+    entry); the split only cuts them.
 
     Attributes:
         episodes: number of episodes to collect (the paper: 5000).
         num_envs: parallel envs of the collector.
         noise: execution noise per axis, m/s (the released data: 0.2); 0 disables it.
-        seed: env seed (episode ``k`` of env ``i`` is fixed by it) and noise seed.
+        seed: env seed (episode ``k`` of env ``i`` is fixed by it) and noise seed, in [0, 2**64).
+        split: train / val / test fractions of the episodes (:func:`split_episodes`).
+        split_seed: the permutation of that split.
+        keep_failed: cut windows from episodes that did not reach the goal too.
     """
 
     episodes: int = 5000
     num_envs: int = 500
     noise: float = 0.2
     seed: int = 0
+    split: list[float] = field(default_factory=lambda: [0.8, 0.1, 0.1])
+    split_seed: int = 0
+    keep_failed: bool = False
 
     def __post_init__(self):
         for name in ("episodes", "num_envs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"DemoConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.noise < 0:
-            raise ValueError(f"DemoConfig.noise must be >= 0, got {self.noise}")
+            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
+        check_number("noise", self.noise, low=0)
+        for name in ("seed", "split_seed"):
+            check_field(name, 0 <= getattr(self, name) < DEMO_SEED_LIMIT, "in [0, 2**64)", getattr(self, name))
+        check_field("split", len(self.split) == 3 and all(math.isfinite(f) and f > 0 for f in self.split)
+                    and abs(sum(self.split) - 1) < 1e-6, "three fractions > 0 summing to 1 (train, val, test)",
+                    self.split)
+
+    def collection(self) -> dict:
+        """The fields that determine the episodes: the cache key's."""
+        return {name: getattr(self, name) for name in ("episodes", "num_envs", "noise", "seed")}
+
+
+DEMO_SEED_LIMIT = 2**64
+"""The demonstration seeds are below it: they seed torch generators and the CrowdNav cases, which take [0, 2**64)."""
 
 
 _KEPT = (*_STATE_KEYS, ("robot", "action"), ("robot", "expert_action"), ("robot", "goal"), ("humans", "goal"),
@@ -359,7 +378,7 @@ def demonstrations_entry(cache_dir: str | os.PathLike, policy_id: str, config: D
                          env_config: CrowdNavConfig | None = None) -> Path:
     """The cache folder of one demonstration set: named by the digest of everything that determines it."""
     env_config = env_config or CrowdNavConfig()
-    key = digest({"policy": policy_id, "demo": asdict(config), "env": asdict(env_config), "v": _FORMAT_VERSION})
+    key = digest({"policy": policy_id, "demo": config.collection(), "env": asdict(env_config), "v": _FORMAT_VERSION})
     return Path(cache_dir) / f"demos-{key}"
 
 
@@ -399,7 +418,7 @@ def load_demonstrations(
             shutil.rmtree(final)
     start = time.perf_counter()
     episodes = collect_episodes(policy, config, env_config, progress=progress, workers=workers)
-    meta = {"policy": policy_id, "demo": asdict(config), "env": asdict(env_config),
+    meta = {"policy": policy_id, "demo": config.collection(), "env": asdict(env_config),
             "collection_s": time.perf_counter() - start, "workers": workers}
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=final.parent, prefix=".tmp-demos-"))

@@ -36,15 +36,15 @@ _STATE = [("robot", k) for k in ("position", "velocity", "goal", "radius", "v_pr
 
 def rollout(policy: TensorDictModuleBase, config: CrowdNavConfig, *, num_envs: int, seed: int,
             history: int) -> TensorDict:
-    """``num_envs`` training scenes (sampled from ``seed``; never CrowdNav's val / test cases) driven by
+    """``num_envs`` training cases (sampled from ``seed``; never CrowdNav's val / test cases) driven by
     ``policy`` for one episode's worth of steps through a torchrl ``Collector``, ``[num_envs, T]``.
 
     The env carries :class:`~gtfp.envs.transforms.PositionHistory` (``history`` positions), and ended
-    sub-envs restart on fresh scenes, so every row is a stream of whole and partial episodes.
+    sub-envs restart on fresh cases, so every row is a stream of whole and partial episodes.
     """
     steps = math.ceil((config.time_limit - 1) / config.time_step) + 1
     env = TransformedEnv(CrowdNavEnv(config, num_envs=num_envs, seed=seed, compile_step=False),
-                         PositionHistory(window=history))
+                         PositionHistory(history=history))
     collector = Collector(env, policy, frames_per_batch=num_envs * steps, total_frames=num_envs * steps,
                           auto_register_policy_transforms=False)
     try:

@@ -1,4 +1,4 @@
-"""gtfp.envs: the batched CrowdNav simulator (TorchRL env), its scenes, ORCA, transforms and views.
+"""gtfp.envs: the batched CrowdNav simulator (TorchRL env), its cases, ORCA, transforms and views.
 
 Names are imported on first use (PEP 562): ``from gtfp.envs import CrowdNavEnv`` does not load
 matplotlib (:mod:`~gtfp.envs.render`) or PettingZoo and gymnasium (:mod:`~gtfp.envs.pettingzoo`).
@@ -13,10 +13,10 @@ _EXPORTS = {
     "CrowdNavParallelEnv": "gtfp.envs.pettingzoo",
     "JointStateTransform": "gtfp.envs.transforms",
     "PositionHistory": "gtfp.envs.transforms",
-    "crowdnav_cases": "gtfp.envs.scenes",
+    "crowdnav_cases": "gtfp.envs.cases",
     "joint_state_env": "gtfp.envs.transforms",
     "orca_velocities": "gtfp.envs.orca",
-    "plot_scene": "gtfp.envs.render",
+    "plot_panel": "gtfp.envs.render",
     "render_episode": "gtfp.envs.render",
     "robot_centric_features": "gtfp.envs.transforms",
     "robot_orca_action": "gtfp.envs.transition",

@@ -17,7 +17,7 @@ from gtfp.atomic import write_target
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.render import EVENT_NAMES, render_episode
-from gtfp.envs.scenes import PHASES, crowdnav_cases
+from gtfp.envs.cases import SPLITS, crowdnav_cases
 from gtfp.envs.transition import robot_orca_action
 
 __all__ = ["main"]
@@ -28,11 +28,11 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m gtfp.envs", description=main.__doc__)
     parser.add_argument("--render", type=Path, default=None, help="write the episode to this .gif/.mp4")
     parser.add_argument("--case", type=int, default=0,
-                        help=f"CrowdNav test case index in [0, {PHASES['test'][1]}) (seed 1000 + case)")
+                        help=f"CrowdNav test case index in [0, {SPLITS['test'][1]}) (seed 1000 + case)")
     parser.add_argument("--safety-space", type=float, default=0.0)
     args = parser.parse_args(argv)
-    if not 0 <= args.case < PHASES["test"][1]:
-        parser.error(f"--case must be in [0, {PHASES['test'][1]}) (CrowdNav's test cases), got {args.case}")
+    if not 0 <= args.case < SPLITS["test"][1]:
+        parser.error(f"--case must be in [0, {SPLITS['test'][1]}) (CrowdNav's test cases), got {args.case}")
     if args.render is not None:
         try:
             write_target(args.render)
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> None:
             td, args.safety_space, time_step=config.time_step, neighbor_dist=config.neighbor_dist,
             max_neighbors=config.max_neighbors, time_horizon=config.time_horizon))
 
-    with compiling(False):  # one episode of one scene: compiling would never pay back
+    with compiling(False):  # one episode of one case: compiling would never pay back
         rollout = env.rollout(100, policy, auto_reset=False, tensordict=env.reset(cases=cases))
     last = rollout[0, -1]["next"]
     steps = int(last["episode_step"])

@@ -12,7 +12,7 @@ from typing import Any, Mapping
 __all__ = ["SCENARIOS", "CrowdNavConfig"]
 
 SCENARIOS = ("circle_crossing", "square_crossing")
-"""CrowdNav's scene generators (``CrowdSim.generate_random_human_position``'s ``rule``)."""
+"""CrowdNav's case generators (``CrowdSim.generate_random_human_position``'s ``rule``)."""
 
 
 @dataclasses.dataclass

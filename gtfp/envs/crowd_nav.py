@@ -1,4 +1,4 @@
-"""CrowdNav (Chen et al., ICRA 2019) as one batched TorchRL env: ``num_envs`` scenes per tensor op.
+"""CrowdNav (Chen et al., ICRA 2019) as one batched TorchRL env: ``num_envs`` cases per tensor op.
 
 Everything CrowdNav's ``CrowdSim`` does per step is reproduced, quirks included, so an ORCA robot
 on CrowdNav's 500 test cases gets CrowdNav's numbers (0.43 success / 0.57 collision / 10.86 s):
@@ -13,9 +13,9 @@ on CrowdNav's 500 test cases gets CrowdNav's numbers (0.43 success / 0.57 collis
   so they are computed once at the end of every step/reset and exposed as
   ``("humans", "next_velocity")`` (what SARL's privileged look-ahead reads)
   (:mod:`gtfp.envs.transition`);
-* CrowdNav's exact val/test scenes come from :func:`~gtfp.envs.scenes.crowdnav_cases`; training
-  scenes are sampled under CrowdNav's rules so that env ``i``'s ``k``-th episode depends only on
-  ``(seed, i, k)`` (:mod:`gtfp.envs.scenes`).
+* CrowdNav's exact val/test cases come from :func:`~gtfp.envs.cases.crowdnav_cases`; training
+  cases are sampled under CrowdNav's rules so that env ``i``'s ``k``-th episode depends only on
+  ``(seed, i, k)`` (:mod:`gtfp.envs.cases`).
 
 Precision: ``dtype`` is the dtype of every float key; ORCA always runs in float32 like RVO2.
 CrowdNav integrates positions in float64 and applies RVO2's velocities unclipped; with
@@ -43,7 +43,7 @@ from gtfp._compile import compile_enabled, compiling
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.orca import at_least_two, input_limit
 from gtfp.envs.outcome import RUNNING, TIMEOUT
-from gtfp.envs.scenes import sample_scenes
+from gtfp.envs.cases import sample_cases
 from gtfp.envs.scripted import HumanScript
 from gtfp.envs.transition import merge_rows, start_rows, transition
 
@@ -61,7 +61,7 @@ episodes never compile, a long collection or training run compiles within its fi
 
 MAGNITUDE_LIMIT = input_limit(torch.float32)
 """The largest coordinate (m) and velocity component (m/s) the env takes in, in any dtype:
-ORCA's float32 :func:`~gtfp.envs.orca.input_limit` (4.3e9). It bounds the scenes of
+ORCA's float32 :func:`~gtfp.envs.orca.input_limit` (4.3e9). It bounds the cases of
 ``reset(cases=...)`` and, with ``clip_action=False``, the robot's action and the position it
 leads to (a clipped action keeps the robot within reach)."""
 
@@ -70,7 +70,7 @@ _ACTION_NAME = '("robot", "action")'
 
 
 class CrowdNavEnv(EnvBase):
-    """``num_envs`` CrowdNav scenes stepped together; TorchRL ``EnvBase`` with ``batch_size=[num_envs]``.
+    """``num_envs`` CrowdNav cases stepped together; TorchRL ``EnvBase`` with ``batch_size=[num_envs]``.
 
     Observation keys (float keys in ``dtype``): ``("robot", "position" | "velocity" | "goal")``
     ``[N, 2]``, ``("robot", "radius" | "v_pref")`` ``[N, 1]``; ``("humans", "position" | "velocity"
@@ -95,10 +95,10 @@ class CrowdNavEnv(EnvBase):
 
     The authoritative state is internal (the last observation); inputs other than the action and
     ``"_reset"`` are ignored. ``reset(cases=td)`` puts the rows being reset onto given scenes:
-    ``td`` has batch ``[num_envs]`` (e.g. :func:`~gtfp.envs.scenes.crowdnav_cases` output) and row
+    ``td`` has batch ``[num_envs]`` (e.g. :func:`~gtfp.envs.cases.crowdnav_cases` output) and row
     ``i`` of it is used for env ``i`` when env ``i`` is reset (with a partial ``"_reset"``, only
     those rows read ``td``); it needs ``("humans", "position" | "goal")`` and may give
-    ``("humans", "radius" | "v_pref")``. Without ``cases``, env ``i``'s ``k``-th reset draws scene
+    ``("humans", "radius" | "v_pref")``. Without ``cases``, env ``i``'s ``k``-th reset draws case
     ``(seed, first_index + i, k)``. ``set_seed`` restarts every env's episode count.
     ``reset(states=td)`` instead restarts every env from a full state, e.g. one step of a recorded
     rollout (``td [num_envs]`` with the robot's and humans' observation keys and ``"episode_step"``,
@@ -109,12 +109,12 @@ class CrowdNavEnv(EnvBase):
 
     Args:
         config: a :class:`~gtfp.envs.config.CrowdNavConfig` (defaults when None).
-        num_envs: scenes per batch.
+        num_envs: cases per batch.
         device: where every tensor lives.
-        seed: seeds scene sampling (drawn from torch's global RNG when None).
-        first_index: the index of row 0 among the envs of one run: row ``i`` draws the scenes of
+        seed: seeds case sampling (drawn from torch's global RNG when None).
+        first_index: the index of row 0 among the envs of one run: row ``i`` draws the cases of
             env ``first_index + i``, so a batch split over workers (rows ``[a, b)`` in one, with
-            ``first_index=a``) replays the unsplit batch's scenes.
+            ``first_index=a``) replays the unsplit batch's cases.
         dtype: float dtype of the state and keys; ``torch.float64`` reproduces CrowdNav's float64
             positions exactly.
         scripted: play the stress scenarios' scripted humans (:mod:`gtfp.envs.scripted`):
@@ -258,12 +258,12 @@ class CrowdNavEnv(EnvBase):
         if partial:
             idx, episodes = at_least_two(idx, episodes)
         if cases is not None:
-            scene = self._case_rows(cases, idx)
+            case = self._case_rows(cases, idx)
         else:
-            scene = sample_scenes(cfg, self._seed, idx + self.first_index, episodes)
-        scene = {k: v.to(device=self.device, dtype=self.dtype) for k, v in scene.items()}
+            case = sample_cases(cfg, self._seed, idx + self.first_index, episodes)
+        case = {k: v.to(device=self.device, dtype=self.dtype) for k, v in case.items()}
         with self._hot_path():
-            robot, humans, dmin = start_rows(scene, cfg, varying_rows=partial)
+            robot, humans, dmin = start_rows(case, cfg, varying_rows=partial)
             if not partial:
                 zeros = torch.zeros(n, 1, dtype=torch.int64, device=self.device)
                 state = (robot, humans, zeros, zeros.clone(), dmin)
@@ -319,27 +319,27 @@ class CrowdNavEnv(EnvBase):
         return parts["robot"], parts["humans"], step.to(torch.int64).clone(), zeros, dmin
 
     def _case_rows(self, cases: TensorDictBase, idx: Tensor) -> dict[str, Tensor]:
-        """Rows ``idx`` of the ``cases`` TensorDict ``[num_envs]``, validated, as scene tensors."""
+        """Rows ``idx`` of the ``cases`` TensorDict ``[num_envs]``, validated, as case tensors."""
         n, h = self.num_envs, self.config.human_num
         if not isinstance(cases, TensorDictBase) or tuple(cases.batch_size) != (n,):
             got = list(cases.batch_size) if isinstance(cases, TensorDictBase) else type(cases).__name__
             raise ValueError(f"CrowdNavEnv.reset: cases must be a TensorDict with batch [{n}] (one row per env), got {got}")
         keys = set(cases.keys(include_nested=True))
-        scene = {}
+        case = {}
         for name, last, required in (("position", 2, True), ("goal", 2, True), ("radius", 1, False), ("v_pref", 1, False)):
             key = ("humans", name)
             if key not in keys:
                 if required:
                     raise ValueError(f"CrowdNavEnv.reset: cases lacks {key}")
                 default = self.config.human_radius if name == "radius" else self.config.human_v_pref
-                scene[name] = torch.full((idx.shape[0], h, 1), default, dtype=torch.float64)
+                case[name] = torch.full((idx.shape[0], h, 1), default, dtype=torch.float64)
                 continue
             value = cases.get(key)
             if tuple(value.shape) != (n, h, last):
                 raise ValueError(f"CrowdNavEnv.reset: cases{key} must have shape [{n}, {h}, {last}], got {list(value.shape)}")
-            scene[name] = value.to(self.device)[idx]
+            case[name] = value.to(self.device)[idx]
         low = {"position": -MAGNITUDE_LIMIT, "goal": -MAGNITUDE_LIMIT, "radius": 0.0, "v_pref": 0.0}
-        valid = {name: (v >= low[name]) & (v <= MAGNITUDE_LIMIT) for name, v in scene.items()}  # NaN fails
+        valid = {name: (v >= low[name]) & (v <= MAGNITUDE_LIMIT) for name, v in case.items()}  # NaN fails
         if not bool(torch.stack([ok.all() for ok in valid.values()]).all()):
             for name, ok in valid.items():
                 bad = ~ok.flatten(1).all(-1)
@@ -347,7 +347,7 @@ class CrowdNavEnv(EnvBase):
                     need = f"in [{low[name]:.3g}, {MAGNITUDE_LIMIT:.3g}]"
                     raise ValueError(f"CrowdNavEnv.reset: cases('humans', {name!r}) must be {need}, "
                                      f"but is not in env(s) {_rows(idx[bad])}")
-        return scene
+        return case
 
     # -- step
 

@@ -8,7 +8,7 @@ because RVO2's incremental LP is sequential in that index.
 
 Fidelity: every arithmetic step uses RVO2's operation order (``v / s`` is ``v * (1 / s)``,
 ``1 / time_horizon`` is rounded in the input dtype, sqrt correctly rounded, ...), so on CPU
-float32, eager or compiled, the result is bit-equal to RVO2's on all scenes tested. RVO2's
+float32, eager or compiled, the result is bit-equal to RVO2's on all cases tested. RVO2's
 choices that matter beyond rounding are kept:
 
 * neighbours are the other active agents with ``dist² < neighbor_dist²`` (strict), the nearest

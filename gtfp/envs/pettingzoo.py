@@ -1,4 +1,4 @@
-"""A PettingZoo ``ParallelEnv`` view of one CrowdNav scene, for multi-agent tooling that speaks PettingZoo.
+"""A PettingZoo ``ParallelEnv`` view of one CrowdNav case, for multi-agent tooling that speaks PettingZoo.
 
 Agents are ``"robot"`` and ``"human_0" .. "human_{H-1}"``. Only the robot acts: CrowdNav's humans
 are driven by ORCA inside :class:`~gtfp.envs.crowd_nav.CrowdNavEnv`, so their action space is the
@@ -14,7 +14,7 @@ observable states,
   order without itself (a human sees the robot first even when ``robot_visible`` is False; the
   simulated humans then ignore it, the observation does not hide it).
 
-All agents share the scene's outcome: one step terminates (success, collision) or truncates
+All agents share the case's outcome: one step terminates (success, collision) or truncates
 (timeout) everyone, ``agents`` is then emptied, and every agent's info is
 ``{"event": int, "dmin": float, "episode_step": int}`` (event 0 running, 1 success, 2 collision,
 3 timeout; numbers, not names, so TorchRL's ``PettingZooWrapper`` can turn infos into tensors).
@@ -72,17 +72,17 @@ def joint_observations(state: TensorDictBase) -> tuple[np.ndarray, np.ndarray]:
 
 
 class CrowdNavParallelEnv(ParallelEnv):
-    """One :class:`CrowdNavEnv` scene (``num_envs=1``) as a PettingZoo ``ParallelEnv``.
+    """One :class:`CrowdNavEnv` case (``num_envs=1``) as a PettingZoo ``ParallelEnv``.
 
     Args:
         config: the :class:`CrowdNavConfig` (defaults when None).
-        seed: seeds the scene sampling; ``reset(seed=s)`` reseeds (same ``s``, same scenes).
+        seed: seeds the case sampling; ``reset(seed=s)`` reseeds (same ``s``, same cases).
         render_mode: None or ``"rgb_array"`` (``render()`` returns ``[height, width, 3]`` uint8).
         compile_step: ``True``, ``False`` or ``"auto"``, passed to :class:`CrowdNavEnv` (``"auto"``
             compiles once the view has stepped long enough for a compile to pay).
 
-    ``reset(options={"cases": td})`` starts from a given scene (``td`` with batch ``[1]``, e.g. a
-    row of :func:`~gtfp.envs.scenes.crowdnav_cases`); other option keys are ignored, as the
+    ``reset(options={"cases": td})`` starts from a given case (``td`` with batch ``[1]``, e.g. a
+    row of :func:`~gtfp.envs.cases.crowdnav_cases`); other option keys are ignored, as the
     PettingZoo API test passes arbitrary ones.
     """
 

@@ -1,6 +1,6 @@
 """Matplotlib pictures of crowd scenes: one static scene plot, reused for every frame of an episode.
 
-:func:`plot_scene` draws one scene (histories, true futures, forecasts, plans, collisions in red)
+:func:`plot_panel` draws one case (histories, true futures, forecasts, plans, collisions in red)
 into an ``Axes``; the paper-style figures and each frame of :func:`render_episode` both come from
 it, so a GIF frame and a figure panel look the same. Figures are built on the Agg canvas directly
 (no pyplot), so nothing here needs a display or changes the caller's matplotlib backend.
@@ -11,7 +11,7 @@ Example:
     >>> ax = Figure().add_subplot()
     >>> hist = torch.zeros(1, 3, 2)                      # one human standing at the origin
     >>> plan = torch.stack([torch.linspace(-1, 1, 4), torch.zeros(4)], -1)   # [Tf, 2]
-    >>> out = plot_scene(ax, torch.tensor([[-2.0, 0.0]]), {"nom": plan}, hist,
+    >>> out = plot_panel(ax, torch.tensor([[-2.0, 0.0]]), {"nom": plan}, hist,
     ...                  forecasts={"mle": torch.zeros(1, 4, 2)})
     >>> out["nom", "mle"].nonzero().tolist()             # plan steps within 0.6 m of the forecast
     [[0, 1], [0, 2]]
@@ -37,7 +37,7 @@ from gtfp.atomic import atomic_path
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from gtfp.geometry import RADIUS_SUM, step_collisions
 
-__all__ = ["EVENT_NAMES", "draw_frame", "episode_frames", "figure_rgb", "plot_scene", "render_episode", "scene_limits"]
+__all__ = ["EVENT_NAMES", "draw_frame", "episode_frames", "figure_rgb", "plot_panel", "render_episode", "scene_limits"]
 
 EVENT_NAMES = {RUNNING: "running", SUCCESS: "success", COLLISION: "collision", TIMEOUT: "timeout"}
 ROBOT_COLOR = "gold"
@@ -96,7 +96,7 @@ def _circles(ax: Axes, centers: Tensor, radii: Tensor, color: str, **kw) -> None
     )
 
 
-def plot_scene(
+def plot_panel(
     ax: Axes,
     robot_history,
     robot_plans=None,
@@ -117,7 +117,7 @@ def plot_scene(
     legend: bool = True,
     title: str | None = None,
 ) -> dict[tuple[str, str], Tensor]:
-    """Draw one scene: agents as circles at their current (last history) position, histories solid,
+    """Draw one case: agents as circles at their current (last history) position, histories solid,
     the true human future dotted, forecasts and plans dashed, and collisions in red.
 
     Every plan is checked against every forecast set and against the true future (named ``"gt"``):
@@ -298,7 +298,7 @@ def draw_frame(
     limits=None,
     title: str | None = None,
 ) -> dict[tuple[str, str], Tensor]:
-    """Draw frame ``index`` of ``frames [F]`` (from :func:`episode_frames`) with :func:`plot_scene`.
+    """Draw frame ``index`` of ``frames [F]`` (from :func:`episode_frames`) with :func:`plot_panel`.
 
     Trails are the last ``trail`` positions (all when None). ``forecasts`` (``name -> [H, Tf, 2]``)
     and ``plans`` (``name -> [Tf, 2]``) are the ones made at this frame; when plans are given the
@@ -322,7 +322,7 @@ def draw_frame(
         label += f"   {EVENT_NAMES.get(event, event)}"
     color = {SUCCESS: "tab:green", COLLISION: COLLISION_COLOR}.get(event, "black")
     ax.text(0.02, 0.98, label, transform=ax.transAxes, va="top", fontsize="small", color=color, zorder=6)
-    return plot_scene(
+    return plot_panel(
         ax,
         robot[start : index + 1],
         plans,

@@ -1,4 +1,4 @@
-"""Scripted humans: the rare, hazardous behaviours the stress scenarios give one human of a scene.
+"""Scripted humans: the rare, hazardous behaviours the stress scenarios give one human of a case.
 
 CrowdNav's humans all run ORCA towards fixed goals and ignore the robot. A stress case
 (:mod:`gtfp.envs.scenarios`) may script two departures from that, per env row:

@@ -24,22 +24,22 @@ JOINT_STATE_DIM = 13
 
 
 class PositionHistory(Transform):
-    """The last ``window`` positions of every agent, oldest first, ending at the current one.
+    """The last ``history`` positions of every agent, oldest first, ending at the current one.
 
-    After a reset the window is the first position repeated ``window`` times (so a model always
+    After a reset the window is the first position repeated ``history`` times (so a model always
     sees a full window); each step drops the oldest entry and appends the new position. The window
     is an observation of its own: the step reads the previous one from the input tensordict, and
     on a partial reset torchrl keeps the rows that were not reset, so no state lives here.
 
     Args:
-        window: number of positions kept (CrowdNav's game uses 8 = 2 s).
+        history: number of positions kept (CrowdNav's game uses 8 = 2 s).
         in_keys: position keys ``[*B, 2]`` / ``[*B, H, 2]``.
-        out_keys: history keys ``[*B, window, 2]`` / ``[*B, H, window, 2]``.
+        out_keys: history keys ``[*B, history, 2]`` / ``[*B, H, history, 2]``.
 
     Example:
         >>> from torchrl.envs import TransformedEnv
         >>> from gtfp.envs import CrowdNavEnv
-        >>> env = TransformedEnv(CrowdNavEnv(num_envs=2, seed=0, compile_step=False), PositionHistory(window=3))
+        >>> env = TransformedEnv(CrowdNavEnv(num_envs=2, seed=0, compile_step=False), PositionHistory(history=3))
         >>> td = env.reset()
         >>> td["robot", "history"][0].tolist()
         [[0.0, -4.0], [0.0, -4.0], [0.0, -4.0]]
@@ -50,21 +50,21 @@ class PositionHistory(Transform):
 
     def __init__(
         self,
-        window: int = 8,
+        history: int = 8,
         in_keys: Sequence[NestedKey] = (("robot", "position"), ("humans", "position")),
         out_keys: Sequence[NestedKey] = (("robot", "history"), ("humans", "history")),
     ):
-        if isinstance(window, bool) or not isinstance(window, int) or window < 1:
-            raise ValueError(f"PositionHistory: window must be an int >= 1, got {window!r}")
+        if isinstance(history, bool) or not isinstance(history, int) or history < 1:
+            raise ValueError(f"PositionHistory: history must be an int >= 1, got {history!r}")
         in_keys, out_keys = list(in_keys), list(out_keys)
         if len(in_keys) != len(out_keys) or not in_keys:
             raise ValueError(f"PositionHistory: need as many out_keys as in_keys (>= 1), got {in_keys} -> {out_keys}")
         super().__init__(in_keys=in_keys, out_keys=out_keys)
-        self.window = window
+        self.history = history
 
     def _fresh(self, position: Tensor) -> Tensor:
-        """``[..., 2] -> [..., window, 2]``: the position repeated."""
-        return position.unsqueeze(-2).expand(*position.shape[:-1], self.window, position.shape[-1]).clone()
+        """``[..., 2] -> [..., history, 2]``: the position repeated."""
+        return position.unsqueeze(-2).expand(*position.shape[:-1], self.history, position.shape[-1]).clone()
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         for in_key, out_key in zip(self.in_keys, self.out_keys):
@@ -84,7 +84,7 @@ class PositionHistory(Transform):
         for in_key, out_key in zip(self.in_keys, self.out_keys):
             src = observation_spec[in_key]
             observation_spec[out_key] = Unbounded(
-                shape=(*src.shape[:-1], self.window, src.shape[-1]), dtype=src.dtype, device=src.device)
+                shape=(*src.shape[:-1], self.history, src.shape[-1]), dtype=src.dtype, device=src.device)
         return observation_spec
 
 

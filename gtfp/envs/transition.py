@@ -1,4 +1,4 @@
-"""One CrowdNav transition on ``[N]`` scenes, and the ORCA glue it shares with the ORCA robot.
+"""One CrowdNav transition on ``[N]`` cases, and the ORCA glue it shares with the ORCA robot.
 
 The env's step is :func:`transition`: the outcome of the robot's action
 (:func:`~gtfp.envs.outcome.step_outcome`), every agent's move, then the humans' next ORCA
@@ -191,7 +191,7 @@ _transition_agents_compiled = maybe_compile(_transition_agents, dynamic=False)
 
 def transition(robot: dict[str, Tensor], humans: dict[str, Tensor], episode_step: Tensor, event: Tensor,
                dmin: Tensor, action: Tensor, *, config: CrowdNavConfig) -> tuple[dict, dict, Tensor, Tensor, Tensor, Tensor]:
-    """One CrowdNav step on ``[N]`` scenes in state ``(robot, humans, episode_step, event, dmin)``
+    """One CrowdNav step on ``[N]`` cases in state ``(robot, humans, episode_step, event, dmin)``
     (``event, dmin [N, 1]``): outcome of ``action [N, 2]`` (finite; its norm clipped to ``v_pref``
     when the config says so), then move every agent.
 
@@ -241,12 +241,12 @@ def _clearance(robot: dict[str, Tensor], humans: dict[str, Tensor]) -> Tensor:
 # ----------------------------------------------------------------------------- resets
 
 
-def _start_rows(scene: dict[str, Tensor], config: CrowdNavConfig):
+def _start_rows(case: dict[str, Tensor], config: CrowdNavConfig):
     """Start states of ``M`` envs, and the humans' :func:`~gtfp.envs.orca.orca_agent_major` inputs
     (:func:`start_rows` without the ORCA solve)."""
-    position = scene["position"]
+    position = case["position"]
     m, dtype, device = position.shape[0], position.dtype, position.device
-    humans = dict(scene, velocity=torch.zeros_like(position))
+    humans = dict(case, velocity=torch.zeros_like(position))
     robot = dict(
         position=torch.tensor(config.robot_start, dtype=dtype, device=device).expand(m, 2).clone(),
         velocity=torch.zeros(m, 2, dtype=dtype, device=device),
@@ -266,9 +266,9 @@ _start_rows_all = maybe_compile(_start_rows, dynamic=False)
 _start_rows_any = maybe_compile(_start_rows_any_rows)
 
 
-def start_rows(scene: dict[str, Tensor], config: CrowdNavConfig, *,
+def start_rows(case: dict[str, Tensor], config: CrowdNavConfig, *,
                varying_rows: bool = False) -> tuple[dict[str, Tensor], dict[str, Tensor], Tensor]:
-    """Start states of ``M`` envs from their human scenes (``position, goal [M, H, 2]``, ``radius,
+    """Start states of ``M`` envs from their human cases (``position, goal [M, H, 2]``, ``radius,
     v_pref [M, H, 1]``, in the state dtype): the robot at its start, everyone at rest, the
     humans' first ORCA velocities as ``"next_velocity"``.
 
@@ -277,8 +277,8 @@ def start_rows(scene: dict[str, Tensor], config: CrowdNavConfig, *,
     outputs are marked the same way for :func:`merge_rows`.
     """
     if varying_rows:
-        rows_vary(*scene.values(), dim=0)
-    robot, humans, agents, dmin = (_start_rows_any if varying_rows else _start_rows_all)(scene, config)
+        rows_vary(*case.values(), dim=0)
+    robot, humans, agents, dmin = (_start_rows_any if varying_rows else _start_rows_all)(case, config)
     humans["next_velocity"] = human_velocity(agents, humans, config, varying_batch=varying_rows)
     if varying_rows:
         rows_vary(*robot.values(), *humans.values(), dmin, dim=0)

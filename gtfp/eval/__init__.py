@@ -11,28 +11,21 @@ from gtfp.eval.closed_loop import (
     policy_evaluator,
 )
 from gtfp.eval.open_loop import (
-    FORECASTS,
-    MODELS,
-    PLANS,
     OpenLoopResult,
     evaluate_open_loop,
     game_validation,
-    paper_observations,
     performance_gap,
     plan_forecast_matrix,
     predict,
     straight_to_goal,
     trajectory_errors,
 )
-from gtfp.eval.plots import pick_contrast_case, plot_matrix, plot_scenes, scene_verdict, select_scenes
+from gtfp.eval.plots import pick_contrast_case, plot_matrix, plot_panels, panel_title, select_panels
 from gtfp.eval.protocol import robot_forecast, standard_errors
 from gtfp.eval.stats import mean_ci, summarize
 
 __all__ = [
     "CLAIMS",
-    "FORECASTS",
-    "MODELS",
-    "PLANS",
     "CrowdNavMetrics",
     "OpenLoopResult",
     "claim_values",
@@ -44,17 +37,16 @@ __all__ = [
     "game_validation",
     "max_episode_steps",
     "mean_ci",
-    "paper_observations",
     "performance_gap",
     "pick_contrast_case",
     "plan_forecast_matrix",
     "plot_matrix",
-    "plot_scenes",
+    "plot_panels",
     "policy_evaluator",
     "predict",
     "robot_forecast",
-    "scene_verdict",
-    "select_scenes",
+    "panel_title",
+    "select_panels",
     "standard_errors",
     "straight_to_goal",
     "summarize",

@@ -18,7 +18,9 @@ claim                      value                                           holds
 ``closed_loop_collisions`` closed-loop collision rate, safe minus nom      < 0
 =========================  ==============================================  ============
 
-O3's 10 % is the plausibility tolerance of :func:`~gtfp.eval.open_loop.paper_observations`.
+O3's 10 % is the paper's plausibility tolerance. This is gtfp's one encoding of the claims: the
+report, the game's val record and the figures' titles all read :func:`claim_values`, and its ratio
+rule (:func:`ratio`) is the only one.
 :func:`claims_block` turns per-seed values into entries with the mean, the per-seed values, the
 95 % Student-t interval and a verdict: ``holds`` when the interval lies entirely on the claimed
 side, ``fails`` when it lies entirely on the other, ``not shown`` otherwise. One seed has no
@@ -33,7 +35,7 @@ from typing import Any, Mapping, Sequence
 
 from gtfp.eval.stats import mean_ci
 
-__all__ = ["CLAIMS", "Claim", "claim_values", "claims_block", "spread", "verdict"]
+__all__ = ["CLAIMS", "Claim", "claim_values", "claims_block", "ratio", "spread", "verdict"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,7 +60,12 @@ CLAIMS = {
 """Every claim, in report order."""
 
 
-def _ratio(a: float, b: float) -> float | None:
+def ratio(a: float, b: float) -> float | None:
+    """``a / b``, undefined (None) when ``b`` is not positive: a cost or an ADE of 0 leaves no ratio to claim on.
+
+    >>> ratio(1.0, 2.0), ratio(0.0, 0.0), ratio(1.0, 0.0)
+    (0.5, None, None)
+    """
     return a / b if b > 0 else None
 
 
@@ -79,13 +86,13 @@ def claim_values(cost: Mapping[str, Mapping[str, float]], collision_rate: Mappin
     """
     regret = {f: cost["nom"][f] - cost["demo"][f] for f in ("adv", "mle")}
     out = {
-        "o1_regret": _ratio(regret["adv"], regret["mle"]),
+        "o1_regret": ratio(regret["adv"], regret["mle"]),
         "o1_regret_difference": regret["adv"] - regret["mle"],
-        "o1_cost": _ratio(cost["nom"]["adv"], cost["nom"]["mle"]),
-        "o2_cost_gt": _ratio(cost["safe"]["gt"], cost["nom"]["gt"]),
+        "o1_cost": ratio(cost["nom"]["adv"], cost["nom"]["mle"]),
+        "o2_cost_gt": ratio(cost["safe"]["gt"], cost["nom"]["gt"]),
         "o2_collisions_gt": collision_rate["safe"]["gt"] - collision_rate["nom"]["gt"],
-        "o3_forecaster_ade": _ratio(ade["adv_forecaster"], ade["mle_forecaster"]),
-        "o3_planner_ade": _ratio(ade["safe_planner"], ade["nom_planner"]),
+        "o3_forecaster_ade": ratio(ade["adv_forecaster"], ade["mle_forecaster"]),
+        "o3_planner_ade": ratio(ade["safe_planner"], ade["nom_planner"]),
         "o3_planner_ade_m": ade["safe_planner"] - ade["nom_planner"],
     }
     if closed_loop is not None:

@@ -22,7 +22,7 @@ from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from gtfp.envs.scenarios import STRESS_SCENARIOS, scenario_cases, scenario_config
-from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.cases import crowdnav_cases
 
 __all__ = ["CrowdNavMetrics", "crowdnav_metrics", "evaluate_cases", "evaluate_policy", "evaluate_scenario",
            "max_episode_steps", "policy_evaluator"]
@@ -55,9 +55,9 @@ class CrowdNavMetrics:
         """The metrics as JSON-ready values (NaN becomes ``None``)."""
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in dataclasses.asdict(self).items()}
 
-    def summary(self, phase: str = "TEST") -> str:
+    def summary(self, split: str = "TEST") -> str:
         """CrowdNav's two log lines."""
-        return (f"{phase} has success rate: {self.success_rate:.2f}, collision rate: {self.collision_rate:.2f}, "
+        return (f"{split} has success rate: {self.success_rate:.2f}, collision rate: {self.collision_rate:.2f}, "
                 f"timeout rate: {self.timeout_rate:.2f}, nav time: {self.nav_time:.2f}, "
                 f"total reward: {self.reward:.4f}\n"
                 f"Frequency of being in danger: {self.discomfort_freq:.2f} and average min separate distance "
@@ -97,12 +97,12 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
                    gamma: float = 0.9, transform: Transform | None = None, dtype: torch.dtype = torch.float32,
                    device: Any = "cpu", record: bool = False, compile_step: bool | str = "auto",
                    progress: str | None = None) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
-    """Run ``policy`` once on each scene of ``cases [E]`` (e.g. :func:`~gtfp.envs.crowdnav_cases`), all at once.
+    """Run ``policy`` once on each case of ``cases [E]`` (e.g. :func:`~gtfp.envs.crowdnav_cases`), all at once.
 
     Args:
         policy: any module reading the env's observation keys (plus those ``transform`` adds) and
             writing ``("robot", "action")``.
-        cases: the scenes, one per episode; cases with a ``"script"`` (the stress scenarios of
+        cases: the cases, one per episode; cases with a ``"script"`` (the stress scenarios of
             :mod:`gtfp.envs.scenarios`) run in a scripted env.
         config: the env config (CrowdNav's defaults when None).
         gamma: discount per second of the reported total reward (CrowdNav: 0.9).
@@ -166,39 +166,39 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
     return crowdnav_metrics(outcomes, config), outcomes, rollout
 
 
-def evaluate_policy(policy: TensorDictModuleBase, *, scenario: str = "circle_crossing", phase: str = "test",
+def evaluate_policy(policy: TensorDictModuleBase, *, scenario: str = "circle_crossing", split: str = "test",
                     episodes: int | None = None, robot_visible: bool = False, config: CrowdNavConfig | None = None,
                     **kwargs) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
-    """:func:`evaluate_cases` on CrowdNav's fixed ``phase`` cases of ``scenario`` (the first ``episodes``,
+    """:func:`evaluate_cases` on CrowdNav's fixed ``split`` cases of ``scenario`` (the first ``episodes``,
     all when None: 500 test, 100 val), with the robot visible to the humans or not."""
     config = dataclasses.replace(config or CrowdNavConfig(), scenario=scenario, robot_visible=robot_visible)
-    cases = crowdnav_cases(scenario, phase, episodes, config=config)
+    cases = crowdnav_cases(scenario, split, episodes, config=config)
     return evaluate_cases(policy, cases, config=config, **kwargs)
 
 
 def policy_evaluator(config: CrowdNavConfig | None = None, **kwargs):
-    """``evaluate(policy, phase, episodes) -> CrowdNavMetrics`` on the first ``episodes`` of CrowdNav's fixed
-    ``phase`` cases under ``config`` (its scenario and robot visibility): the check a trainer runs."""
+    """``evaluate(policy, split, episodes) -> CrowdNavMetrics`` on the first ``episodes`` of CrowdNav's fixed
+    ``split`` cases under ``config`` (its scenario and robot visibility): the check a trainer runs."""
     config = config or CrowdNavConfig()
 
-    def evaluate(policy: TensorDictModuleBase, phase: str, episodes: int) -> CrowdNavMetrics:
-        return evaluate_policy(policy, scenario=config.scenario, phase=phase, episodes=episodes,
+    def evaluate(policy: TensorDictModuleBase, split: str, episodes: int) -> CrowdNavMetrics:
+        return evaluate_policy(policy, scenario=config.scenario, split=split, episodes=episodes,
                                robot_visible=config.robot_visible, config=config, **kwargs)[0]
 
     return evaluate
 
 
-def evaluate_scenario(policy: TensorDictModuleBase, scenario: str, *, phase: str = "test", episodes: int | None = None,
+def evaluate_scenario(policy: TensorDictModuleBase, scenario: str, *, split: str = "test", episodes: int | None = None,
                       config: CrowdNavConfig | None = None,
                       **kwargs) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
-    """:func:`evaluate_cases` on the fixed ``phase`` cases of a CrowdNav scenario (``circle_crossing``,
+    """:func:`evaluate_cases` on the fixed ``split`` cases of a CrowdNav scenario (``circle_crossing``,
     ``square_crossing``) or of a stress scenario of :data:`gtfp.envs.scenarios.STRESS_SCENARIOS`, the first
     ``episodes``; ``config`` is the base (its ``robot_visible`` included), which a stress scenario adapts."""
     config = config or CrowdNavConfig()
     if scenario in STRESS_SCENARIOS:
         config = scenario_config(scenario, config)
-        cases = scenario_cases(scenario, phase, episodes, config=config)
+        cases = scenario_cases(scenario, split, episodes, config=config)
     else:
         config = dataclasses.replace(config, scenario=scenario)
-        cases = crowdnav_cases(scenario, phase, episodes, config=config)
+        cases = crowdnav_cases(scenario, split, episodes, config=config)
     return evaluate_cases(policy, cases, config=config, **kwargs)

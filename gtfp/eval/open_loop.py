@@ -51,30 +51,22 @@ from gtfp.keys import (
     ROBOT_PLAN,
 )
 from gtfp.eval.claims import claim_values
+from gtfp.model_ids import FORECASTS, PLANS
 from gtfp.modules.constant_velocity import constant_velocity_forecast
 from gtfp.objectives.chomp import chomp_cost, collisions
 from gtfp.objectives.errors import ade, fde
 from gtfp.objectives.game import SafePlannerLoss
 
 __all__ = [
-    "FORECASTS",
-    "MODELS",
-    "PLANS",
     "OpenLoopResult",
     "evaluate_open_loop",
     "game_validation",
-    "paper_observations",
     "performance_gap",
     "plan_forecast_matrix",
     "predict",
     "straight_to_goal",
     "trajectory_errors",
 ]
-
-PLANS = ("demo", "nom", "safe")
-FORECASTS = ("gt", "mle", "adv")
-MODELS = ("mle_forecaster", "adv_forecaster", "nom_planner", "safe_planner")
-
 
 @dataclasses.dataclass(frozen=True)
 class OpenLoopResult:
@@ -83,7 +75,7 @@ class OpenLoopResult:
     Attributes:
         cost: ``cost[plan][forecast]``, mean CHOMP cost.
         collision_rate: ``collision_rate[plan][forecast]``, fraction of windows with a collision.
-        ade, fde: ``ade[model]`` in metres for :data:`MODELS` and the baselines ``cv_forecaster``
+        ade, fde: ``ade[model]`` in metres for :data:`gtfp.model_ids.MODELS` and the baselines ``cv_forecaster``
             (constant velocity), ``cv_planner`` (the robot at constant velocity) and, when a step
             length is given, ``goal_planner`` (straight to the goal).
         windows: number of windows.
@@ -395,32 +387,3 @@ def evaluate_open_loop(
         windows=int(windows.shape[0]),
     )
     return result, predictions.update(matrix)
-
-
-def _ratio(a: float, b: float) -> float:
-    return a / b if b > 0 else (1.0 if a == b else float("inf"))
-
-
-def paper_observations(result: OpenLoopResult, tolerance: float = 0.1) -> dict[str, float | bool]:
-    """The paper's observations O1-O3 on one open-loop result, as ratios and verdicts.
-
-    * ``O1``: the adversarial forecasts are costlier for the Nom plan than the MLE ones
-      (``O1_cost_ratio`` = C(nom, adv) / C(nom, mle) > 1);
-    * ``O2``: the Safe plan is cheaper than the Nom plan against the true futures and against the
-      adversarial forecasts, and collides no more often against either (``O2_gt``, ``O2_adv``,
-      ``O2_collisions``);
-    * ``O3``: the Adv-Forecaster's ADE is within ``tolerance`` of the MLE-Forecaster's and the
-      Safe-Planner's within ``tolerance`` of the Nom-Planner's (``O3_adv_ade_ratio``,
-      ``O3_safe_ade_ratio``).
-    """
-    cost, col, err = result.cost, result.collision_rate, result.ade
-    out: dict[str, float | bool] = {"O1_cost_ratio": _ratio(cost["nom"]["adv"], cost["nom"]["mle"])}
-    out["O1"] = out["O1_cost_ratio"] > 1
-    out["O2_gt"] = cost["safe"]["gt"] < cost["nom"]["gt"]
-    out["O2_adv"] = cost["safe"]["adv"] < cost["nom"]["adv"]
-    out["O2_collisions"] = col["safe"]["gt"] <= col["nom"]["gt"] and col["safe"]["adv"] <= col["nom"]["adv"]
-    out["O2"] = out["O2_gt"] and out["O2_adv"] and out["O2_collisions"]
-    out["O3_adv_ade_ratio"] = _ratio(err["adv_forecaster"], err["mle_forecaster"])
-    out["O3_safe_ade_ratio"] = _ratio(err["safe_planner"], err["nom_planner"])
-    out["O3"] = out["O3_adv_ade_ratio"] <= 1 + tolerance and out["O3_safe_ade_ratio"] <= 1 + tolerance
-    return out

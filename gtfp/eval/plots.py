@@ -1,8 +1,8 @@
 """The paper's figures from evaluation results: Fig. 3 (cost and collision bars) and Fig. 4-6 (scenes).
 
 Figures are drawn on the Agg canvas directly (no pyplot, no display) and written atomically.
-Scenes are drawn with :func:`gtfp.envs.render.plot_scene`, so collisions are red rings as in the
-GIFs; :func:`select_scenes` picks the windows that illustrate each observation of the paper from
+Scenes are drawn with :func:`gtfp.envs.render.plot_panel`, so collisions are red rings as in the
+GIFs; :func:`select_panels` picks the windows that illustrate each observation of the paper from
 the per-window output of :func:`gtfp.eval.open_loop.evaluate_open_loop`.
 """
 from __future__ import annotations
@@ -21,8 +21,9 @@ from torch import Tensor
 
 from gtfp.atomic import atomic_path
 from gtfp.envs.outcome import COLLISION, SUCCESS
-from gtfp.envs.render import plot_scene
-from gtfp.eval.open_loop import FORECASTS, PLANS
+from gtfp.envs.render import plot_panel
+from gtfp.eval.claims import CLAIMS, claim_values, verdict
+from gtfp.model_ids import FORECASTS, PLANS
 from gtfp.keys import (
     HUMANS_FUTURE,
     HUMANS_FUTURE_MASK,
@@ -33,15 +34,15 @@ from gtfp.keys import (
     ROBOT_HISTORY,
 )
 
-__all__ = ["SCENE_KINDS", "pick_contrast_case", "plot_matrix", "plot_rounds", "plot_scenes", "save_figure",
-           "scene_verdict", "select_scenes"]
+__all__ = ["PANEL_KINDS", "pick_contrast_case", "plot_matrix", "plot_rounds", "plot_panels", "save_figure",
+           "panel_title", "select_panels"]
 
 FORECAST_COLORS = {"gt": "tab:blue", "mle": "tab:purple", "adv": "tab:pink"}
 PLAN_COLORS = {"demo": "tab:gray", "nom": "tab:orange", "safe": "tab:green"}
 PLAN_LABELS = {"demo": "Demonstration", "nom": "Nom-Planner", "safe": "Safe-Planner"}
 FORECAST_LABELS = {"gt": "ground truth", "mle": "MLE-Forecaster", "adv": "Adv-Forecaster"}
 
-SCENE_KINDS = {
+PANEL_KINDS = {
     "o1": dict(plans=("nom",), forecasts=("mle", "adv"), gt=False,
                picked="windows where the Nom plan collides with the adversarial forecasts but neither with the MLE "
                       "forecasts nor with the true futures, ranked by C(nom, adv) - C(nom, mle)"),
@@ -53,31 +54,31 @@ SCENE_KINDS = {
                       "the adversarial forecasts and the Safe plan deviate from what happened"),
 }
 """What each scene figure shows (paper Fig. 4, 5, 6): plans, forecast sets, whether the true future is drawn,
-and how its windows were picked (:func:`select_scenes`; when too few meet the condition, the best-ranked
+and how its windows were picked (:func:`select_panels`; when too few meet the condition, the best-ranked
 others fill in, one window per episode)."""
 
 
-def scene_verdict(kind: str, result) -> str:
-    """The title of a scene figure: the observation as measured on the whole test set, holds or not.
+def _claim_text(name: str, values: Mapping[str, float | None]) -> str:
+    value, claim = values[name], CLAIMS[name]
+    if value is None:
+        return f"{name} undefined"
+    return (f"{name} {value:.3f} ({verdict([value], claim)['verdict']}: {'>' if claim.side == 'above' else '<'} "
+            f"{claim.threshold:g})")
+
+
+PANEL_CLAIMS = {"o1": ("o1_regret", "o1_cost"), "o2": ("o2_cost_gt", "o2_collisions_gt"),
+                "o3": ("o3_forecaster_ade", "o3_planner_ade")}
+"""The claims (:data:`gtfp.eval.claims.CLAIMS`) a scene figure's title states, as the report does."""
+
+
+def panel_title(kind: str, result) -> str:
+    """The title of a scene figure: its observation's claims as measured on the whole test set, the values
+    and verdicts of ``results.md`` (:func:`gtfp.eval.claims.claim_values` of one seed).
 
     ``result`` is the :class:`~gtfp.eval.open_loop.OpenLoopResult` of the same windows.
     """
-    cost, ade = result.cost, result.ade
-    if kind == "o1":
-        regret = {f: cost["nom"][f] - cost["demo"][f] for f in ("adv", "mle")}
-        holds = [name for name, ok in (("cost", cost["nom"]["adv"] > cost["nom"]["mle"]),
-                                       ("regret", regret["adv"] > regret["mle"])) if ok]
-        verdict = f"holds by {' and '.join(holds)}" if holds else "does not hold"
-        return (f"O1 {verdict}: C(nom, adv) {cost['nom']['adv']:.4f} vs C(nom, mle) {cost['nom']['mle']:.4f}; "
-                f"regret {regret['adv']:.4f} vs {regret['mle']:.4f}")
-    if kind == "o2":
-        holds = cost["safe"]["adv"] < cost["nom"]["adv"] and cost["safe"]["gt"] < cost["nom"]["gt"]
-        return (f"O2 {'holds' if holds else 'does not hold'}: C(safe, adv) {cost['safe']['adv']:.4f} vs C(nom, adv) "
-                f"{cost['nom']['adv']:.4f}; C(safe, gt) {cost['safe']['gt']:.4f} vs C(nom, gt) {cost['nom']['gt']:.4f}")
-    ratio = ade["adv_forecaster"] / ade["mle_forecaster"], ade["safe_planner"] / ade["nom_planner"]
-    holds = max(ratio) <= 1.1
-    return (f"O3 {'holds' if holds else 'does not hold'}: ADE adv / mle {ratio[0]:.3f}, safe / nom {ratio[1]:.3f} "
-            "(plausible within 10 %)")
+    values = claim_values(result.cost, result.collision_rate, result.ade)
+    return f"{kind.upper()}: " + "; ".join(_claim_text(name, values) for name in PANEL_CLAIMS[kind])
 
 
 def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 120) -> Path:
@@ -132,9 +133,9 @@ def plot_matrix(
     return save_figure(fig, path)
 
 
-def select_scenes(per_window: TensorDictBase, kind: str, count: int, *, episode: Tensor | None = None,
+def select_panels(per_window: TensorDictBase, kind: str, count: int, *, episode: Tensor | None = None,
                   eligible: Tensor | None = None) -> Tensor:
-    """Indices of ``count`` windows that best illustrate observation ``kind`` (see :data:`SCENE_KINDS`).
+    """Indices of ``count`` windows that best illustrate observation ``kind`` (see :data:`PANEL_KINDS`).
 
     * ``"o1"``: the Nom plan collides with the adversarial forecasts but neither with the MLE ones
       nor with what happened (a counterfactual hazard), ranked by ``C(nom, adv) - C(nom, mle)``;
@@ -147,8 +148,8 @@ def select_scenes(per_window: TensorDictBase, kind: str, count: int, *, episode:
     when too few do, the best-ranked others fill in. With ``episode [W]`` at most one window per
     episode is picked, so the scenes differ.
     """
-    if kind not in SCENE_KINDS:
-        raise ValueError(f"select_scenes: kind must be one of {sorted(SCENE_KINDS)}, got {kind!r}")
+    if kind not in PANEL_KINDS:
+        raise ValueError(f"select_panels: kind must be one of {sorted(PANEL_KINDS)}, got {kind!r}")
     cost = lambda p, f: per_window.get(("cost", p, f))  # noqa: E731
     hit = lambda p, f: per_window.get(("collision", p, f))  # noqa: E731
     if kind == "o1":
@@ -174,7 +175,7 @@ def select_scenes(per_window: TensorDictBase, kind: str, count: int, *, episode:
     return order[:count]
 
 
-def plot_scenes(
+def plot_panels(
     windows: TensorDictBase,
     per_window: TensorDictBase,
     indices: Sequence[int] | Tensor,
@@ -184,20 +185,20 @@ def plot_scenes(
     result=None,
     radius_sum: float = 0.6,
 ) -> Path:
-    """One panel per window of ``indices``: what :data:`SCENE_KINDS` ``[kind]`` lists, collisions in red.
+    """One panel per window of ``indices``: what :data:`PANEL_KINDS` ``[kind]`` lists, collisions in red.
 
     The title states the observation as measured by ``result`` (the test set's
     :class:`~gtfp.eval.open_loop.OpenLoopResult`), and nothing when it is not given; the caption
     says how the windows were picked.
     """
-    if kind not in SCENE_KINDS:
-        raise ValueError(f"plot_scenes: kind must be one of {sorted(SCENE_KINDS)}, got {kind!r}")
-    spec = SCENE_KINDS[kind]
+    if kind not in PANEL_KINDS:
+        raise ValueError(f"plot_panels: kind must be one of {sorted(PANEL_KINDS)}, got {kind!r}")
+    spec = PANEL_KINDS[kind]
     colors = {**{PLAN_LABELS[n]: c for n, c in PLAN_COLORS.items()},
               **{FORECAST_LABELS[n]: c for n, c in FORECAST_COLORS.items() if n != "gt"}}
     indices = [int(i) for i in indices]
     if not indices:
-        raise ValueError("plot_scenes: no windows to draw")
+        raise ValueError("plot_panels: no windows to draw")
     cols = min(3, len(indices))
     rows = math.ceil(len(indices) / cols)
     fig = Figure(figsize=(4.2 * cols, 4.2 * rows))
@@ -206,7 +207,7 @@ def plot_scenes(
         plans = {PLAN_LABELS[n]: (w.get(ROBOT_FUTURE) if n == "demo" else p.get(("plan", n))) for n in spec["plans"]}
         forecasts = {FORECAST_LABELS[n]: p.get(("forecast", n)) for n in spec["forecasts"]}
         ax = fig.add_subplot(rows, cols, k + 1)
-        plot_scene(ax, w.get(ROBOT_HISTORY), plans, w.get(HUMANS_HISTORY),
+        plot_panel(ax, w.get(ROBOT_HISTORY), plans, w.get(HUMANS_HISTORY),
                    w.get(HUMANS_FUTURE) if spec["gt"] else None, forecasts,
                    history_mask=w.get(HUMANS_HISTORY_MASK),
                    future_mask=w.get(HUMANS_FUTURE_MASK) if spec["gt"] else None,
@@ -220,7 +221,7 @@ def plot_scenes(
                ncol=len(handles), fontsize="small")
     fig.text(0.5, -0.06, f"Picked: {spec['picked']}.", ha="center", va="top", fontsize="x-small", wrap=True)
     if result is not None:
-        fig.suptitle(scene_verdict(kind, result), fontsize="medium")
+        fig.suptitle(panel_title(kind, result), fontsize="medium")
     return save_figure(fig, path)
 
 

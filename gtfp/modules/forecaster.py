@@ -29,7 +29,7 @@ class ForecasterConfig:
     """Sizes of a :class:`Forecaster`.
 
     Attributes:
-        history_len: Th, observed steps per human, ending at the current one (8 on both benchmarks).
+        history: Th, observed steps per human, ending at the current one (8 on both benchmarks).
         horizon: Tf, forecast steps (8 on CrowdNav, 12 on ETH-UCY).
         hidden: width of the LSTM, MLP and attention.
         gaussian: add a per-step std head (writes ``forecast_scale``) for Gaussian NLL training.
@@ -40,7 +40,7 @@ class ForecasterConfig:
             nothing to learn from it, but an adversarial forecaster needs it to aim at the robot.
     """
 
-    history_len: int = 8
+    history: int = 8
     horizon: int = 8
     hidden: int = 64
     gaussian: bool = False
@@ -48,7 +48,7 @@ class ForecasterConfig:
     robot_context: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("history_len", "horizon", "hidden"):
+        for name in ("history", "horizon", "hidden"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"ForecasterConfig.{name} must be a positive int, got {value!r}")
@@ -146,10 +146,10 @@ class Forecaster(TensorDictModuleBase):
         self, history: torch.Tensor, history_mask: torch.Tensor, robot_history: torch.Tensor | None
     ) -> None:
         history_key, mask_key = self.in_keys[:2]
-        th = self.config.history_len
+        th = self.config.history
         if history.ndim < 3 or history.shape[-2:] != (th, 2):
             raise ValueError(
-                f"Forecaster: {history_key!r} must be [*B, H, {th}, 2] (history_len={th}), "
+                f"Forecaster: {history_key!r} must be [*B, H, {th}, 2] (history={th}), "
                 f"got {tuple(history.shape)}"
             )
         if history_mask.dtype != torch.bool or history_mask.shape != history.shape[:-1]:

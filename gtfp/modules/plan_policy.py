@@ -48,7 +48,7 @@ class PlanningPolicy(TensorDictModuleBase):
         >>> from gtfp.envs.transforms import PositionHistory
         >>> from gtfp.modules.forecaster import Forecaster
         >>> from gtfp.modules.planner import Planner
-        >>> env = TransformedEnv(CrowdNavEnv(num_envs=3, seed=0), PositionHistory(window=8))
+        >>> env = TransformedEnv(CrowdNavEnv(num_envs=3, seed=0), PositionHistory(history=8))
         >>> td = PlanningPolicy(Forecaster(), Planner())(env.reset())
         >>> td["robot", "action"].shape, td["robot", "plan"].shape, td["humans", "history_mask"][0, 0].tolist()
         (torch.Size([3, 2]), torch.Size([3, 8, 2]), [False, False, False, False, False, False, False, True])

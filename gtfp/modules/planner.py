@@ -28,18 +28,18 @@ class PlannerConfig:
     """Sizes of a :class:`Planner`.
 
     Attributes:
-        history_len: Th, observed steps of the robot and the humans (>= 2: the robot's velocity is
+        history: Th, observed steps of the robot and the humans (>= 2: the robot's velocity is
             its last step displacement).
         horizon: Tf, plan and forecast steps.
         hidden: width of the LSTMs, MLPs and attention.
     """
 
-    history_len: int = 8
+    history: int = 8
     horizon: int = 8
     hidden: int = 64
 
     def __post_init__(self) -> None:
-        for name, low in (("history_len", 2), ("horizon", 1), ("hidden", 1)):
+        for name, low in (("history", 2), ("horizon", 1), ("hidden", 1)):
             value = getattr(self, name)
             if not isinstance(value, int) or value < low:
                 raise ValueError(f"PlannerConfig.{name} must be an int >= {low}, got {value!r}")
@@ -135,11 +135,11 @@ class Planner(TensorDictModuleBase):
         forecast: torch.Tensor,
     ) -> None:
         robot_key, goal_key, history_key, mask_key, forecast_key = self.in_keys
-        th, tf = self.config.history_len, self.config.horizon
+        th, tf = self.config.history, self.config.horizon
         batch = robot_history.shape[:-2]
         if robot_history.ndim < 2 or robot_history.shape[-2:] != (th, 2):
             raise ValueError(
-                f"Planner: {robot_key!r} must be [*B, {th}, 2] (history_len={th}), got {tuple(robot_history.shape)}"
+                f"Planner: {robot_key!r} must be [*B, {th}, 2] (history={th}), got {tuple(robot_history.shape)}"
             )
         if history.ndim != len(batch) + 3 or history.shape[:-3] != batch or history.shape[-2:] != (th, 2):
             raise ValueError(

@@ -59,7 +59,7 @@ class TrajectronConfig:
     """Sizes and standardisation of the Trajectron++-style modules (pedestrian defaults).
 
     Attributes:
-        history_len: Th, observed steps ending at the current one.
+        history: Th, observed steps ending at the current one.
         horizon: Tf, forecast / plan steps.
         dt: seconds per step (0.4 on ETH-UCY), for velocities and the integrator.
         history_hidden: history LSTM width (Trajectron++: 32).
@@ -70,7 +70,7 @@ class TrajectronConfig:
         min_std: floor on each step's velocity std (m/s), keeps the NLL bounded.
     """
 
-    history_len: int = 8
+    history: int = 8
     horizon: int = 12
     dt: float = 0.4
     history_hidden: int = 32
@@ -83,7 +83,7 @@ class TrajectronConfig:
     min_std: float = 0.01
 
     def __post_init__(self) -> None:
-        for name, low in (("history_len", 2), ("horizon", 1), ("history_hidden", 1), ("edge_hidden", 1),
+        for name, low in (("history", 2), ("horizon", 1), ("history_hidden", 1), ("edge_hidden", 1),
                           ("decoder_hidden", 1)):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
@@ -264,7 +264,7 @@ class TrajectronForecaster(TensorDictModuleBase):
         self.in_keys = [history_key, mask_key] + ([robot_history_key] if robot_history_key is not None else [])
         self.out_keys = [out_key] + ([scale_key] if scale_key is not None else [])
         self.history_encoder = _HistoryEncoder(7, config.history_hidden)
-        self.edge_encoder = mlp([7 * config.history_len, 2 * config.edge_hidden, config.edge_hidden])
+        self.edge_encoder = mlp([7 * config.history, 2 * config.edge_hidden, config.edge_hidden])
         self.query = nn.Linear(config.history_hidden, config.edge_hidden)
         self.key = nn.Linear(config.edge_hidden, config.edge_hidden)
         self.value = nn.Linear(config.edge_hidden, config.edge_hidden)
@@ -278,12 +278,12 @@ class TrajectronForecaster(TensorDictModuleBase):
         velocity std prior.
         """
         _check_tracks(type(self).__name__, self.in_keys[0], history, history_mask, self.in_keys[1],
-                      self.config.history_len, "history_len")
+                      self.config.history, "history")
         cfg = self.config
         lead, n_agents = history.shape[:-2], history.shape[-3]
         n = math.prod(lead[:-1])
-        history = history.reshape(n, n_agents, cfg.history_len, 2)  # [N, A, Th, 2]
-        history_mask = history_mask.reshape(n, n_agents, cfg.history_len)
+        history = history.reshape(n, n_agents, cfg.history, 2)  # [N, A, Th, 2]
+        history_mask = history_mask.reshape(n, n_agents, cfg.history)
         present = history_mask[..., -1]  # [N, A]
         own_mask = history_mask & present.unsqueeze(-1)
         state = agent_states(history, own_mask, cfg.dt)  # [N, A, Th, 6]
@@ -376,7 +376,7 @@ class TrajectronPlanner(TensorDictModuleBase):
         hidden, edge = config.history_hidden, config.edge_hidden
         self.history_encoder = _HistoryEncoder(7, hidden)
         self.goal_encoder = mlp([3, edge])
-        self.edge_encoder = mlp([7 * config.history_len + 4 * config.horizon, 2 * edge, edge])
+        self.edge_encoder = mlp([7 * config.history + 4 * config.horizon, 2 * edge, edge])
         self.query = nn.Linear(hidden + edge, edge)
         self.key = nn.Linear(edge, edge)
         self.value = nn.Linear(edge, edge)
@@ -395,10 +395,10 @@ class TrajectronPlanner(TensorDictModuleBase):
         cfg = self.config
         lead, n_humans = robot_history.shape[:-2], history.shape[-3]
         n = math.prod(lead)
-        robot_history = robot_history.reshape(n, cfg.history_len, 2)  # [N, Th, 2]
+        robot_history = robot_history.reshape(n, cfg.history, 2)  # [N, Th, 2]
         goal = goal.reshape(n, 2)
-        history = history.reshape(n, n_humans, cfg.history_len, 2)
-        history_mask = history_mask.reshape(n, n_humans, cfg.history_len)
+        history = history.reshape(n, n_humans, cfg.history, 2)
+        history_mask = history_mask.reshape(n, n_humans, cfg.history)
         forecast = forecast.reshape(n, n_humans, cfg.horizon, 2)
 
         robot_mask = torch.ones(robot_history.shape[:-1], dtype=torch.bool, device=robot_history.device)
@@ -432,14 +432,14 @@ class TrajectronPlanner(TensorDictModuleBase):
 
     def _check(self, robot_history, goal, history, history_mask, forecast) -> None:
         robot_key, goal_key, history_key, mask_key, forecast_key = self.in_keys
-        name, th, tf = type(self).__name__, self.config.history_len, self.config.horizon
+        name, th, tf = type(self).__name__, self.config.history, self.config.horizon
         if robot_history.ndim < 2 or robot_history.shape[-2:] != (th, 2):
-            raise ValueError(f"{name}: {robot_key!r} must be [*B, {th}, 2] (history_len={th}), "
+            raise ValueError(f"{name}: {robot_key!r} must be [*B, {th}, 2] (history={th}), "
                              f"got {tuple(robot_history.shape)}")
         batch = robot_history.shape[:-2]
         if goal.shape != batch + (2,):
             raise ValueError(f"{name}: {goal_key!r} must have shape {tuple(batch) + (2,)}, got {tuple(goal.shape)}")
-        _check_tracks(name, history_key, history, history_mask, mask_key, th, "history_len")
+        _check_tracks(name, history_key, history, history_mask, mask_key, th, "history")
         if history.shape[:-3] != batch:
             raise ValueError(f"{name}: {history_key!r} must be [*B, H, {th}, 2] with *B = {tuple(batch)}, "
                              f"got {tuple(history.shape)}")

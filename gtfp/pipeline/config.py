@@ -16,6 +16,7 @@ from typing import ClassVar
 import torch
 
 from gtfp.config import check_field, check_number
+from gtfp.data.demonstrations import DemoConfig
 from gtfp.envs.crowd_nav import CrowdNavConfig
 from gtfp.loggers import LoggerSection
 from gtfp.modules.plan_refiner import PlanRefiner
@@ -30,7 +31,6 @@ __all__ = [
     "CrowdNavEvalSection",
     "CrowdNavGameConfig",
     "CrowdNavModelSection",
-    "DemoSection",
     "ETH_UCY_SCENES",
     "EthUcyEvalSection",
     "EthUcyGameConfig",
@@ -51,8 +51,6 @@ ETH_UCY_SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
 
 SEED_LIMIT = 2**32
 """Seeds are below it: every stage seeds NumPy with the run's seed (``np.random.seed``), which takes [0, 2**32)."""
-DEMO_SEED_LIMIT = 2**64
-"""The demonstration seeds are below it: they seed torch generators and the CrowdNav scenes, which take [0, 2**64)."""
 
 
 def _check_seeds(seeds: list[int]) -> None:
@@ -193,29 +191,6 @@ class ExpertSection:
 
 
 @dataclasses.dataclass
-class DemoSection:
-    """The demonstration episodes and their split by episode into train / val / test."""
-
-    episodes: int
-    num_envs: int
-    noise: float
-    seed: int
-    split: list[float]
-    split_seed: int
-    keep_failed: bool
-
-    def __post_init__(self):
-        for name in ("episodes", "num_envs"):
-            check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
-        check_number("noise", self.noise, low=0)
-        for name in ("seed", "split_seed"):
-            check_field(name, 0 <= getattr(self, name) < DEMO_SEED_LIMIT, "in [0, 2**64)", getattr(self, name))
-        check_field("split", len(self.split) == 3 and all(math.isfinite(f) and f > 0 for f in self.split)
-                    and abs(sum(self.split) - 1) < 1e-6, "three fractions > 0 summing to 1 (train, val, test)",
-                    self.split)
-
-
-@dataclasses.dataclass
 class CrowdNavModelSection:
     """The window lengths and the width of the Forecaster and Planner."""
 
@@ -259,7 +234,7 @@ class CrowdNavEvalSection:
     closed_loop_episodes: int
     stress_episodes: int
     batch_size: int
-    scenes: int
+    panels: int
     gif: bool
     refine: RefineSection
 
@@ -269,7 +244,7 @@ class CrowdNavEvalSection:
         check_field("stress_episodes", 0 <= self.stress_episodes <= 500, "in [0, 500] (0: no stress suite)",
                     self.stress_episodes)
         check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
-        check_field("scenes", self.scenes >= 0, ">= 0", self.scenes)
+        check_field("panels", self.panels >= 0, ">= 0", self.panels)
 
 
 @dataclasses.dataclass
@@ -277,14 +252,14 @@ class OnlineSection:
     """The game played on-policy (:mod:`gtfp.pipeline.online`): DAgger rounds of the planner's own rollouts."""
 
     rounds: int
-    envs: int
+    num_envs: int
     states: int
     epochs: int
     val_episodes: int
 
     def __post_init__(self):
         check_field("rounds", self.rounds >= 0, ">= 0 (0: no on-policy rounds)", self.rounds)
-        for name in ("envs", "states", "epochs"):
+        for name in ("num_envs", "states", "epochs"):
             check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
         check_field("val_episodes", 1 <= self.val_episodes <= 100, "in [1, 100] (CrowdNav's val cases)",
                     self.val_episodes)
@@ -303,7 +278,7 @@ class CrowdNavGameConfig:
     ablations: list[str]
     env: CrowdNavConfig
     expert: ExpertSection
-    demo: DemoSection
+    demo: DemoConfig
     model: CrowdNavModelSection
     cost: CostSection
     mle: MLESection
@@ -364,7 +339,7 @@ class EthUcyModelSection:
     DT: ClassVar[float] = 0.4
 
     def trajectron(self) -> TrajectronConfig:
-        return TrajectronConfig(history_len=self.HISTORY, horizon=self.HORIZON, dt=self.DT,
+        return TrajectronConfig(history=self.HISTORY, horizon=self.HORIZON, dt=self.DT,
                                 **dataclasses.asdict(self))
 
     def __post_init__(self):

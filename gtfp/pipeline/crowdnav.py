@@ -10,7 +10,7 @@ each taking the typed sections of :class:`~gtfp.pipeline.config.CrowdNavGameConf
    matrix on the test windows, and the planners driving the robot on CrowdNav's fixed test cases
    and on the stress suite's, next to the expert (and, by :func:`planning_policies`, the same
    planners refining each plan against their forecasts);
-4. :func:`scene_figures` and :func:`closed_loop_gifs`: the paper's Fig. 4-6 and one animated test case.
+4. :func:`panel_figures` and :func:`closed_loop_gifs`: the paper's Fig. 4-6 and one animated test case.
 """
 from __future__ import annotations
 
@@ -31,14 +31,14 @@ from gtfp.envs.outcome import SUCCESS
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
 from gtfp.eval.open_loop import OpenLoopResult, evaluate_open_loop
-from gtfp.eval.plots import SCENE_KINDS, pick_contrast_case, plot_scenes, select_scenes
+from gtfp.eval.plots import PANEL_KINDS, pick_contrast_case, plot_panels, select_panels
 from gtfp.modules.forecaster import Forecaster
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.modules.planner import Planner
 from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
-from gtfp.pipeline.config import (CostSection, CrowdNavEvalSection, CrowdNavGameConfig, CrowdNavModelSection, DemoSection,
+from gtfp.pipeline.config import (CostSection, CrowdNavEvalSection, CrowdNavGameConfig, CrowdNavModelSection,
                                   ExpertSection, OnlineSection)
 from gtfp.pipeline.online import load_selected
 from gtfp.pipeline.run_folder import load_results, results_key, save_results
@@ -57,7 +57,7 @@ __all__ = [
     "make_expert",
     "make_forecaster",
     "make_planner",
-    "scene_figures",
+    "panel_figures",
     "TRAINED_POLICIES",
     "trained_policy",
     "trained_seeds",
@@ -83,15 +83,15 @@ def make_expert(expert: ExpertSection, env: CrowdNavConfig):
 
 
 def make_forecaster(model: CrowdNavModelSection) -> Forecaster:
-    return Forecaster(history_len=model.history, horizon=model.horizon, hidden=model.hidden,
+    return Forecaster(history=model.history, horizon=model.horizon, hidden=model.hidden,
                       robot_context=model.forecaster_robot_context)
 
 
 def make_planner(model: CrowdNavModelSection) -> Planner:
-    return Planner(history_len=model.history, horizon=model.horizon, hidden=model.hidden)
+    return Planner(history=model.history, horizon=model.horizon, hidden=model.hidden)
 
 
-def demonstrations(demo: DemoSection, model: CrowdNavModelSection, env: CrowdNavConfig, expert, expert_id: str,
+def demonstrations(demo: DemoConfig, model: CrowdNavModelSection, env: CrowdNavConfig, expert, expert_id: str,
                    cache_dir: str | Path, *, progress_bar: bool = True, workers: int = 0) -> dict[str, TensorDictBase]:
     """Train / val / test windows ``[W]`` of the expert's demonstration episodes, split by episode.
 
@@ -99,7 +99,7 @@ def demonstrations(demo: DemoSection, model: CrowdNavModelSection, env: CrowdNav
     process or through a ``RayCollector`` of ``workers`` workers (the same episodes).
     Raises when a split has no window (too few successful episodes).
     """
-    episodes = load_demonstrations(expert, expert_id, DemoConfig(demo.episodes, demo.num_envs, demo.noise, demo.seed),
+    episodes = load_demonstrations(expert, expert_id, demo,
                                    env, cache_dir=cache_dir, progress=progress_bar, workers=workers)
     ids = split_episodes(episodes.batch_size[0], tuple(demo.split), seed=demo.split_seed)
     data = {name: make_windows(episodes, idx, history=model.history, horizon=model.horizon,
@@ -115,7 +115,7 @@ def closed_loop(policy, cases: TensorDictBase, env: CrowdNavConfig, history: int
                 progress: str | None = None) -> tuple[dict, torch.Tensor]:
     """CrowdNav's metrics of ``policy`` on ``cases`` and each case's event (position histories when ``history``;
     a progress bar of label ``progress``)."""
-    transform = PositionHistory(window=history) if history is not None else None
+    transform = PositionHistory(history=history) if history is not None else None
     metrics, outcomes, _ = evaluate_cases(policy, cases, config=env, transform=transform, progress=progress)
     return metrics.to_json(), outcomes["event"]
 
@@ -195,17 +195,17 @@ def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConf
     return result, per_window, closed, events, policies
 
 
-def scene_figures(windows: TensorDictBase, per_window: TensorDictBase, result: OpenLoopResult, count: int,
+def panel_figures(windows: TensorDictBase, per_window: TensorDictBase, result: OpenLoopResult, count: int,
                   cost: CostSection, plots: Path) -> list[Path]:
     """The paper's Fig. 4-6 (``count`` test windows each) under ``plots``; none when ``count`` is 0."""
     if count == 0:
         return []
     names = {"o1": "fig4_o1.png", "o2": "fig5_o2.png", "o3": "fig6_o3.png"}
     eligible = windows.get(("humans", "history_mask")).flatten(1).all(-1)
-    return [plot_scenes(windows, per_window, select_scenes(per_window, kind, count, episode=windows.get("episode"),
+    return [plot_panels(windows, per_window, select_panels(per_window, kind, count, episode=windows.get("episode"),
                                                            eligible=eligible),
                         plots / names[kind], kind, result=result, radius_sum=cost.radius_sum)
-            for kind in SCENE_KINDS]
+            for kind in PANEL_KINDS]
 
 
 def planning_policies(pairs: Mapping[str, tuple[Any, Any]], env: CrowdNavConfig, refiner=None) -> dict:
@@ -230,7 +230,7 @@ def closed_loop_gifs(policies: dict, events: dict, sets: Mapping[str, tuple[Crow
         for name in forecast_names:
             policy = policies[name]
             _, _, rollout = evaluate_cases(policy, cases[k:k + 1], config=config, record=True,
-                                           transform=PositionHistory(window=model.history))
+                                           transform=PositionHistory(history=model.history))
             plan_name = name.removesuffix("_planner")
             stem = f"closed_loop_{plan_name}" if set_name == "standard" else f"closed_loop_{set_name}_{plan_name}"
             written.append(render_episode(

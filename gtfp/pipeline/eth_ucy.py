@@ -21,7 +21,7 @@ from gtfp.eval.open_loop import evaluate_open_loop
 from gtfp.eval.protocol import standard_errors
 from gtfp.modules.trajectron import TrajectronForecaster, TrajectronPlanner
 from gtfp.pipeline.config import CostSection, EthUcyEvalSection, EthUcyGameConfig, EthUcyModelSection, WindowsSection
-from gtfp.pipeline.run_folder import derived_observations, results_key
+from gtfp.pipeline.run_folder import results_key
 
 __all__ = ["REPORTED", "SPLITS", "batch_hook", "combine_scenes", "evaluate_scene", "load_scene", "make_forecaster",
            "make_planner", "scene_key"]
@@ -67,7 +67,8 @@ def batch_hook(windows: WindowsSection):
 
 def evaluate_scene(test: TensorDictBase, cost: CostSection, eval_section: EthUcyEvalSection, mle, nom, adv,
                    safe) -> dict:
-    """The open-loop matrix, O1-O3 and the standard-protocol ADE / FDE on the held-out scene's test windows."""
+    """The open-loop matrix and the standard-protocol ADE / FDE on the held-out scene's test windows (the claims
+    are read from them at report time, :func:`gtfp.pipeline.report.eth_ucy_claims`)."""
     result, per_window = evaluate_open_loop(test, mle_forecaster=mle, adv_forecaster=adv, nom_planner=nom,
                                             safe_planner=safe, radius_sum=cost.radius_sum, epsilon=cost.epsilon,
                                             batch_size=eval_section.batch_size)
@@ -75,9 +76,8 @@ def evaluate_scene(test: TensorDictBase, cost: CostSection, eval_section: EthUcy
         test, {"mle_forecaster": mle, "adv_forecaster": adv},
         {"nom_planner": per_window.get(("plan", "nom")), "safe_planner": per_window.get(("plan", "safe"))},
         eval_section.batch_size)
-    entry = {"ade": {m: errors_ade[m] for m in REPORTED}, "fde": {m: errors_fde[m] for m in REPORTED},
-             "cost": result.cost, "collision_rate": result.collision_rate, "open_loop": result.to_json()}
-    return {**entry, "observations": derived_observations(entry)}
+    return {"ade": {m: errors_ade[m] for m in REPORTED}, "fde": {m: errors_fde[m] for m in REPORTED},
+            "cost": result.cost, "collision_rate": result.collision_rate, "open_loop": result.to_json()}
 
 
 def scene_key(cfg: EthUcyGameConfig, scene: str, seed: int) -> str:
@@ -100,7 +100,7 @@ def combine_scenes(per_scene: dict[str, dict]) -> dict:
         for row in table.values():
             row["average"] = sum(row.values()) / len(row)
         report[metric] = table
-    for field in ("cost", "collision_rate", "observations", "open_loop", "selected_epoch", "num_windows"):
+    for field in ("cost", "collision_rate", "open_loop", "selected_epoch", "num_windows"):
         if all(field in r for r in per_scene.values()):
             report[field] = {scene: r[field] for scene, r in per_scene.items()}
     names = next(iter(per_scene.values())).get("ablations", {})

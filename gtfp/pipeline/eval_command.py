@@ -44,7 +44,7 @@ from gtfp.command import DefaultsHelpFormatter
 from gtfp.config import load_config
 from gtfp.envs.config import SCENARIOS, CrowdNavConfig
 from gtfp.envs.scenarios import STRESS_SCENARIOS
-from gtfp.envs.scenes import PHASES
+from gtfp.envs.cases import SPLITS
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_scenario
 from gtfp.eval.stats import summarize
@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> dict:
     scenarios.add_argument("--scenario", default=None, choices=[*SCENARIOS, *STRESS_SCENARIOS],
                            help="default: the --run's env.scenario, else circle_crossing")
     scenarios.add_argument("--suite", choices=sorted(SUITES), default=None, help="every scenario of a suite")
-    parser.add_argument("--cases", default="test", choices=[p for p in PHASES if p != "train"],
+    parser.add_argument("--cases", default="test", choices=[p for p in SPLITS if p != "train"],
                         help="which of CrowdNav's fixed case sets")
     parser.add_argument("--episodes", type=int, default=None, help="first N cases (all when omitted: 500 test, 100 val)")
     parser.add_argument("--robot-visible", action="store_true", help="humans react to the robot")
@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--render", type=Path, default=None, help="write GIFs of the first episodes here")
     parser.add_argument("--render-count", type=int, default=5, help="how many episodes --render writes")
     args = parser.parse_args(argv)
-    size = PHASES[args.cases][1]
+    size = SPLITS[args.cases][1]
     if args.episodes is not None and not 1 <= args.episodes <= size:
         parser.error(f"--episodes must be in [1, {size}] for --cases {args.cases}, got {args.episodes}")
     if args.refine and not set(args.policy) & set(TRAINED_POLICIES):
@@ -177,8 +177,8 @@ def main(argv: list[str] | None = None) -> dict:
             per_seed = []
             for seed, policy, history in runs:
                 metrics, _, rollout = evaluate_scenario(
-                    policy, scenario, phase=args.cases, episodes=args.episodes, config=base,
-                    transform=PositionHistory(window=history) if history is not None else None,
+                    policy, scenario, split=args.cases, episodes=args.episodes, config=base,
+                    transform=PositionHistory(history=history) if history is not None else None,
                     record=args.render is not None)
                 tag = ("" if seed is None else f", seed {seed}") + (", refined" if args.refine and seed is not None else "")
                 print(f"policy {name}{tag}, {scenario}, {metrics.episodes} {args.cases} cases, robot {visibility}",

@@ -3,7 +3,7 @@
 Each round ``r`` of :func:`train_online`:
 
 1. the current policy (Adv-Forecaster -> Safe-Planner; for the control, MLE-Forecaster ->
-   Nom-Planner) drives ``online.envs`` sampled training scenes through a torchrl collector
+   Nom-Planner) drives ``online.num_envs`` sampled training cases through a torchrl collector
    (:func:`gtfp.data.onpolicy.rollout`; never CrowdNav's val or test cases);
 2. ``online.states`` of the states it visited are labelled by the expert's continuation from each
    (:func:`~gtfp.data.onpolicy.expert_continuation`) and become windows;
@@ -37,7 +37,7 @@ from gtfp.atomic import (SEAL, DamagedArtifact, load_json, plain_directory, reco
 from gtfp.config import digest
 from gtfp.data.onpolicy import expert_continuation, relabelled_windows, rollout, visited_states
 from gtfp.envs.config import CrowdNavConfig
-from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.cases import crowdnav_cases
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
 from gtfp.modules.plan_policy import PlanningPolicy
@@ -54,7 +54,7 @@ KINDS = ("safe_planner", "nom_planner")
 
 
 def _round_seed(seed: int, round_: int) -> int:
-    """The training-scene seed of a round: the same for the game and its control."""
+    """The training-case seed of a round: the same for the game and its control."""
     return int(digest({"online": seed, "round": round_}), 16) % 2**62
 
 
@@ -98,7 +98,7 @@ def _trainer(kind: str, forecaster, planner, section: TrainSection, cost: CostSe
 
 
 def _val(policy: PlanningPolicy, cases: TensorDictBase, env: CrowdNavConfig, history: int) -> dict:
-    metrics, _, _ = evaluate_cases(policy, cases, config=env, transform=PositionHistory(window=history))
+    metrics, _, _ = evaluate_cases(policy, cases, config=env, transform=PositionHistory(history=history))
     return metrics.to_json()
 
 
@@ -149,7 +149,7 @@ def train_online(kind: str, forecaster, planner, section: OnlineSection, train: 
         start = time.perf_counter()
         parts = {"rollout_s": 0.0, "label_s": 0.0}  # a resumed round's are 0: its windows were already in the buffer
         if in_buffer < round_:
-            batch = rollout(policy, env, num_envs=section.envs, seed=_round_seed(ctx.seed, round_), history=history)
+            batch = rollout(policy, env, num_envs=section.num_envs, seed=_round_seed(ctx.seed, round_), history=history)
             states = visited_states(batch, section.states, torch.Generator().manual_seed(_round_seed(ctx.seed, round_)))
             parts["rollout_s"] = time.perf_counter() - start
             continuation = expert_continuation(states, expert, env, horizon)

@@ -14,8 +14,8 @@ from typing import Any, Mapping, Sequence
 
 from gtfp.atomic import save_json_atomic, save_text_atomic
 from gtfp.eval.claims import CLAIMS, claim_values, claims_block
-from gtfp.eval.open_loop import FORECASTS, MODELS
 from gtfp.eval.stats import summarize
+from gtfp.model_ids import FORECASTS, MODELS
 from gtfp.loggers import LoggerSection, close_logger, log_media, make_logger, run_group, summary_scalars
 from gtfp.pipeline.run_folder import relative_to
 
@@ -158,14 +158,6 @@ def _closed_md(closed: Mapping[str, Mapping], expert: str) -> list[str]:
     return _table(["policy", "success", "collision", "timeout", "nav time (s)", "discomfort freq"], rows)
 
 
-def _checks_md(observations: Mapping[str, Any]) -> list[str]:
-    """Each check's value; a yes / no check over seeds as the seeds it holds on (a mean ± CI of 0 / 1 says less)."""
-    def cell(v: Any) -> str:
-        return f"{v['count']} / {v['n']} seeds" if isinstance(v, Mapping) and "count" in v else fmt(v)
-
-    return _table(["check", "value"], [[k, cell(v)] for k, v in observations.items()])
-
-
 def _claim_cell(entry: Mapping[str, Any]) -> str:
     """``mean [interval]: verdict``; a ratio undefined on some seed shows the difference its verdict was read from."""
     one = " (one seed)" if entry["basis"].endswith("(one seed)") else ""
@@ -230,20 +222,18 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
         lines += ["Closed-loop collision rate on the test cases of each set, at the round selected on val:", ""]
         lines += _table(["policy", "selected round", *sets], rows)
     lines += claims_markdown(report["claims"])
-    lines += ["## Paper observations", ""] + _checks_md(report["observations"])
     for name, entry in report.get("ablations", {}).items():
         lines += [f"## Ablation: {name}", ""] + _matrix_md("cost", entry["cost"])
         lines += _matrix_md("collision rate", entry["collision_rate"])
         lines += _table(["model", "ADE", "FDE"], [[m, fmt(entry["ade"][m]), fmt(entry["fde"][m])] for m in MODELS])
         lines += _closed_md({k: v for k, v in entry["closed_loop"].items() if k != "expert"}, expert)
-        lines += _checks_md(entry["observations"])
     return "\n".join(lines)
 
 
 def eth_ucy_markdown(report: Mapping[str, Any], *, reported: Sequence[str], cost_coeff: float,
                      epochs: Mapping[str, int]) -> str:
     """``results.md`` of the ETH-UCY pipeline: ADE / FDE per model and scene with the paper's averages,
-    the matrices and O1-O3 per scene."""
+    the matrices and the claims per scene."""
     scenes = list(report["cost"])
     lines = ["# ETH-UCY game pipeline (leave one scene out)", "",
              f"Seeds {report['seeds']}; Trajectron++-style unimodal base; lambda = {cost_coeff}; epochs MLE "
@@ -264,13 +254,13 @@ def eth_ucy_markdown(report: Mapping[str, Any], *, reported: Sequence[str], cost
         lines += _table(["plan", "vs gt", "vs mle", "vs adv"], [
             [plan, *(f"{fmt(row[f])} / {fmt(report['collision_rate'][scene][plan][f])}" for f in FORECASTS)]
             for plan, row in report["cost"][scene].items()])
-        lines += _checks_md(report["observations"][scene])
+        lines += claims_markdown({o: block[scene] for o, block in report["claims"].items()},
+                                 title=f"### {scene}: the paper's claims")
     for name, entry in report.get("ablations", {}).items():
         lines += [f"## Ablation: {name}", ""]
         lines += _table(["model", *scenes, "average"], [
             [m, *(f"{fmt(entry['ade'][m][s])} / {fmt(entry['fde'][m][s])}" for s in [*scenes, "average"])]
             for m in reported])
         for scene in scenes:
-            lines += [f"### {scene}", ""] + _matrix_md("cost", entry["cost"][scene]) + _checks_md(
-                entry["observations"][scene])
+            lines += [f"### {scene}", ""] + _matrix_md("cost", entry["cost"][scene])
     return "\n".join(lines) + "\n"

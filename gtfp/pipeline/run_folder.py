@@ -12,7 +12,6 @@ by hand, its checksum record recomputed, is refused rather than published.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import math
 import os
 from pathlib import Path
@@ -20,10 +19,10 @@ from typing import Any, Iterator, Mapping
 
 from gtfp.atomic import DamagedArtifact, load_json, record_path, save_json_atomic
 from gtfp.config import check_run_folder, digest, lock_run_folder, trained_settings
-from gtfp.eval.open_loop import OpenLoopResult, paper_observations
 from gtfp.loggers import run_group
+from gtfp.model_ids import FORECASTS, MODELS, PLANS
 
-__all__ = ["RESULTS_SCHEMA", "InconsistentResults", "check_results", "derived_observations", "load_results",
+__all__ = ["RESULTS_SCHEMA", "InconsistentResults", "check_results", "load_results",
            "open_run_folder", "relative_to", "results_key", "save_results"]
 
 RESULTS_SCHEMA = 2
@@ -112,29 +111,6 @@ def relative_to(out: str | os.PathLike, paths: list[str | os.PathLike]) -> list[
     return [str(Path(p).resolve().relative_to(root)) for p in paths]
 
 
-def derived_observations(entry: Mapping[str, Any]) -> dict[str, Any]:
-    """The observations of one test entry (a seed's or a scene's, or an ablation's), from its stored values.
-
-    The pipelines store these and :func:`check_results` derives them again, so stored observations are
-    exactly what the stored numbers give. An ETH-UCY entry (with ``open_loop``) adds the ADE ratio by the
-    standard protocol and whether the MLE-Forecaster beats constant velocity; a CrowdNav entry (with
-    ``closed_loop``), the closed-loop collision rate of the Safe- minus the Nom-Planner.
-    """
-    if "open_loop" in entry:
-        out = paper_observations(OpenLoopResult(**entry["open_loop"]))
-        ade, fde = entry["ade"], entry["fde"]
-        out["O3_adv_ade_ratio_standard"] = ade["adv_forecaster"] / ade["mle_forecaster"]
-        out["mle_beats_constant_velocity"] = (ade["mle_forecaster"] < ade["constant_velocity"]
-                                              and fde["mle_forecaster"] < fde["constant_velocity"])
-        return out
-    out = paper_observations(OpenLoopResult(**{f.name: entry[f.name] for f in dataclasses.fields(OpenLoopResult)}))
-    if "closed_loop" in entry:
-        closed = entry["closed_loop"]
-        out["closed_loop_collision_safe_minus_nom"] = (closed["safe_planner"]["collision_rate"]
-                                                       - closed["nom_planner"]["collision_rate"])
-    return out
-
-
 def _closed_loop_rows(tree: Any, field: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...], Mapping]]:
     """Every closed-loop metrics row of ``tree`` (a mapping with ``success_rate``) and its field."""
     if isinstance(tree, Mapping):
@@ -145,12 +121,6 @@ def _closed_loop_rows(tree: Any, field: tuple[str, ...] = ()) -> Iterator[tuple[
             yield from _closed_loop_rows(value, (*field, str(key)))
 
 
-def _same(stored: Any, derived: Any) -> bool:
-    if isinstance(stored, bool) or isinstance(derived, bool):
-        return stored is derived
-    return isinstance(stored, (int, float)) and math.isclose(stored, derived, rel_tol=1e-9, abs_tol=1e-12)
-
-
 def check_results(results: Mapping[str, Any], path: str | os.PathLike, *, episodes: Mapping[str, int] | None = None,
                   windows: int | None = None) -> None:
     """Refuse results that disagree with themselves or with the run (:class:`InconsistentResults`).
@@ -158,9 +128,9 @@ def check_results(results: Mapping[str, Any], path: str | os.PathLike, *, episod
     * every closed-loop row (a mapping with ``success_rate``): its outcome rates are whole numbers of
       its episodes that sum to 1, and with ``episodes`` (``{case set: count}``) its episode count is
       its case set's (the last key of its field that names a set; ``standard`` when none does);
-    * every test entry (the results and each ablation, when they hold ``observations``): the
-      observations are what its values give (:func:`derived_observations`), an ETH-UCY entry's
-      ``cost`` and ``collision_rate`` are its open-loop result's, and its test windows number
+    * every test entry (the results and each ablation, when they hold a ``cost`` matrix): it holds a
+      number for every plan x forecast of ``cost`` and ``collision_rate`` and every model of ``ade`` and
+      ``fde`` (what the claims are read from), an ETH-UCY entry's ``cost`` and ``collision_rate`` are its open-loop result's, and its test windows number
       ``windows`` (by default the results' ``num_windows.test``, when they have one);
     * every plot path lies inside the run folder (relative, as :func:`relative_to` stores it).
     """
@@ -186,22 +156,20 @@ def check_results(results: Mapping[str, Any], path: str | os.PathLike, *, episod
     expected = windows if windows is not None else results.get("num_windows", {}).get("test")
     entries = {"": results, **{f"ablations.{n}.": e for n, e in results.get("ablations", {}).items()}}
     for prefix, entry in entries.items():
-        if "observations" not in entry:
+        if "cost" not in entry:
             continue
         try:
-            derived = derived_observations(entry)
             count = entry["open_loop"]["windows"] if "open_loop" in entry else entry["windows"]
-        except (KeyError, TypeError, ZeroDivisionError) as err:
+            for field in ("cost", "collision_rate"):
+                for plan in PLANS:
+                    for forecast in FORECASTS:
+                        float(entry[field][plan][forecast])
+            for field in ("ade", "fde"):
+                for model in MODELS:
+                    float(entry[field][model])
+        except (KeyError, TypeError, ValueError) as err:
             raise InconsistentResults(path, prefix.rstrip(".") or "results", f"lacks a field or holds a wrong one "
                                       f"({type(err).__name__}: {err})") from None
-        stored = entry["observations"]
-        if set(stored) != set(derived):
-            raise InconsistentResults(path, f"{prefix}observations", f"holds {sorted(stored)}, but its values give "
-                                      f"{sorted(derived)}")
-        for name, value in derived.items():
-            if not _same(stored[name], value):
-                raise InconsistentResults(path, f"{prefix}observations.{name}", f"{stored[name]!r}, but its values "
-                                          f"give {value!r}")
         if "open_loop" in entry:
             for field in ("cost", "collision_rate"):
                 if entry[field] != entry["open_loop"][field]:

@@ -3,7 +3,7 @@
 Schedule (CrowdNav's ``train.py`` / ``train.config``):
 
 1. **Imitation learning.** ``il.episodes`` episodes of the ORCA robot (safety space 0.15) on
-   train scenes; the transitions of successful and collided episodes go to a FIFO memory of
+   train cases; the transitions of successful and collided episodes go to a FIFO memory of
    ``memory_capacity`` with their Monte-Carlo value targets (CrowdNav overflows its 100k memory
    with ~135k IL transitions, so does this). Then ``il.epochs`` shuffled passes over the memory
    with SGD (momentum 0.9) at ``il.lr``, batch ``il.batch_size``.

@@ -2,7 +2,7 @@
 
 CrowdNav's test humans are deterministic ORCA agents that ignore the robot, so open-loop costs say
 nothing about rare events. Each scenario here (one per file, VMAS style) is a generator of fixed
-cases like :func:`~gtfp.envs.scenes.crowdnav_cases`: case ``k`` of a phase starts from CrowdNav's
+cases like :func:`~gtfp.envs.cases.crowdnav_cases`: case ``k`` of a split starts from CrowdNav's
 case ``k`` (the same numpy legacy seed) and draws whatever the scenario adds from a stream of its
 own, so a case is the same on every machine and in every run.
 
@@ -48,13 +48,13 @@ def scenario_config(name: str, base: CrowdNavConfig | None = None) -> CrowdNavCo
     return _scenario(name).config(base or CrowdNavConfig())
 
 
-def scenario_cases(name: str, phase: str = "test", count: int | None = None, *,
+def scenario_cases(name: str, split: str = "test", count: int | None = None, *,
                    config: CrowdNavConfig | None = None, **params) -> TensorDict:
-    """The fixed ``phase`` cases (``"val"``: 100, ``"test"``: 500) of scenario ``name``, the first ``count``.
+    """The fixed ``split`` cases (``"val"``: 100, ``"test"``: 500) of scenario ``name``, the first ``count``.
 
     ``config`` is the scenario's (:func:`scenario_config`); ``params`` override the scenario's
     documented parameters (its ``Params`` dataclass), e.g. for calibration on the val cases.
     """
     scenario = _scenario(name)
     config = config or scenario_config(name)
-    return scenario.cases(phase, count, config, scenario.Params(**params))
+    return scenario.cases(split, count, config, scenario.Params(**params))

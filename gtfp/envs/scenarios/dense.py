@@ -10,7 +10,7 @@ import dataclasses
 from tensordict import TensorDict
 
 from gtfp.envs.config import CrowdNavConfig
-from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.cases import crowdnav_cases
 
 __all__ = ["Params", "cases", "config"]
 
@@ -26,8 +26,8 @@ def config(base: CrowdNavConfig) -> CrowdNavConfig:
     return dataclasses.replace(base, human_num=Params().human_num)
 
 
-def cases(phase: str, count: int | None, config: CrowdNavConfig, params: Params) -> TensorDict:
+def cases(split: str, count: int | None, config: CrowdNavConfig, params: Params) -> TensorDict:
     if config.human_num != params.human_num:
         raise ValueError(f"dense: the config has human_num {config.human_num}, the scenario {params.human_num}; "
                          "use scenario_config('dense')")
-    return crowdnav_cases(config.scenario, phase, count, config=config)
+    return crowdnav_cases(config.scenario, split, count, config=config)

@@ -23,7 +23,7 @@ import torch
 from tensordict import TensorDict
 
 from gtfp.envs.config import CrowdNavConfig
-from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.cases import crowdnav_cases
 from gtfp.envs.scripted import switch_script
 
 __all__ = ["SALT", "Params", "cases", "config"]
@@ -63,8 +63,8 @@ def _uniform(rng: np.random.RandomState, bounds: tuple[float, float]) -> float:
     return bounds[0] + (bounds[1] - bounds[0]) * rng.random_sample()
 
 
-def cases(phase: str, count: int | None, config: CrowdNavConfig, params: Params) -> TensorDict:
-    out = crowdnav_cases(config.scenario, phase, count, config=config)
+def cases(split: str, count: int | None, config: CrowdNavConfig, params: Params) -> TensorDict:
+    out = crowdnav_cases(config.scenario, split, count, config=config)
     position, goal = out.get(("humans", "position")).clone(), out.get(("humans", "goal")).clone()
     radius = out.get(("humans", "radius"))
     start, end = np.array(config.robot_start), np.array(config.robot_goal)

@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDict
 
 from gtfp.envs.config import CrowdNavConfig
-from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.cases import crowdnav_cases
 from gtfp.envs.scripted import switch_script
 
 __all__ = ["SALT", "Params", "cases", "config"]
@@ -53,8 +53,8 @@ def config(base: CrowdNavConfig) -> CrowdNavConfig:
     return base
 
 
-def cases(phase: str, count: int | None, config: CrowdNavConfig, params: Params) -> TensorDict:
-    out = crowdnav_cases(config.scenario, phase, count, config=config)
+def cases(split: str, count: int | None, config: CrowdNavConfig, params: Params) -> TensorDict:
+    out = crowdnav_cases(config.scenario, split, count, config=config)
     draws = np.array([np.random.RandomState(int(seed) + SALT).uniform(size=2) for seed in out.get("seed").tolist()])
     t0 = params.earliest[0] + (params.earliest[1] - params.earliest[0]) * draws[:, 0]
     lead = params.lead[0] + (params.lead[1] - params.lead[0]) * draws[:, 1]

@@ -1,6 +1,6 @@
 """``randomized``: CrowdNav's ``randomize_attributes``, each human's v_pref ~ U(0.5, 1.5) and radius ~ U(0.3, 0.5).
 
-The draws are CrowdNav's own, in its order (:func:`~gtfp.envs.scenes.crowdnav_cases`), so case
+The draws are CrowdNav's own, in its order (:func:`~gtfp.envs.cases.crowdnav_cases`), so case
 ``k`` is CrowdNav's randomized case ``k``. Nothing is scripted: the humans are heterogeneous, not
 hazardous by design.
 """
@@ -11,7 +11,7 @@ import dataclasses
 from tensordict import TensorDict
 
 from gtfp.envs.config import CrowdNavConfig
-from gtfp.envs.scenes import crowdnav_cases
+from gtfp.envs.cases import crowdnav_cases
 
 __all__ = ["Params", "cases", "config"]
 
@@ -25,5 +25,5 @@ def config(base: CrowdNavConfig) -> CrowdNavConfig:
     return dataclasses.replace(base, randomize_attributes=True)
 
 
-def cases(phase: str, count: int | None, config: CrowdNavConfig, params: Params) -> TensorDict:
-    return crowdnav_cases(config.scenario, phase, count, config=config)
+def cases(split: str, count: int | None, config: CrowdNavConfig, params: Params) -> TensorDict:
+    return crowdnav_cases(config.scenario, split, count, config=config)

@@ -1,9 +1,9 @@
 """CrowdNav's scenes: sampled training scenes and its exact fixed val/test cases.
 
-:func:`sample_scenes` draws training scenes by vectorised rejection sampling under CrowdNav's
+:func:`sample_cases` draws training cases by vectorised rejection sampling under CrowdNav's
 rules, from a counter-based hash so env ``i``'s ``k``-th episode depends only on
 ``(seed, i, k)``, never on when other envs reset. :func:`crowdnav_cases` regenerates CrowdNav's
-fixed scenes with numpy's legacy RNG in its draw order, so its test cases are CrowdNav's own.
+fixed cases with numpy's legacy RNG in its draw order, so its test cases are CrowdNav's own.
 """
 from __future__ import annotations
 
@@ -14,13 +14,13 @@ from torch import Tensor
 
 from gtfp.envs.config import SCENARIOS, CrowdNavConfig
 
-__all__ = ["PHASES", "crowdnav_cases", "sample_scenes"]
+__all__ = ["SPLITS", "crowdnav_cases", "sample_cases"]
 
-PHASES = {"val": (0, 100), "test": (1000, 500), "train": (2000, 2**32 - 1 - 2000)}
-"""CrowdNav's seed offset and number of fixed cases per phase (case k uses seed offset + k)."""
+SPLITS = {"val": (0, 100), "test": (1000, 500), "train": (2000, 2**32 - 1 - 2000)}
+"""CrowdNav's seed offset and number of fixed cases per split (case k uses seed offset + k)."""
 
 
-# ----------------------------------------------------------------------------- training scenes
+# ----------------------------------------------------------------------------- training cases
 
 _M32 = 0xFFFFFFFF
 _CANDIDATES = 8
@@ -56,7 +56,7 @@ def _uniform(keys: tuple[Tensor, Tensor], counter: Tensor) -> Tensor:
     """Float64 draws in ``[0, 1)``, ``[M, *counter.shape]``: draw ``counter`` of each episode ``keys``.
 
     Counter-based, so a draw depends on nothing but the episode and its counter. The second lane
-    keeps two episodes whose first lanes collide (32 bits) from sharing a scene.
+    keeps two episodes whose first lanes collide (32 bits) from sharing a case.
     """
     c = _mix32((counter ^ 0x68E31DA4) & _M32)
     shape = (-1,) + (1,) * counter.dim()
@@ -70,18 +70,18 @@ def _counter(stage: int, human, rnd, candidate, component, device) -> Tensor:
     return (((t(stage) * 4096 + t(human)) * _MAX_ROUNDS + t(rnd)) * _CANDIDATES + t(candidate)) * 3 + t(component)
 
 
-def sample_scenes(config: CrowdNavConfig, seed: int, env_index: Tensor, episode: Tensor) -> dict[str, Tensor]:
-    """Training scenes by vectorised rejection sampling under CrowdNav's rules, float64.
+def sample_cases(config: CrowdNavConfig, seed: int, env_index: Tensor, episode: Tensor) -> dict[str, Tensor]:
+    """Training cases by vectorised rejection sampling under CrowdNav's rules, float64.
 
     ``env_index, episode [M]`` int64 pick the counter-based draws. Humans are placed in order
     (human ``h`` is tested against the robot and humans ``< h``, as in CrowdNav), each taking
     the first of ``_CANDIDATES`` proposals that passes; proposals for every human are drawn in
-    one op, and a scene whose proposals all fail draws a further round for that human only.
+    one op, and a case whose proposals all fail draws a further round for that human only.
     Returns ``position, goal [M, H, 2]`` and ``radius, v_pref [M, H, 1]``.
     """
     device, m, h_num = env_index.device, env_index.shape[0], config.human_num
     if h_num > 4096:
-        raise ValueError(f"sample_scenes: human_num must be <= 4096, got {h_num}")
+        raise ValueError(f"sample_cases: human_num must be <= 4096, got {h_num}")
     keys = _episode_keys(seed, env_index, episode)
     f64 = dict(dtype=torch.float64, device=device)
     humans = torch.arange(h_num, device=device)
@@ -132,9 +132,9 @@ def sample_scenes(config: CrowdNavConfig, seed: int, env_index: Tensor, episode:
             while not bool(found.all()):
                 if rnd == _MAX_ROUNDS:
                     raise RuntimeError(
-                        f"sample_scenes: could not place human {h} clear of the others in "
+                        f"sample_cases: could not place human {h} clear of the others in "
                         f"{_MAX_ROUNDS * _CANDIDATES} proposals; human_num={h_num} is too dense for "
-                        f"this {config.scenario} scene")
+                        f"this {config.scenario} case")
                 p = proposals(stage, h, rnd)
                 ok = check(p)
                 new = ~found & ok.any(-1)
@@ -157,11 +157,11 @@ def sample_scenes(config: CrowdNavConfig, seed: int, env_index: Tensor, episode:
 # ----------------------------------------------------------------------------- CrowdNav's fixed cases
 
 
-def crowdnav_cases(scenario: str = "circle_crossing", phase: str = "test", count: int | None = None,
+def crowdnav_cases(scenario: str = "circle_crossing", split: str = "test", count: int | None = None,
                    *, config: CrowdNavConfig | None = None) -> TensorDict:
-    """CrowdNav's fixed scenes, regenerated exactly with numpy's legacy RNG.
+    """CrowdNav's fixed cases, regenerated exactly with numpy's legacy RNG.
 
-    Case ``k`` of ``phase`` reseeds ``np.random.RandomState(offset + k)`` (test 1000, val 0,
+    Case ``k`` of ``split`` reseeds ``np.random.RandomState(offset + k)`` (test 1000, val 0,
     train 2000) and draws humans in CrowdNav's order: per human, the random attributes first when
     ``randomize_attributes``, then rejection sampling against ``[robot] + humans placed so far``
     (circle crossing: 3 draws per attempt, start and goal both tested; square crossing: a side
@@ -179,15 +179,15 @@ def crowdnav_cases(scenario: str = "circle_crossing", phase: str = "test", count
     config = config or CrowdNavConfig()
     if scenario not in SCENARIOS:
         raise ValueError(f"crowdnav_cases: scenario must be one of {SCENARIOS}, got {scenario!r}")
-    if phase not in PHASES:
-        raise ValueError(f"crowdnav_cases: phase must be one of {sorted(PHASES)}, got {phase!r}")
-    offset, size = PHASES[phase]
+    if split not in SPLITS:
+        raise ValueError(f"crowdnav_cases: split must be one of {sorted(SPLITS)}, got {split!r}")
+    offset, size = SPLITS[split]
     if count is None:
-        if phase == "train":
-            raise ValueError("crowdnav_cases: count is required for phase 'train'")
+        if split == "train":
+            raise ValueError("crowdnav_cases: count is required for split 'train'")
         count = size
     if isinstance(count, bool) or not isinstance(count, int) or not 0 < count <= size:
-        raise ValueError(f"crowdnav_cases: count must be an int in [1, {size}] for phase {phase!r}, got {count!r}")
+        raise ValueError(f"crowdnav_cases: count must be an int in [1, {size}] for split {split!r}, got {count!r}")
     h_num = config.human_num
     pos, goal = np.zeros((count, h_num, 2)), np.zeros((count, h_num, 2))
     radius, v_pref = np.full((count, h_num), config.human_radius), np.full((count, h_num), config.human_v_pref)
