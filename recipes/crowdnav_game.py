@@ -44,7 +44,6 @@ through a ``RayCollector`` of N workers, into the same episodes.
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import functools
 import os
@@ -55,17 +54,15 @@ import torch
 
 from gtfp.command import run_command
 from gtfp.config import config_dict
-from gtfp.eval.plots import plot_matrix, plot_rounds
+from gtfp.eval.plots import plot_matrix
 from gtfp.loggers import run_group
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session, require_ray_for
 from gtfp.pipeline.config import CrowdNavGameConfig
-from gtfp.pipeline.crowdnav import (case_counts, case_sets, closed_loop_gifs, closed_loop_sets, demonstrations,
-                                    evaluate_game, expert_closed_loop, make_expert, make_forecaster, make_planner,
-                                    planning_policies, panel_figures)
-from gtfp.pipeline.online import train_online
+from gtfp.pipeline.crowdnav import (case_counts, case_sets, demonstrations, expert_closed_loop, make_expert,
+                                    make_forecaster, make_planner)
+from gtfp.pipeline.crowdnav_seed import SeedResult, game_figures, online_rounds, online_rounds_figure, test_game
 from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, seed_summary, write_report
-from gtfp.pipeline.run_folder import (load_results, open_run_folder, relative_to, results_key,
-                                      save_results)
+from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key
 from gtfp.pipeline.sweep import SweepTask, run_sweep
 from gtfp.pipeline.training import StageContext, stage_loggers, trained_games
 
@@ -79,66 +76,28 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
     Plot paths are relative to the run folder ``out`` (which may have moved since)."""
     seed_dir = out / f"seed_{seed}"
     key = results_key(cfg, seed=seed, expert=expert_metrics)
-    saved = load_results(seed_dir / "results.json", key, episodes=case_counts(sets, cfg.online), windows=int(data["test"].shape[0]))
+    saved = load_results(seed_dir / "results.json", key, episodes=case_counts(sets, cfg.online),
+                         windows=int(data["test"].shape[0]))
     if saved is not None:
         print(f"seed {seed}: reusing {seed_dir / 'results.json'}")
         return saved
     ctx = StageContext(seed, stage_loggers(cfg.logger, run_group(out), f"seed{seed}", config_dict(cfg)),
                        cfg.eval.batch_size, cfg.progress_bar)
-    timing: dict = {}
-    results: dict = {}
+    result = SeedResult(main=cfg.game.objective)
     for game in trained_games(cfg, functools.partial(make_forecaster, cfg.model),
-                              functools.partial(make_planner, cfg.model), data, seed_dir, ctx, timing):
-        objective, mle, nom, adv, safe = game.objective, game.mle, game.nom, game.adv, game.safe
-        start = time.perf_counter()
-        tested = sets if objective == cfg.game.objective else {"standard": sets["standard"]}  # ablations: no stress
-        result, per_window, closed, events, policies = evaluate_game(data["test"], tested, cfg.model, cfg.cost,
-                                                                     cfg.eval, mle, nom, adv, safe,
-                                                                     progress_bar=cfg.progress_bar)
-        timing[f"eval_{objective}"] = time.perf_counter() - start
-        entry = {**result.to_json(), "selected_epoch": game.selected_epoch,
-                 "closed_loop": {"expert": expert_metrics["standard"], **closed["standard"]}}
-        if len(tested) > 1:
-            entry["closed_loop_stress"] = {name: {"expert": expert_metrics[name], **closed[name]}
-                                           for name in tested if name != "standard"}
-        if objective != cfg.game.objective:
-            results.setdefault("ablations", {})[objective] = entry
-            continue
-        results.update(entry)
-        offline = {"safe_planner": (adv, safe), "nom_planner": (mle, nom)}
-        if make_plots:
-            plots = seed_dir / "plots"
-            results["plots"] = [str(p) for p in panel_figures(data["test"], per_window, result, cfg.eval.panels,
-                                                              cfg.cost, plots)]
-            if cfg.eval.gif:
-                results["plots"] += [str(p) for p in closed_loop_gifs(policies, events, sets, cfg.model, plots,
-                                                                              progress_bar=cfg.progress_bar)]
+                              functools.partial(make_planner, cfg.model), data, seed_dir, ctx, result.timing):
+        main = game.objective == cfg.game.objective
+        tested = test_game(game, data["test"], sets, expert_metrics, cfg, main=main, timing=result.timing)
+        result.entries[game.objective] = tested.entry
+        if main:
+            offline = game
+            if make_plots:
+                result.plots += game_figures(tested, data["test"], sets, cfg, seed_dir / "plots")
     if cfg.online.rounds:  # the game on-policy, and its control: the Nom-Planner with the same aggregation
-        expert, _ = make_expert(cfg.expert, cfg.env)
-        results["online"] = {}
-        for kind, section in (("safe_planner", cfg.game), ("nom_planner", cfg.nom)):
-            forecaster, planner, record = train_online(
-                kind, *map(copy.deepcopy, offline[kind]), cfg.online, section, cfg.cost, data,
-                seed_dir / f"online_{kind}", ctx, expert=expert, env=cfg.env, history=cfg.model.history,
-                horizon=cfg.model.horizon, objective=cfg.game.objective)
-            policies = planning_policies({kind: (forecaster, planner)}, cfg.env, cfg.eval.refine.refiner(cfg.cost))
-            results["online"][kind] = {"selected_round": record["selected_round"],
-                                       "val_rounds": {str(r["round"]): r["val"] for r in record["rounds"]},
-                                       **{"closed_loop" + name.removeprefix(kind): closed_loop_sets(
-                                           policy, sets, cfg.model.history,
-                                           f"{name} closed loop" if cfg.progress_bar else None)
-                                          for name, policy in policies.items()}}
-            timing[f"online_{kind}"] = sum(r["time_s"] for r in record["rounds"])
+        result.online = online_rounds(offline, cfg, data, sets, seed_dir, ctx, result.timing)
         if make_plots:
-            results["plots"].append(str(plot_rounds(
-                {k: v["val_rounds"] for k, v in results["online"].items()}, seed_dir / "plots" / "online_rounds.png",
-                selected={k: v["selected_round"] for k, v in results["online"].items()},
-                title=f"On-policy rounds, seed {seed}: CrowdNav val cases")))
-    if "plots" in results:
-        results["plots"] = relative_to(out, results["plots"])
-    results["timing_s"] = timing
-    save_results(seed_dir / "results.json", key, results)
-    return results
+            result.plots.append(online_rounds_figure(result.online, seed_dir / "plots" / "online_rounds.png", seed))
+    return result.save(seed_dir / "results.json", key, out)
 
 
 def main(argv: list[str] | None = None) -> dict:

@@ -15,7 +15,8 @@ from gtfp.modules.planner import Planner
 from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.pipeline import online
 from gtfp.pipeline.config import GameSection, OnlineSection
-from gtfp.pipeline.training import StageContext
+from gtfp.pipeline.training import StageContext, TrainedGame
+from gtfp.trainers import GameTrainer
 
 ENV = CrowdNavConfig(time_limit=8.0)  # short episodes keep the rounds cheap
 EXPERT = ORCARobotPolicy(0.15, time_step=ENV.time_step)
@@ -76,7 +77,8 @@ def _run(data, run_dir):
     torch.manual_seed(0)
     f, p = Forecaster(history=TH, horizon=TF, hidden=16), Planner(history=TH, horizon=TF, hidden=16)
     ctx = StageContext(seed=1, logger=lambda s, d: None, eval_batch_size=256, progress_bar=False)
-    return online.train_online("safe_planner", f, p, SECTION, GAME, CostSection(0.6, 0.2), data, run_dir, ctx,
+    game = TrainedGame("paper", "game", mle=f, nom=p, adv=f, safe=p, selected_epoch={})
+    return online.train_online("safe_planner", game, SECTION, GAME, CostSection(0.6, 0.2), data, run_dir, ctx,
                                expert=EXPERT, env=ENV, history=TH, horizon=TF)
 
 
@@ -87,7 +89,7 @@ def test_the_buffer_aggregates_every_round_and_a_killed_run_resumes_into_the_sam
     assert rounds[1]["windows"] == data["train"].shape[0] + 30 and rounds[2]["windows"] == rounds[1]["windows"] + 30
     assert json.loads((tmp_path / "whole" / "buffer_ckpt" / "rounds.json").read_text()) == {"rounds": 2}
 
-    real_fit = online.GameTrainer.fit
+    real_fit = GameTrainer.fit
     calls = {"n": 0}
 
     def killed(self):
@@ -96,10 +98,10 @@ def test_the_buffer_aggregates_every_round_and_a_killed_run_resumes_into_the_sam
             raise KeyboardInterrupt("killed")
         return real_fit(self)
 
-    monkeypatch.setattr(online.GameTrainer, "fit", killed)
+    monkeypatch.setattr(GameTrainer, "fit", killed)
     with pytest.raises(KeyboardInterrupt):
         _run(data, tmp_path / "killed")
-    monkeypatch.setattr(online.GameTrainer, "fit", real_fit)
+    monkeypatch.setattr(GameTrainer, "fit", real_fit)
     f2, p2, record2 = _run(data, tmp_path / "killed")
     assert [r["val"] for r in record2["rounds"]] == [r["val"] for r in rounds]
     assert record2["selected_round"] == record["selected_round"]

@@ -34,6 +34,7 @@ from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 from gtfp.pipeline import online
 from gtfp.pipeline.config import ExpertSection, OnlineSection
 from gtfp.pipeline.crowdnav import make_expert
+from gtfp.pipeline.training import TrainedGame
 from gtfp.trainers import SupervisedTrainer, load_checkpoint
 from gtfp.trainers.sarl import SARLConfig, SARLTraining
 
@@ -216,8 +217,9 @@ def test_train_online_loads_the_buffer_through_the_checks(tmp_path, marker, monk
     train = type("Train", (), {"batch_size": 4})()
     modules = Forecaster(history=2, horizon=2, hidden=4), Planner(history=2, horizon=2, hidden=4)
     with pytest.raises(ValueError, match=rf"{_named(held / 'prefetch.pkl')}: not a memory-mapped tensor"):
-        online.train_online("nom_planner", *modules, section, train, None, {"train": _windows()}, tmp_path, None,
-                            expert=None, env=CrowdNavConfig(), history=2, horizon=2)
+        online.train_online("nom_planner", TrainedGame("paper", "game", *modules, *modules, {}), section, train, None,
+                            {"train": _windows()}, tmp_path, None, expert=None, env=CrowdNavConfig(), history=2,
+                            horizon=2)
 
 
 # ---------------------------------------------------------------------------- the demonstrations cache

@@ -32,17 +32,17 @@ from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
 from gtfp.eval.open_loop import OpenLoopResult, evaluate_open_loop
 from gtfp.eval.plots import PANEL_KINDS, pick_contrast_case, plot_panels, select_panels
+from gtfp.model_ids import PLANNERS, ModelId
 from gtfp.modules.forecaster import Forecaster
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.modules.planner import Planner
 from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
-from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
 from gtfp.pipeline.config import (CostSection, CrowdNavEvalSection, CrowdNavGameConfig, CrowdNavModelSection,
                                   ExpertSection, OnlineSection)
 from gtfp.pipeline.online import load_selected
 from gtfp.pipeline.run_folder import load_results, results_key, save_results
-from gtfp.trainers.checkpoint import load_checkpoint
+from gtfp.pipeline.training import load_trained_game
 
 __all__ = [
     "case_counts",
@@ -63,7 +63,7 @@ __all__ = [
     "trained_seeds",
 ]
 
-TRAINED_POLICIES = ("nom", "safe", "nom_online", "safe_online")
+TRAINED_POLICIES = (*(p.short for p in PLANNERS), *(f"{p.short}_online" for p in PLANNERS))
 """What :func:`trained_policy` loads from a run folder (``*_online``: after the on-policy rounds)."""
 
 
@@ -245,9 +245,10 @@ def trained_policy(out: str | Path, which: str, seed: int, *,
                    refine: bool = False) -> tuple[PlanningPolicy, CrowdNavGameConfig]:
     """The closed-loop policy of a finished pipeline run: ``"nom"`` (the Nom-Planner on the MLE-Forecaster)
     or ``"safe"`` (the Safe-Planner on the Adv-Forecaster) of ``seed``, from ``out/seed_<seed>``'s selected
-    checkpoints (verified), and the run's config (``out/config.yaml``). ``"nom_online"`` / ``"safe_online"``
-    are the same after the on-policy rounds (``online.rounds``), at the round selected on val. With
-    ``refine``, the policy refines its plans by the run's ``eval.refine``."""
+    checkpoints (verified; :func:`~gtfp.pipeline.training.load_trained_game`), and the run's config
+    (``out/config.yaml``). ``"nom_online"`` / ``"safe_online"`` are the same after the on-policy rounds
+    (``online.rounds``), at the round selected on val. With ``refine``, the policy refines its plans by the
+    run's ``eval.refine``."""
     out = Path(out)
     if which not in TRAINED_POLICIES:
         raise ValueError(f"trained_policy: which must be one of {TRAINED_POLICIES}, got {which!r}")
@@ -255,29 +256,13 @@ def trained_policy(out: str | Path, which: str, seed: int, *,
         raise FileNotFoundError(f"{out} is not a pipeline run folder (no config.yaml)")
     cfg = load_config(CrowdNavGameConfig, out / "config.yaml")
     seed_dir = out / f"seed_{seed}"
-    base = which.removesuffix("_online")
-    stages = ("mle_forecaster", "nom_planner") if base == "nom" else ("game",)
-    missing = [s for s in stages if not (seed_dir / s / "best.pt").is_file()]
-    if missing:
-        raise FileNotFoundError(f"{seed_dir} has no trained {', '.join(missing)} (no best.pt); run the pipeline first")
     refiner = cfg.eval.refine.refiner(cfg.cost) if refine else None
     if refine and refiner is None:
         raise ValueError(f"{out / 'config.yaml'}: eval.refine.steps is 0, so its planners have no refinement")
-    forecaster, planner = make_forecaster(cfg.model), make_planner(cfg.model)
-    if base == "nom":
-        MLEForecasterLoss(forecaster, loss=cfg.mle.loss).load_state_dict(
-            load_checkpoint(seed_dir / "mle_forecaster" / "best.pt")["modules"]["forecaster"])
-        NominalPlannerLoss(planner, forecaster).load_state_dict(
-            load_checkpoint(seed_dir / "nom_planner" / "best.pt")["modules"]["planner"])
-    else:
-        weights, adv_weights = cfg.game.weights(cfg.cost)
-        state = load_checkpoint(seed_dir / "game" / "best.pt")["modules"]
-        AdvForecasterLoss(forecaster, planner, objective=cfg.game.objective, **adv_weights).load_state_dict(
-            state["forecaster"])
-        SafePlannerLoss(planner, forecaster, **weights).load_state_dict(state["planner"])
+    planner_id = ModelId.from_short(which.removesuffix("_online"))
+    forecaster, planner = load_trained_game(seed_dir, cfg.game.objective).pair(planner_id)
     if which.endswith("_online"):
-        kind = f"{base}_planner"
-        load_selected(kind, forecaster, planner, seed_dir / f"online_{kind}", cfg.online.rounds)
+        load_selected(planner_id, forecaster, planner, seed_dir / f"online_{planner_id}", cfg.online.rounds)
     return PlanningPolicy(forecaster.eval(), planner.eval(), time_step=cfg.env.time_step, refiner=refiner), cfg
 
 

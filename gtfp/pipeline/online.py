@@ -24,6 +24,7 @@ round and the models it starts from, so a killed run resumes into the same resul
 """
 from __future__ import annotations
 
+import copy
 import time
 from pathlib import Path
 from typing import Any
@@ -40,17 +41,13 @@ from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.cases import crowdnav_cases
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
+from gtfp.model_ids import PLANNERS, ModelId
 from gtfp.modules.plan_policy import PlanningPolicy
-from gtfp.objectives import AdvForecasterLoss, NominalPlannerLoss, SafePlannerLoss
 from gtfp.pipeline.config import CostSection, GameSection, OnlineSection, TrainSection
-from gtfp.pipeline.training import StageContext
-from gtfp.trainers import GameTrainer, SupervisedTrainer
-from gtfp.trainers.checkpoint import load_checkpoint
+from gtfp.pipeline.training import StageContext, TrainedGame, game_trainer, nom_planner_trainer
+from gtfp.trainers.checkpoint import load_network
 
-__all__ = ["KINDS", "load_selected", "train_online"]
-
-KINDS = ("safe_planner", "nom_planner")
-"""What :func:`train_online` plays: the game, or its control (the Nom-Planner with the same aggregation)."""
+__all__ = ["load_selected", "train_online"]
 
 
 def _round_seed(seed: int, round_: int) -> int:
@@ -84,17 +81,16 @@ def _load_buffer(rb: ReplayBuffer, held: Path) -> int:
     return load_json(held / "rounds.json", remedy)["rounds"]
 
 
-def _trainer(kind: str, forecaster, planner, section: TrainSection, cost: CostSection, objective: str,
+def _trainer(kind: ModelId, forecaster, planner, section: TrainSection, cost: CostSection, objective: str,
              rb: ReplayBuffer, val: TensorDictBase, run_dir: Path, epochs: int, ctx: StageContext):
+    """The round's trainer: the offline stages' own (:func:`~gtfp.pipeline.training.nom_planner_trainer`,
+    :func:`~gtfp.pipeline.training.game_trainer`) on the aggregated buffer, no schedule, the last epoch kept."""
     common = dict(train_data=rb, val_data=val, run_dir=run_dir, epochs=epochs, batch_size=section.batch_size,
                   lr=section.lr, scheduler=None, seed=ctx.seed, progress_bar=ctx.progress_bar, resume=True)
-    if kind == "nom_planner":
-        return SupervisedTrainer(NominalPlannerLoss(planner, forecaster), planner, **common)
-    weights, adv_weights = section.weights(cost)
-    return GameTrainer(AdvForecasterLoss(forecaster, planner, objective=objective, **adv_weights),
-                       SafePlannerLoss(planner, forecaster, **weights), forecaster_params=forecaster,
-                       planner_params=planner, planner_lr=section.planner_lr, selection_metric="planner/loss_planner",
-                       constraint_metric=None, **common)
+    if kind is ModelId.NOM_PLANNER:
+        return nom_planner_trainer(forecaster, planner, **common)
+    return game_trainer(forecaster, planner, section, cost, objective, selection_metric="planner/loss_planner",
+                        constraint_metric=None, **common)
 
 
 def _val(policy: PlanningPolicy, cases: TensorDictBase, env: CrowdNavConfig, history: int) -> dict:
@@ -106,19 +102,23 @@ def _selected(records: list[dict]) -> int:
     return min(records, key=lambda r: (r["val"]["collision_rate"], -r["val"]["success_rate"], r["round"]))["round"]
 
 
-def train_online(kind: str, forecaster, planner, section: OnlineSection, train: TrainSection | GameSection,
-                 cost: CostSection, data: dict[str, TensorDictBase], run_dir: str | Path, ctx: StageContext, *,
-                 expert, env: CrowdNavConfig, history: int, horizon: int,
-                 objective: str = "paper") -> tuple[Any, Any, dict]:
-    """``section.rounds`` on-policy rounds from ``forecaster`` / ``planner`` (the offline game's Adv-Forecaster and
-    Safe-Planner for ``kind="safe_planner"``, the MLE-Forecaster and Nom-Planner for ``"nom_planner"``).
+def train_online(planner_id: ModelId | str, game: TrainedGame, section: OnlineSection,
+                 train: TrainSection | GameSection, cost: CostSection, data: dict[str, TensorDictBase],
+                 run_dir: str | Path, ctx: StageContext, *, expert, env: CrowdNavConfig, history: int,
+                 horizon: int) -> tuple[Any, Any, dict]:
+    """``section.rounds`` on-policy rounds from copies of the offline ``game``'s pair of ``planner_id`` (the
+    Safe-Planner on the Adv-Forecaster, the game played on-policy with ``game.objective``; the Nom-Planner on
+    the MLE-Forecaster, its control).
 
-    Trains the modules in place and leaves them at the selected round's weights. Returns them with
-    the record ``{"selected_round", "rounds": [{round, val, windows, time_s, rollout_s, label_s}, ...]}``; round 0 is
+    ``game`` is left as it is. Returns the copies at the selected round's weights with the record
+    ``{"selected_round", "rounds": [{round, val, windows, time_s, rollout_s, label_s}, ...]}``; round 0 is
     the starting model, its ``val`` the same closed-loop check.
     """
-    if kind not in KINDS:
-        raise ValueError(f"train_online: kind must be one of {KINDS}, got {kind!r}")
+    kind = ModelId(planner_id)
+    if not kind.is_planner:
+        raise ValueError(f"train_online: {kind} is not a planner; one of {[str(p) for p in PLANNERS]}")
+    forecaster, planner = map(copy.deepcopy, game.pair(kind))
+    objective = game.objective
     run_dir = Path(run_dir)
     offline = [{k: v.clone() for k, v in m.state_dict().items()} for m in (forecaster, planner)]
     policy = PlanningPolicy(forecaster, planner, time_step=env.time_step)
@@ -174,7 +174,7 @@ def train_online(kind: str, forecaster, planner, section: OnlineSection, train: 
     return forecaster, planner, {"selected_round": best, "rounds": records}
 
 
-def load_selected(kind: str, forecaster, planner, run_dir: str | Path, rounds: int) -> int:
+def load_selected(kind: ModelId | str, forecaster, planner, run_dir: str | Path, rounds: int) -> int:
     """Load the round a finished :func:`train_online` of ``rounds`` rounds selected into the modules (which hold
     the offline weights it started from; round 0 leaves them) and return that round."""
     path = Path(run_dir) / "rounds.json"
@@ -195,11 +195,9 @@ def _apply_selected(kind: str, forecaster, planner, records: list[dict], run_dir
     return best
 
 
-def _load_last(kind: str, forecaster, planner, round_dir: Path) -> None:
-    """The weights a finished round left (its trainer's ``last.pt``) into the modules."""
-    modules = load_checkpoint(round_dir / "last.pt")["modules"]
-    if kind == "nom_planner":
-        NominalPlannerLoss(planner, forecaster).load_state_dict(modules["planner"])
-        return
-    AdvForecasterLoss(forecaster, planner).load_state_dict(modules["forecaster"])
-    SafePlannerLoss(planner, forecaster).load_state_dict(modules["planner"])
+def _load_last(kind: ModelId | str, forecaster, planner, round_dir: Path) -> None:
+    """The weights a finished round left (its trainer's ``last.pt``) into the modules (the control trains only
+    its planner)."""
+    load_network(round_dir / "last.pt", "planner", into=planner)
+    if ModelId(kind) is ModelId.SAFE_PLANNER:
+        load_network(round_dir / "last.pt", "forecaster", into=forecaster)

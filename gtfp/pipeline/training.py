@@ -35,16 +35,18 @@ from tensordict.nn import TensorDictModuleBase
 from gtfp.atomic import DamagedArtifact, load_json
 from gtfp.eval.open_loop import game_validation
 from gtfp.loggers import LoggerSection, close_logger, make_logger
+from gtfp.model_ids import MODELS, PLANNERS, ModelId
+from gtfp.modules.network_spec import network_spec
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
 from gtfp.pipeline.config import CostSection, GameSection, MLESection, TrainSection
 from gtfp.trainers import GameTrainer, SupervisedTrainer
 from gtfp.trainers.base import CheckpointMismatch, discard_run
-from gtfp.trainers.checkpoint import tensor_digest
+from gtfp.trainers.checkpoint import load_checkpoint, load_network, tensor_digest
 
 T = TypeVar("T")
 
-__all__ = ["StageContext", "TrainedGame", "stage_loggers", "train_game", "train_mle_forecaster", "train_nom_planner",
-           "train_time", "trained_games"]
+__all__ = ["StageContext", "TrainedGame", "game_trainer", "load_trained_game", "nom_planner_trainer", "stage_loggers",
+           "train_game", "train_mle_forecaster", "train_nom_planner", "train_time", "trained_games"]
 
 RETRAIN = ("re-run with retrain=true to train each stage that changed again from scratch (those that did not "
            "are reused), or use a new --out")
@@ -137,6 +139,25 @@ def _trainer_kwargs(section: TrainSection, data: dict[str, TensorDictBase], run_
                 settings={**settings, "batch_hook": _described(ctx.batch_hook)})
 
 
+def nom_planner_trainer(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase,
+                        **kwargs: Any) -> SupervisedTrainer:
+    """The Nom-Planner's trainer (Eq. 3 as the released code trains it: MSE to the demonstrations on the frozen
+    ``forecaster``'s forecasts), the one both the offline stage and the on-policy rounds build; ``kwargs`` go to
+    :class:`~gtfp.trainers.SupervisedTrainer`."""
+    return SupervisedTrainer(NominalPlannerLoss(planner, forecaster), planner, **kwargs)
+
+
+def game_trainer(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, section: GameSection,
+                 cost: CostSection, objective: str, **kwargs: Any) -> GameTrainer:
+    """Algorithm 1's trainer: the Adv-Forecaster's loss (``objective``, lambda and the likelihood weight of
+    ``section``) and the Safe-Planner's, alternating, the one both the offline game and the on-policy rounds
+    build; ``kwargs`` (the selection rule, data, run folder, ...) go to :class:`~gtfp.trainers.GameTrainer`."""
+    weights, adv_weights = section.weights(cost)
+    return GameTrainer(AdvForecasterLoss(forecaster, planner, objective=objective, **adv_weights),
+                       SafePlannerLoss(planner, forecaster, **weights), forecaster_params=forecaster,
+                       planner_params=planner, planner_lr=section.planner_lr, **kwargs)
+
+
 def train_mle_forecaster(make_forecaster: Callable[[], TensorDictModuleBase], section: MLESection,
                          data: dict[str, TensorDictBase], run_dir: str | Path,
                          ctx: StageContext, *, retrain: bool = False) -> tuple[TensorDictModuleBase, int]:
@@ -171,9 +192,9 @@ def train_nom_planner(make_planner: Callable[[], TensorDictModuleBase], forecast
     def train():
         torch.manual_seed(ctx.seed)
         planner = make_planner()
-        return planner, _fit(lambda: SupervisedTrainer(
-            NominalPlannerLoss(planner, forecaster), planner, inputs=inputs,
-            **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain)), "nom_planner", ctx)
+        return planner, _fit(lambda: nom_planner_trainer(
+            forecaster, planner, inputs=inputs, **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain)),
+            "nom_planner", ctx)
 
     return _rebuilt(run_dir, "nom_planner", train)
 
@@ -190,7 +211,7 @@ def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, 
     (the ablation games; the record holds the one played). Its checkpoints record both upstream
     models' digests; ``retrain`` as for :func:`train_mle_forecaster`.
     """
-    weights, adv_weights = section.weights(cost)
+    weights = section.weights(cost)[0]
     objective = section.objective if objective is None else objective
     stage = "game" if objective == section.objective else f"game_{objective}"
     run_dir = Path(run_dir)
@@ -205,11 +226,9 @@ def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, 
                                    adv_forecaster=adv, safe_planner=safe, batch_size=ctx.eval_batch_size, **weights)
 
         def make_trainer():
-            trainer = GameTrainer(
-                AdvForecasterLoss(adv, safe, objective=objective, **adv_weights),
-                SafePlannerLoss(safe, adv, **weights), forecaster_params=adv, planner_params=safe,
-                selection_metric=section.selection_metric, constraint_metric="forecaster/ade",
-                constraint_tolerance=section.constraint_tolerance, planner_lr=section.planner_lr, inputs=inputs,
+            trainer = game_trainer(
+                adv, safe, section, cost, objective, selection_metric=section.selection_metric,
+                constraint_metric="forecaster/ade", constraint_tolerance=section.constraint_tolerance, inputs=inputs,
                 **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain))
             trainer.register_op("eval", validation)
             return trainer
@@ -221,7 +240,8 @@ def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, 
 
 @dataclasses.dataclass
 class TrainedGame:
-    """The four models of one game of a seed, as :func:`trained_games` hands them on.
+    """The four models of one game of a seed: what moves between stages (training, the on-policy rounds,
+    evaluation, a run folder's policies).
 
     Attributes:
         objective: the game's ``AdvForecasterLoss`` objective; ``stage`` its folder (``game`` or ``game_<objective>``).
@@ -236,6 +256,38 @@ class TrainedGame:
     adv: TensorDictModuleBase
     safe: TensorDictModuleBase
     selected_epoch: dict[str, int]
+
+    def __getitem__(self, model: ModelId | str) -> TensorDictModuleBase:
+        return getattr(self, ModelId(model).short)
+
+    def pair(self, planner: ModelId | str) -> tuple[TensorDictModuleBase, TensorDictModuleBase]:
+        """``(forecaster, planner)``: a planner and the forecaster it plans on."""
+        planner = ModelId(planner)
+        if not planner.is_planner:
+            raise ValueError(f"pair: {planner} is not a planner; one of {[str(p) for p in PLANNERS]}")
+        return self[planner.forecaster], self[planner]
+
+    def settings(self) -> dict[str, Any]:
+        """Each model's :func:`~gtfp.modules.network_spec.network_spec`: the config that shapes it."""
+        return {str(model): network_spec(self[model]) for model in MODELS}
+
+
+def load_trained_game(seed_dir: str | Path, objective: str, stage: str = "game") -> TrainedGame:
+    """The :class:`TrainedGame` a finished seed folder holds: each model from its stage's verified ``best.pt``
+    (:func:`~gtfp.trainers.checkpoint.load_network`; no loss is rebuilt), in eval mode."""
+    seed_dir = Path(seed_dir)
+    folders = {model: seed_dir / (stage if model.adversarial else model.stage) for model in MODELS}
+    missing = sorted({str(f) for f in folders.values() if not (f / "best.pt").is_file()})
+    if missing:
+        raise FileNotFoundError(f"{seed_dir} has no trained {', '.join(Path(m).name for m in missing)} (no best.pt); "
+                                "run the pipeline first")
+    models = {model: load_network(folders[model] / "best.pt", "planner" if model.is_planner else "forecaster").eval()
+              for model in MODELS}
+    epochs = {name: int(load_checkpoint(seed_dir / name / "best.pt")["epoch"])
+              for name in ("mle_forecaster", "nom_planner")}
+    epochs["game"] = int(load_checkpoint(folders[ModelId.SAFE_PLANNER] / "best.pt")["epoch"])
+    return TrainedGame(objective, stage, *(models[m] for m in (ModelId.MLE_FORECASTER, ModelId.NOM_PLANNER,
+                                                                 ModelId.ADV_FORECASTER, ModelId.SAFE_PLANNER)), epochs)
 
 
 def trained_games(cfg: Any, make_forecaster: Callable[[], TensorDictModuleBase],

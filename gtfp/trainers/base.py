@@ -64,6 +64,7 @@ from torch.optim.lr_scheduler import ReduceLROnPlateau
 from torchrl.data import ReplayBuffer, SamplerWithoutReplacement
 from tqdm.auto import tqdm
 
+from gtfp.modules.network_spec import network_spec
 from gtfp.atomic import DamagedArtifact, record_path, save_atomic, save_json_atomic, verify
 from gtfp.config import changed_fields
 from gtfp.trainers.checkpoint import STAGE_SCHEMA, capture_rng_state, load_checkpoint, restore_rng_state, tensor_digest
@@ -73,7 +74,7 @@ from gtfp.trainers.selection import SelectionRule
 __all__ = ["CheckpointMismatch", "EpochTrainer", "MAY_CHANGE", "MAY_CHANGE_ON_REQUEST", "Player", "RUN_FILES",
            "TrainingDiverged", "discard_run", "reduce_on_plateau", "param_list"]
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 RUN_FILES = ("last.pt", "best.pt", "history.json")
 """What a trainer writes into its ``run_dir``, each with its checksum record."""
 MAY_CHANGE = ("epochs", "divergence_threshold")
@@ -163,7 +164,11 @@ def _player_record(player: Player) -> dict:
 
 @dataclass
 class Player:
-    """One optimised network: its loss, the parameters its optimizer owns, and its schedule."""
+    """One optimised network: its loss, the parameters its optimizer owns, and its schedule.
+
+    ``network`` is the module those parameters are (when they were given as one): the checkpoints keep its
+    ``state_dict`` and its :func:`~gtfp.modules.network_spec.network_spec` on their own, so loading it needs no loss.
+    """
 
     name: str
     loss_module: nn.Module
@@ -172,6 +177,7 @@ class Player:
     optimizer: Optimizer
     scheduler: Any = None
     prefix: str = ""
+    network: nn.Module | None = None
 
 
 def reduce_on_plateau(optimizer: Optimizer) -> ReduceLROnPlateau:
@@ -496,7 +502,7 @@ class EpochTrainer:
         if record["best_epoch"] == epoch:
             save_atomic({"version": CHECKPOINT_VERSION, "record": self.record, "epoch": epoch,
                          "metric": self.selection.metric, "value": record["val/" + self.selection.metric],
-                         "modules": self._module_states()}, self.best_path)
+                         "modules": self._module_states(), "networks": self._networks()}, self.best_path)
         save_atomic(self._state_dict(), self.last_path)
         save_json_atomic(self.history, self.run_dir / "history.json")
         self._hooks.notify("checkpoint", self.last_path, epoch)
@@ -537,6 +543,11 @@ class EpochTrainer:
     def _module_states(self) -> dict[str, dict]:
         return {p.name: p.loss_module.state_dict() for p in self.players}
 
+    def _networks(self) -> dict[str, dict]:
+        """Per player with a network: its ``state_dict`` and its spec (None for a module gtfp cannot rebuild)."""
+        return {p.name: {"spec": network_spec(p.network), "state_dict": p.network.state_dict()}
+                for p in self.players if p.network is not None}
+
     def _state_dict(self) -> dict[str, Any]:
         buffer = {} if self.buffer is None else {
             "buffer": {"len": len(self.buffer), "sampler": self.buffer.sampler.state_dict()}}
@@ -547,6 +558,7 @@ class EpochTrainer:
             "step": self.step,
             "history": self.history,
             "modules": self._module_states(),
+            "networks": self._networks(),
             "optimizers": {p.name: p.optimizer.state_dict() for p in self.players},
             "schedulers": {p.name: p.scheduler.state_dict() for p in self.players if p.scheduler is not None},
             "generator": self._generator.get_state(),

@@ -18,11 +18,13 @@ from typing import Mapping
 import numpy as np
 import torch
 from tensordict import TensorDictBase
+from torch import nn
 
 from gtfp.atomic import load_torch
+from gtfp.modules.network_spec import build_network
 from gtfp.config import digest
 
-__all__ = ["STAGE_SCHEMA", "load_checkpoint", "capture_rng_state", "restore_rng_state", "tensor_digest"]
+__all__ = ["STAGE_SCHEMA", "load_checkpoint", "load_network", "capture_rng_state", "restore_rng_state", "tensor_digest"]
 
 STAGE_SCHEMA = 1
 """What a training run trains, as this code defines it. Bump it whenever the same settings, data and
@@ -41,6 +43,26 @@ def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | 
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     return load_torch(path, map_location=map_location)
+
+
+def load_network(path: str | os.PathLike, player: str, into: nn.Module | None = None) -> nn.Module:
+    """The network of ``player`` (``"forecaster"``, ``"planner"``, ...) a trainer's checkpoint at ``path`` holds,
+    verified: loaded into ``into`` when given, else rebuilt from its spec (:func:`~gtfp.modules.network_spec.build_network`).
+
+    No loss is rebuilt: a checkpoint keeps each trained network's ``state_dict`` and the config that shapes it.
+    """
+    state = load_checkpoint(path)
+    networks = state.get("networks")
+    if not isinstance(networks, dict) or player not in networks:
+        held = sorted(networks) if isinstance(networks, dict) else "none (written by an older gtfp)"
+        raise KeyError(f"{path}: no {player!r} network; it holds {held}")
+    entry = networks[player]
+    if into is not None:
+        into.load_state_dict(entry["state_dict"])
+        return into
+    if entry["spec"] is None:
+        raise ValueError(f"{path}: the {player!r} network is not one gtfp can rebuild; build it and pass it as into=")
+    return build_network(entry["spec"], entry["state_dict"])
 
 
 def capture_rng_state() -> dict:

@@ -140,7 +140,8 @@ class GameTrainer(EpochTrainer):
             owned = param_list(params, f"{name}_params", loss)
             opt = optimizer(owned) if optimizer is not None else torch.optim.Adam(owned, lr=rate)
             players.append(Player(name=name, loss_module=loss, loss_key=key, params=owned, optimizer=opt,
-                                  scheduler=scheduler(opt) if scheduler is not None else None, prefix=f"{name}/"))
+                                  scheduler=scheduler(opt) if scheduler is not None else None, prefix=f"{name}/",
+                                  network=params if isinstance(params, nn.Module) else None))
         super().__init__(
             players, train_data=train_data, val_data=val_data, run_dir=run_dir, epochs=epochs,
             batch_size=batch_size, val_batch_size=val_batch_size, drop_last=drop_last, scheduler_on=scheduler_on,

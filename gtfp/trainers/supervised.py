@@ -131,7 +131,8 @@ class SupervisedTrainer(EpochTrainer):
         owned = param_list(params, "params", loss_module)
         opt = optimizer(owned) if optimizer is not None else torch.optim.Adam(owned, lr=lr)
         player = Player(name=loss_key[len("loss_"):], loss_module=loss_module, loss_key=loss_key, params=owned,
-                        optimizer=opt, scheduler=scheduler(opt) if scheduler is not None else None)
+                        optimizer=opt, scheduler=scheduler(opt) if scheduler is not None else None,
+                        network=params if isinstance(params, nn.Module) else None)
         super().__init__(
             [player], train_data=train_data, val_data=val_data, run_dir=run_dir, epochs=epochs,
             batch_size=batch_size, val_batch_size=val_batch_size, drop_last=drop_last, scheduler_on=scheduler_on,

@@ -1,0 +1,143 @@
+"""One CrowdNav seed's test, stage by stage, and the result tree it adds up to (``seed_<n>/results.json``).
+
+The recipe's seed loop is: every trained game (:func:`~gtfp.pipeline.training.trained_games`) is
+tested (:func:`test_game`), the main one drawn (:func:`game_figures`), then played on-policy with its
+control (:func:`online_rounds`); :class:`SeedResult` gathers the entries into the tree
+:func:`~gtfp.pipeline.run_folder.check_results` checks and :mod:`gtfp.pipeline.report` summarises.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, Mapping
+
+from tensordict import TensorDictBase
+
+from gtfp.envs import CrowdNavConfig
+from gtfp.eval.open_loop import OpenLoopResult
+from gtfp.eval.plots import plot_rounds
+from gtfp.model_ids import PLANNERS
+from gtfp.pipeline.config import CrowdNavGameConfig
+from gtfp.pipeline.crowdnav import (closed_loop_gifs, closed_loop_sets, evaluate_game, make_expert, panel_figures,
+                                    planning_policies)
+from gtfp.pipeline.online import train_online
+from gtfp.pipeline.run_folder import relative_to, save_results
+from gtfp.pipeline.training import StageContext, TrainedGame
+
+__all__ = ["GameTest", "SeedResult", "game_figures", "online_rounds", "online_rounds_figure", "test_game"]
+
+CaseSets = Mapping[str, tuple[CrowdNavConfig, TensorDictBase]]
+
+
+@dataclasses.dataclass
+class GameTest:
+    """One game's test: its ``results.json`` entry and what its figures are drawn from.
+
+    Attributes:
+        entry: the open-loop result, ``selected_epoch``, ``closed_loop`` (the expert beside the planners)
+            and, for the main game, ``closed_loop_stress``.
+        result, per_window: :func:`~gtfp.eval.open_loop.evaluate_open_loop`'s.
+        events, policies: each case set's closed-loop events ``[set][planner]`` and the policies (the GIFs).
+    """
+
+    entry: dict[str, Any]
+    result: OpenLoopResult
+    per_window: TensorDictBase
+    events: dict
+    policies: dict
+
+
+def test_game(game: TrainedGame, windows: TensorDictBase, sets: CaseSets, expert_metrics: Mapping[str, dict],
+              cfg: CrowdNavGameConfig, *, main: bool, timing: dict[str, float]) -> GameTest:
+    """``game`` on the test windows and in closed loop, next to the expert: every case set for the ``main``
+    game, CrowdNav's standard test cases for an ablation; its seconds go into ``timing[eval_<objective>]``."""
+    start = time.perf_counter()
+    tested = sets if main else {"standard": sets["standard"]}
+    result, per_window, closed, events, policies = evaluate_game(
+        windows, tested, cfg.model, cfg.cost, cfg.eval, game.mle, game.nom, game.adv, game.safe,
+        progress_bar=cfg.progress_bar)
+    timing[f"eval_{game.objective}"] = time.perf_counter() - start
+    entry = {**result.to_json(), "selected_epoch": game.selected_epoch,
+             "closed_loop": {"expert": expert_metrics["standard"], **closed["standard"]}}
+    if len(tested) > 1:
+        entry["closed_loop_stress"] = {name: {"expert": expert_metrics[name], **closed[name]}
+                                       for name in tested if name != "standard"}
+    return GameTest(entry, result, per_window, events, policies)
+
+
+def game_figures(test: GameTest, windows: TensorDictBase, sets: CaseSets, cfg: CrowdNavGameConfig,
+                 plots: Path) -> list[Path]:
+    """The paper's Fig. 4-6 of a tested game and, with ``eval.gif``, one animated case per set and planner."""
+    written = panel_figures(windows, test.per_window, test.result, cfg.eval.panels, cfg.cost, plots)
+    if cfg.eval.gif:
+        written += closed_loop_gifs(test.policies, test.events, sets, cfg.model, plots, progress_bar=cfg.progress_bar)
+    return written
+
+
+def online_rounds(game: TrainedGame, cfg: CrowdNavGameConfig, data: dict[str, TensorDictBase], sets: CaseSets,
+                  seed_dir: Path, ctx: StageContext, timing: dict[str, float]) -> dict[str, dict]:
+    """The offline ``game`` played on-policy (``online.rounds`` rounds) and its control, the Nom-Planner with the
+    same aggregation: ``{planner: {selected_round, val_rounds, closed_loop[, closed_loop_refined]}}``, each
+    planner at its selected round on every case set; each one's round seconds in ``timing[online_<planner>]``."""
+    expert, _ = make_expert(cfg.expert, cfg.env)
+    block = {}
+    for planner in reversed(PLANNERS):  # the game, then its control
+        section = cfg.game if planner.adversarial else cfg.nom
+        forecaster, trained, record = train_online(
+            planner, game, cfg.online, section, cfg.cost, data, seed_dir / f"online_{planner}", ctx, expert=expert,
+            env=cfg.env, history=cfg.model.history, horizon=cfg.model.horizon)
+        policies = planning_policies({str(planner): (forecaster, trained)}, cfg.env, cfg.eval.refine.refiner(cfg.cost))
+        block[str(planner)] = {
+            "selected_round": record["selected_round"],
+            "val_rounds": {str(r["round"]): r["val"] for r in record["rounds"]},
+            **{"closed_loop" + name.removeprefix(str(planner)): closed_loop_sets(
+                policy, sets, cfg.model.history, f"{name} closed loop" if cfg.progress_bar else None)
+               for name, policy in policies.items()}}
+        timing[f"online_{planner}"] = sum(r["time_s"] for r in record["rounds"])
+    return block
+
+
+@dataclasses.dataclass
+class SeedResult:
+    """One seed's ``results.json`` as its stages fill it.
+
+    Attributes:
+        main: the objective of the main game (``cfg.game.objective``); the others are ablations.
+        entries: ``{objective: entry}`` of :func:`test_game`.
+        online: :func:`online_rounds`' block, when the run plays on-policy.
+        plots: the figures written (stored relative to the run folder).
+        timing: seconds per stage (the timing rule of :mod:`gtfp.pipeline.training`).
+    """
+
+    main: str
+    entries: dict[str, dict] = dataclasses.field(default_factory=dict)
+    online: dict | None = None
+    plots: list[Path] = dataclasses.field(default_factory=list)
+    timing: dict[str, float] = dataclasses.field(default_factory=dict)
+
+    def to_json(self, out: str | Path) -> dict[str, Any]:
+        """The tree: the main game's entry, ``ablations``, ``online``, ``plots`` (relative to ``out``), ``timing_s``."""
+        results = dict(self.entries[self.main])
+        ablations = {objective: e for objective, e in self.entries.items() if objective != self.main}
+        if ablations:
+            results["ablations"] = ablations
+        if self.online is not None:
+            results["online"] = self.online
+        if self.plots:
+            results["plots"] = relative_to(out, self.plots)
+        results["timing_s"] = self.timing
+        return results
+
+    def save(self, path: str | Path, key: str, out: str | Path) -> dict[str, Any]:
+        """Write the tree at ``path`` under ``key`` (:func:`~gtfp.pipeline.run_folder.save_results`); return it."""
+        results = self.to_json(out)
+        save_results(path, key, results)
+        return results
+
+
+def online_rounds_figure(online: Mapping[str, dict], path: Path, seed: int) -> Path:
+    """Each on-policy round's val collision and success rates, the selected rounds marked."""
+    return plot_rounds({k: v["val_rounds"] for k, v in online.items()}, path,
+                       selected={k: v["selected_round"] for k, v in online.items()},
+                       title=f"On-policy rounds, seed {seed}: CrowdNav val cases")
