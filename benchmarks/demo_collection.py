@@ -19,7 +19,7 @@ import time
 import torch
 
 from gtfp.cluster import ray_cluster
-from gtfp.data.demonstrations import DemoConfig, collect_episodes
+from gtfp.data import DemoConfig, collect_episodes
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy

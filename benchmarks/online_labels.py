@@ -19,7 +19,8 @@ import time
 import torch
 
 from gtfp.data.onpolicy import expert_continuation, rollout, visited_states
-from gtfp.pipeline.crowdnav import make_expert, trained_policy
+from gtfp.pipeline.crowdnav import trained_policy
+from gtfp.pipeline.factories import make_expert
 
 
 def main() -> None:

@@ -58,8 +58,8 @@ from gtfp.eval.plots import plot_matrix
 from gtfp.loggers import run_group
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session, require_ray_for
 from gtfp.pipeline.config import CrowdNavGameConfig
-from gtfp.pipeline.crowdnav import (case_counts, case_sets, demonstrations, expert_closed_loop, make_expert,
-                                    make_forecaster, make_planner)
+from gtfp.pipeline.crowdnav import case_counts, case_sets, demonstrations, expert_closed_loop
+from gtfp.pipeline.factories import make_expert, make_forecaster, make_planner
 from gtfp.pipeline.crowdnav_seed import SeedResult, game_figures, online_rounds, online_rounds_figure, test_game
 from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key

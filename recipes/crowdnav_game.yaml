@@ -1,4 +1,4 @@
-# The paper's CrowdNav pipeline (Kedia, Dan & Choudhury, IROS 2023), sized to run in about 22-25 min on 2 CPU cores (about 65 min on a slower AVX2-only one; README).
+# The paper's CrowdNav pipeline (Kedia, Dan & Choudhury, IROS 2023) at the README's scale: measured 32.3 min on 2 CPU cores (RESULTS.md).
 # Every field can be overridden on the command line: `python recipes/crowdnav_game.py game.cost_coeff=0.2`.
 seeds: [0]                   # one pipeline per seed (model init, minibatch order); --seed / --seeds override
 out: runs/crowdnav_game      # run folder: demos cache, per-seed checkpoints, results, plots, offline wandb
@@ -70,7 +70,7 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   constraint_tolerance: 0.1  # only epochs whose Adv-Forecaster val ADE is within 10 % of the MLE one
 
 online:                      # the game played on-policy (DAgger rounds), and the Nom-Planner with the same data
-  rounds: 0                  # 0: off (the default keeps the README's command near 25 min); 3 is the measured setting
+  rounds: 0                  # 0: off (keeps the README's command at its measured 32 min); 3 is the measured setting
   num_envs: 100              # training cases each round's rollout drives (never the val / test cases)
   states: 1500               # visited states labelled by the expert's continuation per round
   epochs: 1                  # epochs over the aggregated buffer (demonstrations + every round) per round

@@ -58,8 +58,8 @@ from gtfp.eval.plots import plot_matrix
 from gtfp.loggers import run_group
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session
 from gtfp.pipeline.config import ETH_UCY_SCENES, EthUcyGameConfig
-from gtfp.pipeline.eth_ucy import (REPORTED, SPLITS, batch_hook, combine_scenes, evaluate_scene, load_scene,
-                                   make_forecaster, make_planner, scene_key)
+from gtfp.pipeline.eth_ucy import REPORTED, SPLITS, batch_hook, combine_scenes, evaluate_scene, load_scene, scene_key
+from gtfp.pipeline.factories import make_forecaster, make_planner
 from gtfp.pipeline.report import eth_ucy_claims, eth_ucy_markdown, means, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, save_results
 from gtfp.pipeline.sweep import SweepTask, run_sweep

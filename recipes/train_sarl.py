@@ -7,7 +7,7 @@ Usage::
     python recipes/train_sarl.py env.backend=ray env.num_collectors=2   # two Ray workers
 
 The schedule (imitation learning from the ORCA robot, then epsilon-greedy RL), its mapping onto
-parallel envs and its resume are :class:`gtfp.trainers.sarl.SARLTraining`'s. Re-running the same
+parallel envs and its resume are :class:`gtfp.pipeline.sarl.SARLTraining`'s. Re-running the same
 command resumes from ``run_dir/checkpoint.pt``; a changed trained setting is refused.
 ``env.num_collectors`` is the number of collector workers: processes of a torchrl
 MultiSyncCollector when > 1, or, with ``env.backend=ray``, Ray workers of a
@@ -26,7 +26,8 @@ from gtfp.command import run_command
 from gtfp.config import config_dict, load_config, lock_run_folder
 from gtfp.eval.closed_loop import policy_evaluator
 from gtfp.loggers import close_logger, make_logger
-from gtfp.trainers.sarl import SARLConfig, SARLTraining
+from gtfp.pipeline.sarl import SARLTraining
+from gtfp.trainers.sarl_config import SARLConfig
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 

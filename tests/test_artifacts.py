@@ -11,7 +11,8 @@ import torch
 
 from gtfp.atomic import SEAL, DamagedArtifact, load_json, save_json_atomic, seal_directory, verify, verify_directory
 from gtfp.config import check_run_folder, load_config
-from gtfp.data.demonstrations import DemoConfig, demonstrations_entry, load_demonstrations
+from gtfp.data import DemoConfig
+from gtfp.data.demonstrations import demonstrations_entry, load_demonstrations
 from gtfp.envs import CrowdNavConfig
 from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.pipeline.config import CrowdNavGameConfig

@@ -8,7 +8,7 @@ import pytest
 from conftest import ROOT
 from gtfp.config import check_run_folder, digest, load_config
 from gtfp.pipeline.config import CrowdNavGameConfig, EthUcyGameConfig
-from gtfp.trainers.sarl import SARLConfig
+from gtfp.trainers.sarl_config import SARLConfig
 
 CROWDNAV = ROOT / "recipes" / "crowdnav_game.yaml"
 ETH_UCY = ROOT / "recipes" / "eth_ucy_game.yaml"

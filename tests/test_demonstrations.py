@@ -9,7 +9,7 @@ from tensordict import TensorDict
 
 from gtfp import keys
 from gtfp.data import demonstrations
-from gtfp.data.demonstrations import DemoConfig, collect_episodes, load_demonstrations, make_windows, split_episodes
+from gtfp.data import DemoConfig, collect_episodes, load_demonstrations, make_windows, split_episodes
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
 from gtfp.modules.robot_policies import ORCARobotPolicy

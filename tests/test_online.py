@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 
-from gtfp.data.demonstrations import DemoConfig, collect_episodes, make_windows, split_episodes
+from gtfp.data import DemoConfig, collect_episodes, make_windows, split_episodes
 from gtfp.data.onpolicy import expert_continuation, relabelled_windows, rollout, visited_states
 from gtfp.envs import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
 from gtfp.modules.forecaster import Forecaster

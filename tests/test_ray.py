@@ -19,11 +19,12 @@ import torch
 from conftest import ROOT, run_recipe
 from gtfp.atomic import DamagedArtifact, load_json
 from gtfp.config import load_config
-from gtfp.data.demonstrations import DemoConfig, collect_episodes, make_windows
+from gtfp.data import DemoConfig, collect_episodes, make_windows
 from gtfp.envs import CrowdNavEnv
 from gtfp.eval.closed_loop import policy_evaluator
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
-from gtfp.trainers.sarl import SARLConfig, SARLTraining
+from gtfp.pipeline.sarl import SARLTraining
+from gtfp.trainers.sarl_config import SARLConfig
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason='the ray extra: pip install -e ".[ray]"')
 QUICK = ["--quick", "expert.policy=orca", "logger.backend=none", "eval.gif=false", "eval.panels=0", "--seeds", "0", "1"]

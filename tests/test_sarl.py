@@ -18,7 +18,8 @@ from gtfp.envs import CrowdNavConfig
 from gtfp.eval.closed_loop import policy_evaluator
 from gtfp.loggers import make_logger
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy, SARLValueNet, holonomic_action_space, sarl_checkpoint
-from gtfp.trainers.sarl import SARLConfig, SARLTraining
+from gtfp.pipeline.sarl import SARLTraining
+from gtfp.trainers.sarl_config import SARLConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -146,7 +147,7 @@ def test_committed_expert_loads():
     assert td["robot", "action"].norm(dim=-1).max() <= 1.0 + 1e-6
 
 
-# ---------------------------------------------------------------------------- training (gtfp.trainers.sarl)
+# ---------------------------------------------------------------------------- training (gtfp.pipeline.sarl)
 
 TINY = ["il.episodes=12", "il.epochs=6", "rl.episodes=8", "rl.batches_per_episode=3", "env.num_envs=6",
         "env.frames_per_env=6", "val_episodes=4", "val_interval=4", "test_episodes=4", "checkpoint_interval=4",
@@ -193,6 +194,13 @@ def test_tiny_training_run_and_resume(tmp_path, monkeypatch):
     assert summary["test"]["episodes"] == 4
     assert json.loads((run / "metrics.json").read_text())["test"] == summary["test"]
     assert (run / "sarl.pt").is_file() and list((run / "train_sarl" / "scalars" / "rl").glob("loss.csv"))
+    scalars = run / "train_sarl" / "scalars"
+
+    def logged_steps(name: str) -> list[int]:
+        return [int(line.split(",")[0]) for line in (scalars / name).read_text().splitlines()]
+
+    assert logged_steps("il/loss.csv") == list(range(1, 7))  # one step for the run: IL epochs, then RL episodes
+    assert min(logged_steps("rl/loss.csv")) > 6 and min(logged_steps("val/success_rate.csv")) >= 6
     policy = SARLPolicy.from_checkpoint(run / "sarl.pt")
     final = torch.load(run / "checkpoint.pt", weights_only=True)
     assert final["train"]["phase"] == "done"

@@ -25,7 +25,9 @@ from gtfp.trainers import (
     load_checkpoint,
 )
 from gtfp.trainers.base import CheckpointMismatch
-from gtfp.trainers.checkpoint import STAGE_SCHEMA
+from gtfp.modules.forecaster import Forecaster as GtfpForecaster
+from gtfp.objectives import MLEForecasterLoss
+from gtfp.trainers.checkpoint import STAGE_SCHEMA, load_network
 
 H, TH, TF = 3, 4, 4
 N_TRAIN, N_VAL, BATCH = 90, 40, 16  # 6 minibatches per epoch, the last one partial
@@ -181,6 +183,10 @@ def test_supervised_learns_selects_best_and_logs(tmp_path):
     assert [float(line.split(",")[1]) for line in lines] == pytest.approx([row["val/ade"] for row in history])
     assert [int(line.split(",")[0]) for line in lines] == list(range(7))  # logged at step = epoch
     assert not (tmp_path / "logs" / "mle" / "scalars" / "step.csv").exists()  # no metric named step
+    steps = (tmp_path / "logs" / "mle" / "scalars" / "optim_steps.csv").read_text().splitlines()
+    assert [float(line.split(",")[1]) for line in steps] == [row["optim_steps"] for row in history]
+    state = load_checkpoint(tmp_path / "run" / "last.pt")  # a checkpoint counts optimizer steps by the same name
+    assert state["optim_steps"] == history[-1]["optim_steps"] and "step" not in state
 
     assert trainer.load_best() == best
     loss = MLELoss(forecaster).eval()
@@ -247,9 +253,9 @@ def test_divergence_stops_with_clear_error_and_keeps_last_good_checkpoint(tmp_pa
         trainer.fit()
 
     err = info.value
-    assert (err.epoch, err.step, err.loss_key) == (3, bad_step, "loss_forecaster")
+    assert (err.epoch, err.optim_step, err.loss_key) == (3, bad_step, "loss_forecaster")
     message = str(err)
-    for part in ("loss_forecaster", "epoch 3", f"step {bad_step}", why, "epoch 2", str(tmp_path / "last.pt")):
+    for part in ("loss_forecaster", "epoch 3", f"optimizer step {bad_step}", why, "epoch 2", str(tmp_path / "last.pt")):
         assert part in message
     state = load_checkpoint(tmp_path / "last.pt")
     assert state["epoch"] == 2 and len(state["history"]) == 3
@@ -493,3 +499,30 @@ def test_a_growing_replay_buffer_trains_on_everything_it_holds(tmp_path):
     history = trainer.fit()
     assert sum(sizes[:STEPS_PER_EPOCH]) == N_TRAIN and sum(sizes[STEPS_PER_EPOCH:]) == N_TRAIN + 30
     assert [row["epoch"] for row in history] == [0, 1, 2]
+
+
+def test_a_checkpoint_keeps_each_trained_network_and_the_config_that_shapes_it(tmp_path):
+    """No loss is rebuilt to load a model: gtfp's networks come back from their spec, any other into an instance."""
+    trainer, (forecaster, planner) = game(tmp_path / "game", epochs=3)
+    trainer.fit()
+    trainer.load_best()
+    for name, net in (("forecaster", forecaster), ("planner", planner)):
+        fresh = type(net)()
+        assert load_network(tmp_path / "game" / "best.pt", name, into=fresh) is fresh
+        assert all(torch.equal(a, b) for a, b in zip(fresh.state_dict().values(), net.state_dict().values()))
+    with pytest.raises(ValueError, match="not one gtfp can rebuild; build it and pass it as into="):
+        load_network(tmp_path / "game" / "best.pt", "planner")
+    with pytest.raises(KeyError, match=r"no 'critic' network; it holds \['forecaster', 'planner'\]"):
+        load_network(tmp_path / "game" / "last.pt", "critic")
+
+    torch.manual_seed(0)
+    net = GtfpForecaster(history=TH, horizon=TF, hidden=16)
+    train, val = (make_windows(n, seed) for n, seed in ((N_TRAIN, 0), (N_VAL, 1)))
+    for w in (train, val):
+        w.set(keys.HUMANS_HISTORY_MASK, torch.ones(w.shape[0], H, TH, dtype=torch.bool))
+        w.set(keys.HUMANS_FUTURE_MASK, torch.ones(w.shape[0], H, TF, dtype=torch.bool))
+    SupervisedTrainer(MLEForecasterLoss(net), net, train_data=train, val_data=val, run_dir=tmp_path / "mle", epochs=2,
+                      batch_size=BATCH, progress_bar=False).fit()
+    rebuilt = load_network(tmp_path / "mle" / "last.pt", "forecaster")
+    assert type(rebuilt) is GtfpForecaster and rebuilt.config == net.config
+    assert all(torch.equal(a, b) for a, b in zip(rebuilt.state_dict().values(), net.state_dict().values()))

@@ -25,7 +25,8 @@ from gtfp import keys
 from gtfp.atomic import DamagedArtifact, save_atomic, save_json_atomic, seal_directory
 from gtfp.config import load_config
 from gtfp.data import demonstrations
-from gtfp.data.demonstrations import DemoConfig, demonstrations_entry, load_demonstrations
+from gtfp.data import DemoConfig
+from gtfp.data.demonstrations import demonstrations_entry, load_demonstrations
 from gtfp.envs import CrowdNavConfig
 from gtfp.modules.forecaster import Forecaster
 from gtfp.modules.planner import Planner
@@ -33,10 +34,11 @@ from gtfp.modules.robot_policies import ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 from gtfp.pipeline import online
 from gtfp.pipeline.config import ExpertSection, OnlineSection
-from gtfp.pipeline.crowdnav import make_expert
+from gtfp.pipeline.factories import make_expert
 from gtfp.pipeline.training import TrainedGame
 from gtfp.trainers import SupervisedTrainer, load_checkpoint
-from gtfp.trainers.sarl import SARLConfig, SARLTraining
+from gtfp.pipeline.sarl import SARLTraining
+from gtfp.trainers.sarl_config import SARLConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 REFUSED = "something other than tensors and plain data"

@@ -8,7 +8,7 @@ from the exact state (``CrowdNavEnv.reset(states=...)``) and the expert drives f
 steps. That continuation is the window's robot future, the DAgger label; its humans' futures come
 from the same simulation, and since the humans never see the robot they are the futures the
 rollout itself went on to. :func:`relabelled_windows` packs both into windows with exactly the
-keys of :func:`~gtfp.data.demonstrations.make_windows`, so losses, trainers and replay buffers
+keys of :func:`~gtfp.data.windows.make_windows`, so losses, trainers and replay buffers
 cannot tell them from demonstrations.
 """
 from __future__ import annotations
@@ -91,7 +91,7 @@ def expert_continuation(states: TensorDictBase, expert: TensorDictModuleBase, co
 def relabelled_windows(states: TensorDictBase, continuation: TensorDictBase, *, episode: int) -> TensorDict:
     """Windows ``[M]`` of visited ``states`` with the expert's ``continuation`` as the robot's future.
 
-    The keys and conventions are :func:`~gtfp.data.demonstrations.make_windows`': a future step past
+    The keys and conventions are :func:`~gtfp.data.windows.make_windows`': a future step past
     the continuation's episode end holds the last position and is masked (robot and humans alike);
     history steps before the episode's start repeat its first position and are masked. ``episode``
     tags the windows' ``"episode"`` entry (e.g. ``-round``), apart from the demonstrations' ids.

@@ -1,4 +1,4 @@
-"""CrowdNav's scenes: sampled training scenes and its exact fixed val/test cases.
+"""CrowdNav's cases: sampled training cases and its exact fixed val/test cases.
 
 :func:`sample_cases` draws training cases by vectorised rejection sampling under CrowdNav's
 rules, from a counter-based hash so env ``i``'s ``k``-th episode depends only on

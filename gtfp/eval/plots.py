@@ -1,7 +1,7 @@
-"""The paper's figures from evaluation results: Fig. 3 (cost and collision bars) and Fig. 4-6 (scenes).
+"""The paper's figures from evaluation results: Fig. 3 (cost and collision bars) and Fig. 4-6 (panels of test windows).
 
 Figures are drawn on the Agg canvas directly (no pyplot, no display) and written atomically.
-Scenes are drawn with :func:`gtfp.envs.render.plot_panel`, so collisions are red rings as in the
+Panels are drawn with :func:`gtfp.envs.render.plot_panel`, so collisions are red rings as in the
 GIFs; :func:`select_panels` picks the windows that illustrate each observation of the paper from
 the per-window output of :func:`gtfp.eval.open_loop.evaluate_open_loop`.
 """
@@ -53,7 +53,7 @@ PANEL_KINDS = {
                picked="windows where the Safe plan is collision-free against the true futures, ranked by how far "
                       "the adversarial forecasts and the Safe plan deviate from what happened"),
 }
-"""What each scene figure shows (paper Fig. 4, 5, 6): plans, forecast sets, whether the true future is drawn,
+"""What each panel figure shows (paper Fig. 4, 5, 6): plans, forecast sets, whether the true future is drawn,
 and how its windows were picked (:func:`select_panels`; when too few meet the condition, the best-ranked
 others fill in, one window per episode)."""
 
@@ -68,11 +68,11 @@ def _claim_text(name: str, values: Mapping[str, float | None]) -> str:
 
 PANEL_CLAIMS = {"o1": ("o1_regret", "o1_cost"), "o2": ("o2_cost_gt", "o2_collisions_gt"),
                 "o3": ("o3_forecaster_ade", "o3_planner_ade")}
-"""The claims (:data:`gtfp.eval.claims.CLAIMS`) a scene figure's title states, as the report does."""
+"""The claims (:data:`gtfp.eval.claims.CLAIMS`) a panel figure's title states, as the report does."""
 
 
 def panel_title(kind: str, result) -> str:
-    """The title of a scene figure: its observation's claims as measured on the whole test set, the values
+    """The title of a panel figure: its observation's claims as measured on the whole test set, the values
     and verdicts of ``results.md`` (:func:`gtfp.eval.claims.claim_values` of one seed).
 
     ``result`` is the :class:`~gtfp.eval.open_loop.OpenLoopResult` of the same windows.
@@ -146,7 +146,7 @@ def select_panels(per_window: TensorDictBase, kind: str, count: int, *, episode:
 
     Windows meeting the condition (and ``eligible [W]``, e.g. a fully observed history) come first;
     when too few do, the best-ranked others fill in. With ``episode [W]`` at most one window per
-    episode is picked, so the scenes differ.
+    episode is picked, so the panels differ.
     """
     if kind not in PANEL_KINDS:
         raise ValueError(f"select_panels: kind must be one of {sorted(PANEL_KINDS)}, got {kind!r}")

@@ -1,5 +1,7 @@
 """The typed configs of the game pipelines, loaded from each recipe's YAML by :func:`gtfp.config.load_config`.
 
+Configs are data: what a run builds from them is :mod:`gtfp.pipeline.factories`'.
+
 The values live in the YAML (``recipes/crowdnav_game.yaml``, ``recipes/eth_ucy_game.yaml``); these
 dataclasses give them types and checks. Each section checks its own fields in ``__post_init__``
 (finite numbers, ranges, names); each pipeline config checks what spans sections in ``validate``.
@@ -13,16 +15,12 @@ import dataclasses
 import math
 from typing import ClassVar
 
-import torch
-
 from gtfp.config import check_field, check_number
-from gtfp.data.demonstrations import DemoConfig
+from gtfp.data.collection import DemoConfig
 from gtfp.envs.crowd_nav import CrowdNavConfig
 from gtfp.loggers import LoggerSection
-from gtfp.modules.plan_refiner import PlanRefiner
 from gtfp.modules.trajectron import TrajectronConfig
 from gtfp.objectives.errors import FORECAST_LOSSES
-from gtfp.trainers import reduce_on_plateau
 
 __all__ = [
     "OBJECTIVES",
@@ -94,14 +92,6 @@ class TrainSection:
         check_number("lr", self.lr, low=0, low_open=True)
         check_field("scheduler", self.scheduler in SCHEDULERS, f"one of {SCHEDULERS}", self.scheduler)
         check_number("lr_decay", self.lr_decay, low=0, high=1, low_open=True)
-
-    def make_scheduler(self):
-        """The per-epoch schedule: the released plateau rule, ``lr *= lr_decay`` every epoch, or none."""
-        if self.scheduler == "plateau":
-            return reduce_on_plateau
-        if self.scheduler == "exponential":
-            return lambda optimizer: torch.optim.lr_scheduler.ExponentialLR(optimizer, gamma=self.lr_decay)
-        return None
 
 
 @dataclasses.dataclass
@@ -207,8 +197,9 @@ class CrowdNavModelSection:
 
 @dataclasses.dataclass
 class RefineSection:
-    """The test-time plan refinement (:class:`~gtfp.modules.plan_refiner.PlanRefiner`) of the refined
-    closed-loop policies, reported next to the raw planners."""
+    """The test-time plan refinement (:class:`~gtfp.modules.plan_refiner.PlanRefiner`, built by
+    :func:`~gtfp.pipeline.factories.make_refiner`) of the refined closed-loop policies, reported next to the raw
+    planners."""
 
     steps: int
     step_size: float
@@ -218,13 +209,6 @@ class RefineSection:
         check_field("steps", self.steps >= 0, ">= 0 (0: no refined policies)", self.steps)
         check_number("step_size", self.step_size, low=0, low_open=True)
         check_number("weight", self.weight, low=0)
-
-    def refiner(self, cost: CostSection) -> PlanRefiner | None:
-        """The refiner, on the run's CHOMP margin, clearing the observed radii or the run's CHOMP radius
-        where that is larger; None when ``steps`` is 0."""
-        if not self.steps:
-            return None
-        return PlanRefiner(self.steps, self.step_size, self.weight, radius_sum=cost.radius_sum, epsilon=cost.epsilon)
 
 
 @dataclasses.dataclass

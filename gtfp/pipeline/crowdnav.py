@@ -3,18 +3,17 @@
 The training stages are :mod:`gtfp.pipeline.training`'s; these are the ones only CrowdNav has,
 each taking the typed sections of :class:`~gtfp.pipeline.config.CrowdNavGameConfig`:
 
-1. :func:`make_expert` and :func:`demonstrations`: the demonstrator's episodes (cached in the run
-   folder) cut into train / val / test windows, split by episode;
-2. :func:`make_forecaster` / :func:`make_planner`: the networks the training stages build;
-3. :func:`case_sets`, :func:`expert_closed_loop` and :func:`evaluate_game`: the plan x forecast
+1. :func:`demonstrations`: the demonstrator's episodes (cached in the run folder) cut into train /
+   val / test windows, split by episode (the expert and the networks are
+   :mod:`gtfp.pipeline.factories`');
+2. :func:`case_sets`, :func:`expert_closed_loop` and :func:`evaluate_game`: the plan x forecast
    matrix on the test windows, and the planners driving the robot on CrowdNav's fixed test cases
    and on the stress suite's, next to the expert (and, by :func:`planning_policies`, the same
    planners refining each plan against their forecasts);
-4. :func:`panel_figures` and :func:`closed_loop_gifs`: the paper's Fig. 4-6 and one animated test case.
+3. :func:`panel_figures` and :func:`closed_loop_gifs`: the paper's Fig. 4-6 and one animated test case.
 """
 from __future__ import annotations
 
-import hashlib
 import time
 from pathlib import Path
 from typing import Any, Mapping
@@ -24,7 +23,7 @@ from tqdm.auto import tqdm
 from tensordict import TensorDictBase
 
 from gtfp.config import load_config
-from gtfp.data.demonstrations import DemoConfig, load_demonstrations, make_windows, split_episodes
+from gtfp.data import DemoConfig, load_demonstrations, make_windows, split_episodes
 from gtfp.envs import CrowdNavConfig, crowdnav_cases, render_episode
 from gtfp.envs.scenarios import STRESS_SCENARIOS, scenario_cases, scenario_config
 from gtfp.envs.outcome import SUCCESS
@@ -33,13 +32,10 @@ from gtfp.eval.closed_loop import evaluate_cases
 from gtfp.eval.open_loop import OpenLoopResult, evaluate_open_loop
 from gtfp.eval.plots import PANEL_KINDS, pick_contrast_case, plot_panels, select_panels
 from gtfp.model_ids import PLANNERS, ModelId
-from gtfp.modules.forecaster import Forecaster
 from gtfp.modules.plan_policy import PlanningPolicy
-from gtfp.modules.planner import Planner
-from gtfp.modules.robot_policies import ORCARobotPolicy
-from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
 from gtfp.pipeline.config import (CostSection, CrowdNavEvalSection, CrowdNavGameConfig, CrowdNavModelSection,
-                                  ExpertSection, OnlineSection)
+                                  OnlineSection)
+from gtfp.pipeline.factories import make_refiner
 from gtfp.pipeline.online import load_selected
 from gtfp.pipeline.run_folder import load_results, results_key, save_results
 from gtfp.pipeline.training import load_trained_game
@@ -54,9 +50,6 @@ __all__ = [
     "evaluate_game",
     "expert_closed_loop",
     "planning_policies",
-    "make_expert",
-    "make_forecaster",
-    "make_planner",
     "panel_figures",
     "TRAINED_POLICIES",
     "trained_policy",
@@ -65,30 +58,6 @@ __all__ = [
 
 TRAINED_POLICIES = (*(p.short for p in PLANNERS), *(f"{p.short}_online" for p in PLANNERS))
 """What :func:`trained_policy` loads from a run folder (``*_online``: after the on-policy rounds)."""
-
-
-def make_expert(expert: ExpertSection, env: CrowdNavConfig):
-    """``(policy, policy_id)``: the demonstrator and a string that identifies its behaviour (cache keys)."""
-    if expert.policy == "orca":
-        return (ORCARobotPolicy(expert.orca_safety_space, time_step=env.time_step),
-                f"orca:{expert.orca_safety_space}")
-    path = EXPERT_WEIGHTS if expert.policy == "sarl" else Path(expert.policy)
-    if not path.is_file():
-        raise FileNotFoundError(f"expert.policy={expert.policy!r}: no SARL weights at {path}; train them with "
-                                "recipes/train_sarl.py or pass expert.policy=orca")
-    policy = SARLPolicy.from_checkpoint(path, config=env)
-    policy.low_precision = expert.low_precision
-    weights = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
-    return policy, f"sarl:{weights}:{'bf16' if expert.low_precision else 'fp32'}"
-
-
-def make_forecaster(model: CrowdNavModelSection) -> Forecaster:
-    return Forecaster(history=model.history, horizon=model.horizon, hidden=model.hidden,
-                      robot_context=model.forecaster_robot_context)
-
-
-def make_planner(model: CrowdNavModelSection) -> Planner:
-    return Planner(history=model.history, horizon=model.horizon, hidden=model.hidden)
 
 
 def demonstrations(demo: DemoConfig, model: CrowdNavModelSection, env: CrowdNavConfig, expert, expert_id: str,
@@ -185,7 +154,7 @@ def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConf
         radius_sum=cost.radius_sum, epsilon=cost.epsilon, goal_step=env.robot_v_pref * env.time_step,
         batch_size=eval_section.batch_size)
     policies = planning_policies({"nom_planner": (mle, nom), "safe_planner": (adv, safe)}, env,
-                                 eval_section.refine.refiner(cost))
+                                 make_refiner(eval_section.refine, cost))
     closed: dict[str, dict] = {name: {} for name in sets}
     events: dict[str, dict] = {name: {} for name in sets}
     for name, (config, cases) in sets.items():
@@ -256,7 +225,7 @@ def trained_policy(out: str | Path, which: str, seed: int, *,
         raise FileNotFoundError(f"{out} is not a pipeline run folder (no config.yaml)")
     cfg = load_config(CrowdNavGameConfig, out / "config.yaml")
     seed_dir = out / f"seed_{seed}"
-    refiner = cfg.eval.refine.refiner(cfg.cost) if refine else None
+    refiner = make_refiner(cfg.eval.refine, cfg.cost) if refine else None
     if refine and refiner is None:
         raise ValueError(f"{out / 'config.yaml'}: eval.refine.steps is 0, so its planners have no refinement")
     planner_id = ModelId.from_short(which.removesuffix("_online"))

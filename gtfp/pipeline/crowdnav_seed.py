@@ -19,8 +19,9 @@ from gtfp.eval.open_loop import OpenLoopResult
 from gtfp.eval.plots import plot_rounds
 from gtfp.model_ids import PLANNERS
 from gtfp.pipeline.config import CrowdNavGameConfig
-from gtfp.pipeline.crowdnav import (closed_loop_gifs, closed_loop_sets, evaluate_game, make_expert, panel_figures,
+from gtfp.pipeline.crowdnav import (closed_loop_gifs, closed_loop_sets, evaluate_game, panel_figures,
                                     planning_policies)
+from gtfp.pipeline.factories import make_expert, make_refiner
 from gtfp.pipeline.online import train_online
 from gtfp.pipeline.run_folder import relative_to, save_results
 from gtfp.pipeline.training import StageContext, TrainedGame
@@ -87,7 +88,7 @@ def online_rounds(game: TrainedGame, cfg: CrowdNavGameConfig, data: dict[str, Te
         forecaster, trained, record = train_online(
             planner, game, cfg.online, section, cfg.cost, data, seed_dir / f"online_{planner}", ctx, expert=expert,
             env=cfg.env, history=cfg.model.history, horizon=cfg.model.horizon)
-        policies = planning_policies({str(planner): (forecaster, trained)}, cfg.env, cfg.eval.refine.refiner(cfg.cost))
+        policies = planning_policies({str(planner): (forecaster, trained)}, cfg.env, make_refiner(cfg.eval.refine, cfg.cost))
         block[str(planner)] = {
             "selected_round": record["selected_round"],
             "val_rounds": {str(r["round"]): r["val"] for r in record["rounds"]},

@@ -19,12 +19,10 @@ from gtfp.data.augment import augment
 from gtfp.data.eth_ucy import eth_ucy_files, forecastable, load_eth_ucy
 from gtfp.eval.open_loop import evaluate_open_loop
 from gtfp.eval.protocol import standard_errors
-from gtfp.modules.trajectron import TrajectronForecaster, TrajectronPlanner
 from gtfp.pipeline.config import CostSection, EthUcyEvalSection, EthUcyGameConfig, EthUcyModelSection, WindowsSection
 from gtfp.pipeline.run_folder import results_key
 
-__all__ = ["REPORTED", "SPLITS", "batch_hook", "combine_scenes", "evaluate_scene", "load_scene", "make_forecaster",
-           "make_planner", "scene_key"]
+__all__ = ["REPORTED", "SPLITS", "batch_hook", "combine_scenes", "evaluate_scene", "load_scene", "scene_key"]
 
 SPLITS = ("train", "val", "test")
 REPORTED = ("mle_forecaster", "adv_forecaster", "nom_planner", "safe_planner", "constant_velocity")
@@ -50,14 +48,6 @@ def load_scene(root: str | Path, scene: str, windows: WindowsSection, model: Eth
             found = found[torch.randperm(found.shape[0], generator=g)[: windows.max_windows]]
         data[split] = found
     return data
-
-
-def make_forecaster(model: EthUcyModelSection) -> TrajectronForecaster:
-    return TrajectronForecaster(model.trajectron())
-
-
-def make_planner(model: EthUcyModelSection) -> TrajectronPlanner:
-    return TrajectronPlanner(model.trajectron())
 
 
 def batch_hook(windows: WindowsSection):

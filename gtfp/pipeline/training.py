@@ -38,6 +38,7 @@ from gtfp.loggers import LoggerSection, close_logger, make_logger
 from gtfp.model_ids import MODELS, PLANNERS, ModelId
 from gtfp.modules.network_spec import network_spec
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
+from gtfp.pipeline.factories import make_scheduler
 from gtfp.pipeline.config import CostSection, GameSection, MLESection, TrainSection
 from gtfp.trainers import GameTrainer, SupervisedTrainer
 from gtfp.trainers.base import CheckpointMismatch, discard_run
@@ -134,7 +135,7 @@ def _trainer_kwargs(section: TrainSection, data: dict[str, TensorDictBase], run_
                     settings: dict, retrain: bool) -> dict:
     """The stage's trainer arguments; ``settings`` (its config sections) go into its checkpoints' record."""
     return dict(train_data=data["train"], val_data=data["val"], run_dir=run_dir, epochs=section.epochs,
-                batch_size=section.batch_size, lr=section.lr, scheduler=section.make_scheduler(), seed=ctx.seed,
+                batch_size=section.batch_size, lr=section.lr, scheduler=make_scheduler(section), seed=ctx.seed,
                 progress_bar=ctx.progress_bar, resume=True, retrain=retrain,
                 settings={**settings, "batch_hook": _described(ctx.batch_hook)})
 

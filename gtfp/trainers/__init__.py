@@ -4,18 +4,19 @@
 Algorithm 1 (alternating Safe-Planner / Adv-Forecaster steps). Both share the loop in
 :mod:`gtfp.trainers.base` (why it is not ``torchrl.trainers.Trainer`` is explained there): named
 hooks, torchrl loggers, val-based model selection, atomic per-epoch checkpoints with bitwise-exact
-resume, and a :class:`TrainingDiverged` stop on NaN/inf or exploding losses. :class:`SARLTraining`
-trains the SARL expert with CrowdNav's imitation-then-RL schedule.
+resume, and a :class:`TrainingDiverged` stop on NaN/inf or exploding losses. :class:`ValueLearner` is
+the resumable value learning under the SARL expert (its schedule: :class:`gtfp.pipeline.sarl.SARLTraining`).
 """
 from __future__ import annotations
 
 from gtfp.trainers.base import EpochTrainer, Player, TrainingDiverged, reduce_on_plateau
-from gtfp.trainers.checkpoint import load_checkpoint
+from gtfp.trainers.checkpoint import load_checkpoint, load_network
 from gtfp.trainers.game import GameTrainer
 from gtfp.trainers.hooks import STAGES, HookRegistry
-from gtfp.trainers.sarl import SARLConfig, SARLTraining
+from gtfp.trainers.sarl_config import SARLConfig
 from gtfp.trainers.selection import SelectionRule
 from gtfp.trainers.supervised import SupervisedTrainer
+from gtfp.trainers.value_learning import ValueLearner
 
 __all__ = [
     "EpochTrainer",
@@ -23,11 +24,12 @@ __all__ = [
     "HookRegistry",
     "Player",
     "SARLConfig",
-    "SARLTraining",
     "STAGES",
     "SelectionRule",
     "SupervisedTrainer",
     "TrainingDiverged",
+    "ValueLearner",
     "load_checkpoint",
+    "load_network",
     "reduce_on_plateau",
 ]

@@ -98,10 +98,10 @@ class TrainingDiverged(RuntimeError):
     ``retrain=True``.
     """
 
-    def __init__(self, *, loss_key: str, value: float, epoch: int, step: int | None,
+    def __init__(self, *, loss_key: str, value: float, epoch: int, optim_step: int | None,
                  threshold: float | None, last_good: Path | None, last_epoch: int) -> None:
-        self.loss_key, self.value, self.epoch, self.step = loss_key, value, epoch, step
-        where = f"train step {step}" if step is not None else "validation"
+        self.loss_key, self.value, self.epoch, self.optim_step = loss_key, value, epoch, optim_step
+        where = f"optimizer step {optim_step}" if optim_step is not None else "validation"
         why = "is not finite" if not math.isfinite(value) else f"exceeds the divergence threshold {threshold:g}"
         kept = (f"the last good checkpoint (epoch {last_epoch}) is intact at {last_good}"
                 if last_good is not None else "no checkpoint had been written yet")
@@ -242,8 +242,9 @@ class EpochTrainer:
     :class:`~gtfp.trainers.GameTrainer` for the arguments; ``train_data`` is a TensorDict of windows
     or a ``ReplayBuffer`` (module docstring). ``fit()`` returns the history: one dict
     per epoch (0 = initial models) with ``train/<metric>``, ``val/<metric>``, ``lr/<player>``,
-    ``best_epoch``, ``optim_steps`` (optimizer steps so far; no metric is named ``step``, the
-    loggers' step key) and ``time/epoch_s``. ``fit()`` seeds the global RNGs with ``seed`` on
+    ``best_epoch``, ``optim_steps`` (optimizer steps so far, as the checkpoints count them too) and
+    ``time/epoch_s``; a logger gets each record at ``step=epoch`` (the one meaning of a logged step here:
+    every logged curve is per epoch, and ``optim_steps`` is logged beside it). ``fit()`` seeds the global RNGs with ``seed`` on
     a fresh run (and restores them on a resumed one) so dropout or sampling inside the losses is
     reproducible too. ``trainer.record`` is what the checkpoints record (module docstring); ``settings``
     and ``inputs`` add the caller's fields to it, and ``allow_changed`` / ``retrain`` decide what a
@@ -312,7 +313,7 @@ class EpochTrainer:
         self.last_path, self.best_path = self.run_dir / "last.pt", self.run_dir / "best.pt"
         self.history: list[dict[str, Any]] = []
         self.epoch = -1
-        self.step = 0
+        self.optim_steps = 0
         self._hooks = HookRegistry()
         self._generator = torch.Generator().manual_seed(seed)
         self._pending_rng: dict | None = None
@@ -433,7 +434,7 @@ class EpochTrainer:
         for batch in self._minibatches():
             batch = self._hooks.process_batch(batch)
             size = batch.shape[0]
-            self.step += 1
+            self.optim_steps += 1
             for player in self.players:
                 for name, value in self._scalars(self._optim_step(player, batch, epoch), player).items():
                     sums[name] = sums.get(name, 0.0) + value * size
@@ -444,7 +445,7 @@ class EpochTrainer:
         player.optimizer.zero_grad(set_to_none=True)
         out = player.loss_module(batch.copy())
         loss = self._loss(out, player)
-        self._check(loss.detach(), player.loss_key, epoch, self.step, self.divergence_threshold)
+        self._check(loss.detach(), player.loss_key, epoch, self.optim_steps, self.divergence_threshold)
         loss.backward()
         grad_norm = None
         if self.max_grad_norm is not None:
@@ -480,7 +481,7 @@ class EpochTrainer:
         return val
 
     def _finish_epoch(self, epoch: int, train: dict[str, float], start: float) -> dict[str, Any]:
-        record: dict[str, Any] = {"epoch": epoch, "optim_steps": self.step, **train, **self._evaluate(epoch)}
+        record: dict[str, Any] = {"epoch": epoch, "optim_steps": self.optim_steps, **train, **self._evaluate(epoch)}
         record.update({f"lr/{p.name}": p.optimizer.param_groups[0]["lr"] for p in self.players})
         if epoch == 0:
             self.selection.check(record)
@@ -533,11 +534,12 @@ class EpochTrainer:
             scalars[player.prefix + name] = value.detach().reshape(()).float()
         return scalars
 
-    def _check(self, value: torch.Tensor, key: str, epoch: int, step: int | None, threshold: float | None) -> None:
+    def _check(self, value: torch.Tensor, key: str, epoch: int, optim_step: int | None,
+               threshold: float | None) -> None:
         ok = torch.isfinite(value) if threshold is None else value.abs() <= threshold
         if not bool(ok):
             last = self.last_path if self.last_path.exists() else None
-            raise TrainingDiverged(loss_key=key, value=value.item(), epoch=epoch, step=step,
+            raise TrainingDiverged(loss_key=key, value=value.item(), epoch=epoch, optim_step=optim_step,
                                    threshold=threshold, last_good=last, last_epoch=self.epoch)
 
     def _module_states(self) -> dict[str, dict]:
@@ -555,7 +557,7 @@ class EpochTrainer:
             "version": CHECKPOINT_VERSION,
             "record": self.record,
             "epoch": self.epoch,
-            "step": self.step,
+            "optim_steps": self.optim_steps,
             "history": self.history,
             "modules": self._module_states(),
             "networks": self._networks(),
@@ -601,4 +603,4 @@ class EpochTrainer:
             self.buffer.sampler.load_state_dict(state["buffer"]["sampler"])
         self._generator.set_state(state["generator"])
         self._pending_rng = state["rng"]
-        self.epoch, self.step, self.history = state["epoch"], state["step"], state["history"]
+        self.epoch, self.optim_steps, self.history = state["epoch"], state["optim_steps"], state["history"]
