@@ -1,11 +1,15 @@
-"""SARL decisions per second: one batched forward over every (env, action) vs CrowdNav's per-action loop.
+"""SARL decisions per second: one batched forward over every (env, action) vs CrowdNav's per-action loop, and
+against this machine's own float32 matmul rate.
 
 A decision is one env choosing one action (scoring all 81). The reference is a faithful
 transcription of CrowdNav's ``MultiHumanRL.predict`` on the same network: per env, per action, the
 next states built in Python, one ``rotate`` over the humans and one network call with ``.item()``.
 Its cost per decision does not depend on the number of envs, so it is timed on a few envs and
-reported per decision. The last columns run the batched value network in bfloat16 autocast
-(``SARLPolicy(low_precision=True)``, what the training recipe explores with).
+reported per decision. ``GFLOP/s`` counts the value network's multiply-adds per decision
+(:func:`decision_flops`, 49 MFLOP with 5 humans) and ``x GEMM`` divides it by ``torch.mm`` of two
+512 x 512 float32 matrices (they fit the cache) measured in the same run with the same threads.
+The last columns run the batched value network in bfloat16 autocast (``SARLPolicy(low_precision=True)``,
+what the training recipe explores with).
 
     python benchmarks/sarl_decisions.py [--envs 1 256 4096] [--threads 2]
 """
@@ -85,6 +89,23 @@ def crowdnav_action_values(policy: SARLPolicy, td: TensorDictBase, i: int) -> Te
     return torch.tensor(values)
 
 
+def decision_flops(net: SARLValueNet, humans: int, actions: int = 81) -> int:
+    """FLOPs (2 per multiply-add) of one decision: every layer of the value network at the rows it runs on, per
+    human of every action (``mlp1``, ``mlp2``, the attention) or per action (``mlp3`` and the attention's mean half)."""
+    per_row = lambda seq: sum(m.in_features * m.out_features for m in seq if isinstance(m, torch.nn.Linear))  # noqa: E731
+    first = net.attention[0]
+    half = first.in_features // 2
+    per_human = per_row(net.mlp1) + per_row(net.mlp2) + per_row(net.attention[1:]) + half * first.out_features
+    per_action = per_row(net.mlp3) + half * first.out_features
+    return 2 * actions * (humans * per_human + per_action)
+
+
+def gemm_flops_per_s(size: int = 512, repeats: int = 20) -> float:
+    """This machine's float32 ``torch.mm`` rate on two ``size x size`` matrices, at the current thread count."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    return 2 * size**3 / _time(lambda: torch.mm(a, b), repeats)
+
+
 def scenes(num_envs: int, steps: int = 6) -> TensorDictBase:
     """Mid-episode states (humans moving) of ``num_envs`` train scenes."""
     env = CrowdNavEnv(num_envs=num_envs, seed=0, compile_step=False)
@@ -119,14 +140,19 @@ def main(argv: list[str] | None = None) -> None:
     loop_rate = args.loop_envs / loop_s
     print(f"CrowdNav-style loop: {loop_rate:8.1f} decisions/s ({1e3 / loop_rate:.1f} ms per decision)")
     low = SARLPolicy(policy.value_net, low_precision=True)
-    print(f"{'envs':>6} {'batched decisions/s':>20} {'ms per call':>12} {'x loop':>8} {'bf16 decisions/s':>17} {'x loop':>8}")
+    flops = decision_flops(policy.value_net, humans=td["humans", "position"].shape[-2])
+    gemm = gemm_flops_per_s()
+    print(f"value network: {flops / 1e6:.1f} MFLOP per decision; torch.mm 512 x 512: {gemm / 1e9:.1f} GFLOP/s")
+    print(f"{'envs':>6} {'batched decisions/s':>20} {'ms per call':>12} {'x loop':>8} {'GFLOP/s':>8} {'x GEMM':>7} "
+          f"{'bf16 decisions/s':>17} {'x loop':>8}")
     for n in args.envs:
         td = scenes(n)
         repeats = max(1, min(20, 2048 // n))
         sec = _time(lambda: policy(td.clone(False)), repeats)
         low_sec = _time(lambda: low(td.clone(False)), repeats)
-        print(f"{n:>6} {n / sec:>20.1f} {1e3 * sec:>12.2f} {n / sec / loop_rate:>8.1f} {n / low_sec:>17.1f} "
-              f"{n / low_sec / loop_rate:>8.1f}")
+        rate = n / sec * flops
+        print(f"{n:>6} {n / sec:>20.1f} {1e3 * sec:>12.2f} {n / sec / loop_rate:>8.1f} {rate / 1e9:>8.1f} "
+              f"{rate / gemm:>7.2f} {n / low_sec:>17.1f} {n / low_sec / loop_rate:>8.1f}")
 
 
 if __name__ == "__main__":

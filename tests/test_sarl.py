@@ -14,10 +14,10 @@ from tensordict import TensorDict
 
 from gtfp.atomic import DamagedArtifact
 from gtfp.config import load_config
-from gtfp.envs import CrowdNavConfig
+from gtfp.envs import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
 from gtfp.eval.closed_loop import policy_evaluator
 from gtfp.loggers import make_logger
-from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy, SARLValueNet, holonomic_action_space, sarl_checkpoint
+from gtfp.modules.sarl import CHUNK_ENVS, EXPERT_WEIGHTS, SARLPolicy, SARLValueNet, holonomic_action_space, sarl_checkpoint
 from gtfp.pipeline.sarl import SARLTraining
 from gtfp.trainers.sarl_config import SARLConfig
 
@@ -138,6 +138,27 @@ def test_checkpoint_round_trip(tmp_path):
         SARLPolicy.from_checkpoint(tmp_path / "b.pt")
     with pytest.raises(FileNotFoundError):
         SARLPolicy.from_checkpoint(tmp_path / "missing.pt")
+
+
+def test_a_batch_scored_in_chunks_chooses_the_one_pass_actions_and_skips_ended_chunks():
+    """The chunked look-ahead (:data:`CHUNK_ENVS` envs a pass) is the one pass on every CrowdNav test case's first
+    states: the same actions, the values within float32 rounding (bit for bit on the machines measured)."""
+    policy = SARLPolicy.from_checkpoint(EXPERT_WEIGHTS)
+    env = CrowdNavEnv(num_envs=500, seed=0, compile_step=False)
+    td = env.reset(cases=crowdnav_cases("circle_crossing", "test"))
+    for _ in range(2):
+        with torch.no_grad():
+            chunked, _ = policy.action_values(td)
+            one, _ = policy._action_values(td)
+        torch.testing.assert_close(chunked, one, rtol=0, atol=1e-5)
+        assert torch.equal(chunked.argmax(-1), one.argmax(-1))
+        td = env.step(policy(td))["next"]
+    ended = td.clone()
+    ended["event"][:CHUNK_ENVS] = 1  # the first chunk's episodes are over: not scored
+    with torch.no_grad():
+        values, _ = policy.action_values(ended)
+        live, _ = policy.action_values(td)
+    assert values[:CHUNK_ENVS].eq(0).all() and torch.equal(values[CHUNK_ENVS:], live[CHUNK_ENVS:])
 
 
 def test_committed_expert_loads():

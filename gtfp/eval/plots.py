@@ -23,7 +23,7 @@ from gtfp.atomic import atomic_path
 from gtfp.envs.outcome import COLLISION, SUCCESS
 from gtfp.envs.render import plot_panel
 from gtfp.eval.claims import CLAIMS, claim_values, verdict
-from gtfp.model_ids import FORECASTS, PLANS
+from gtfp.model_ids import FORECASTERS, FORECASTS, PLANNERS, PLANS
 from gtfp.keys import (
     HUMANS_FUTURE,
     HUMANS_FUTURE_MASK,
@@ -39,8 +39,8 @@ __all__ = ["PANEL_KINDS", "pick_contrast_case", "plot_matrix", "plot_rounds", "p
 
 FORECAST_COLORS = {"gt": "tab:blue", "mle": "tab:purple", "adv": "tab:pink"}
 PLAN_COLORS = {"demo": "tab:gray", "nom": "tab:orange", "safe": "tab:green"}
-PLAN_LABELS = {"demo": "Demonstration", "nom": "Nom-Planner", "safe": "Safe-Planner"}
-FORECAST_LABELS = {"gt": "ground truth", "mle": "MLE-Forecaster", "adv": "Adv-Forecaster"}
+PLAN_LABELS = {"demo": "Demonstration", **{p.short: p.label for p in PLANNERS}}
+FORECAST_LABELS = {"gt": "ground truth", **{f.short: f.label for f in FORECASTERS}}
 
 PANEL_KINDS = {
     "o1": dict(plans=("nom",), forecasts=("mle", "adv"), gt=False,

@@ -21,10 +21,10 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from gtfp.envs.config import CrowdNavConfig
-from gtfp.envs.outcome import step_outcome
+from gtfp.envs.outcome import RUNNING, step_outcome
 from gtfp.envs.transforms import JOINT_STATE_DIM, robot_centric_features
 
-__all__ = ["CHECKPOINT_FORMAT", "EXPERT_WEIGHTS", "SARLPolicy", "SARLValueNet", "holonomic_action_space",
+__all__ = ["CHECKPOINT_FORMAT", "CHUNK_ENVS", "EXPERT_WEIGHTS", "SARLPolicy", "SARLValueNet", "holonomic_action_space",
            "not_plain_data", "sarl_checkpoint"]
 
 SELF_STATE_DIM = 6
@@ -32,6 +32,8 @@ CHECKPOINT_FORMAT = "gtfp.sarl/1"
 """The ``"format"`` entry of every checkpoint :meth:`SARLPolicy.from_checkpoint` reads."""
 EXPERT_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "sarl_expert.pt"
 """The committed SARL expert, trained by ``recipes/train_sarl.py``."""
+CHUNK_ENVS = 16
+"""Envs per value-network pass of :meth:`SARLPolicy.action_values` (``16 x 81 x 5`` rows of 150 floats: 3.9 MB)."""
 
 
 def _mlp(sizes: list[int], last_relu: bool) -> nn.Sequential:
@@ -39,7 +41,7 @@ def _mlp(sizes: list[int], last_relu: bool) -> nn.Sequential:
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
         layers.append(nn.Linear(a, b))
         if i < len(sizes) - 2 or last_relu:
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))
     return nn.Sequential(*layers)
 
 
@@ -182,7 +184,29 @@ class SARLPolicy(TensorDictModuleBase):
                          self.config.time_step * v_pref)
 
     def action_values(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
-        """The look-ahead value of every action: ``(values [*B, 81], actions [*B, 81, 2])``."""
+        """The look-ahead value of every action: ``(values [*B, 81], actions [*B, 81, 2])``.
+
+        A batch ``[N]`` of at least ``2 * CHUNK_ENVS`` envs is scored :data:`CHUNK_ENVS` envs at a time (the last
+        chunk takes the remainder): the ``[N, 81, H, 150]`` activations of one pass spill far out of the cache
+        (``benchmarks/sarl_decisions.py``), and chunks this size, aligned on multiples of it, give the one pass's
+        values bit for bit on the machines measured (smaller or shifted ones may differ in the last float32 bit).
+        A chunk whose envs have all ended (``event`` not running: their actions go nowhere) is not scored; its
+        values are 0.
+        """
+        n = tensordict.batch_size[0] if tensordict.batch_dims == 1 else 0
+        if n < 2 * CHUNK_ENVS:
+            return self._action_values(tensordict)
+        starts = range(0, n - n % CHUNK_ENVS - CHUNK_ENVS + 1, CHUNK_ENVS)
+        event = tensordict.get("event", None)
+        live = None if event is None else (event.reshape(n, -1) == RUNNING).any(-1).tolist()
+        actions = holonomic_action_space(tensordict.get(("robot", "v_pref")))  # [N, A, 2]
+        values = torch.zeros(actions.shape[:-1], dtype=actions.dtype, device=actions.device)
+        for a, b in zip(starts, [*starts[1:], n]):
+            if live is None or any(live[a:b]):
+                values[a:b] = self._action_values(tensordict[a:b])[0]
+        return values, actions
+
+    def _action_values(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
         get = tensordict.get
         cfg, dt = self.config, self.config.time_step
         position, goal = get(("robot", "position")), get(("robot", "goal"))
