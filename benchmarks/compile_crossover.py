@@ -1,6 +1,6 @@
 """Where compiling the env starts to pay: steady-state env-steps/s, eager against compiled, per num_envs.
 
-Both envs of a row step the same scenes (CrowdNav's test cases, each env slot replaying its own
+Both envs of a row step the same cases (CrowdNav's test cases, each env slot replaying its own
 case when it ends) with the robot walking straight at its goal, so the work is the env's alone:
 ``env.step`` plus the partial resets of the envs that finish. Compilation is excluded (``--warmup``
 untimed steps first); eager and compiled are then timed in alternating slices over the same

@@ -1,6 +1,6 @@
 """Env-steps/s of the batched CrowdNavEnv against a CrowdNav-style Python loop, in one run.
 
-All run CrowdNav's test scenes (circle crossing, robot invisible) with the ORCA robot (safety 0)
+All run CrowdNav's test cases (circle crossing, robot invisible) with the ORCA robot (safety 0)
 and end the 500 test episodes exactly as CrowdNav does. Python references, one scene at a time:
 
 * the CrowdNav-style loop (the ratio the goal is stated against) is structured as CrowdNav's code:
@@ -16,7 +16,7 @@ and end the 500 test episodes exactly as CrowdNav does. Python references, one s
   (:mod:`crowdnav_reference`); it also prints CrowdNav's own success / collision / time on the
   500 test cases, which must be the published ORCA row.
 
-The batched env runs ``num_envs`` scenes per tensor op (each env slot replays its own test case
+The batched env runs ``num_envs`` cases per tensor op (each env slot replays its own test case
 when it ends); a row is an env step of one scene.
 
 On a CPU shared with other jobs use ``--threads 1``: torch's 2-thread OpenMP/MKL kernels stall when
@@ -294,7 +294,7 @@ def loop_rate(scene, cases, seconds: float) -> float:
 
 def env_rate(cases, config: CrowdNavConfig, num_envs: int, device: str, seconds: float, warmup: int,
              first_slot: int = 0, barrier=None) -> float:
-    """Env-steps/s of CrowdNavEnv with ``num_envs`` scenes (env slot i replays case i mod 500,
+    """Env-steps/s of CrowdNavEnv with ``num_envs`` cases (env slot i replays case i mod 500,
     counting slots from ``first_slot``); the timing starts after ``barrier`` when one is given."""
     tiled = cases[(first_slot + torch.arange(num_envs)) % cases.shape[0]].to(device)
     env = CrowdNavEnv(config, num_envs=num_envs, device=device, seed=0)
@@ -332,7 +332,7 @@ def _worker(rank: int, workers: int, num_envs: int, seconds: float, warmup: int,
 
 
 def split_rate(num_envs: int, workers: int, seconds: float, warmup: int) -> float:
-    """Env-steps/s of ``num_envs`` scenes split over ``workers`` processes (one CrowdNavEnv and one
+    """Env-steps/s of ``num_envs`` cases split over ``workers`` processes (one CrowdNavEnv and one
     torch thread each, timed over the same window): how the cores are best used once per-call
     overhead, not arithmetic, bounds a step."""
     if num_envs % workers:
@@ -358,7 +358,7 @@ def _make_env(num_envs: int, seed: int) -> CrowdNavEnv:
 
 def collector_rate(num_envs: int, workers: int, seconds: float, steps_per_batch: int = 16) -> float:
     """Env-steps/s of a TorchRL ``MultiSyncCollector`` over ``workers`` CrowdNavEnvs of
-    ``num_envs / workers`` sampled training scenes (not the test cases: a collector resets through
+    ``num_envs / workers`` sampled training cases (not the test cases: a collector resets through
     ``step_and_maybe_reset``), the ORCA robot in each worker, one torch thread each; its rollout
     bookkeeping included. The first batches (compilation) are not timed."""
     from torchrl.collectors import MultiSyncCollector
@@ -397,7 +397,7 @@ def main(argv=None) -> None:
     parser.add_argument("--cuda", action="store_true", help="add CUDA rows if a GPU is present")
     parser.add_argument("--workers", type=int, default=0,
                         help="also run each compiled CPU row split over this many processes, one torch thread "
-                             "each: raw, and as a TorchRL MultiSyncCollector on sampled scenes")
+                             "each: raw, and as a TorchRL MultiSyncCollector on sampled cases")
     parser.add_argument("--crowdnav", metavar="DIR", default=None,
                         help="a CrowdNav checkout: adds unmodified CrowdNav (its CrowdSim and Explorer on pyrvo) "
                              "as a third reference column")

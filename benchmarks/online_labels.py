@@ -1,7 +1,7 @@
 """What one on-policy round's data costs: the planner's rollout against the expert's labels.
 
 One round of :func:`gtfp.pipeline.online.train_online` at the shipped sizes: a run folder's
-Safe-Planner drives ``--envs`` training scenes for one episode's worth of steps (the torchrl
+Safe-Planner drives ``--envs`` training cases for one episode's worth of steps (the torchrl
 collector of :func:`gtfp.data.onpolicy.rollout`), ``--states`` visited states are drawn, and the
 SARL expert labels each with its ``horizon``-step continuation from that exact state
 (:func:`gtfp.data.onpolicy.expert_continuation`). Prints both times, the expert's decisions per
@@ -27,7 +27,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--run", required=True, help="a finished CrowdNav pipeline run folder")
     parser.add_argument("--seed", type=int, default=0, help="which of its seeds drives the rollout")
-    parser.add_argument("--envs", type=int, default=100, help="training scenes of the rollout (online.envs)")
+    parser.add_argument("--envs", type=int, default=100, help="training cases of the rollout (online.num_envs)")
     parser.add_argument("--states", type=int, default=1500, help="visited states labelled (online.states)")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()

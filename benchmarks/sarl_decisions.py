@@ -107,7 +107,7 @@ def gemm_flops_per_s(size: int = 512, repeats: int = 20) -> float:
 
 
 def scenes(num_envs: int, steps: int = 6) -> TensorDictBase:
-    """Mid-episode states (humans moving) of ``num_envs`` train scenes."""
+    """Mid-episode states (humans moving) of ``num_envs`` train cases."""
     env = CrowdNavEnv(num_envs=num_envs, seed=0, compile_step=False)
     td = env.reset()
     for _ in range(steps):

@@ -21,6 +21,7 @@ _EXPORTS = {
     "gtfp.trainers": ("SupervisedTrainer", "GameTrainer", "SelectionRule"),
     "gtfp.data": ("load_demonstrations", "load_eth_ucy", "make_windows"),
     "gtfp.eval": ("evaluate_policy", "evaluate_cases", "evaluate_open_loop"),
+    "gtfp.model_ids": ("ModelId",),
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 

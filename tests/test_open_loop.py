@@ -25,7 +25,7 @@ from gtfp.eval.open_loop import (
 from gtfp.eval.claims import claim_values, claims_block
 from gtfp.model_ids import FORECASTS, MODELS
 from gtfp.eval.plots import PANEL_CLAIMS, panel_title, pick_contrast_case, plot_matrix, select_panels
-from gtfp.eval.stats import mean_ci, summarize
+from gtfp.eval.stats import binomial_ci, mean_ci, paired_rates, summarize
 from gtfp.modules.constant_velocity import ConstantVelocityForecaster
 from gtfp.modules.forecaster import Forecaster
 from gtfp.modules.plan_policy import PlanningPolicy
@@ -329,3 +329,37 @@ def test_a_figure_title_states_the_claims_as_the_report_does():
                 continue
             assert f"{name} {values[name]:.3f} ({claims_block([values])[name]['verdict']}:" in title
     assert "o2_cost_gt" in panel_title("o2", result) and "C(safe, adv)" not in panel_title("o2", result)
+
+
+def test_paired_rates_compare_two_policies_case_by_case():
+    """Known cases: McNemar's exact p on 10 against 2 discordant cases; identical outcomes differ by nothing;
+    over seeds the difference is the mean of each seed's, and its bootstrap interval covers it and narrows with
+    more cases."""
+    a = torch.zeros(100, dtype=torch.bool)
+    b = a.clone()
+    a[:10], b[10:12], a[12:17], b[12:17] = True, True, True, True
+    out = paired_rates(a.numpy(), b.numpy())
+    assert (out["a_only"], out["b_only"], out["n"]) == (10, 2, 100) and out["difference"] == pytest.approx(0.08)
+    assert out["p_value"] == pytest.approx(2 * (1 + 12 + 66) / 4096)
+    assert out["ci95"][0] < 0.08 < out["ci95"][1]
+    same = paired_rates(a.numpy(), a.numpy())
+    assert same["difference"] == 0 and same["ci95"] == [0.0, 0.0] and same["p_value"] == 1.0
+    g = torch.Generator().manual_seed(0)
+    seeds_a = torch.rand(5, 400, generator=g) < 0.2
+    seeds_b = torch.rand(5, 400, generator=g) < 0.1
+    many = paired_rates(seeds_a.numpy(), seeds_b.numpy())
+    per_seed = (seeds_a.double().mean(-1) - seeds_b.double().mean(-1)).mean().item()
+    assert many["difference"] == pytest.approx(per_seed) and many["ci95"][0] < per_seed < many["ci95"][1]
+    few = paired_rates(seeds_a[:1, :80].numpy(), seeds_b[:1, :80].numpy())
+    assert few["ci95"][1] - few["ci95"][0] > 2 * (many["ci95"][1] - many["ci95"][0])
+    with pytest.raises(ValueError, match="the same cases"):
+        paired_rates(seeds_a.numpy(), seeds_b[:, :10].numpy())
+
+
+def test_binomial_intervals_of_a_deterministic_policy():
+    assert [round(x, 4) for x in binomial_ci(2, 500)] == [0.0005, 0.0144]  # the issue's Clopper-Pearson figure
+    low, high = binomial_ci(0, 500, method="wilson")
+    assert low == 0 and 0 < high < 0.01
+    assert binomial_ci(500, 500)[1] == 1.0
+    with pytest.raises(ValueError, match="whole numbers"):
+        binomial_ci(3, 2)

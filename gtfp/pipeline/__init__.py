@@ -12,6 +12,7 @@
 * :mod:`~gtfp.pipeline.run_folder`: ``--out`` tied to one config, finished results under keys;
 * :mod:`~gtfp.pipeline.report`: ``results.json``, ``results.md`` and the plots, on disk and in the logger;
 * :mod:`~gtfp.pipeline.eval_command`: ``python -m gtfp.eval``, the CLI that reads run folders;
+* :mod:`~gtfp.pipeline.results_diff`: every number two ``results.json`` disagree on (a change's before / after);
 * :mod:`~gtfp.pipeline.cli`: the command line both recipes share;
 * :mod:`~gtfp.pipeline.sweep`: a recipe's seeds (and scenes) as Ray tasks (``--ray``, the ``ray`` extra).
 """
