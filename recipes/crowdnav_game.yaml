@@ -1,4 +1,4 @@
-# The paper's CrowdNav pipeline (Kedia, Dan & Choudhury, IROS 2023) at the README's scale: measured 32.3 min on 2 CPU cores (RESULTS.md).
+# The paper's CrowdNav pipeline (Kedia, Dan & Choudhury, IROS 2023) at the README's scale: measured 32.5 min on 2 CPU cores (BENCHMARKS.md).
 # Every field can be overridden on the command line: `python recipes/crowdnav_game.py game.cost_coeff=0.2`.
 seeds: [0]                   # one pipeline per seed (model init, minibatch order); --seed / --seeds override
 out: runs/crowdnav_game      # run folder: demos cache, per-seed checkpoints, results, plots, offline wandb
@@ -38,7 +38,7 @@ cost:                        # CHOMP cost (Eq. 7) and collision test, in trainin
   epsilon: 0.2               # width of the quadratic margin (m)
 
 mle:                         # MLE-Forecaster (Eq. 2)
-  epochs: 10                 # paper: 200; 10 x ~35 s (2 busy cores) keeps the whole run near 25 min
+  epochs: 10                 # paper: 200; 10 x ~18 s on 2 cores (2.6-3.1 min per run measured)
   batch_size: 128
   lr: 0.001
   scheduler: plateau         # plateau (the released ReduceLROnPlateau), exponential (lr *= lr_decay) or none
