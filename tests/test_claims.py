@@ -42,11 +42,33 @@ def test_an_undefined_regret_ratio_falls_back_to_the_regret_difference():
                             "nom": {"gt": 0.4, "mle": nom_mle, "adv": 0.5}, "safe": {"gt": 0.2, "mle": 0.3, "adv": 0.3}}
     ade = {"mle_forecaster": 1.0, "adv_forecaster": 1.05, "nom_planner": 0.2, "safe_planner": 0.21}
     seeds = [claim_values(grid(m), grid(m), ade) for m in (0.2, 0.25, 0.15)]  # R(nom, mle) = 0, 0.05, -0.05
-    assert [s["o1_regret"] for s in seeds] == [None, pytest.approx(8.0), None]
+    assert [s["o1_nom_regret"] for s in seeds] == [None, pytest.approx(8.0), None]
     block = claims_block(seeds)
-    assert block["o1_regret"]["basis"].startswith("regret difference") and block["o1_regret"]["verdict"] == "holds"
-    assert block["o1_regret"]["difference"]["values"] == pytest.approx([0.4, 0.35, 0.45])
-    row = next(line for line in claims_markdown({"paper": block}) if "`o1_regret`" in line)
+    entry = block["o1_nom_regret"]
+    assert entry["basis"].startswith("regret difference") and entry["verdict"] == "holds"
+    assert entry["difference"]["values"] == pytest.approx([0.4, 0.35, 0.45])
+    row = next(line for line in claims_markdown({"paper": block}) if "`o1_nom_regret`" in line)
     assert "ratio undefined; difference 0.4 [" in row and "**holds**" in row  # not the one seed's ratio, 8
     assert block["o3_planner_ade"]["difference_m"]["mean"] == pytest.approx(0.01)
     assert "closed_loop_collisions" not in block  # no closed loop was given
+
+
+def test_the_game_regret_is_the_safe_planners_and_a_denominator_within_the_noise_reads_the_difference():
+    """``o1_game_regret`` is R(safe, adv) / R(safe, mle), what the game maximises; where some seed's R(safe, mle)
+    is no larger than the difference's 95 % half-width, the ratio is noise and the verdict reads the difference."""
+    def grid(safe_mle, safe_adv):
+        return {"demo": {"gt": 0.0, "mle": 0.1, "adv": 0.1}, "nom": {"gt": 0.4, "mle": 0.3, "adv": 0.5},
+                "safe": {"gt": 0.2, "mle": safe_mle, "adv": safe_adv}}
+
+    ade = {"mle_forecaster": 1.0, "adv_forecaster": 1.05, "nom_planner": 0.2, "safe_planner": 0.21}
+    one = claim_values(grid(0.3, 0.5), grid(0.3, 0.5), ade)
+    assert one["o1_game_regret"] == pytest.approx(2.0) and one["o1_game_regret_base"] == pytest.approx(0.2)
+    # R(safe, mle) = 0.001, 0.2, 0.2 and a difference of 0.1 +- 0.05: seed 0's ratio (101) is noise
+    seeds = [claim_values(grid(0.101, 0.201), grid(0.101, 0.201), ade),
+             claim_values(grid(0.3, 0.35), grid(0.3, 0.35), ade), claim_values(grid(0.3, 0.45), grid(0.3, 0.45), ade)]
+    entry = claims_block(seeds)["o1_game_regret"]
+    assert entry["mean"] > 30 and entry["basis"].startswith("regret difference")
+    assert entry["difference"]["values"] == pytest.approx([0.1, 0.05, 0.15])
+    assert entry["verdict"] == verdict([0.1, 0.05, 0.15], CLAIMS["o1_cost"].__class__("", 0.0, "above"))["verdict"]
+    clear = [claim_values(grid(0.3, m), grid(0.3, m), ade) for m in (0.5, 0.52, 0.48)]  # bases 0.2 >> noise
+    assert claims_block(clear)["o1_game_regret"]["basis"] == "95 % interval over 3 seeds"

@@ -44,7 +44,7 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert saved["seeds"] == [0] and saved["num_windows"]["test"] > 0
     _check_entry(saved, float)
     _check_entry(saved["ablations"]["released"], float)
-    assert "observations" not in saved and set(saved["claims"]["paper"]) >= {"o1_regret", "o2_cost_gt", "o3_planner_ade"}
+    assert "observations" not in saved and set(saved["claims"]["paper"]) >= {"o1_nom_regret", "o1_game_regret", "o2_cost_gt", "o3_planner_ade"}
     assert saved["cost"]["demo"]["gt"] < saved["cost"]["nom"]["gt"]  # the demonstrator rarely touches anyone
     gifs = [f"closed_loop_{s}{p}.gif" for s in ("", "goal_change_", "distracted_", "randomized_", "dense_")
             for p in ("nom", "safe")]

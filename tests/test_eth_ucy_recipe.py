@@ -45,7 +45,7 @@ def test_quick_run_writes_every_output(quick_run):
         assert set(grid) == set(PLANS) and all(set(grid[p]) == set(FORECASTS) for p in PLANS)
         assert all(math.isfinite(grid[p][f]) and grid[p][f] >= 0 for p in PLANS for f in FORECASTS)
     assert all(0 <= results["collision_rate"]["zara1"][p][f] <= 1 for p in PLANS for f in FORECASTS)
-    assert "observations" not in results and {"o1_regret", "o2_cost_gt"} <= set(results["claims"]["paper"]["zara1"])
+    assert "observations" not in results and {"o1_nom_regret", "o1_game_regret", "o2_cost_gt"} <= set(results["claims"]["paper"]["zara1"])
     assert set(results["selected_epoch"]["zara1"]) == {"mle_forecaster", "nom_planner", "game"}
     assert results["num_windows"]["zara1"] == {"train": 160, "val": 160, "test": 160}
     for stage in ("mle_forecaster", "nom_planner", "game"):

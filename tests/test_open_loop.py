@@ -200,8 +200,8 @@ def test_game_validation_tracks_the_claims_of_the_matrix_each_epoch():
     assert val["o1/nom_adv_cost"] == pytest.approx(result.cost["nom"]["adv"], rel=1e-6)
     assert val["o1/ratio"] == pytest.approx(result.cost["nom"]["adv"] / result.cost["nom"]["mle"], rel=1e-6)
     regret = {f: result.cost["nom"][f] - result.cost["demo"][f] for f in ("adv", "mle")}
-    assert val["claims/o1_regret_difference"] == pytest.approx(regret["adv"] - regret["mle"], rel=1e-6)
-    assert regret["mle"] <= 0 and "claims/o1_regret" not in val  # no regret to compare against: undefined
+    assert val["claims/o1_nom_regret_difference"] == pytest.approx(regret["adv"] - regret["mle"], rel=1e-6)
+    assert regret["mle"] <= 0 and "claims/o1_nom_regret" not in val  # no regret to compare against: undefined
     assert val["claims/o2_cost_gt"] == pytest.approx(result.cost["safe"]["gt"] / result.cost["nom"]["gt"], rel=1e-6)
     assert "claims/o3_forecaster_ade" not in val  # a perfect MLE-Forecaster: the ratio is undefined, left out
     # Humans forecast onto the Nom plan: the most hazardous forecasts for it.

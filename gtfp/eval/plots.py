@@ -66,7 +66,7 @@ def _claim_text(name: str, values: Mapping[str, float | None]) -> str:
             f"{claim.threshold:g})")
 
 
-PANEL_CLAIMS = {"o1": ("o1_regret", "o1_cost"), "o2": ("o2_cost_gt", "o2_collisions_gt"),
+PANEL_CLAIMS = {"o1": ("o1_nom_regret", "o1_game_regret", "o1_cost"), "o2": ("o2_cost_gt", "o2_collisions_gt"),
                 "o3": ("o3_forecaster_ade", "o3_planner_ade")}
 """The claims (:data:`gtfp.eval.claims.CLAIMS`) a panel figure's title states, as the report does."""
 
