@@ -72,3 +72,21 @@ def test_the_game_regret_is_the_safe_planners_and_a_denominator_within_the_noise
     assert entry["verdict"] == verdict([0.1, 0.05, 0.15], CLAIMS["o1_cost"].__class__("", 0.0, "above"))["verdict"]
     clear = [claim_values(grid(0.3, m), grid(0.3, m), ade) for m in (0.5, 0.52, 0.48)]  # bases 0.2 >> noise
     assert claims_block(clear)["o1_game_regret"]["basis"] == "95 % interval over 3 seeds"
+
+
+def test_the_deterministic_expert_is_reported_with_its_binomial_interval():
+    """SARL's 2 collisions in 500 cases read 0.004 [0.0005, 0.0144] (Clopper-Pearson); the planners, whose spread
+    is over seeds, keep their plain rates."""
+    from gtfp.pipeline.report import _closed_md, rate_cell
+
+    expert = {"success_rate": 0.996, "collision_rate": 0.004, "timeout_rate": 0.0, "nav_time": 10.5,
+              "discomfort_freq": 0.01, "episodes": 500}
+    planner = {**expert, "success_rate": 0.9, "collision_rate": 0.1}
+    assert rate_cell(expert, "collision_rate", 3, interval=True) == "0.004 [0.0005, 0.0144]"
+    lines = _closed_md({"expert": expert, "safe_planner": planner}, "sarl")
+    row = next(line for line in lines if line.startswith("| expert (sarl)"))
+    assert "1.00 [0.986, 1.000]" in row and "0.00 [0.000, 0.014]" in row and "Clopper-Pearson" in lines[0]
+    assert "| safe_planner | 0.90 | 0.10 | 0.00 |" in "\n".join(lines)
+    summary = {k: {"mean": v, "ci95": 0.0, "std": 0.0, "n": 5, "values": [v] * 5} for k, v in expert.items()}
+    assert rate_cell(summary, "collision_rate", 3, interval=True) == "0.004 [0.0005, 0.0144]"  # a five-seed summary
+    assert not any("Clopper" in line for line in _closed_md({"safe_planner": planner}, "sarl"))

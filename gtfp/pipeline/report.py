@@ -14,13 +14,13 @@ from typing import Any, Mapping, Sequence
 
 from gtfp.atomic import save_json_atomic, save_text_atomic
 from gtfp.eval.claims import CLAIMS, claim_values, claims_block
-from gtfp.eval.stats import summarize
+from gtfp.eval.stats import binomial_ci, summarize
 from gtfp.model_ids import FORECASTS, MODELS
 from gtfp.loggers import LoggerSection, close_logger, log_media, make_logger, run_group, summary_scalars
 from gtfp.pipeline.run_folder import relative_to
 
 __all__ = ["CROWDNAV_PAPER_ERRORS", "ETH_UCY_PAPER_ERRORS", "claims_markdown", "crowdnav_claims", "crowdnav_markdown",
-           "eth_ucy_claims", "eth_ucy_markdown", "fmt", "means", "report_tables", "seed_summary", "write_report",
+           "eth_ucy_claims", "eth_ucy_markdown", "fmt", "means", "rate_cell", "report_tables", "seed_summary", "write_report",
            "SCALAR_FIELDS"]
 
 CROWDNAV_PAPER_ERRORS = {"mle_forecaster": (0.268, 0.371), "adv_forecaster": (0.274, 0.383),
@@ -151,11 +151,28 @@ def _matrix_md(title: str, values: Mapping) -> list[str]:
     return _table([title, "vs gt", "vs mle", "vs adv"], matrix_rows(values))
 
 
+def rate_cell(metrics: Mapping[str, Any], key: str, digits: int = 2, *, interval: bool = False) -> str:
+    """A closed-loop rate as a table cell; with ``interval``, the deterministic expert's way: its Clopper-Pearson
+    95 % interval over the episodes (:func:`gtfp.eval.stats.binomial_ci`), since it has no seed spread.
+
+    >>> rate_cell({"collision_rate": 0.004, "episodes": 500}, "collision_rate", 3, interval=True)
+    '0.004 [0.0005, 0.0144]'
+    """
+    if not interval:
+        return fmt(metrics[key], digits)
+    rate, episodes = _number(metrics[key]), int(round(_number(metrics["episodes"])))
+    low, high = binomial_ci(int(round(rate * episodes)), episodes)
+    return f"{rate:.{digits}f} [{low:.{digits + 1}f}, {high:.{digits + 1}f}]"
+
+
 def _closed_md(closed: Mapping[str, Mapping], expert: str) -> list[str]:
     rows = [[f"expert ({expert})" if name == "expert" else name,
-             *(fmt(m[k], 2) for k in ("success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_freq"))]
+             *(rate_cell(m, k, interval=name == "expert") for k in ("success_rate", "collision_rate", "timeout_rate")),
+             *(fmt(m[k], 2) for k in ("nav_time", "discomfort_freq"))]
             for name, m in closed.items()]
-    return _table(["policy", "success", "collision", "timeout", "nav time (s)", "discomfort freq"], rows)
+    note = ["The expert is deterministic: its rates carry their Clopper-Pearson 95 % interval over the cases.", ""]
+    return [*(note if "expert" in closed else []),
+            *_table(["policy", "success", "collision", "timeout", "nav time (s)", "discomfort freq"], rows)]
 
 
 def _claim_cell(entry: Mapping[str, Any]) -> str:
@@ -210,7 +227,8 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
               + ", ".join(f"{k} {v / 60:.1f}" for k, v in stages.items()) + ".", ""]
     if "closed_loop_stress" in report:
         lines += [f"## Closed loop on the stress suite ({report['closed_loop_stress_episodes']} test cases each)", ""]
-        rows = [[scenario, name, *(fmt(m[k], 3) for k in ("success_rate", "collision_rate", "timeout_rate"))]
+        rows = [[scenario, name, *(rate_cell(m, k, 3, interval=name == "expert")
+                                   for k in ("success_rate", "collision_rate", "timeout_rate"))]
                 for scenario, policies in report["closed_loop_stress"].items() for name, m in policies.items()]
         lines += _table(["scenario", "policy", "success", "collision", "timeout"], rows)
     if "online" in report:
