@@ -42,7 +42,7 @@ from gtfp.pipeline.factories import make_scheduler
 from gtfp.pipeline.config import CostSection, GameSection, MLESection, TrainSection
 from gtfp.trainers import GameTrainer, SupervisedTrainer
 from gtfp.trainers.base import CheckpointMismatch, discard_run
-from gtfp.trainers.checkpoint import load_checkpoint, load_network, tensor_digest
+from gtfp.trainers.checkpoint import load_checkpoint, network_from, tensor_digest
 
 T = TypeVar("T")
 
@@ -282,11 +282,12 @@ def load_trained_game(seed_dir: str | Path, objective: str, stage: str = "game")
     if missing:
         raise FileNotFoundError(f"{seed_dir} has no trained {', '.join(Path(m).name for m in missing)} (no best.pt); "
                                 "run the pipeline first")
-    models = {model: load_network(folders[model] / "best.pt", "planner" if model.is_planner else "forecaster").eval()
-              for model in MODELS}
-    epochs = {name: int(load_checkpoint(seed_dir / name / "best.pt")["epoch"])
-              for name in ("mle_forecaster", "nom_planner")}
-    epochs["game"] = int(load_checkpoint(folders[ModelId.SAFE_PLANNER] / "best.pt")["epoch"])
+    states = {folder: load_checkpoint(folder / "best.pt") for folder in set(folders.values())}  # each file once
+    models = {model: network_from(states[folders[model]], "planner" if model.is_planner else "forecaster",
+                                  folders[model] / "best.pt").eval() for model in MODELS}
+    epochs = {name: int(states[folders[model]]["epoch"]) for name, model in (
+        ("mle_forecaster", ModelId.MLE_FORECASTER), ("nom_planner", ModelId.NOM_PLANNER),
+        ("game", ModelId.SAFE_PLANNER))}
     return TrainedGame(objective, stage, *(models[m] for m in (ModelId.MLE_FORECASTER, ModelId.NOM_PLANNER,
                                                                  ModelId.ADV_FORECASTER, ModelId.SAFE_PLANNER)), epochs)
 

@@ -24,7 +24,7 @@ from gtfp.atomic import load_torch
 from gtfp.modules.network_spec import build_network
 from gtfp.config import digest
 
-__all__ = ["STAGE_SCHEMA", "load_checkpoint", "load_network", "capture_rng_state", "restore_rng_state", "tensor_digest"]
+__all__ = ["STAGE_SCHEMA", "load_checkpoint", "load_network", "network_from", "capture_rng_state", "restore_rng_state", "tensor_digest"]
 
 STAGE_SCHEMA = 1
 """What a training run trains, as this code defines it. Bump it whenever the same settings, data and
@@ -51,7 +51,11 @@ def load_network(path: str | os.PathLike, player: str, into: nn.Module | None = 
 
     No loss is rebuilt: a checkpoint keeps each trained network's ``state_dict`` and the config that shapes it.
     """
-    state = load_checkpoint(path)
+    return network_from(load_checkpoint(path), player, path, into)
+
+
+def network_from(state: dict, player: str, path: str | os.PathLike, into: nn.Module | None = None) -> nn.Module:
+    """:func:`load_network` from a checkpoint already loaded (``state``, read from ``path``)."""
     networks = state.get("networks")
     if not isinstance(networks, dict) or player not in networks:
         held = sorted(networks) if isinstance(networks, dict) else "none (written by an older gtfp)"
