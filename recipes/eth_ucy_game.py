@@ -20,8 +20,9 @@ the same ``--out`` continues from the last checkpoint and reuses whatever is fin
    histories jittered by Gaussian noise of a per-window std in ``[0, windows.jitter]`` m: the biwi
    scenes are raw detections with centimetre jitter, the UCY ones spline-interpolated tracks.
 2. **MLE-Forecaster** (Eq. 2, likelihood ``mle.loss``), then the **Nom-Planner** (Eq. 3) on its
-   frozen forecasts; each keeps its best val-loss epoch.
-3. **Game** (Algorithm 1) from copies of both (and one game per ``--ablation``).
+   frozen forecasts, then the **Cost-Planner** (Eq. 3 with its cost term: the Safe-Planner's training
+   against the frozen MLE forecasts, the control of the game); each planner's epoch by ``selection``.
+3. **Game** (Algorithm 1) from copies of the MLE-Forecaster and Nom-Planner (and one game per ``--ablation``).
 4. **Test**: the plan x forecast matrix, the paper's observations O1-O3, and ADE / FDE by the
    standard protocol (:mod:`gtfp.eval.protocol`), constant velocity alongside.
 
@@ -86,7 +87,7 @@ def run_scene(cfg: EthUcyGameConfig, seed: int, scene: str, out: Path) -> dict:
     for game in trained_games(cfg, functools.partial(make_forecaster, cfg.model),
                               functools.partial(make_planner, cfg.model), data, scene_dir, ctx, timing):
         objective, start = game.objective, time.perf_counter()
-        entry = evaluate_scene(data["test"], cfg.cost, cfg.eval, game.mle, game.nom, game.adv, game.safe)
+        entry = evaluate_scene(data["test"], cfg.cost, cfg.eval, game)
         timing[f"eval_{objective}"] = time.perf_counter() - start
         entry["selected_epoch"] = game.selected_epoch
         if objective == cfg.game.objective:

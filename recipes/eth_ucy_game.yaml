@@ -55,8 +55,11 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   mle_loss: ${mle.loss}      # the Adv-Forecaster's likelihood term: the MLE-Forecaster's own
   objective: paper           # paper (forecaster maximises the planner's regret) or released (opposite sign)
   through_planner: true      # the forecaster's gradient flows through the planner's response (false: the plan is data)
-  selection_metric: planner/gt_loss  # val metric picking the epoch (min): Safe-Planner loss vs the true futures
   constraint_tolerance: 0.1  # only epochs whose Adv-Forecaster val ADE is within 10 % of the MLE one
+
+selection:                   # one val rule picks the epoch of every planner (Nom, Cost, Safe, the ablations' Safe)
+  metric: gt_loss            # lowest val gt_loss = the planner's own loss (imitation + lambda * regret) vs the true futures
+  nom: shared                # shared (the Nom-Planner by the same rule) or imitation (by its val MSE: the old asymmetric rule)
 
 eval:
   batch_size: 1024           # windows per forward pass (validation and test)

@@ -10,10 +10,10 @@ import pytest
 from conftest import run_recipe
 from gtfp.atomic import save_json_atomic
 from gtfp.pipeline.eval_command import main
-from gtfp.model_ids import FORECASTS, MODELS, PLANS
+from gtfp.model_ids import FORECASTS, MODELS, PLANNERS, PLANS
 
 BASELINES = ("cv_forecaster", "cv_planner", "goal_planner")
-CLOSED = ("expert", "nom_planner", "safe_planner", "nom_planner_refined", "safe_planner_refined")
+CLOSED = ("expert", *(str(p) for p in PLANNERS), *(f"{p}_refined" for p in PLANNERS))
 
 
 def _mtimes(folder: Path) -> dict[str, int]:
@@ -28,7 +28,7 @@ def _check_entry(entry: dict, value) -> None:
         assert value(entry["ade"][model]) > 0 and value(entry["fde"][model]) > 0
     for name in CLOSED:
         m = entry["closed_loop"][name]
-        assert value(m["episodes"]) == 16
+        assert value(m["episodes"]) == 16 and {"path_length", "jerk"} <= set(m)
         total = value(m["success_rate"]) + value(m["collision_rate"]) + value(m["timeout_rate"])
         assert total == pytest.approx(1.0)
 
@@ -47,21 +47,27 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert "observations" not in saved and set(saved["claims"]["paper"]) >= {"o1_nom_regret", "o1_game_regret", "o2_cost_gt", "o3_planner_ade"}
     assert saved["cost"]["demo"]["gt"] < saved["cost"]["nom"]["gt"]  # the demonstrator rarely touches anyone
     gifs = [f"closed_loop_{s}{p}.gif" for s in ("", "goal_change_", "distracted_", "randomized_", "dense_")
-            for p in ("nom", "safe")]
+            for p in ("nom", "cost", "safe")]
     assert sorted(saved["plots"]) == sorted(["plots/fig3_matrix.png", *(f"seed_0/plots/{n}" for n in (
         "fig4_o1.png", "fig5_o2.png", "fig6_o3.png", "online_rounds.png", *gifs))])
     stress = saved["closed_loop_stress"]
     assert set(stress) == {"goal_change", "distracted", "randomized", "dense"}
     assert all(set(m) == set(CLOSED) and m["safe_planner"]["episodes"] == 4 for m in stress.values())
-    assert set(saved["online"]) == {"safe_planner", "nom_planner"}
+    assert set(saved["online"]) == {str(p) for p in PLANNERS}
     assert all(set(e["closed_loop"]) == set(e["closed_loop_refined"]) == {"standard", *stress}
                and set(e["val_rounds"]) == {"0", "1"} for e in saved["online"].values())
     assert set(saved["claims"]) == {"paper", "released"} and saved["claims"]["paper"]["o1_cost"]["basis"] == \
         "value (one seed)"
+    gains = {claim: saved["claims"]["paper"][claim] for claim in ("adversary_gain", "cost_gain")}
+    assert all(set(g) == {"standard", *stress} and set(g["standard"]) == {"raw", "refined"} for g in gains.values())
+    assert set(saved["claims"]["released"]["adversary_gain"]) == {"standard"}  # an ablation runs the standard cases
+    assert gains["adversary_gain"]["standard"]["raw"]["verdict"] in ("holds", "fails", "not shown")
+    seed = json.loads((out / "seed_0" / "results.json").read_text())
+    assert len(seed["closed_loop_cases"]["dense"]["cost_planner_refined"]) == 4 and "closed_loop_cases" not in saved
     assert all((out / p).stat().st_size > 5000 for p in saved["plots"])
     md = (out / "results.md").read_text()
     assert "| nom | " in md and "| mle_forecaster | " in md and "0.268" in md and "Ablation: released" in md
-    for stage in ("mle_forecaster", "nom_planner", "game", "game_released"):  # one logger run per stage
+    for stage in ("mle_forecaster", "nom_planner", "cost_planner", "game", "game_released"):  # a logger run per stage
         assert list((out / "seed_0" / stage / "wandb").glob("offline-run-*")), stage
     assert list((out / "eval" / "wandb").glob("offline-run-*/files/media/images/plots/*.png"))
 
@@ -120,11 +126,13 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert " ± " in (out / "results.md").read_text()
 
     # The run's planners, before and after the on-policy rounds, on a stress scenario, over both seeds.
-    table = main(["--policy", "nom", "safe", "safe_online", "--run", str(out), "--scenario", "goal_change",
-                  "--episodes", "4", "--json", str(tmp_path / "stress.json")])
-    assert set(table) == {"nom", "safe", "safe_online"} and table["safe"]["goal_change"]["collision_rate"]["n"] == 2
-    assert table["safe_online"]["goal_change"]["collision_rate"]["values"][0] == pytest.approx(
-        saved["online"]["safe_planner"]["closed_loop"]["goal_change"]["collision_rate"])
+    table = main(["--policy", "nom", "cost", "safe", "cost_online", "safe_online", "--run", str(out), "--scenario",
+                  "goal_change", "--episodes", "4", "--json", str(tmp_path / "stress.json")])
+    assert set(table) == {"nom", "cost", "safe", "cost_online", "safe_online"}
+    assert table["safe"]["goal_change"]["collision_rate"]["n"] == 2
+    for policy in ("cost", "safe"):
+        assert table[f"{policy}_online"]["goal_change"]["collision_rate"]["values"][0] == pytest.approx(
+            saved["online"][f"{policy}_planner"]["closed_loop"]["goal_change"]["collision_rate"])
     refined = main(["--policy", "safe_online", "--run", str(out), "--seeds", "0", "--refine", "--scenario",
                     "goal_change", "--episodes", "4"])
     assert refined == saved["online"]["safe_planner"]["closed_loop_refined"]["goal_change"]

@@ -12,8 +12,8 @@ from conftest import run_recipe
 from gtfp.data.augment import augment
 from gtfp.data.eth_ucy import forecastable, load_eth_ucy
 
-MODELS = ("mle_forecaster", "adv_forecaster", "nom_planner", "safe_planner", "constant_velocity")
-PLANS, FORECASTS = ("demo", "nom", "safe"), ("gt", "mle", "adv")
+MODELS = ("mle_forecaster", "adv_forecaster", "nom_planner", "cost_planner", "safe_planner", "constant_velocity")
+PLANS, FORECASTS = ("demo", "nom", "cost", "safe"), ("gt", "mle", "adv")
 # Constant velocity on zara1's 2356 test windows is 0.43 / 0.95 (reference notes); a random 160 of them.
 ZARA1_CV = (0.43, 0.95)
 
@@ -46,9 +46,9 @@ def test_quick_run_writes_every_output(quick_run):
         assert all(math.isfinite(grid[p][f]) and grid[p][f] >= 0 for p in PLANS for f in FORECASTS)
     assert all(0 <= results["collision_rate"]["zara1"][p][f] <= 1 for p in PLANS for f in FORECASTS)
     assert "observations" not in results and {"o1_nom_regret", "o1_game_regret", "o2_cost_gt"} <= set(results["claims"]["paper"]["zara1"])
-    assert set(results["selected_epoch"]["zara1"]) == {"mle_forecaster", "nom_planner", "game"}
+    assert set(results["selected_epoch"]["zara1"]) == {"mle_forecaster", "nom_planner", "cost_planner", "game"}
     assert results["num_windows"]["zara1"] == {"train": 160, "val": 160, "test": 160}
-    for stage in ("mle_forecaster", "nom_planner", "game"):
+    for stage in ("mle_forecaster", "nom_planner", "cost_planner", "game"):
         for name in ("last.pt", "best.pt", "history.json"):
             assert (out / "seed_0" / "zara1" / stage / name).is_file(), f"{stage}/{name}"
         assert list((out / "seed_0" / "zara1" / stage / "wandb").glob("offline-run-*")), stage

@@ -14,7 +14,8 @@ from gtfp.pipeline.eval_command import main
 from gtfp.eval.closed_loop import crowdnav_metrics, evaluate_cases, max_episode_steps
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 
-KEYS = {"success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_freq", "min_dist", "reward"}
+KEYS = {"success_rate", "collision_rate", "timeout_rate", "nav_time", "discomfort_freq", "min_dist", "reward",
+        "path_length", "jerk"}
 
 
 def test_metrics_by_hand():
@@ -25,6 +26,9 @@ def test_metrics_by_hand():
         "reward": torch.tensor([0.4, 0.3, -0.2, 0.0], dtype=torch.float64),
         "danger_steps": torch.tensor([2, 0, 3, 1]),
         "danger_dist": torch.tensor([0.2, 0.0, 0.15, 0.05], dtype=torch.float64),
+        "path_length": torch.tensor([8.0, 9.0, 2.0, 5.0], dtype=torch.float64),
+        "jerk_sum": torch.tensor([3.0, 0.0, 1.0, 4.0], dtype=torch.float64),
+        "jerk_steps": torch.tensor([38, 42, 8, 95]),
     }, batch_size=[4])
     m = crowdnav_metrics(outcomes, cfg)
     assert (m.success_rate, m.collision_rate, m.timeout_rate) == (0.5, 0.25, 0.25)
@@ -33,10 +37,12 @@ def test_metrics_by_hand():
     assert m.discomfort_freq == pytest.approx(6 / (40 + 44 + 10 + 100))
     assert m.min_dist == pytest.approx(0.4 / 6)
     assert m.reward == pytest.approx(0.125)
+    assert m.path_length == pytest.approx(8.5) and m.jerk == pytest.approx(8 / (38 + 42 + 8 + 95))
     none = outcomes[2:].clone()
     none["danger_steps"].zero_()
     none = crowdnav_metrics(none, cfg)
     assert none.nav_time == cfg.time_limit and math.isnan(none.min_dist) and none.to_json()["min_dist"] is None
+    assert math.isnan(none.path_length) and none.to_json()["path_length"] is None
     assert max_episode_steps(cfg) == 97
 
 

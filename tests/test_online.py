@@ -68,7 +68,7 @@ def test_rollout_windows_have_the_demonstrations_keys_and_masks(data):
 SECTION = OnlineSection(rounds=2, num_envs=3, states=30, epochs=1, val_episodes=3)
 GAME = GameSection(epochs=1, batch_size=32, lr=1e-3, scheduler="none", lr_decay=1.0, planner_lr=1e-3, cost_coeff=0.1,
                    forecaster_cost_coeff=0.1, mle_coeff=1.0, mle_loss="mse", objective="paper", through_planner=True,
-                   selection_metric="planner/gt_loss", constraint_tolerance=0.1)
+                   constraint_tolerance=0.1)
 
 
 def _run(data, run_dir):
@@ -77,7 +77,7 @@ def _run(data, run_dir):
     torch.manual_seed(0)
     f, p = Forecaster(history=TH, horizon=TF, hidden=16), Planner(history=TH, horizon=TF, hidden=16)
     ctx = StageContext(seed=1, logger=lambda s, d: None, eval_batch_size=256, progress_bar=False)
-    game = TrainedGame("paper", "game", mle=f, nom=p, adv=f, safe=p, selected_epoch={})
+    game = TrainedGame("paper", "game", mle=f, nom=p, cost=p, adv=f, safe=p, selected_epoch={})
     return online.train_online("safe_planner", game, SECTION, GAME, CostSection(0.6, 0.2), data, run_dir, ctx,
                                expert=EXPERT, env=ENV, history=TH, horizon=TF)
 

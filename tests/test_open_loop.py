@@ -15,7 +15,6 @@ from gtfp.envs.cases import crowdnav_cases
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
 from gtfp.eval.open_loop import (
-    PLANS,
     evaluate_open_loop,
     game_validation,
     performance_gap,
@@ -23,7 +22,7 @@ from gtfp.eval.open_loop import (
     straight_to_goal,
 )
 from gtfp.eval.claims import claim_values, claims_block
-from gtfp.model_ids import FORECASTS, MODELS
+from gtfp.model_ids import FORECASTS, MODELS, PLANS
 from gtfp.eval.plots import PANEL_CLAIMS, panel_title, pick_contrast_case, plot_matrix, select_panels
 from gtfp.eval.stats import binomial_ci, mean_ci, paired_rates, summarize
 from gtfp.modules.constant_velocity import ConstantVelocityForecaster
@@ -71,6 +70,7 @@ def _oracles():
     return dict(mle_forecaster=_copy(keys.HUMANS_FUTURE, keys.HUMANS_FORECAST),
                 adv_forecaster=_copy(keys.HUMANS_FUTURE, keys.HUMANS_FORECAST, OFFSET),
                 nom_planner=_copy(keys.ROBOT_FUTURE, keys.ROBOT_PLAN),
+                cost_planner=_copy(keys.ROBOT_FUTURE, keys.ROBOT_PLAN, OFFSET),
                 safe_planner=_copy(keys.ROBOT_FUTURE, keys.ROBOT_PLAN, -OFFSET))
 
 
@@ -79,7 +79,7 @@ def test_matrix_against_chomp_on_the_same_tensors():
     result, per_window = evaluate_open_loop(w, **_oracles(), goal_step=0.25, radius_sum=0.6, epsilon=0.2)
     mask = w[keys.HUMANS_FUTURE_MASK]
     demo, gt = w[keys.ROBOT_FUTURE], w[keys.HUMANS_FUTURE]
-    plans = {"demo": demo, "nom": demo, "safe": demo - OFFSET}
+    plans = {"demo": demo, "nom": demo, "cost": demo + OFFSET, "safe": demo - OFFSET}
     forecasts = {"gt": gt, "mle": gt, "adv": gt + OFFSET}
     for p in PLANS:
         for f in FORECASTS:
@@ -100,7 +100,7 @@ def test_errors_of_oracles_and_baselines():
     result, per_window = evaluate_open_loop(_windows(), **_oracles(), goal_step=0.25)
     assert result.ade["mle_forecaster"] == 0 and result.fde["mle_forecaster"] == 0
     assert result.ade["nom_planner"] == 0 and result.fde["nom_planner"] == 0
-    for model in ("adv_forecaster", "safe_planner"):  # a constant 0.5 m offset everywhere valid
+    for model in ("adv_forecaster", "cost_planner", "safe_planner"):  # a constant 0.5 m offset everywhere valid
         assert result.ade[model] == pytest.approx(0.5, abs=1e-6)
         assert result.fde[model] == pytest.approx(0.5, abs=1e-6)
         torch.testing.assert_close(per_window["ade", model], torch.full((W,), 0.5))
@@ -193,8 +193,8 @@ def test_performance_gap_is_the_safe_planner_loss_on_the_true_futures():
 def test_game_validation_tracks_the_claims_of_the_matrix_each_epoch():
     w, oracle = _windows(), _oracles()
     result, _ = evaluate_open_loop(w, **oracle)
-    val = game_validation(w, **{k: oracle[k] for k in ("mle_forecaster", "nom_planner", "adv_forecaster",
-                                                       "safe_planner")}, cost_coeff=0.1, batch_size=3)
+    oracle.pop("cost_planner")  # a game's val has no Cost-Planner: it is trained in its own stage
+    val = game_validation(w, **oracle, cost_coeff=0.1, batch_size=3)
     gap = performance_gap(w, oracle["adv_forecaster"], oracle["safe_planner"], cost_coeff=0.1)
     assert {k: v for k, v in val.items() if k.startswith("planner/")} == {f"planner/{k}": v for k, v in gap.items()}
     assert val["o1/nom_adv_cost"] == pytest.approx(result.cost["nom"]["adv"], rel=1e-6)

@@ -20,11 +20,11 @@ from gtfp.pipeline.run_folder import (InconsistentResults, check_results, load_r
                                       results_key, save_results)
 
 COST = {"demo": {"gt": 0.001, "mle": 0.36, "adv": 0.29}, "nom": {"gt": 0.068, "mle": 0.376, "adv": 0.26},
-        "safe": {"gt": 0.067, "mle": 0.319, "adv": 0.235}}
+        "cost": {"gt": 0.083, "mle": 0.335, "adv": 0.266}, "safe": {"gt": 0.067, "mle": 0.319, "adv": 0.235}}
 COLLISIONS = {"demo": {"gt": 0.0, "mle": 0.31, "adv": 0.26}, "nom": {"gt": 0.09, "mle": 0.3, "adv": 0.24},
-              "safe": {"gt": 0.12, "mle": 0.31, "adv": 0.26}}
+              "cost": {"gt": 0.15, "mle": 0.32, "adv": 0.27}, "safe": {"gt": 0.12, "mle": 0.31, "adv": 0.26}}
 ERRORS = {"mle_forecaster": 0.83, "adv_forecaster": 0.64, "cv_forecaster": 0.14, "nom_planner": 0.39,
-          "safe_planner": 0.38, "cv_planner": 0.43}
+          "cost_planner": 0.36, "safe_planner": 0.38, "cv_planner": 0.43}
 EPISODES = {"standard": 16, "goal_change": 4}
 RECIPES = Path(__file__).resolve().parents[1] / "recipes"
 
@@ -39,7 +39,9 @@ def crowdnav_seed() -> dict:
     entry = {"cost": COST, "collision_rate": COLLISIONS, "ade": ERRORS, "fde": ERRORS, "windows": 1326,
              "selected_epoch": {"game": 2}, "closed_loop": {"expert": _row(1.0, 0.0, 0.0, 16),
                                                             "nom_planner": _row(0.75, 0.0, 0.25, 16),
-                                                            "safe_planner": _row(0.5, 0.25, 0.25, 16)}}
+                                                            "safe_planner": _row(0.5, 0.25, 0.25, 16)},
+             "closed_loop_cases": {"standard": {"nom_planner": "S" * 12 + "T" * 4,
+                                                "safe_planner": "S" * 8 + "CCCC" + "T" * 4}}}
     results = {**copy.deepcopy(entry), "closed_loop_stress": {"goal_change": {"nom_planner": _row(0.0, 1.0, 0.0, 4)}},
                "ablations": {"released": entry},
                "online": {"safe_planner": {"selected_round": 1, "closed_loop": {"standard": _row(0.5, 0.5, 0.0, 16),
@@ -50,8 +52,8 @@ def crowdnav_seed() -> dict:
 
 def eth_ucy_scene() -> dict:
     """A held-out scene's results as ``recipes/eth_ucy_game.py`` saves them."""
-    ade = {"mle_forecaster": 0.41, "adv_forecaster": 0.52, "nom_planner": 0.13, "safe_planner": 0.21,
-           "constant_velocity": 0.41}
+    ade = {"mle_forecaster": 0.41, "adv_forecaster": 0.52, "nom_planner": 0.13, "cost_planner": 0.17,
+           "safe_planner": 0.21, "constant_velocity": 0.41}
     entry = {"ade": ade, "fde": ade, "cost": COST, "collision_rate": COLLISIONS,
              "open_loop": {"cost": COST, "collision_rate": COLLISIONS, "ade": ERRORS, "fde": ERRORS, "windows": 160}}
     return json.loads(json.dumps({**entry, "num_windows": {"train": 160, "val": 160, "test": 160}}))
@@ -119,6 +121,12 @@ EDITS = {  # field = value, and what the refusal says
     "absolute plot": ({"plots": ["/elsewhere/seed_0/plots/fig4_o1.png"]},
                       "plots: /elsewhere/seed_0/plots/fig4_o1.png is not a path inside the run folder"),
     "missing field": ({"ablations.released.ade": {}}, "ablations.released: lacks a field"),
+    "case outcomes": ({"closed_loop_cases.standard.safe_planner": "S" * 9 + "CCC" + "T" * 4},
+                      "closed_loop_cases.standard.safe_planner: 16 outcomes with 3 collisions, but its row has 16 "
+                      "episodes at collision rate 0.25"),
+    "case count": ({"ablations.released.closed_loop_cases.standard.nom_planner": "S" * 12},
+                   "ablations.released.closed_loop_cases.standard.nom_planner: 12 outcomes with 0 collisions, but "
+                   "its row has 16 episodes"),
 }
 
 

@@ -219,7 +219,7 @@ def test_train_online_loads_the_buffer_through_the_checks(tmp_path, marker, monk
     train = type("Train", (), {"batch_size": 4})()
     modules = Forecaster(history=2, horizon=2, hidden=4), Planner(history=2, horizon=2, hidden=4)
     with pytest.raises(ValueError, match=rf"{_named(held / 'prefetch.pkl')}: not a memory-mapped tensor"):
-        online.train_online("nom_planner", TrainedGame("paper", "game", *modules, *modules, {}), section, train, None,
+        online.train_online("nom_planner", TrainedGame("paper", "game", *modules, modules[1], *modules, {}), section, train, None,
                             {"train": _windows()}, tmp_path, None, expert=None, env=CrowdNavConfig(), history=2,
                             horizon=2)
 

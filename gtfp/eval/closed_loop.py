@@ -39,7 +39,18 @@ class CrowdNavMetrics:
             ``discomfort_dist`` over the total episode time in steps (a timeout counts ``time_limit``).
         min_dist: mean clearance over those danger steps (NaN when there are none).
         reward: mean total discounted reward ``sum_t gamma^(t dt v_pref) r_t``.
+        path_length: mean robot path length (m) of the successful episodes, ``sum_t |p_{t+1} - p_t|``
+            over every step up to the final one (NaN when none succeeded).
+        jerk: mean robot jerk (m/s^3) per step, pooled over all episodes' samples (NaN when there are
+            none): ``|p_{t+3} - 3 p_{t+2} + 3 p_{t+1} - p_t| / dt^3``, the third difference of the
+            positions every ``time_step`` from the reset position on (the second difference of the step
+            velocities ``(p_{t+1} - p_t) / dt`` over ``dt^2``); an episode of ``T`` steps gives ``T - 2``
+            samples, none when ``T < 3``.
         episodes: number of episodes.
+
+    ``path_length`` and ``jerk`` are the efficiency and smoothness metrics of the social-navigation
+    guidelines (SocNavBench; Francis et al. 2023): a planner that is safe by being timid (detours,
+    stop-and-go) keeps its success and collision rates but shows up in these two.
     """
 
     success_rate: float
@@ -49,6 +60,8 @@ class CrowdNavMetrics:
     discomfort_freq: float
     min_dist: float
     reward: float
+    path_length: float
+    jerk: float
     episodes: int
 
     def to_json(self) -> dict[str, Any]:
@@ -71,7 +84,8 @@ def max_episode_steps(config: CrowdNavConfig) -> int:
 
 def crowdnav_metrics(outcomes: TensorDictBase, config: CrowdNavConfig) -> CrowdNavMetrics:
     """CrowdNav's metrics from per-episode outcomes ``[E]``: ``event``, ``steps``, ``reward``
-    (discounted return), ``danger_steps`` and ``danger_dist`` (sum of clearances over danger steps)."""
+    (discounted return), ``danger_steps`` and ``danger_dist`` (sum of clearances over danger steps),
+    ``path_length`` (m), ``jerk_sum`` (sum of the per-step jerks, m/s^3) and ``jerk_steps`` (their count)."""
     event, steps = outcomes["event"], outcomes["steps"]
     n = event.shape[0]
     if n == 0:
@@ -81,6 +95,7 @@ def crowdnav_metrics(outcomes: TensorDictBase, config: CrowdNavConfig) -> CrowdN
     success = event == SUCCESS
     time = torch.where(event == TIMEOUT, config.time_limit / config.time_step, steps.double())
     danger = outcomes["danger_steps"].sum().item()
+    jerk_steps = outcomes["jerk_steps"].sum().item()
     return CrowdNavMetrics(
         success_rate=success.double().mean().item(),
         collision_rate=(event == COLLISION).double().mean().item(),
@@ -89,6 +104,8 @@ def crowdnav_metrics(outcomes: TensorDictBase, config: CrowdNavConfig) -> CrowdN
         discomfort_freq=danger / time.sum().item(),
         min_dist=outcomes["danger_dist"].sum().item() / danger if danger else float("nan"),
         reward=outcomes["reward"].double().mean().item(),
+        path_length=outcomes["path_length"][success].double().mean().item() if bool(success.any()) else float("nan"),
+        jerk=outcomes["jerk_sum"].double().sum().item() / jerk_steps if jerk_steps else float("nan"),
         episodes=n,
     )
 
@@ -117,7 +134,8 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
         progress: a tqdm bar of this label over the steps, with the episodes still running (None: silent).
 
     Returns:
-        ``(metrics, outcomes [E], rollout or None)``.
+        ``(metrics, outcomes [E], rollout or None)``; the outcomes are :func:`crowdnav_metrics`'s, with
+        the robot's path and jerk taken from its positions in float64.
     """
     config = CrowdNavConfig() if config is None else config
     n = cases.batch_size[0] if cases.batch_dims == 1 else None
@@ -133,8 +151,12 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
     total = torch.zeros(n, **f64)
     danger_steps = torch.zeros(n, dtype=torch.int64, device=env.device)
     danger_dist = torch.zeros(n, **f64)
+    path_length = torch.zeros(n, **f64)
+    jerk_sum = torch.zeros(n, **f64)
+    jerk_steps = torch.zeros(n, dtype=torch.int64, device=env.device)
     frames = []
     td = env.reset(cases=cases.to(env.device))
+    p0 = p1 = p2 = td["robot", "position"].double()  # p_t, p_{t-1}, p_{t-2} [E, 2], the reset position at first
     discount = torch.pow(torch.tensor(gamma, **f64), config.time_step * td["robot", "v_pref"].squeeze(-1).double())
     bar = tqdm(total=max_episode_steps(config), desc=progress, unit="step", disable=progress is None, leave=False)
     with torch.no_grad(), bar:
@@ -149,6 +171,13 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
             danger = running & (now == RUNNING) & (dmin < config.discomfort_dist)
             danger_steps += danger.to(torch.int64)
             danger_dist += torch.where(danger, dmin.double(), 0.0)
+            p = nxt["robot", "position"].double()
+            path_length += torch.where(running, torch.linalg.vector_norm(p - p0, dim=-1), 0.0)
+            sampled = running & (t >= 2)  # p_{t-2} .. p_{t+1} all exist from t = 2 on
+            third = torch.linalg.vector_norm(p - 3 * p0 + 3 * p1 - p2, dim=-1) / config.time_step**3
+            jerk_sum += torch.where(sampled, third, 0.0)
+            jerk_steps += sampled.to(torch.int64)
+            p0, p1, p2 = p, p0, p1
             ended = running & (now != RUNNING)
             event = torch.where(ended, now, event)
             steps = torch.where(ended, nxt["episode_step"].squeeze(-1), steps)
@@ -161,7 +190,8 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
                 break
             td = step_mdp(td)
     outcomes = TensorDict({"event": event, "steps": steps, "reward": total, "danger_steps": danger_steps,
-                           "danger_dist": danger_dist}, batch_size=[n])
+                           "danger_dist": danger_dist, "path_length": path_length, "jerk_sum": jerk_sum,
+                           "jerk_steps": jerk_steps}, batch_size=[n])
     rollout = torch.stack(frames, dim=1) if record else None
     return crowdnav_metrics(outcomes, config), outcomes, rollout
 

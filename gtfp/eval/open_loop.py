@@ -1,7 +1,8 @@
-"""Open-loop evaluation of the four models on recorded windows: the paper's plan x forecast matrix and ADE / FDE.
+"""Open-loop evaluation of the models on recorded windows: the paper's plan x forecast matrix and ADE / FDE.
 
 Each planner is fed its own forecaster, as in the paper: ``nom`` = Nom-Planner on MLE forecasts,
-``safe`` = Safe-Planner on adversarial forecasts, ``demo`` = the demonstrated robot future. Every
+``safe`` = Safe-Planner on adversarial forecasts, ``demo`` = the demonstrated robot future; the
+control ``cost`` (the Cost-Planner, when given) plans on the MLE forecasts. Every
 plan is scored against every forecast set, ``gt`` (the observed human futures), ``mle`` and
 ``adv``, with the CHOMP cost (Eq. 7: summed over time, max over humans) and a collision flag (any
 step closer than ``radius_sum``), both per window; rates are over windows (frames), not episodes.
@@ -51,7 +52,7 @@ from gtfp.keys import (
     ROBOT_PLAN,
 )
 from gtfp.eval.claims import claim_values
-from gtfp.model_ids import FORECASTS, PLANS
+from gtfp.model_ids import FORECASTS
 from gtfp.modules.constant_velocity import constant_velocity_forecast
 from gtfp.objectives.chomp import chomp_cost, collisions
 from gtfp.objectives.errors import ade, fde
@@ -118,32 +119,39 @@ def predict(
     adv_forecaster: TensorDictModuleBase,
     nom_planner: TensorDictModuleBase,
     safe_planner: TensorDictModuleBase,
+    cost_planner: TensorDictModuleBase | None = None,
     batch_size: int = 4096,
     forecast_key: NestedKey = HUMANS_FORECAST,
     plan_key: NestedKey = ROBOT_PLAN,
 ) -> TensorDict:
-    """Forecasts and plans of the four models on ``windows [W]``, ``batch_size`` windows at a time.
+    """Forecasts and plans of the models on ``windows [W]``, ``batch_size`` windows at a time.
 
-    The forecasters write ``forecast_key`` (which the planners read) and the planners ``plan_key``.
-    Returns ``[W]`` with ``("forecast", "mle" | "adv")`` ``[W, H, Tf, 2]`` and ``("plan", "nom" |
-    "safe")`` ``[W, Tf, 2]``. The modules run in eval mode; the windows are not modified.
+    The forecasters write ``forecast_key`` (which the planners read) and the planners ``plan_key``; the
+    Cost-Planner, when given, plans on the MLE forecasts as the Nom-Planner does. Returns ``[W]`` with
+    ``("forecast", "mle" | "adv")`` ``[W, H, Tf, 2]`` and ``("plan", "nom" | "cost" | "safe")`` ``[W, Tf, 2]``.
+    The modules run in eval mode; the windows are not modified.
     """
-    for name, module in (("mle_forecaster", mle_forecaster), ("adv_forecaster", adv_forecaster),
-                         ("nom_planner", nom_planner), ("safe_planner", safe_planner)):
+    modules = {"mle_forecaster": mle_forecaster, "adv_forecaster": adv_forecaster, "nom_planner": nom_planner,
+               "safe_planner": safe_planner, **({} if cost_planner is None else {"cost_planner": cost_planner})}
+    for name, module in modules.items():
         _check_module(module, name)
     if windows.batch_dims != 1:
         raise ValueError(f"windows must have batch [W], got {list(windows.batch_size)}")
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
     out = []
-    with _eval_mode(mle_forecaster, adv_forecaster, nom_planner, safe_planner):
+    with _eval_mode(*modules.values()):
         for chunk in windows.split(batch_size):
-            nominal = nom_planner(mle_forecaster(chunk.copy()))
+            forecast = mle_forecaster(chunk.copy())
+            mle = forecast.get(forecast_key)
+            nominal = nom_planner(forecast)
             safe = safe_planner(adv_forecaster(chunk.copy()))
-            out.append(TensorDict({
-                ("forecast", "mle"): nominal.get(forecast_key), ("forecast", "adv"): safe.get(forecast_key),
-                ("plan", "nom"): nominal.get(plan_key), ("plan", "safe"): safe.get(plan_key),
-            }, batch_size=chunk.batch_size))
+            entries = {("forecast", "mle"): mle, ("forecast", "adv"): safe.get(forecast_key),
+                       ("plan", "nom"): nominal.get(plan_key)}
+            if cost_planner is not None:
+                entries["plan", "cost"] = cost_planner(chunk.copy().set(forecast_key, mle)).get(plan_key)
+            entries["plan", "safe"] = safe.get(plan_key)
+            out.append(TensorDict(entries, batch_size=chunk.batch_size))
     return torch.cat(out)
 
 
@@ -215,7 +223,7 @@ def trajectory_errors(
     goal_step: float | None = None,
     robot_mask_key: NestedKey = ROBOT_FUTURE_MASK,
 ) -> tuple[dict[str, float], dict[str, float]]:
-    """ADE and FDE (metres) of the four models and of the baselines against the recorded futures.
+    """ADE and FDE (metres) of the models in ``predictions`` and of the baselines against the recorded futures.
 
     Forecasters are scored on the valid steps of the humans' futures (FDE at each human's last
     valid step), planners on the demonstrated robot future (its mask when the windows have one).
@@ -232,11 +240,8 @@ def trajectory_errors(
         "cv_forecaster": constant_velocity_forecast(windows.get(HUMANS_HISTORY), horizon,
                                                     windows.get(HUMANS_HISTORY_MASK)),
     }
-    plans = {
-        "nom_planner": predictions.get(("plan", "nom")),
-        "safe_planner": predictions.get(("plan", "safe")),
-        "cv_planner": constant_velocity_forecast(robot_history, horizon),
-    }
+    plans = {f"{name}_planner": predictions.get(("plan", name)) for name in predictions.get("plan").keys()}
+    plans["cv_planner"] = constant_velocity_forecast(robot_history, horizon)
     if goal_step is not None:
         plans["goal_planner"] = straight_to_goal(robot_history, windows.get(ROBOT_GOAL), horizon, goal_step)
     errors_ade, errors_fde = {}, {}
@@ -339,17 +344,19 @@ def evaluate_open_loop(
     adv_forecaster: TensorDictModuleBase,
     nom_planner: TensorDictModuleBase,
     safe_planner: TensorDictModuleBase,
+    cost_planner: TensorDictModuleBase | None = None,
     radius_sum: float = 0.6,
     epsilon: float = 0.2,
     goal_step: float | None = None,
     batch_size: int = 4096,
     robot_mask_key: NestedKey = ROBOT_FUTURE_MASK,
 ) -> tuple[OpenLoopResult, TensorDict]:
-    """The plan x forecast matrix and the trajectory errors of the four models on ``windows [W]``.
+    """The plan x forecast matrix and the trajectory errors of the models on ``windows [W]``.
 
     Args:
         windows: the :mod:`gtfp.keys` entries, with the observed futures.
-        mle_forecaster, adv_forecaster, nom_planner, safe_planner: the four models.
+        mle_forecaster, adv_forecaster, nom_planner, safe_planner: the paper's four models.
+        cost_planner: the Cost-Planner (on the MLE forecasts), a row ``cost`` of the matrix; None leaves it out.
         radius_sum, epsilon: CHOMP clearance offset and margin (m); collisions are centre
             distances below ``radius_sum``.
         goal_step: metres per step of the straight-to-goal baseline (omitted when None).
@@ -359,29 +366,29 @@ def evaluate_open_loop(
     Returns:
         ``(result, per_window)``: the means, and ``[W]`` with the predictions of :func:`predict`,
         the entries of :func:`plan_forecast_matrix` and each window's ADE ``("ade", model)`` of the
-        four models (for picking scenes to plot).
+        models (for picking scenes to plot).
     """
     predictions = predict(windows, mle_forecaster=mle_forecaster, adv_forecaster=adv_forecaster,
-                          nom_planner=nom_planner, safe_planner=safe_planner, batch_size=batch_size)
-    plans = {"demo": windows.get(ROBOT_FUTURE), "nom": predictions.get(("plan", "nom")),
-             "safe": predictions.get(("plan", "safe"))}
+                          nom_planner=nom_planner, safe_planner=safe_planner, cost_planner=cost_planner,
+                          batch_size=batch_size)
+    plans = {"demo": windows.get(ROBOT_FUTURE),
+             **{name: predictions.get(("plan", name)) for name in predictions.get("plan").keys()}}
     forecasts = {"gt": windows.get(HUMANS_FUTURE), "mle": predictions.get(("forecast", "mle")),
                  "adv": predictions.get(("forecast", "adv"))}
     matrix = plan_forecast_matrix(plans, forecasts, _step_mask(windows, HUMANS_FUTURE_MASK, robot_mask_key),
                                   radius_sum=radius_sum, epsilon=epsilon)
     errors_ade, errors_fde = trajectory_errors(windows, predictions, goal_step=goal_step, robot_mask_key=robot_mask_key)
     robot_mask = windows.get(robot_mask_key, None)
-    for model, pred, target, mask in (
-        ("mle_forecaster", forecasts["mle"], forecasts["gt"], windows.get(HUMANS_FUTURE_MASK)),
-        ("adv_forecaster", forecasts["adv"], forecasts["gt"], windows.get(HUMANS_FUTURE_MASK)),
-        ("nom_planner", plans["nom"], plans["demo"], robot_mask),
-        ("safe_planner", plans["safe"], plans["demo"], robot_mask),
-    ):
-        matrix.set(("ade", model), _window_ade(pred, target, mask))
+    for name in ("mle", "adv"):
+        matrix.set(("ade", f"{name}_forecaster"), _window_ade(forecasts[name], forecasts["gt"],
+                                                              windows.get(HUMANS_FUTURE_MASK)))
+    for name in plans:
+        if name != "demo":
+            matrix.set(("ade", f"{name}_planner"), _window_ade(plans[name], plans["demo"], robot_mask))
     result = OpenLoopResult(
-        cost={p: {f: matrix.get(("cost", p, f)).double().mean().item() for f in FORECASTS} for p in PLANS},
+        cost={p: {f: matrix.get(("cost", p, f)).double().mean().item() for f in FORECASTS} for p in plans},
         collision_rate={p: {f: matrix.get(("collision", p, f)).double().mean().item() for f in FORECASTS}
-                        for p in PLANS},
+                        for p in plans},
         ade=errors_ade,
         fde=errors_fde,
         windows=int(windows.shape[0]),

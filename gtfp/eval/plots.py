@@ -38,7 +38,7 @@ __all__ = ["PANEL_KINDS", "pick_contrast_case", "plot_matrix", "plot_rounds", "p
            "panel_title", "select_panels"]
 
 FORECAST_COLORS = {"gt": "tab:blue", "mle": "tab:purple", "adv": "tab:pink"}
-PLAN_COLORS = {"demo": "tab:gray", "nom": "tab:orange", "safe": "tab:green"}
+PLAN_COLORS = {"demo": "tab:gray", "nom": "tab:orange", "cost": "tab:purple", "safe": "tab:green"}
 PLAN_LABELS = {"demo": "Demonstration", **{p.short: p.label for p in PLANNERS}}
 FORECAST_LABELS = {"gt": "ground truth", **{f.short: f.label for f in FORECASTERS}}
 
@@ -242,7 +242,7 @@ def plot_rounds(records: Mapping[str, Mapping[str, Mapping[str, float]]], path: 
     ``results.json`` keeps them under ``online[name]["val_rounds"]``; ``selected[name]`` is marked.
     """
     fig = Figure(figsize=(8.0, 3.2))
-    colors = {"safe_planner": PLAN_COLORS["safe"], "nom_planner": PLAN_COLORS["nom"]}
+    colors = {str(p): PLAN_COLORS[p.short] for p in PLANNERS}
     for k, (metric, label) in enumerate((("collision_rate", "val collision rate"), ("success_rate", "val success rate"))):
         ax = fig.add_subplot(1, 2, k + 1)
         for name, rounds in records.items():

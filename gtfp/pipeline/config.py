@@ -37,6 +37,8 @@ __all__ = [
     "GameSection",
     "MLESection",
     "OnlineSection",
+    "PLANNER_METRICS",
+    "SelectionSection",
     "TrainSection",
     "WindowsSection",
 ]
@@ -136,7 +138,6 @@ class GameSection(TrainSection):
     mle_loss: str
     objective: str
     through_planner: bool
-    selection_metric: str
     constraint_tolerance: float
 
     def __post_init__(self):
@@ -146,8 +147,6 @@ class GameSection(TrainSection):
             check_number(name, getattr(self, name), low=0)
         check_field("mle_loss", self.mle_loss in FORECAST_LOSSES, " | ".join(FORECAST_LOSSES), self.mle_loss)
         check_field("objective", self.objective in OBJECTIVES, " or ".join(map(repr, OBJECTIVES)), self.objective)
-        check_field("selection_metric", self.selection_metric.split("/")[0] in ("planner", "forecaster"),
-                    "'planner/<metric>' or 'forecaster/<metric>'", self.selection_metric)
 
     def weights(self, cost: CostSection) -> tuple[dict, dict]:
         """``(planner, forecaster)`` keyword arguments of ``SafePlannerLoss`` / ``AdvForecasterLoss``."""
@@ -155,6 +154,37 @@ class GameSection(TrainSection):
                        epsilon=cost.epsilon)
         return planner, {**planner, "cost_coeff": self.forecaster_cost_coeff, "mle_loss": self.mle_loss,
                          "through_planner": self.through_planner}
+
+
+PLANNER_METRICS = ("gt_loss", "gt_regret", "gt_cost", "mse")
+"""What :func:`gtfp.eval.open_loop.performance_gap` measures of a planner on the val windows, against what the
+humans really did: a planner's epoch can be selected on any (the lowest)."""
+NOM_SELECTION = ("shared", "imitation")
+
+
+@dataclasses.dataclass
+class SelectionSection:
+    """The one val rule that picks the epoch of every planner: the Nom-, Cost- and Safe-Planner (and the ablation
+    games'), so that no planner wins by being selected differently.
+
+    Attributes:
+        metric: a :data:`PLANNER_METRICS` entry, the lowest val value wins; ``gt_loss`` is each planner's own
+            training loss (imitation + lambda * regret) scored against the true human futures instead of forecasts.
+        nom: ``shared`` (the Nom-Planner by ``metric`` too, with the game's lambda and likelihood weight) or
+            ``imitation`` (by its own val imitation loss: the asymmetric rule gtfp had before, kept as an ablation).
+    """
+
+    metric: str
+    nom: str
+
+    def __post_init__(self):
+        check_field("metric", self.metric in PLANNER_METRICS, " | ".join(PLANNER_METRICS), self.metric)
+        check_field("nom", self.nom in NOM_SELECTION, " | ".join(NOM_SELECTION), self.nom)
+
+    @property
+    def planner_metric(self) -> str:
+        """The trainers' name of the metric (a two-player run's planner namespace)."""
+        return f"planner/{self.metric}"
 
 
 def _check_ablations(ablations: list[str], game: GameSection) -> None:
@@ -268,6 +298,7 @@ class CrowdNavGameConfig:
     mle: MLESection
     nom: TrainSection
     game: GameSection
+    selection: SelectionSection
     online: OnlineSection
     eval: CrowdNavEvalSection
     logger: LoggerSection
@@ -359,6 +390,7 @@ class EthUcyGameConfig:
     mle: MLESection
     nom: TrainSection
     game: GameSection
+    selection: SelectionSection
     eval: EthUcyEvalSection
     logger: LoggerSection
 

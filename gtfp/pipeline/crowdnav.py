@@ -38,7 +38,7 @@ from gtfp.pipeline.config import (CostSection, CrowdNavEvalSection, CrowdNavGame
 from gtfp.pipeline.factories import make_refiner
 from gtfp.pipeline.online import load_selected
 from gtfp.pipeline.run_folder import load_results, results_key, save_results
-from gtfp.pipeline.training import load_trained_game
+from gtfp.pipeline.training import TrainedGame, load_trained_game
 
 __all__ = [
     "case_counts",
@@ -139,10 +139,10 @@ def expert_closed_loop(path: str | Path, expert, expert_id: str, sets: Mapping[s
 
 
 def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
-                  model: CrowdNavModelSection, cost: CostSection, eval_section: CrowdNavEvalSection, mle, nom, adv,
-                  safe, *, progress_bar: bool = False):
-    """The test of one game: the open-loop result and per-window values on ``windows``, and both
-    planners driving the robot on every closed-loop case set of :func:`case_sets`.
+                  model: CrowdNavModelSection, cost: CostSection, eval_section: CrowdNavEvalSection, game: TrainedGame,
+                  *, progress_bar: bool = False):
+    """The test of one game: the open-loop result and per-window values on ``windows``, and every planner
+    (the Nom-, Cost- and Safe-Planner) driving the robot on every closed-loop case set of :func:`case_sets`.
 
     Returns ``(result, per_window, closed, events, policies)``: :class:`OpenLoopResult`, the
     per-window TensorDict of :func:`evaluate_open_loop`, ``closed[set][planner]`` metrics,
@@ -150,11 +150,10 @@ def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConf
     """
     env = sets["standard"][0]
     result, per_window = evaluate_open_loop(
-        windows, mle_forecaster=mle, adv_forecaster=adv, nom_planner=nom, safe_planner=safe,
-        radius_sum=cost.radius_sum, epsilon=cost.epsilon, goal_step=env.robot_v_pref * env.time_step,
-        batch_size=eval_section.batch_size)
-    policies = planning_policies({"nom_planner": (mle, nom), "safe_planner": (adv, safe)}, env,
-                                 make_refiner(eval_section.refine, cost))
+        windows, mle_forecaster=game.mle, adv_forecaster=game.adv, nom_planner=game.nom, safe_planner=game.safe,
+        cost_planner=game.cost, radius_sum=cost.radius_sum, epsilon=cost.epsilon,
+        goal_step=env.robot_v_pref * env.time_step, batch_size=eval_section.batch_size)
+    policies = planning_policies(game.pairs(), env, make_refiner(eval_section.refine, cost))
     closed: dict[str, dict] = {name: {} for name in sets}
     events: dict[str, dict] = {name: {} for name in sets}
     for name, (config, cases) in sets.items():
@@ -190,32 +189,30 @@ def planning_policies(pairs: Mapping[str, tuple[Any, Any]], env: CrowdNavConfig,
 def closed_loop_gifs(policies: dict, events: dict, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
                      model: CrowdNavModelSection, plots: Path, *, progress_bar: bool = False) -> list[Path]:
     """Per case set, one test case where Nom collides and Safe succeeds (when there is one), animated for
-    both raw planners with their forecasts and plans: ``closed_loop_<set>_<planner>.gif`` (no set in the
+    every raw planner with its forecasts and plans: ``closed_loop_<set>_<planner>.gif`` (no set in the
     name for the standard cases)."""
-    forecast_names = {"nom_planner": "mle", "safe_planner": "adv"}
     written = []
     for set_name, (config, cases) in tqdm(sets.items(), desc="closed-loop GIFs", unit="set", disable=not progress_bar):
         k = pick_contrast_case(events[set_name]["nom_planner"], events[set_name]["safe_planner"])
-        for name in forecast_names:
-            policy = policies[name]
+        for planner in PLANNERS:
+            policy = policies[str(planner)]
             _, _, rollout = evaluate_cases(policy, cases[k:k + 1], config=config, record=True,
                                            transform=PositionHistory(history=model.history))
-            plan_name = name.removesuffix("_planner")
-            stem = f"closed_loop_{plan_name}" if set_name == "standard" else f"closed_loop_{set_name}_{plan_name}"
+            stem = f"closed_loop_{planner.short}" if set_name == "standard" else f"closed_loop_{set_name}_{planner.short}"
             written.append(render_episode(
                 rollout, plots / f"{stem}.gif", batch_index=0, time_step=config.time_step,
-                plans={plan_name: rollout["robot", "plan"][0]},
-                forecasts={forecast_names[name]: rollout["humans", "forecast"][0]},
-                title=f"{name}, {set_name.replace('_', ' ')} test case {k}"))
+                plans={planner.short: rollout["robot", "plan"][0]},
+                forecasts={planner.forecaster.short: rollout["humans", "forecast"][0]},
+                title=f"{planner}, {set_name.replace('_', ' ')} test case {k}"))
     return written
 
 
 def trained_policy(out: str | Path, which: str, seed: int, *,
                    refine: bool = False) -> tuple[PlanningPolicy, CrowdNavGameConfig]:
-    """The closed-loop policy of a finished pipeline run: ``"nom"`` (the Nom-Planner on the MLE-Forecaster)
-    or ``"safe"`` (the Safe-Planner on the Adv-Forecaster) of ``seed``, from ``out/seed_<seed>``'s selected
+    """The closed-loop policy of a finished pipeline run: ``"nom"`` or ``"cost"`` (the Nom- or Cost-Planner on the
+    MLE-Forecaster) or ``"safe"`` (the Safe-Planner on the Adv-Forecaster) of ``seed``, from ``out/seed_<seed>``'s selected
     checkpoints (verified; :func:`~gtfp.pipeline.training.load_trained_game`), and the run's config
-    (``out/config.yaml``). ``"nom_online"`` / ``"safe_online"`` are the same after the on-policy rounds
+    (``out/config.yaml``). ``"nom_online"`` / ``"cost_online"`` / ``"safe_online"`` are the same after the on-policy rounds
     (``online.rounds``), at the round selected on val. With ``refine``, the policy refines its plans by the
     run's ``eval.refine``."""
     out = Path(out)

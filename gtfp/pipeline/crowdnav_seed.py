@@ -15,6 +15,7 @@ from typing import Any, Mapping
 from tensordict import TensorDictBase
 
 from gtfp.envs import CrowdNavConfig
+from gtfp.eval.attribution import encode_events
 from gtfp.eval.open_loop import OpenLoopResult
 from gtfp.eval.plots import plot_rounds
 from gtfp.model_ids import PLANNERS
@@ -23,7 +24,7 @@ from gtfp.pipeline.crowdnav import (closed_loop_gifs, closed_loop_sets, evaluate
                                     planning_policies)
 from gtfp.pipeline.factories import make_expert, make_refiner
 from gtfp.pipeline.online import train_online
-from gtfp.pipeline.run_folder import relative_to, save_results
+from gtfp.pipeline.run_folder import CASES_KEY, relative_to, save_results
 from gtfp.pipeline.training import StageContext, TrainedGame
 
 __all__ = ["GameTest", "SeedResult", "game_figures", "online_rounds", "online_rounds_figure", "test_game"]
@@ -36,8 +37,9 @@ class GameTest:
     """One game's test: its ``results.json`` entry and what its figures are drawn from.
 
     Attributes:
-        entry: the open-loop result, ``selected_epoch``, ``closed_loop`` (the expert beside the planners)
-            and, for the main game, ``closed_loop_stress``.
+        entry: the open-loop result, ``selected_epoch``, ``closed_loop`` (the expert beside the planners),
+            for the main game ``closed_loop_stress``, and ``closed_loop_cases`` (each planner's outcome on each
+            case of each set tested, :func:`~gtfp.eval.attribution.encode_events`: what the paired claims read).
         result, per_window: :func:`~gtfp.eval.open_loop.evaluate_open_loop`'s.
         events, policies: each case set's closed-loop events ``[set][planner]`` and the policies (the GIFs).
     """
@@ -56,11 +58,12 @@ def test_game(game: TrainedGame, windows: TensorDictBase, sets: CaseSets, expert
     start = time.perf_counter()
     tested = sets if main else {"standard": sets["standard"]}
     result, per_window, closed, events, policies = evaluate_game(
-        windows, tested, cfg.model, cfg.cost, cfg.eval, game.mle, game.nom, game.adv, game.safe,
-        progress_bar=cfg.progress_bar)
+        windows, tested, cfg.model, cfg.cost, cfg.eval, game, progress_bar=cfg.progress_bar)
     timing[f"eval_{game.objective}"] = time.perf_counter() - start
     entry = {**result.to_json(), "selected_epoch": game.selected_epoch,
-             "closed_loop": {"expert": expert_metrics["standard"], **closed["standard"]}}
+             "closed_loop": {"expert": expert_metrics["standard"], **closed["standard"]},
+             CASES_KEY: {name: {policy: encode_events(e) for policy, e in by_policy.items()}
+                         for name, by_policy in events.items()}}
     if len(tested) > 1:
         entry["closed_loop_stress"] = {name: {"expert": expert_metrics[name], **closed[name]}
                                        for name in tested if name != "standard"}
@@ -78,13 +81,13 @@ def game_figures(test: GameTest, windows: TensorDictBase, sets: CaseSets, cfg: C
 
 def online_rounds(game: TrainedGame, cfg: CrowdNavGameConfig, data: dict[str, TensorDictBase], sets: CaseSets,
                   seed_dir: Path, ctx: StageContext, timing: dict[str, float]) -> dict[str, dict]:
-    """The offline ``game`` played on-policy (``online.rounds`` rounds) and its control, the Nom-Planner with the
-    same aggregation: ``{planner: {selected_round, val_rounds, closed_loop[, closed_loop_refined]}}``, each
+    """The offline ``game`` played on-policy (``online.rounds`` rounds) and its controls, the Nom- and Cost-Planner
+    with the same aggregation: ``{planner: {selected_round, val_rounds, closed_loop[, closed_loop_refined]}}``, each
     planner at its selected round on every case set; each one's round seconds in ``timing[online_<planner>]``."""
     expert, _ = make_expert(cfg.expert, cfg.env)
     block = {}
-    for planner in reversed(PLANNERS):  # the game, then its control
-        section = cfg.game if planner.adversarial else cfg.nom
+    for planner in reversed(PLANNERS):  # the game, then its controls
+        section = cfg.game if planner.section == "game" else cfg.nom
         forecaster, trained, record = train_online(
             planner, game, cfg.online, section, cfg.cost, data, seed_dir / f"online_{planner}", ctx, expert=expert,
             env=cfg.env, history=cfg.model.history, horizon=cfg.model.horizon)

@@ -19,13 +19,15 @@ from gtfp.data.augment import augment
 from gtfp.data.eth_ucy import eth_ucy_files, forecastable, load_eth_ucy
 from gtfp.eval.open_loop import evaluate_open_loop
 from gtfp.eval.protocol import standard_errors
+from gtfp.model_ids import MODELS, PLANNERS
 from gtfp.pipeline.config import CostSection, EthUcyEvalSection, EthUcyGameConfig, EthUcyModelSection, WindowsSection
 from gtfp.pipeline.run_folder import results_key
+from gtfp.pipeline.training import TrainedGame
 
 __all__ = ["REPORTED", "SPLITS", "batch_hook", "combine_scenes", "evaluate_scene", "load_scene", "scene_key"]
 
 SPLITS = ("train", "val", "test")
-REPORTED = ("mle_forecaster", "adv_forecaster", "nom_planner", "safe_planner", "constant_velocity")
+REPORTED = (*(str(m) for m in MODELS), "constant_velocity")
 """The models of the ADE / FDE table, in its order."""
 
 
@@ -55,17 +57,17 @@ def batch_hook(windows: WindowsSection):
     return functools.partial(augment, rotation=windows.rotation, jitter=windows.jitter)
 
 
-def evaluate_scene(test: TensorDictBase, cost: CostSection, eval_section: EthUcyEvalSection, mle, nom, adv,
-                   safe) -> dict:
-    """The open-loop matrix and the standard-protocol ADE / FDE on the held-out scene's test windows (the claims
-    are read from them at report time, :func:`gtfp.pipeline.report.eth_ucy_claims`)."""
-    result, per_window = evaluate_open_loop(test, mle_forecaster=mle, adv_forecaster=adv, nom_planner=nom,
-                                            safe_planner=safe, radius_sum=cost.radius_sum, epsilon=cost.epsilon,
+def evaluate_scene(test: TensorDictBase, cost: CostSection, eval_section: EthUcyEvalSection,
+                   game: TrainedGame) -> dict:
+    """The open-loop matrix and the standard-protocol ADE / FDE of every model of ``game`` on the held-out scene's
+    test windows (the claims are read from them at report time, :func:`gtfp.pipeline.report.eth_ucy_claims`)."""
+    result, per_window = evaluate_open_loop(test, mle_forecaster=game.mle, adv_forecaster=game.adv,
+                                            nom_planner=game.nom, safe_planner=game.safe, cost_planner=game.cost,
+                                            radius_sum=cost.radius_sum, epsilon=cost.epsilon,
                                             batch_size=eval_section.batch_size)
     errors_ade, errors_fde = standard_errors(
-        test, {"mle_forecaster": mle, "adv_forecaster": adv},
-        {"nom_planner": per_window.get(("plan", "nom")), "safe_planner": per_window.get(("plan", "safe"))},
-        eval_section.batch_size)
+        test, {"mle_forecaster": game.mle, "adv_forecaster": game.adv},
+        {str(p): per_window.get(("plan", p.short)) for p in PLANNERS}, eval_section.batch_size)
     return {"ade": {m: errors_ade[m] for m in REPORTED}, "fde": {m: errors_fde[m] for m in REPORTED},
             "cost": result.cost, "collision_rate": result.collision_rate, "open_loop": result.to_json()}
 

@@ -1,18 +1,18 @@
-"""The game played on-policy: Algorithm 1 over rounds of the planner's own rollouts (DAgger), and its control.
+"""The game played on-policy: Algorithm 1 over rounds of the planner's own rollouts (DAgger), and its controls.
 
 Each round ``r`` of :func:`train_online`:
 
-1. the current policy (Adv-Forecaster -> Safe-Planner; for the control, MLE-Forecaster ->
-   Nom-Planner) drives ``online.num_envs`` sampled training cases through a torchrl collector
+1. the current policy (Adv-Forecaster -> Safe-Planner; for the controls, MLE-Forecaster ->
+   Nom-Planner or Cost-Planner) drives ``online.num_envs`` sampled training cases through a torchrl collector
    (:func:`gtfp.data.onpolicy.rollout`; never CrowdNav's val or test cases);
 2. ``online.states`` of the states it visited are labelled by the expert's continuation from each
    (:func:`~gtfp.data.onpolicy.expert_continuation`) and become windows;
 3. they join a torchrl ``ReplayBuffer`` (``LazyMemmapStorage`` in the stage folder) that aggregates
    the demonstration windows and every round so far;
 4. the players take ``online.epochs`` epochs of their steps on that buffer: the game's alternating
-   Safe-Planner / Adv-Forecaster steps, or, for the control, the Nom-Planner's imitation steps with
-   the MLE-Forecaster frozen. The control gets the same aggregation and the same labels, so the two
-   differ in what the game adds, not in the data;
+   Safe-Planner / Adv-Forecaster steps, or, for the controls, the Nom-Planner's imitation steps or the
+   Cost-Planner's imitation + cost steps with the MLE-Forecaster frozen. The controls get the same
+   aggregation and the same labels, so they differ in what the game adds, not in the data;
 5. the policy drives CrowdNav's ``online.val_episodes`` val cases; that success and collision rate
    is the round's record, and selects the round (fewest collisions, then most successes; round 0 is
    the offline model).
@@ -44,7 +44,7 @@ from gtfp.eval.closed_loop import evaluate_cases
 from gtfp.model_ids import PLANNERS, ModelId
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.pipeline.config import CostSection, GameSection, OnlineSection, TrainSection
-from gtfp.pipeline.training import StageContext, TrainedGame, game_trainer, nom_planner_trainer
+from gtfp.pipeline.training import StageContext, TrainedGame, cost_planner_trainer, game_trainer, nom_planner_trainer
 from gtfp.trainers.checkpoint import load_network
 
 __all__ = ["load_selected", "train_online"]
@@ -84,11 +84,14 @@ def _load_buffer(rb: ReplayBuffer, held: Path) -> int:
 def _trainer(kind: ModelId, forecaster, planner, section: TrainSection, cost: CostSection, objective: str,
              rb: ReplayBuffer, val: TensorDictBase, run_dir: Path, epochs: int, ctx: StageContext):
     """The round's trainer: the offline stages' own (:func:`~gtfp.pipeline.training.nom_planner_trainer`,
-    :func:`~gtfp.pipeline.training.game_trainer`) on the aggregated buffer, no schedule, the last epoch kept."""
+    :func:`~gtfp.pipeline.training.cost_planner_trainer`, :func:`~gtfp.pipeline.training.game_trainer`) on the
+    aggregated buffer, no schedule, the last epoch kept."""
     common = dict(train_data=rb, val_data=val, run_dir=run_dir, epochs=epochs, batch_size=section.batch_size,
                   lr=section.lr, scheduler=None, seed=ctx.seed, progress_bar=ctx.progress_bar, resume=True)
     if kind is ModelId.NOM_PLANNER:
         return nom_planner_trainer(forecaster, planner, **common)
+    if kind is ModelId.COST_PLANNER:
+        return cost_planner_trainer(forecaster, planner, section, cost, **common)
     return game_trainer(forecaster, planner, section, cost, objective, selection_metric="planner/loss_planner",
                         constraint_metric=None, **common)
 
@@ -107,8 +110,8 @@ def train_online(planner_id: ModelId | str, game: TrainedGame, section: OnlineSe
                  run_dir: str | Path, ctx: StageContext, *, expert, env: CrowdNavConfig, history: int,
                  horizon: int) -> tuple[Any, Any, dict]:
     """``section.rounds`` on-policy rounds from copies of the offline ``game``'s pair of ``planner_id`` (the
-    Safe-Planner on the Adv-Forecaster, the game played on-policy with ``game.objective``; the Nom-Planner on
-    the MLE-Forecaster, its control).
+    Safe-Planner on the Adv-Forecaster, the game played on-policy with ``game.objective``; the Nom- or
+    Cost-Planner on the MLE-Forecaster, its controls).
 
     ``game`` is left as it is. Returns the copies at the selected round's weights with the record
     ``{"selected_round", "rounds": [{round, val, windows, time_s, rollout_s, label_s}, ...]}``; round 0 is

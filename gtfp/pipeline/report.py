@@ -13,14 +13,15 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from gtfp.atomic import save_json_atomic, save_text_atomic
+from gtfp.eval.attribution import PAIRED_CLAIMS, paired_claims
 from gtfp.eval.claims import CLAIMS, claim_values, claims_block
 from gtfp.eval.stats import binomial_ci, summarize
 from gtfp.model_ids import FORECASTS, MODELS
 from gtfp.loggers import LoggerSection, close_logger, log_media, make_logger, run_group, summary_scalars
-from gtfp.pipeline.run_folder import relative_to
+from gtfp.pipeline.run_folder import CASES_KEY, relative_to
 
 __all__ = ["CROWDNAV_PAPER_ERRORS", "ETH_UCY_PAPER_ERRORS", "claims_markdown", "crowdnav_claims", "crowdnav_markdown",
-           "eth_ucy_claims", "eth_ucy_markdown", "fmt", "means", "rate_cell", "report_tables", "seed_summary", "write_report",
+           "eth_ucy_claims", "eth_ucy_markdown", "fmt", "means", "paired_markdown", "rate_cell", "report_tables", "seed_summary", "write_report",
            "SCALAR_FIELDS"]
 
 CROWDNAV_PAPER_ERRORS = {"mle_forecaster": (0.268, 0.371), "adv_forecaster": (0.274, 0.383),
@@ -31,9 +32,19 @@ ETH_UCY_PAPER_ERRORS = {"mle_forecaster": (0.387, 0.947), "adv_forecaster": (0.4
 """The paper's ETH-UCY ADE / FDE (Table I, scene average), shown next to ours."""
 
 
+def _without_cases(entry: Mapping[str, Any]) -> dict[str, Any]:
+    """A seed entry without its per-case outcomes (:data:`~gtfp.pipeline.run_folder.CASES_KEY`), its ablations' too."""
+    out = {k: v for k, v in entry.items() if k != CASES_KEY}
+    if "ablations" in out:
+        out["ablations"] = {name: _without_cases(e) for name, e in out["ablations"].items()}
+    return out
+
+
 def seed_summary(per_seed: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """One seed's results as they are, several seeds' as ``{mean, ci95, std, n, values}`` at every number."""
-    return dict(per_seed[0]) if len(per_seed) == 1 else summarize(per_seed)
+    """One seed's results as they are, several seeds' as ``{mean, ci95, std, n, values}`` at every number; the
+    per-case outcomes stay in each seed's own results (the paired claims read them there)."""
+    per_seed = [_without_cases(seed) for seed in per_seed]
+    return per_seed[0] if len(per_seed) == 1 else summarize(per_seed)
 
 
 def means(tree: Mapping[str, Any], field: str = "mean") -> dict:
@@ -46,10 +57,17 @@ def _entry(seed: Mapping[str, Any], objective: str, main: str) -> Mapping[str, A
 
 
 def crowdnav_claims(per_seed: Sequence[Mapping[str, Any]], main: str, ablations: Sequence[str]) -> dict:
-    """The ``claims`` block of a CrowdNav report: ``claims[objective][claim]`` over the seeds, closed loop included."""
-    return {objective: claims_block([claim_values(e["cost"], e["collision_rate"], e["ade"], e["closed_loop"])
-                                     for e in (_entry(seed, objective, main) for seed in per_seed)])
-            for objective in (main, *ablations)}
+    """The ``claims`` block of a CrowdNav report: ``claims[objective][claim]`` over the seeds, closed loop included,
+    and the paired attribution claims (:func:`~gtfp.eval.attribution.paired_claims`:
+    ``claims[objective]["adversary_gain" | "cost_gain"][set]["raw" | "refined"]``)."""
+    block = {}
+    for objective in (main, *ablations):
+        entries = [_entry(seed, objective, main) for seed in per_seed]
+        block[objective] = claims_block([claim_values(e["cost"], e["collision_rate"], e["ade"], e["closed_loop"])
+                                         for e in entries])
+        if all(CASES_KEY in e for e in entries):
+            block[objective].update(paired_claims([e[CASES_KEY] for e in entries]))
+    return block
 
 
 def eth_ucy_claims(per_seed: Sequence[Mapping[str, Any]], main: str, ablations: Sequence[str],
@@ -168,11 +186,13 @@ def rate_cell(metrics: Mapping[str, Any], key: str, digits: int = 2, *, interval
 def _closed_md(closed: Mapping[str, Mapping], expert: str) -> list[str]:
     rows = [[f"expert ({expert})" if name == "expert" else name,
              *(rate_cell(m, k, interval=name == "expert") for k in ("success_rate", "collision_rate", "timeout_rate")),
-             *(fmt(m[k], 2) for k in ("nav_time", "discomfort_freq"))]
+             *(fmt(m.get(k), 2) for k in ("nav_time", "discomfort_freq", "path_length", "jerk"))]
             for name, m in closed.items()]
-    note = ["The expert is deterministic: its rates carry their Clopper-Pearson 95 % interval over the cases.", ""]
+    note = ["The expert is deterministic: its rates carry their Clopper-Pearson 95 % interval over the cases. "
+            "Path length is over the successful episodes; jerk is the mean per-step |d³p/dt³| of every episode.", ""]
     return [*(note if "expert" in closed else []),
-            *_table(["policy", "success", "collision", "timeout", "nav time (s)", "discomfort freq"], rows)]
+            *_table(["policy", "success", "collision", "timeout", "nav time (s)", "discomfort freq",
+                     "path length (m)", "jerk (m/s³)"], rows)]
 
 
 def _claim_cell(entry: Mapping[str, Any]) -> str:
@@ -202,6 +222,34 @@ def claims_markdown(claims: Mapping[str, Mapping[str, Any]], *, title: str = "##
     return [title, "", "Mean over seeds [95 % Student-t interval]: verdict (holds / fails when the interval lies "
             "on one side of the threshold, not shown otherwise).", ""] + _table(
         ["claim", "what", "holds when", *(f"objective {o}" for o in objectives)], rows)
+
+
+def paired_markdown(claims: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """The attribution claims (:mod:`gtfp.eval.attribution`) as a table: per claim, case set and policy form, each
+    objective's paired difference with its intervals, McNemar's p and the verdict; none when no claim is there."""
+    objectives = [o for o in claims if any(c in claims[o] for c in PAIRED_CLAIMS)]
+    if not objectives:
+        return []
+
+    def cell(entry: Mapping[str, Any] | None) -> str:
+        if entry is None:
+            return "-"
+        low, high = entry["ci95"]
+        seeds = entry["seeds_ci95"]
+        return (f"{entry['difference']:+.3f} [{low:+.3f}, {high:+.3f}]"
+                + (f" seeds [{seeds[0]:+.3f}, {seeds[1]:+.3f}]" if seeds else "")
+                + f", p {entry['p_value']:.2g}: **{entry['verdict']}**")
+
+    first = claims[objectives[0]]
+    rows = [[f"`{claim}`", case_set, form,
+             *(cell(claims[o].get(claim, {}).get(case_set, {}).get(form)) for o in objectives)]
+            for claim in PAIRED_CLAIMS if claim in first for case_set in first[claim] for form in first[claim][case_set]]
+    return ["## What the adversary adds: paired closed-loop collisions", "",
+            *(f"- `{claim}`: {description} (holds when < 0)." for claim, (_, _, description) in PAIRED_CLAIMS.items()),
+            "", "Difference of the collision rates on the same cases [95 % bootstrap over cases within seeds] "
+            "(seeds [95 % Student-t over the seeds' differences]), McNemar's p on the discordant cases: holds / "
+            "fails when every interval lies below / above 0, not shown otherwise.", "",
+            *_table(["claim", "case set", "policy", *(f"objective {o}" for o in objectives)], rows)]
 
 
 def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, cost_coeff: float,
@@ -240,6 +288,7 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
         lines += ["Closed-loop collision rate on the test cases of each set, at the round selected on val:", ""]
         lines += _table(["policy", "selected round", *sets], rows)
     lines += claims_markdown(report["claims"])
+    lines += paired_markdown(report["claims"])
     for name, entry in report.get("ablations", {}).items():
         lines += [f"## Ablation: {name}", ""] + _matrix_md("cost", entry["cost"])
         lines += _matrix_md("collision rate", entry["collision_rate"])

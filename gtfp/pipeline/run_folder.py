@@ -22,16 +22,20 @@ from gtfp.config import check_run_folder, digest, lock_run_folder, trained_setti
 from gtfp.loggers import run_group
 from gtfp.model_ids import FORECASTS, MODELS, PLANS
 
-__all__ = ["RESULTS_SCHEMA", "InconsistentResults", "check_results", "load_results",
+__all__ = ["CASES_KEY", "RESULTS_SCHEMA", "InconsistentResults", "check_results", "load_results",
            "open_run_folder", "relative_to", "results_key", "save_results"]
 
-RESULTS_SCHEMA = 2
+RESULTS_SCHEMA = 3
 """The version of what finished results hold and how they are computed; part of every result key.
 
 Bump it with every change that would change a saved result (a number, a field, how a path is
 stored): results saved by older code then match no key and are recomputed instead of reused.
-2: plot paths relative to the run folder, the schema in the keys.
+2: plot paths relative to the run folder, the schema in the keys. 3: the Cost-Planner, per-case
+closed-loop outcomes (:data:`CASES_KEY`), path length and jerk.
 """
+CASES_KEY = "closed_loop_cases"
+"""A seed entry's ``{set: {policy: letters}}``: each closed-loop case's outcome
+(:func:`gtfp.eval.attribution.encode_events`), what paired comparisons read; kept out of the seeds' summary."""
 
 RATES = ("success", "collision", "timeout")
 """The closed-loop outcomes: every episode ends in exactly one (``<outcome>_rate`` fields)."""
@@ -132,6 +136,8 @@ def check_results(results: Mapping[str, Any], path: str | os.PathLike, *, episod
       number for every plan x forecast of ``cost`` and ``collision_rate`` and every model of ``ade`` and
       ``fde`` (what the claims are read from), an ETH-UCY entry's ``cost`` and ``collision_rate`` are its open-loop result's, and its test windows number
       ``windows`` (by default the results' ``num_windows.test``, when they have one);
+    * every per-case record (:data:`CASES_KEY`) holds one outcome letter per case of its set, with as many
+      collisions as its closed-loop row (``closed_loop`` for the standard set, ``closed_loop_stress.<set>``);
     * every plot path lies inside the run folder (relative, as :func:`relative_to` stores it).
     """
     for field, row in _closed_loop_rows(results):
@@ -176,6 +182,20 @@ def check_results(results: Mapping[str, Any], path: str | os.PathLike, *, episod
                     raise InconsistentResults(path, f"{prefix}{field}", f"differs from {prefix}open_loop.{field}")
         if expected is not None and count != expected:
             raise InconsistentResults(path, f"{prefix}windows", f"{count} test windows, but the run has {expected}")
+    for prefix, entry in entries.items():
+        for case_set, policies in entry.get(CASES_KEY, {}).items():
+            rows = entry.get("closed_loop", {}) if case_set == "standard" else entry.get("closed_loop_stress", {}).get(
+                case_set, {})
+            for policy, letters in policies.items():
+                name = f"{prefix}{CASES_KEY}.{case_set}.{policy}"
+                row = rows.get(policy)
+                if not isinstance(letters, str) or row is None:
+                    raise InconsistentResults(path, name, "is not an outcome string beside a closed-loop row")
+                if len(letters) != row["episodes"] or set(letters) - set("SCT") or not math.isclose(
+                        letters.count("C"), row["collision_rate"] * row["episodes"], abs_tol=1e-6):
+                    raise InconsistentResults(path, name, f"{len(letters)} outcomes with {letters.count('C')} "
+                                              f"collisions, but its row has {row['episodes']} episodes at collision "
+                                              f"rate {row['collision_rate']}")
     for plot in results.get("plots", []):
         if Path(plot).is_absolute() or ".." in Path(plot).parts:
             raise InconsistentResults(path, "plots", f"{plot} is not a path inside the run folder")

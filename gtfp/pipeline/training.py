@@ -1,4 +1,4 @@
-"""The three training stages both game pipelines run: MLE-Forecaster, Nom-Planner, the game.
+"""The training stages both game pipelines run: MLE-Forecaster, Nom-Planner, Cost-Planner, the game.
 
 Each stage takes a factory of its network, its typed config section and the train / val windows,
 trains (or resumes, or reuses) in its own folder and returns the val-selected module with the
@@ -13,9 +13,13 @@ selected epoch. Five rules hold for every stage of every pipeline:
   (``job_type`` = the stage); a finished stage is only loaded;
 * **damage**: a stage whose checkpoint or history fails its checksum is retrained from scratch
   (by the seeding rule, into the very model it held), never trained on;
+* **selection**: every planner's epoch is picked by the one val rule of the ``selection`` section
+  (:class:`~gtfp.pipeline.config.SelectionSection`), computed by
+  :func:`~gtfp.eval.open_loop.performance_gap` with the game's lambda (the Nom-Planner by its own val
+  loss only under ``selection.nom: imitation``, the ablation);
 * **provenance**: a stage's checkpoints record its config section, its batch hook, the digests of its
-  windows and of the upstream models it starts from (the Nom-Planner: the MLE-Forecaster; the game:
-  both) and the code's :data:`~gtfp.trainers.checkpoint.STAGE_SCHEMA` (:mod:`gtfp.trainers.base`).
+  windows and of the upstream models it starts from (the Nom-Planner: the MLE-Forecaster; the
+  Cost-Planner and the game: both) and the code's :data:`~gtfp.trainers.checkpoint.STAGE_SCHEMA` (:mod:`gtfp.trainers.base`).
   A stage trained under anything else is refused, naming each field saved and now, before anything
   is loaded, whether it would be resumed or reused; with ``retrain`` it is trained again from scratch.
   More ``epochs`` than a stage has trained extend it.
@@ -33,21 +37,22 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from gtfp.atomic import DamagedArtifact, load_json
-from gtfp.eval.open_loop import game_validation
+from gtfp.eval.open_loop import game_validation, performance_gap
 from gtfp.loggers import LoggerSection, close_logger, make_logger
 from gtfp.model_ids import MODELS, PLANNERS, ModelId
 from gtfp.modules.network_spec import network_spec
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
 from gtfp.pipeline.factories import make_scheduler
-from gtfp.pipeline.config import CostSection, GameSection, MLESection, TrainSection
+from gtfp.pipeline.config import CostSection, GameSection, MLESection, SelectionSection, TrainSection
 from gtfp.trainers import GameTrainer, SupervisedTrainer
 from gtfp.trainers.base import CheckpointMismatch, discard_run
 from gtfp.trainers.checkpoint import load_checkpoint, network_from, tensor_digest
 
 T = TypeVar("T")
 
-__all__ = ["StageContext", "TrainedGame", "game_trainer", "load_trained_game", "nom_planner_trainer", "stage_loggers",
-           "train_game", "train_mle_forecaster", "train_nom_planner", "train_time", "trained_games"]
+__all__ = ["StageContext", "TrainedGame", "cost_planner_trainer", "game_trainer", "load_trained_game",
+           "nom_planner_trainer", "stage_loggers", "train_cost_planner", "train_game", "train_mle_forecaster",
+           "train_nom_planner", "train_time", "trained_games"]
 
 RETRAIN = ("re-run with retrain=true to train each stage that changed again from scratch (those that did not "
            "are reused), or use a new --out")
@@ -148,6 +153,18 @@ def nom_planner_trainer(forecaster: TensorDictModuleBase, planner: TensorDictMod
     return SupervisedTrainer(NominalPlannerLoss(planner, forecaster), planner, **kwargs)
 
 
+def cost_planner_trainer(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, section: GameSection,
+                         cost: CostSection, **kwargs: Any) -> SupervisedTrainer:
+    """The Cost-Planner's trainer (the paper's Eq. 3 with its cost term, no adversary): the Safe-Planner's loss and
+    rate (lambda, likelihood weight and ``planner_lr`` of ``section``) against the frozen ``forecaster``'s (the
+    MLE-Forecaster's) forecasts, which get no gradient; the one both the offline stage and the on-policy rounds
+    build. ``kwargs`` go to :class:`~gtfp.trainers.SupervisedTrainer`; its rate is always ``planner_lr``, as the
+    Safe-Planner's is."""
+    weights, _ = section.weights(cost)
+    return SupervisedTrainer(SafePlannerLoss(planner, forecaster, **weights), planner,
+                             **{**kwargs, "lr": section.planner_lr})
+
+
 def game_trainer(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, section: GameSection,
                  cost: CostSection, objective: str, **kwargs: Any) -> GameTrainer:
     """Algorithm 1's trainer: the Adv-Forecaster's loss (``objective``, lambda and the likelihood weight of
@@ -180,34 +197,88 @@ def train_mle_forecaster(make_forecaster: Callable[[], TensorDictModuleBase], se
     return _rebuilt(run_dir, "mle_forecaster", train)
 
 
+def _gap_hook(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, val: TensorDictBase,
+              weights: dict, ctx: StageContext) -> Callable[[int], dict[str, float]]:
+    """The ``eval`` hook of a planner's stage: its :func:`~gtfp.eval.open_loop.performance_gap` on the val
+    windows as ``planner/<metric>``, what the shared selection rule reads."""
+    def gap(epoch: int) -> dict[str, float]:
+        return {f"planner/{k}": v for k, v in performance_gap(val, forecaster, planner, batch_size=ctx.eval_batch_size,
+                                                               **weights).items()}
+    return gap
+
+
 def train_nom_planner(make_planner: Callable[[], TensorDictModuleBase], forecaster: TensorDictModuleBase,
                       section: TrainSection, data: dict[str, TensorDictBase], run_dir: str | Path,
-                      ctx: StageContext, *, retrain: bool = False) -> tuple[TensorDictModuleBase, int]:
+                      ctx: StageContext, *, selection: SelectionSection, game: GameSection, cost: CostSection,
+                      retrain: bool = False) -> tuple[TensorDictModuleBase, int]:
     """Eq. 3 as trained in the released code: MSE to the demonstrated future, on frozen MLE forecasts.
 
-    Its checkpoints record the MLE-Forecaster's digest; ``retrain`` as for :func:`train_mle_forecaster`.
+    The epoch is the one ``selection`` picks (with ``selection.nom: shared``, scored with ``game``'s lambda
+    and ``cost``, recorded with them), or its lowest val imitation loss (``imitation``). Its checkpoints
+    record the MLE-Forecaster's digest; ``retrain`` as for :func:`train_mle_forecaster`.
     """
     run_dir = Path(run_dir)
-    settings, inputs = {"nom": dataclasses.asdict(section)}, {"mle_forecaster": tensor_digest(forecaster.state_dict())}
+    shared = selection.nom == "shared"
+    settings = {"nom": dataclasses.asdict(section), "selection": dataclasses.asdict(selection)}
+    if shared:
+        settings["selection_weights"] = game.weights(cost)[0]
+    inputs = {"mle_forecaster": tensor_digest(forecaster.state_dict())}
 
     def train():
         torch.manual_seed(ctx.seed)
         planner = make_planner()
-        return planner, _fit(lambda: nom_planner_trainer(
-            forecaster, planner, inputs=inputs, **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain)),
-            "nom_planner", ctx)
+
+        def make_trainer():
+            trainer = nom_planner_trainer(
+                forecaster, planner, inputs=inputs, selection_metric=selection.planner_metric if shared else None,
+                **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain))
+            if shared:
+                trainer.register_op("eval", _gap_hook(forecaster, planner, data["val"], game.weights(cost)[0], ctx))
+            return trainer
+
+        return planner, _fit(make_trainer, "nom_planner", ctx)
 
     return _rebuilt(run_dir, "nom_planner", train)
 
 
+def train_cost_planner(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, section: GameSection,
+                       cost: CostSection, selection: SelectionSection, data: dict[str, TensorDictBase],
+                       run_dir: str | Path, ctx: StageContext, *,
+                       retrain: bool = False) -> tuple[TensorDictModuleBase, int]:
+    """The Cost-Planner from a copy of the Nom-Planner ``planner`` on the frozen MLE-Forecaster ``forecaster``:
+    the game's planner side with no adversary (:func:`cost_planner_trainer`), under everything the Safe-Planner
+    gets (``section``'s epochs, batch, rate and schedule; ``selection``'s rule from game epoch 1 on), so that
+    the two differ only in the forecasts they plan against. Its checkpoints record both upstream models'
+    digests; ``retrain`` as for :func:`train_mle_forecaster`.
+    """
+    run_dir = Path(run_dir)
+    settings = {"game": dataclasses.asdict(section), "cost": dataclasses.asdict(cost),
+                "selection": dataclasses.asdict(selection)}
+    inputs = {"mle_forecaster": tensor_digest(forecaster.state_dict()), "nom_planner": tensor_digest(planner.state_dict())}
+
+    def train():
+        trained = copy.deepcopy(planner)
+
+        def make_trainer():
+            trainer = cost_planner_trainer(
+                forecaster, trained, section, cost, selection_metric=selection.planner_metric, selection_min_epoch=1,
+                inputs=inputs, **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain))
+            trainer.register_op("eval", _gap_hook(forecaster, trained, data["val"], section.weights(cost)[0], ctx))
+            return trainer
+
+        return trained, _fit(make_trainer, "cost_planner", ctx)
+
+    return _rebuilt(run_dir, "cost_planner", train)
+
+
 def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, section: GameSection,
-               cost: CostSection, data: dict[str, TensorDictBase], run_dir: str | Path, ctx: StageContext, *,
-               objective: str | None = None,
+               cost: CostSection, selection: SelectionSection, data: dict[str, TensorDictBase], run_dir: str | Path,
+               ctx: StageContext, *, objective: str | None = None,
                retrain: bool = False) -> tuple[TensorDictModuleBase, TensorDictModuleBase, int]:
     """Algorithm 1 from copies of the MLE-Forecaster and Nom-Planner; the val-selected epoch.
 
     Every epoch's val record holds the Safe-Planner's gap to the demonstrator on the true futures
-    (``planner/*``, which the selection rule reads) and the paper's O1 on val (``o1/*``), from
+    (``planner/*``, which ``selection``'s rule reads) and the paper's O1 on val (``o1/*``), from
     :func:`gtfp.eval.open_loop.game_validation`. ``objective`` overrides ``section.objective``
     (the ablation games; the record holds the one played). Its checkpoints record both upstream
     models' digests; ``retrain`` as for :func:`train_mle_forecaster`.
@@ -216,7 +287,8 @@ def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, 
     objective = section.objective if objective is None else objective
     stage = "game" if objective == section.objective else f"game_{objective}"
     run_dir = Path(run_dir)
-    settings = {"game": {**dataclasses.asdict(section), "objective": objective}, "cost": dataclasses.asdict(cost)}
+    settings = {"game": {**dataclasses.asdict(section), "objective": objective}, "cost": dataclasses.asdict(cost),
+                "selection": dataclasses.asdict(selection)}
     inputs = {"mle_forecaster": tensor_digest(forecaster.state_dict()), "nom_planner": tensor_digest(planner.state_dict())}
 
     def train():
@@ -228,7 +300,7 @@ def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, 
 
         def make_trainer():
             trainer = game_trainer(
-                adv, safe, section, cost, objective, selection_metric=section.selection_metric,
+                adv, safe, section, cost, objective, selection_metric=selection.planner_metric,
                 constraint_metric="forecaster/ade", constraint_tolerance=section.constraint_tolerance, inputs=inputs,
                 **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain))
             trainer.register_op("eval", validation)
@@ -241,19 +313,21 @@ def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, 
 
 @dataclasses.dataclass
 class TrainedGame:
-    """The four models of one game of a seed: what moves between stages (training, the on-policy rounds,
+    """The five models of one game of a seed: what moves between stages (training, the on-policy rounds,
     evaluation, a run folder's policies).
 
     Attributes:
         objective: the game's ``AdvForecasterLoss`` objective; ``stage`` its folder (``game`` or ``game_<objective>``).
-        mle, nom, adv, safe: the MLE-Forecaster, Nom-Planner, Adv-Forecaster and Safe-Planner.
-        selected_epoch: the epoch each stage kept (``mle_forecaster``, ``nom_planner``, ``game``).
+        mle, nom, cost, adv, safe: the MLE-Forecaster, Nom-Planner, Cost-Planner (shared by every game of the
+            seed), Adv-Forecaster and Safe-Planner.
+        selected_epoch: the epoch each stage kept (``mle_forecaster``, ``nom_planner``, ``cost_planner``, ``game``).
     """
 
     objective: str
     stage: str
     mle: TensorDictModuleBase
     nom: TensorDictModuleBase
+    cost: TensorDictModuleBase
     adv: TensorDictModuleBase
     safe: TensorDictModuleBase
     selected_epoch: dict[str, int]
@@ -267,6 +341,10 @@ class TrainedGame:
         if not planner.is_planner:
             raise ValueError(f"pair: {planner} is not a planner; one of {[str(p) for p in PLANNERS]}")
         return self[planner.forecaster], self[planner]
+
+    def pairs(self) -> dict[str, tuple[TensorDictModuleBase, TensorDictModuleBase]]:
+        """``{planner id: (forecaster, planner)}`` of every planner, in report order."""
+        return {str(p): self.pair(p) for p in PLANNERS}
 
     def settings(self) -> dict[str, Any]:
         """Each model's :func:`~gtfp.modules.network_spec.network_spec`: the config that shapes it."""
@@ -287,30 +365,34 @@ def load_trained_game(seed_dir: str | Path, objective: str, stage: str = "game")
                                   folders[model] / "best.pt").eval() for model in MODELS}
     epochs = {name: int(states[folders[model]]["epoch"]) for name, model in (
         ("mle_forecaster", ModelId.MLE_FORECASTER), ("nom_planner", ModelId.NOM_PLANNER),
-        ("game", ModelId.SAFE_PLANNER))}
+        ("cost_planner", ModelId.COST_PLANNER), ("game", ModelId.SAFE_PLANNER))}
     return TrainedGame(objective, stage, *(models[m] for m in (ModelId.MLE_FORECASTER, ModelId.NOM_PLANNER,
-                                                                 ModelId.ADV_FORECASTER, ModelId.SAFE_PLANNER)), epochs)
+                                                                 ModelId.COST_PLANNER, ModelId.ADV_FORECASTER,
+                                                                 ModelId.SAFE_PLANNER)), epochs)
 
 
 def trained_games(cfg: Any, make_forecaster: Callable[[], TensorDictModuleBase],
                   make_planner: Callable[[], TensorDictModuleBase], data: dict[str, TensorDictBase],
                   run_dir: str | Path, ctx: StageContext, timing: dict[str, float]) -> Iterator[TrainedGame]:
-    """Every training stage of one seed, in order: the MLE-Forecaster, the Nom-Planner, then one game per
-    objective (``cfg.game.objective``, then ``cfg.ablations``), each yielded as soon as it is trained.
+    """Every training stage of one seed, in order: the MLE-Forecaster, the Nom-Planner, the Cost-Planner, then
+    one game per objective (``cfg.game.objective``, then ``cfg.ablations``), each yielded as soon as it is trained.
 
-    ``cfg`` is a pipeline config (its ``mle``, ``nom``, ``game``, ``cost``, ``ablations`` and ``retrain``);
-    each stage's folder is under ``run_dir`` and its time (the timing rule) goes into ``timing``.
+    ``cfg`` is a pipeline config (its ``mle``, ``nom``, ``game``, ``selection``, ``cost``, ``ablations`` and
+    ``retrain``); each stage's folder is under ``run_dir`` and its time (the timing rule) goes into ``timing``.
     """
     run_dir, retrain = Path(run_dir), cfg.retrain
     mle, mle_epoch = train_mle_forecaster(make_forecaster, cfg.mle, data, run_dir / "mle_forecaster", ctx,
                                           retrain=retrain)
     nom, nom_epoch = train_nom_planner(make_planner, mle, cfg.nom, data, run_dir / "nom_planner", ctx,
-                                       retrain=retrain)
-    timing.update({stage: train_time(run_dir / stage) for stage in ("mle_forecaster", "nom_planner")})
+                                       selection=cfg.selection, game=cfg.game, cost=cfg.cost, retrain=retrain)
+    cost, cost_epoch = train_cost_planner(mle, nom, cfg.game, cfg.cost, cfg.selection, data, run_dir / "cost_planner",
+                                          ctx, retrain=retrain)
+    timing.update({stage: train_time(run_dir / stage) for stage in ("mle_forecaster", "nom_planner", "cost_planner")})
     for objective in (cfg.game.objective, *cfg.ablations):
         stage = "game" if objective == cfg.game.objective else f"game_{objective}"
-        adv, safe, game_epoch = train_game(mle, nom, cfg.game, cfg.cost, data, run_dir / stage, ctx,
+        adv, safe, game_epoch = train_game(mle, nom, cfg.game, cfg.cost, cfg.selection, data, run_dir / stage, ctx,
                                            objective=objective, retrain=retrain)
         timing[stage] = train_time(run_dir / stage)
-        yield TrainedGame(objective, stage, mle, nom, adv, safe,
-                          {"mle_forecaster": mle_epoch, "nom_planner": nom_epoch, "game": game_epoch})
+        yield TrainedGame(objective, stage, mle, nom, cost, adv, safe,
+                          {"mle_forecaster": mle_epoch, "nom_planner": nom_epoch, "cost_planner": cost_epoch,
+                           "game": game_epoch})

@@ -53,6 +53,8 @@ class SupervisedTrainer(EpochTrainer):
         scheduler_on: ``"train"`` (as the released code) or ``"val"``.
         loss_key: the entry to minimise; inferred from ``loss_module.out_keys`` when unique.
         selection_metric, selection_mode: val metric picking ``best.pt`` (default: the val loss, min).
+        selection_min_epoch: the first eligible epoch (earlier ones only as a fallback): 1 keeps a fine-tuned
+            network's starting point (epoch 0) out of the choice, as :class:`~gtfp.trainers.GameTrainer` does.
         logger: any ``torchrl.record.loggers.Logger``; every history entry is logged at step = epoch.
         seed: seeds the minibatch order and the global RNGs of a fresh run.
         max_grad_norm: clip the owned parameters' gradient norm (logged as ``grad_norm``).
@@ -112,6 +114,7 @@ class SupervisedTrainer(EpochTrainer):
         loss_key: str | None = None,
         selection_metric: str | None = None,
         selection_mode: Literal["min", "max"] = "min",
+        selection_min_epoch: int = 0,
         logger: Any = None,
         seed: int = 0,
         progress_bar: bool = True,
@@ -136,7 +139,8 @@ class SupervisedTrainer(EpochTrainer):
         super().__init__(
             [player], train_data=train_data, val_data=val_data, run_dir=run_dir, epochs=epochs,
             batch_size=batch_size, val_batch_size=val_batch_size, drop_last=drop_last, scheduler_on=scheduler_on,
-            selection=SelectionRule(selection_metric or loss_key, mode=selection_mode), logger=logger, seed=seed,
+            selection=SelectionRule(selection_metric or loss_key, mode=selection_mode, min_epoch=selection_min_epoch),
+            logger=logger, seed=seed,
             progress_bar=progress_bar, max_grad_norm=max_grad_norm, divergence_threshold=divergence_threshold,
             resume=resume, settings=settings, inputs=inputs, allow_changed=allow_changed, retrain=retrain,
         )
