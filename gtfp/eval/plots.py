@@ -34,11 +34,11 @@ from gtfp.keys import (
     ROBOT_HISTORY,
 )
 
-__all__ = ["PANEL_KINDS", "pick_contrast_case", "plot_matrix", "plot_rounds", "plot_panels", "save_figure",
+__all__ = ["PANEL_KINDS", "pick_contrast_case", "plot_matrix", "plot_rounds", "plot_panels", "plot_tradeoff", "save_figure",
            "panel_title", "select_panels"]
 
 FORECAST_COLORS = {"gt": "tab:blue", "mle": "tab:purple", "adv": "tab:pink"}
-PLAN_COLORS = {"demo": "tab:gray", "nom": "tab:orange", "cost": "tab:purple", "safe": "tab:green"}
+PLAN_COLORS = {"demo": "tab:gray", "nom": "tab:orange", "cost": "tab:brown", "safe": "tab:green"}
 PLAN_LABELS = {"demo": "Demonstration", **{p.short: p.label for p in PLANNERS}}
 FORECAST_LABELS = {"gt": "ground truth", **{f.short: f.label for f in FORECASTERS}}
 
@@ -260,5 +260,45 @@ def plot_rounds(records: Mapping[str, Mapping[str, Mapping[str, float]]], path: 
             ax.legend(fontsize="small")
     if title is not None:
         fig.suptitle(title + ("; star: the round selected" if selected else ""))
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+MARGIN_MARKERS = ("s", "^", "D", "v", "P", "X")
+"""Markers of the refined points, one per refiner margin in sweep order (raw points are circles)."""
+
+
+def plot_tradeoff(points: Sequence[Mapping], sets: Sequence[str], path: str | os.PathLike, *,
+                  title: str | None = None) -> Path:
+    """Collision rate against nav time, one panel per case set: a point per (planner, lambda, margin) of
+    :func:`gtfp.pipeline.tradeoff.tradeoff_points` with its 95 % intervals on both axes, the points of one
+    planner and margin joined in lambda order, each labelled with its lambda; colour = planner, marker = margin."""
+    margins = sorted({p["margin"] for p in points if p["margin"] is not None})
+    fig = Figure(figsize=(4.6 * len(sets), 4.2))
+    for k, case_set in enumerate(sets):
+        ax = fig.add_subplot(1, len(sets), k + 1)
+        for planner in PLANNERS:
+            for margin in (None, *margins):
+                line = sorted((p for p in points if p["planner"] == str(planner) and p["margin"] == margin),
+                              key=lambda p: p["lambda"])
+                if not line:
+                    continue
+                x = [p[case_set]["nav_time"]["mean"] for p in line]
+                y = [p[case_set]["collision_rate"]["mean"] for p in line]
+                xerr = [p[case_set]["nav_time"]["ci95"] or 0.0 for p in line]
+                yerr = [p[case_set]["collision_rate"]["ci95"] or 0.0 for p in line]
+                marker = "o" if margin is None else MARGIN_MARKERS[margins.index(margin) % len(MARGIN_MARKERS)]
+                label = f"{planner.label}, " + ("raw" if margin is None else f"margin {margin:g} m")
+                ax.errorbar(x, y, xerr=xerr, yerr=yerr, color=PLAN_COLORS[planner.short], marker=marker, ms=5,
+                            lw=1, capsize=2, alpha=0.85, label=label if k == 0 else None)
+                for p, xi, yi in zip(line, x, y):
+                    ax.annotate(f"{p['lambda']:g}", (xi, yi), fontsize=6, xytext=(3, 3), textcoords="offset points")
+        ax.set_xlabel("nav time of successful episodes (s)")
+        ax.set_ylabel("collision rate")
+        ax.set_title(case_set.replace("_", " "))
+        ax.grid(alpha=0.3)
+    fig.legend(fontsize="x-small", loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=max(1, len(margins) + 1))
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     return save_figure(fig, path)
