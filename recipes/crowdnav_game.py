@@ -1,4 +1,4 @@
-"""The paper's CrowdNav pipeline end to end: expert demonstrations, the four models, open- and closed-loop evaluation.
+"""The paper's CrowdNav pipeline end to end: expert demonstrations, the five models, open- and closed-loop evaluation.
 
 Usage::
 
@@ -15,20 +15,21 @@ training from its last checkpoint and reuses whatever is finished):
 1. **Demonstrations**: ``demo.episodes`` episodes of the expert (the committed SARL by default)
    with execution noise, cached under ``<out>/demos``; split by episode into train / val / test
    and cut into 8 + 8-step windows.
-2. **MLE-Forecaster** (Eq. 2), then the **Nom-Planner** (Eq. 3) on its frozen forecasts; each
-   keeps its best val epoch.
-3. **Game** (Algorithm 1, lambda = ``game.cost_coeff``) from those two: Adv-Forecaster and
-   Safe-Planner, the epoch chosen on val by ``game.selection_metric`` among those whose
-   Adv-Forecaster ADE stays within ``game.constraint_tolerance`` of the MLE one. With
-   ``--ablation released`` a second game uses the released code's forecaster sign.
+2. **MLE-Forecaster** (Eq. 2), then the **Nom-Planner** (Eq. 3) on its frozen forecasts, then the
+   **Cost-Planner** (Eq. 3 with its cost term: the Safe-Planner's training with the frozen MLE
+   forecasts in place of an adversary's), the game's control.
+3. **Game** (Algorithm 1, lambda = ``game.cost_coeff``) from the MLE-Forecaster and Nom-Planner:
+   Adv-Forecaster and Safe-Planner, among the epochs whose Adv-Forecaster ADE stays within
+   ``game.constraint_tolerance`` of the MLE one. Every planner's epoch is picked by the one val rule
+   ``selection``. With ``--ablation released`` a second game uses the released code's forecaster sign.
 4. **Evaluation** on the test windows (the plan x forecast matrix, ADE / FDE with baselines) and in
-   closed loop, where the Nom- and Safe-Planner drive the robot on CrowdNav's fixed test cases and
+   closed loop, where the Nom-, Cost- and Safe-Planner drive the robot on CrowdNav's fixed test cases and
    on the stress suite's (``eval.stress_episodes`` each), replanning every step, next to the expert;
    with ``eval.refine.steps``, also as ``<planner>_refined``, refining each plan against its forecasts.
 
 Outputs in ``--out``: ``results.json`` (``cost[plan][forecast]``, ``collision_rate[plan][forecast]``,
 ``ade[model]``, ``fde[model]``, ``closed_loop[policy]``, ``closed_loop_stress[scenario][policy]``,
-``claims[objective][claim]``, ``ablations``; with
+``claims[objective][claim]`` with the paired ``adversary_gain`` / ``cost_gain``, ``ablations``; with
 several seeds every number is ``{mean, ci95, std, n, values}``; paths relative to ``--out``),
 ``results.md``, ``plots/`` (Fig. 3), ``seed_<n>/`` (checkpoints, histories, per-seed results,
 logger runs and, for the first seed of an invocation, ``plots/`` with Fig. 4-6 and a GIF per
@@ -71,7 +72,7 @@ DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 
 def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_metrics: dict, out: Path,
              make_plots: bool) -> dict:
-    """Train (or resume) the four models of one seed and test them; reuse a finished test.
+    """Train (or resume) the five models of one seed and test them; reuse a finished test.
 
     Plot paths are relative to the run folder ``out`` (which may have moved since)."""
     seed_dir = out / f"seed_{seed}"

@@ -53,7 +53,8 @@ nom:                         # Nom-Planner (Eq. 3) on the frozen MLE-Forecaster
   scheduler: plateau
   lr_decay: 1.0
 
-game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forecaster steps
+game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forecaster steps; the Cost-Planner (its
+                             # control, no adversary) trains with the same epochs, batch, rates, lambda and schedule
   epochs: 4                  # paper: 200 (its evaluation used game epoch 10); ~70 s each
   batch_size: 128
   lr: 0.001

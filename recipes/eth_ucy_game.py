@@ -1,4 +1,4 @@
-"""The paper's ETH-UCY experiment: leave-one-scene-out, a Trajectron++-style unimodal base, the four models.
+"""The paper's ETH-UCY experiment: leave-one-scene-out, a Trajectron++-style unimodal base, the five models.
 
 Usage::
 
@@ -70,7 +70,7 @@ DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 
 
 def run_scene(cfg: EthUcyGameConfig, seed: int, scene: str, out: Path) -> dict:
-    """Train (or resume) the four models of one seed with ``scene`` held out and test them; reuse a finished test."""
+    """Train (or resume) the five models of one seed with ``scene`` held out and test them; reuse a finished test."""
     scene_dir = out / f"seed_{seed}" / scene
     key = scene_key(cfg, scene, seed)
     saved = load_results(scene_dir / "results.json", key)

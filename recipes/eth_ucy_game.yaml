@@ -42,7 +42,8 @@ nom:                         # Nom-Planner (Eq. 3) on the frozen MLE-Forecaster
   scheduler: exponential
   lr_decay: 0.7
 
-game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forecaster steps
+game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forecaster steps; the Cost-Planner (its
+                             # control, no adversary) trains with the same epochs, batch, rates, lambda and schedule
   epochs: 2
   batch_size: 64
   lr: 0.001

@@ -1,4 +1,4 @@
-"""gtfp.eval: the four models scored open loop (the paper's plan x forecast matrix, ADE / FDE, the standard
+"""gtfp.eval: the models scored open loop (the paper's plan x forecast matrix, ADE / FDE, the standard
 ETH-UCY protocol), robot policies in closed loop on CrowdNav (``python -m gtfp.eval``), statistics over
 seeds and the paper's figures."""
 from gtfp.eval.claims import CLAIMS, claim_values, claims_block, verdict

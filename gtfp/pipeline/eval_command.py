@@ -10,12 +10,12 @@ Examples::
     python -m gtfp.eval --policy runs/sarl/sarl.pt --scenario square_crossing --render renders/
     python -m gtfp.eval --policy safe --run runs/crowdnav_game --scenario goal_change
     python -m gtfp.eval --policy safe_online --run runs/crowdnav_5 --refine --suite stress
-    python -m gtfp.eval --policy sarl orca nom safe --run runs/crowdnav_game --suite stress --json stress.json
+    python -m gtfp.eval --policy sarl orca nom cost safe --run runs/crowdnav_game --suite stress --json stress.json
 
 Policies: ``orca``, ``linear``, ``sarl`` (the committed expert), the path of a SARL checkpoint, and
-``nom`` / ``safe``: the Nom-Planner (on the MLE-Forecaster) and the Safe-Planner (on the
-Adv-Forecaster) of a pipeline run folder (``--run``), every trained seed of it (or ``--seeds``);
-``nom_online`` / ``safe_online``: the same after its on-policy rounds (``online.rounds``); with
+``nom`` / ``cost`` / ``safe``: the Nom-Planner and the Cost-Planner (on the MLE-Forecaster) and the
+Safe-Planner (on the Adv-Forecaster) of a pipeline run folder (``--run``), every trained seed of it (or
+``--seeds``); ``nom_online`` / ``cost_online`` / ``safe_online``: the same after its on-policy rounds (``online.rounds``); with
 ``--refine`` these refine each plan against their forecasts by the run's ``eval.refine``
 (:class:`~gtfp.modules.plan_refiner.PlanRefiner`).
 Scenarios: CrowdNav's ``circle_crossing`` and ``square_crossing``, and the stress scenarios of
@@ -103,7 +103,7 @@ def _render(rollout, directory: Path, count: int, prefix: str, time_step: float)
 
 
 def _policies(args, parser, config: CrowdNavConfig) -> dict[str, list[tuple[int | None, Any, int | None]]]:
-    """``name -> [(seed, policy, history window)]``: one entry per seed for ``nom`` / ``safe``, one otherwise."""
+    """``name -> [(seed, policy, history window)]``: one entry per seed for a run's planner, one otherwise."""
     out = {}
     for name in args.policy:
         if name not in TRAINED_POLICIES:
@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> dict:
                                      formatter_class=DefaultsHelpFormatter)
     parser.add_argument("--policy", nargs="+", default=["sarl"],
                         help=f"one or more of {BUILTIN + TRAINED_POLICIES} or SARL checkpoint paths")
-    parser.add_argument("--run", type=Path, default=None, help="the pipeline run folder of --policy nom, safe, ...")
+    parser.add_argument("--run", type=Path, default=None, help="the pipeline run folder of --policy nom, cost, safe, ...")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="the --run seeds (default: all trained)")
     parser.add_argument("--refine", action="store_true",
                         help="the --run planners refine each plan against their forecasts (the run's eval.refine)")

@@ -1,4 +1,4 @@
-"""gtfp.trainers: offline epoch trainers for the four models of the paper.
+"""gtfp.trainers: offline epoch trainers for the paper's four models and the Cost-Planner control.
 
 :class:`SupervisedTrainer` fits the MLE-Forecaster and the Nom-Planner; :class:`GameTrainer` runs
 Algorithm 1 (alternating Safe-Planner / Adv-Forecaster steps). Both share the loop in
