@@ -14,7 +14,8 @@ training from its last checkpoint and reuses whatever is finished):
 
 1. **Demonstrations**: ``demo.episodes`` episodes of the expert (the committed SARL by default)
    with execution noise, cached under ``<out>/demos``; split by episode into train / val / test
-   and cut into 8 + 8-step windows.
+   and cut into 8 + 8-step windows. The same episodes for every seed, or with ``demo.per_seed`` each
+   seed's own, so that the intervals over seeds cover the data too.
 2. **MLE-Forecaster** (Eq. 2), then the **Nom-Planner** (Eq. 3) on its frozen forecasts, then the
    **Cost-Planner** (Eq. 3 with its cost term: the Safe-Planner's training with the frozen MLE
    forecasts in place of an adversary's), the game's control.
@@ -124,20 +125,25 @@ def run(cfg: CrowdNavGameConfig, parser: argparse.ArgumentParser, args: argparse
     """Every stage of every seed into the run folder ``out`` (held by :func:`main`), then the report."""
     with ray_session(parser, args, needed=args.demo_workers > 0):
         expert, expert_id = make_expert(cfg.expert, cfg.env)
-        data = demonstrations(cfg.demo, cfg.model, cfg.env, expert, expert_id, out / "demos",
-                              progress_bar=cfg.progress_bar, workers=args.demo_workers)
+        collected = {}  # one collection per distinct demo config: one for all seeds, or one each (demo.per_seed)
+        for seed in cfg.seeds:
+            demo = cfg.demo.for_seed(seed)
+            if demo.seed not in collected:
+                collected[demo.seed] = demonstrations(demo, cfg.model, cfg.env, expert, expert_id, out / "demos",
+                                                      progress_bar=cfg.progress_bar, workers=args.demo_workers)
+        data = {seed: collected[cfg.demo.for_seed(seed).seed] for seed in cfg.seeds}
         run_timing = {"demos": time.perf_counter() - start}
         sets = case_sets(cfg.env, cfg.eval.closed_loop_episodes, cfg.eval.stress_episodes)
         expert_metrics, run_timing["expert_closed_loop"] = expert_closed_loop(out / "expert_closed_loop.json",
                                                                               expert, expert_id, sets,
                                                                               progress_bar=cfg.progress_bar)
         if args.ray is None:
-            per_seed = [run_seed(cfg, seed, data, sets, expert_metrics, out, make_plots=(i == 0))
+            per_seed = [run_seed(cfg, seed, data[seed], sets, expert_metrics, out, make_plots=(i == 0))
                         for i, seed in enumerate(cfg.seeds)]
         else:  # the same calls, each a Ray task; what they share goes into the object store once, with the function
             task_cfg, task_out = dataclasses.replace(cfg, progress_bar=False), out.resolve()
             per_seed = run_sweep(
-                lambda seed, make_plots: run_seed(task_cfg, seed, data, sets, expert_metrics, task_out, make_plots),
+                lambda seed, make_plots: run_seed(task_cfg, seed, data[seed], sets, expert_metrics, task_out, make_plots),
                 [SweepTask(f"seed {seed}", out / f"seed_{seed}", {"seed": seed, "make_plots": i == 0})
                  for i, seed in enumerate(cfg.seeds)], num_cpus=cfg.num_threads)
     plots = [out / p for p in per_seed[0].pop("plots", [])]
@@ -149,7 +155,9 @@ def run(cfg: CrowdNavGameConfig, parser: argparse.ArgumentParser, args: argparse
                        out / "plots" / "fig3_matrix.png", cost_ci=means(summary["cost"], "ci95") if several else None,
                        collision_ci=means(summary["collision_rate"], "ci95") if several else None,
                        title=f"CrowdNav test windows, seeds {cfg.seeds}")
-    report = {"seeds": cfg.seeds, "expert": expert_id, "num_windows": {k: int(w.shape[0]) for k, w in data.items()},
+    windows = {seed: {k: int(w.shape[0]) for k, w in data[seed].items()} for seed in cfg.seeds}
+    report = {"seeds": cfg.seeds, "expert": expert_id, "num_windows": windows[cfg.seeds[0]],
+              **({"num_windows_per_seed": windows} if cfg.demo.per_seed else {}),
               **summary, "claims": crowdnav_claims(per_seed, cfg.game.objective, cfg.ablations),
               "closed_loop_stress_episodes": cfg.eval.stress_episodes,
               "plots": [fig3, *plots], "timing_s": {"run": run_timing, "seeds": timing},

@@ -22,10 +22,11 @@ demo:
   episodes: 5000             # demonstration episodes (paper: 5000)
   num_envs: 500              # parallel envs of the collector
   noise: 0.2                 # uniform execution noise per axis, m/s (released data: 0.2)
-  seed: 0                    # case and noise stream; fixed across --seeds so every seed sees the same data
+  seed: 0                    # case and noise stream; every --seeds sees the same data unless per_seed
   split: [0.4, 0.1, 0.5]     # train / val / test fractions of episodes (paper: half to train, half to test)
   split_seed: 0
   keep_failed: false         # keep frames of collided / timed-out episodes (released code: successes only)
+  per_seed: false            # true: seed s collects its own episodes (demo.seed + s), so intervals cover the data too
 
 model:
   history: 8                 # Th: observed steps, ending now (2 s)

@@ -151,3 +151,20 @@ def test_bad_input_fails_at_once_naming_the_field(tmp_path):
     on_file = run_recipe("crowdnav_game.py", "--quick", "--out", str(tmp_path / "file"), tmp=tmp_path)
     assert on_file.returncode == 1 and "is a file, not a run folder" in on_file.stderr
     assert "Traceback" not in on_file.stderr
+
+
+@pytest.mark.slow
+def test_per_seed_demonstrations_give_each_seed_its_own_episodes(tmp_path):
+    out = tmp_path / "run"
+    small = ["--quick", "expert.policy=orca", "demo.per_seed=true", "demo.episodes=24", "demo.num_envs=24",
+             "eval.stress_episodes=0", "eval.gif=false", "eval.panels=0", "eval.closed_loop_episodes=4",
+             "eval.refine.steps=0", "logger.backend=none", "progress_bar=false", "--out", str(out)]
+    done = run_recipe("crowdnav_game.py", *small, "--seeds", "0", "1", tmp=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert len(list((out / "demos").glob("demos-*"))) == 2  # demo.seed 0 and 1, each collected once
+    report = json.loads((out / "results.json").read_text())
+    per_seed = report["num_windows_per_seed"]
+    assert set(per_seed) == {"0", "1"} and report["num_windows"] == per_seed["0"]
+    seeds = [json.loads((out / f"seed_{s}" / "results.json").read_text())["results"] for s in (0, 1)]
+    assert seeds[0]["windows"] == per_seed["0"]["test"] and seeds[1]["windows"] == per_seed["1"]["test"]
+    assert seeds[0]["cost"]["demo"] != seeds[1]["cost"]["demo"]  # other episodes, other demonstrated plans

@@ -2,8 +2,9 @@
 noise, and the packing of collector steps into padded episodes (layout: :mod:`gtfp.data.demonstrations`)."""
 from __future__ import annotations
 
+
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -80,6 +81,9 @@ class DemoConfig:
         split: train / val / test fractions of the episodes (:func:`split_episodes`).
         split_seed: the permutation of that split.
         keep_failed: cut windows from episodes that did not reach the goal too.
+        per_seed: every pipeline seed ``s`` draws its own episodes, with env / noise seed ``seed + s``
+            (:meth:`for_seed`), so that an interval over seeds covers the data's noise too, not only the
+            training's; False (the default): every seed trains on the same episodes.
     """
 
     episodes: int = 5000
@@ -89,6 +93,7 @@ class DemoConfig:
     split: list[float] = field(default_factory=lambda: [0.8, 0.1, 0.1])
     split_seed: int = 0
     keep_failed: bool = False
+    per_seed: bool = False
 
     def __post_init__(self):
         for name in ("episodes", "num_envs"):
@@ -103,6 +108,18 @@ class DemoConfig:
     def collection(self) -> dict:
         """The fields that determine the episodes: the cache key's."""
         return {name: getattr(self, name) for name in ("episodes", "num_envs", "noise", "seed")}
+
+    def for_seed(self, seed: int) -> "DemoConfig":
+        """The episodes pipeline seed ``seed`` trains on: these, or with ``per_seed`` its own (``seed + self.seed``).
+
+        >>> DemoConfig(seed=7).for_seed(3).seed, DemoConfig(seed=7, per_seed=True).for_seed(3).seed
+        (7, 10)
+        """
+        if not self.per_seed:
+            return self
+        check_field("seed", self.seed + seed < DEMO_SEED_LIMIT, "with the pipeline seed added, below 2**64",
+                    self.seed + seed)
+        return replace(self, seed=self.seed + seed)
 
 
 DEMO_SEED_LIMIT = 2**64

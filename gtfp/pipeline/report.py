@@ -257,7 +257,9 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
     """``results.md`` of the CrowdNav pipeline: the matrices, ADE / FDE with the paper's numbers, closed loop."""
     lines = ["# CrowdNav game pipeline", "",
              f"Seeds {report['seeds']}; expert `{expert}`; {episodes} demonstration episodes; "
-             f"{report['num_windows']['test']} test windows; lambda = {cost_coeff}; "
+             f"{report['num_windows']['test']} test windows"
+             + (f" (seed {report['seeds'][0]}'s: every seed draws its own episodes)" if "num_windows_per_seed" in report
+                else "") + f"; lambda = {cost_coeff}; "
              f"epochs MLE {epochs['mle']}, Nom {epochs['nom']}, game {epochs['game']}; "
              f"wall time {report['wall_time_s'] / 60:.1f} min. Values are mean ± 95 % CI over seeds when several.", "",
              "## Open loop: CHOMP cost (plan x forecast)", ""]
