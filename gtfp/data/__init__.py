@@ -6,6 +6,7 @@ from gtfp.data.windows import make_windows, split_episodes
 from gtfp.data.augment import augment, jitter_histories, random_rotation
 from gtfp.data.eth_ucy import eth_ucy_files, forecastable, load_eth_ucy
 from gtfp.data.prioritized import TensorPrioritizedSampler
+from gtfp.data.replay_tracks import ReplayEpisodes, replay_episodes
 
 __all__ = [
     "DemoConfig",
@@ -19,5 +20,7 @@ __all__ = [
     "jitter_histories",
     "load_eth_ucy",
     "random_rotation",
+    "ReplayEpisodes",
+    "replay_episodes",
     "TensorPrioritizedSampler",
 ]

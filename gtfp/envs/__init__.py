@@ -13,6 +13,8 @@ _EXPORTS = {
     "CrowdNavParallelEnv": "gtfp.envs.pettingzoo",
     "JointStateTransform": "gtfp.envs.transforms",
     "PositionHistory": "gtfp.envs.transforms",
+    "ReplayConfig": "gtfp.envs.replay",
+    "ReplayEnv": "gtfp.envs.replay",
     "crowdnav_cases": "gtfp.envs.cases",
     "joint_state_env": "gtfp.envs.transforms",
     "orca_velocities": "gtfp.envs.orca",
