@@ -25,11 +25,17 @@ the same ``--out`` continues from the last checkpoint and reuses whatever is fin
 3. **Game** (Algorithm 1) from copies of the MLE-Forecaster and Nom-Planner (and one game per ``--ablation``).
 4. **Test**: the plan x forecast matrix, the paper's observations O1-O3, and ADE / FDE by the
    standard protocol (:mod:`gtfp.eval.protocol`), constant velocity alongside.
+5. **Closed loop among replayed pedestrians** (``eval.replay``, beyond the paper): the robot takes
+   a recorded test pedestrian's start and goal among everyone else replayed as recorded
+   (:mod:`gtfp.eval.replay`); the planners raw and refined, replanning every step, beside the recorded
+   pedestrian itself, the straight line, ORCA and constant-velocity forecasts + the refiner.
 
 Outputs in ``--out``: ``results.json`` (``ade[model][scene]`` and ``fde`` with ``average`` = scene
 mean, ``cost[scene][plan][forecast]``, ``collision_rate``, ``observations``, ``open_loop``,
-``selected_epoch``, ``num_windows`` per scene, ``ablations``, ``timing_s`` per seed, scene and stage;
-mean and 95 % CI over seeds when several), ``results.md``, ``plots/<scene>_matrix.png``,
+``selected_epoch``, ``num_windows`` per scene, ``closed_loop_replay[scene | average][policy]``,
+``replay_episodes[scene]`` (how many ran and were excluded), ``closed_loop_replay_paired[scene][pair][form]``
+(Safe - Nom and Safe - Cost collisions paired on the same episodes), ``ablations``, ``timing_s`` per seed,
+scene and stage; mean and 95 % CI over seeds when several), ``results.md``, ``plots/<scene>_matrix.png``,
 ``seed_<n>/<scene>/`` (checkpoints, histories, per-scene results, logger runs) and ``config.yaml``.
 
 Scale-out (the ``ray`` extra): ``--ray [ADDRESS]`` runs every scene x seed :func:`run_scene` as
@@ -59,7 +65,8 @@ from gtfp.eval.plots import plot_matrix
 from gtfp.loggers import run_group
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session
 from gtfp.pipeline.config import ETH_UCY_SCENES, EthUcyGameConfig
-from gtfp.pipeline.eth_ucy import REPORTED, SPLITS, batch_hook, combine_scenes, evaluate_scene, load_scene, scene_key
+from gtfp.pipeline.eth_ucy import (REPORTED, SPLITS, batch_hook, combine_scenes, evaluate_scene, load_scene,
+                                   replay_paired, replay_scene, scene_key)
 from gtfp.pipeline.factories import make_forecaster, make_planner
 from gtfp.pipeline.report import eth_ucy_claims, eth_ucy_markdown, means, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, save_results
@@ -91,6 +98,11 @@ def run_scene(cfg: EthUcyGameConfig, seed: int, scene: str, out: Path) -> dict:
         timing[f"eval_{objective}"] = time.perf_counter() - start
         entry["selected_epoch"] = game.selected_epoch
         if objective == cfg.game.objective:
+            if cfg.eval.replay.episodes:
+                start = time.perf_counter()
+                entry.update(replay_scene(cfg.data, scene, cfg.eval, cfg.model, cfg.cost, cfg.windows, game,
+                                          progress_bar=cfg.progress_bar))
+                timing["replay"] = time.perf_counter() - start
             results.update(entry)
         else:
             results.setdefault("ablations", {})[objective] = entry
@@ -143,8 +155,9 @@ def run(cfg: EthUcyGameConfig, parser: argparse.ArgumentParser, args: argparse.N
                          cost_ci=means(summary["cost"][s], "ci95") if several else None,
                          collision_ci=means(summary["collision_rate"][s], "ci95") if several else None,
                          title=f"ETH-UCY {s} (held out), test windows, seeds {cfg.seeds}") for s in cfg.scenes]
-    report = {"seeds": cfg.seeds, **summary, "claims": eth_ucy_claims(per_seed, cfg.game.objective, cfg.ablations,
-                                                                      cfg.scenes),
+    paired = replay_paired(per_seed, cfg.scenes)
+    report = {"seeds": cfg.seeds, **summary, **({"closed_loop_replay_paired": paired} if paired else {}),
+              "claims": eth_ucy_claims(per_seed, cfg.game.objective, cfg.ablations, cfg.scenes),
               "plots": plots, "timing_s": timing,
               "pipeline_time_s": sum(sum(t.values()) for scenes in timing.values() for t in scenes.values()),
               "wall_time_s": time.perf_counter() - start}

@@ -64,6 +64,13 @@ selection:                   # one val rule picks the epoch of every planner (No
 
 eval:
   batch_size: 1024           # windows per forward pass (validation and test)
+  replay:                    # closed loop among the held-out scene's replayed pedestrians (gtfp.eval.replay); about
+                             # 2 min more over the five scenes (estimated: univ's 200 episodes, every policy, ~40 s)
+    episodes: 200            # test episodes per scene, a fixed random subset (all when fewer: eth has 7); 0: off
+    refine:                  # the refined planners and the constant-velocity baseline, as CrowdNav's eval.refine
+      steps: 10              # gradient steps on CHOMP's cost per plan (0: no refined policies)
+      step_size: 0.05        # m per unit gradient
+      weight: 1.0            # CHOMP term against staying near the learned plan
 
 logger:
   backend: wandb             # wandb (offline; one run per scene and stage, grouped by run folder), csv, tensorboard or none
@@ -78,3 +85,4 @@ quick:                       # applied by --quick before command-line overrides:
   mle.batch_size: 32
   nom.batch_size: 32
   game.batch_size: 32
+  eval.replay.episodes: 8

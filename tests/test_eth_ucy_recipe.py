@@ -16,6 +16,8 @@ MODELS = ("mle_forecaster", "adv_forecaster", "nom_planner", "cost_planner", "sa
 PLANS, FORECASTS = ("demo", "nom", "cost", "safe"), ("gt", "mle", "adv")
 # Constant velocity on zara1's 2356 test windows is 0.43 / 0.95 (reference notes); a random 160 of them.
 ZARA1_CV = (0.43, 0.95)
+REPLAY_POLICIES = ("recorded", "straight", "orca", "cv_refined", "nom_planner", "cost_planner", "safe_planner",
+                   "nom_planner_refined", "cost_planner_refined", "safe_planner_refined")
 
 
 @pytest.fixture(scope="module")
@@ -56,6 +58,38 @@ def test_quick_run_writes_every_output(quick_run):
     assert all(model in md for model in MODELS) and "| zara1 | average |" in md
     assert results["plots"] == ["plots/zara1_matrix.png"] and (out / "plots" / "zara1_matrix.png").stat().st_size > 0
     assert (out / "config.yaml").is_file()
+
+
+def test_quick_run_drives_every_policy_among_the_replayed_pedestrians(quick_run):
+    tmp, _, _ = quick_run
+    out = tmp / "run"
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["closed_loop_replay"]) == {"zara1", "average"}
+    rows = results["closed_loop_replay"]["zara1"]
+    assert list(rows) == list(REPLAY_POLICIES) and results["closed_loop_replay"]["average"] == rows
+    for name, row in rows.items():
+        assert row["episodes"] == 8 and math.isclose(row["success_rate"] + row["collision_rate"] + row["timeout_rate"], 1)
+    recorded = rows["recorded"]
+    assert recorded["success_rate"] > 0 and recorded["time_ratio"] == 1.0 and abs(recorded["path_ratio"] - 1) < 1e-4
+    assert results["replay_episodes"]["zara1"] == {"episodes": 8, "eligible": 132, "too_fast": 10, "stationary": 0,
+                                                   "in_contact": 0}
+    assert set(results["closed_loop_replay_paired"]["zara1"]) == {"safe_minus_nom", "safe_minus_cost"}
+    assert all(set(forms) == {"raw", "refined"} for forms in results["closed_loop_replay_paired"]["zara1"].values())
+    assert "closed_loop_cases" not in results  # the summary has no per-episode outcomes; the scene's results do
+    scene = json.loads((out / "seed_0" / "zara1" / "results.json").read_text())["results"]
+    letters = scene["closed_loop_cases"]["replay"]
+    assert set(letters) == set(REPLAY_POLICIES) and all(len(v) == 8 and set(v) <= set("SCT") for v in letters.values())
+    assert "## Closed loop among replayed pedestrians" in (out / "results.md").read_text()
+
+
+def test_the_eval_command_replays_the_runs_planners(quick_run, capsys):
+    from gtfp.pipeline.eval_command import main
+
+    tmp, _, _ = quick_run
+    out = main(["--replay", "zara1", "--run", str(tmp / "run"), "--policy", "cv_refined", "safe", "--refine",
+                "--episodes", "4"])
+    assert set(out) == {"cv_refined", "safe"} and out["safe"]["zara1"]["episodes"] == 4
+    assert "policy safe, seed 0, refined, zara1 replay: success" in capsys.readouterr().out
 
 
 def test_second_run_resumes_from_the_saved_results(quick_run):

@@ -14,6 +14,7 @@ from gtfp.data.replay_tracks import replay_episodes
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS
 from gtfp.envs.replay import ABSENT_POSITION, ReplayConfig, ReplayEnv
 from gtfp.envs.transforms import PositionHistory
+from gtfp.eval.replay import replay_transform
 from gtfp.modules.forecaster import Forecaster
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.modules.planner import Planner
@@ -141,9 +142,12 @@ def _stand(env, cases) -> TensorDict:
 def test_a_standing_robot_on_a_humans_path_collides():
     cases = _walker([[True] * 10])
     end = _stand(ReplayEnv(cases, dtype=torch.float64), cases)
-    # Step 3 takes the human from x = -0.8 to -0.4: 0.4 m from the robot's centre, under the 0.6 m of both radii.
-    assert end["event"].item() == COLLISION and end["episode_step"].item() == 4
-    assert end["dmin"].item() == pytest.approx(0.4 - 0.6)
+    # Step 4 takes the human from x = -0.4 onto the robot's centre, under the 0.2 m of both radii.
+    assert end["event"].item() == COLLISION and end["episode_step"].item() == 5
+    assert end["dmin"].item() == pytest.approx(0.0 - 0.2)
+    wide = ReplayConfig(robot_radius=0.3, human_radius=0.3)  # CrowdNav's: from x = -0.8 to -0.4, 0.4 m < 0.6 m
+    end = _stand(ReplayEnv(cases, wide, dtype=torch.float64), cases)
+    assert end["episode_step"].item() == 4 and end["dmin"].item() == pytest.approx(0.4 - 0.6)
 
 
 def test_an_absent_human_never_collides_and_one_appearing_on_the_robot_does():
@@ -172,7 +176,7 @@ def test_straight_to_the_goal_on_an_empty_scene_succeeds_within_every_budget(zar
     end = _rollout(ReplayEnv(cases, dtype=torch.float64), _to_goal(), cases)[:, -1]
     assert bool((end["event"] == SUCCESS).all())
     distance = (cases["robot", "goal"].double() - cases["robot", "start"].double()).norm(dim=-1)
-    expected = torch.floor((distance - 0.3) / (1.0 * DT)) + 1  # first step ending within the robot radius
+    expected = torch.floor((distance - 0.1) / (1.0 * DT)) + 1  # first step ending within the robot radius
     assert torch.equal(end["episode_step"].squeeze(-1), expected.to(torch.int64))
     assert bool((end["episode_step"].squeeze(-1) <= cases["budget"]).all())
     assert torch.isinf(end["dmin"]).all()
@@ -243,6 +247,32 @@ def test_the_exclusion_rules_count_what_they_exclude(tmp_path):
         replay_episodes(tmp_path, "toy", "test", count=2)
 
 
+def test_episodes_starting_in_contact_are_excluded_and_counted(tmp_path):
+    rows = [(t, 1, 0.5 * t, 0.0) for t in range(20)]
+    rows += [(t, 2, 0.5 * t, 0.15) for t in range(20)]  # beside pedestrian 1, centres 0.15 m apart: both in contact
+    rows += [(t, 3, 0.5 * t, 3.0) for t in range(20)]
+    _write(tmp_path, rows)
+    found = replay_episodes(tmp_path, "toy", "test")  # 0.1 + 0.1 m
+    assert (found.eligible, found.in_contact) == (1, 2) and found.episodes["ped_id"].tolist() == [3]
+    assert replay_episodes(tmp_path, "toy", "test", radius_sum=0.1).eligible == 3
+    assert replay_episodes(tmp_path, "toy", "test", count=5, at_most=True).episodes.batch_size == (1,)
+    with pytest.raises(ValueError, match="1 eligible tracks, count=5 needed.*2 in contact excluded"):
+        replay_episodes(tmp_path, "toy", "test", count=5)
+
+
+def test_the_presence_window_follows_who_comes_and_goes(few):
+    env = TransformedEnv(ReplayEnv(few), replay_transform(8))
+    check_env_specs(env)
+    td = env.reset()
+    masks = [td["humans", "mask"]]
+    for _ in range(10):
+        td = step_mdp(env.step(_stay()(td)))
+        masks.append(td["humans", "mask"])
+    window = torch.stack(masks[-8:], dim=-1)  # [N, H, 8], every episode still running after 10 steps
+    assert bool((few["budget"] > 10).all()) and torch.equal(td["humans", "presence"], window)
+    assert bool((few["humans", "path_mask"][:, 3:11] != few["humans", "path_mask"][:, 2:10]).any())  # some did
+
+
 def test_slots_keep_one_pedestrian_per_run_and_hide_the_robots_own(tmp_path):
     rows = [(t, 1, 0.5 * t, 0.0) for t in range(20)]
     rows += [(t, 2, 0.5 * t, 2.0) for t in range(0, 8)]  # leaves at step 7 ...
@@ -263,5 +293,5 @@ def test_selection_is_seeded_and_the_tracks_are_the_forecasting_windows_pedestri
     assert bool((np.diff(few["ped_id"].numpy()) > 0).all())  # one file: in pedestrian order
     windows = load_eth_ucy(eth_ucy_root, "zara1", "test", max_neighbors=0)
     pedestrians = len(set(zip(windows["scene_id"].tolist(), windows["ped_id"].tolist())))
-    assert zara1.eligible + zara1.too_fast + zara1.stationary == pedestrians
+    assert zara1.eligible + zara1.too_fast + zara1.stationary + zara1.in_contact == pedestrians
     assert zara1.episodes.batch_size == (zara1.eligible,)

@@ -56,7 +56,9 @@ def eth_ucy_scene() -> dict:
            "safe_planner": 0.21, "constant_velocity": 0.41}
     entry = {"ade": ade, "fde": ade, "cost": COST, "collision_rate": COLLISIONS,
              "open_loop": {"cost": COST, "collision_rate": COLLISIONS, "ade": ERRORS, "fde": ERRORS, "windows": 160}}
-    return json.loads(json.dumps({**entry, "num_windows": {"train": 160, "val": 160, "test": 160}}))
+    replay = {"closed_loop_replay": {"recorded": _row(1.0, 0.0, 0.0, 8), "safe_planner": _row(0.75, 0.125, 0.125, 8)},
+              "closed_loop_cases": {"replay": {"recorded": "S" * 8, "safe_planner": "SSSSSSCT"}}}
+    return json.loads(json.dumps({**entry, **replay, "num_windows": {"train": 160, "val": 160, "test": 160}}))
 
 
 def test_a_result_key_holds_the_schema_version(tmp_path, monkeypatch, eth_ucy_root):
@@ -144,6 +146,10 @@ def test_an_edited_crowdnav_result_is_refused_naming_the_field(edit):
     ("cost.safe.gt", 0.01, "cost: differs from open_loop.cost"),
     ("ade.nom_planner", None, "results: lacks a field or holds a wrong one"),
     ("num_windows.test", 200, "windows: 160 test windows, but the run has 200"),
+    ("closed_loop_replay.safe_planner.timeout_rate", 0.25, r"closed_loop_replay\.safe_planner: success 0\.75 \+ "
+     r"collision 0\.125 \+ timeout 0\.25 = 1\.125, not 1"),
+    ("closed_loop_cases.replay.safe_planner", "SSSSSSCC", "closed_loop_cases.replay.safe_planner: 8 outcomes with 2 "
+     "collisions, but its row has 8 episodes at collision rate 0.125"),
 ])
 def test_an_edited_eth_ucy_result_is_refused_naming_the_field(field, value, message):
     results = eth_ucy_scene()

@@ -22,6 +22,11 @@ Rules, and why:
 * excluded as stationary: the goal closer than ``min_distance=1.0`` m to the start (checked after
   the speed rule). Standing pedestrians (25 of hotel's 122 test tracks are under 0.3 m) would
   otherwise be episodes won by standing still (success is the goal within the robot radius).
+* excluded as in contact: another pedestrian present at the start with its centre closer than
+  ``radius_sum`` (robot + human radius, :class:`~gtfp.envs.replay.ReplayConfig`'s 0.1 + 0.1 m) to
+  the robot's (checked after the other rules). The env's first step would collide whatever the
+  robot did; 2 of univ's 708 test episodes, none elsewhere (at 0.3 + 0.3 m, 10-25 % of hotel's,
+  univ's, zara1's and zara2's: :mod:`gtfp.envs.replay`).
 
 Human slots: every pedestrian of a file is given a slot by first-fit in order of appearance, a
 slot being reused only after a free time step (its previous occupant's last step + 2 at the
@@ -63,6 +68,7 @@ import torch
 from tensordict import TensorDict
 
 from gtfp.data.eth_ucy import FRAME, PED_ID, SCENE_ID, _grid, _Grid, eth_ucy_files
+from gtfp.envs.replay import HUMAN_RADIUS, ROBOT_RADIUS
 from gtfp.keys import HUMANS, ROBOT
 
 __all__ = ["BUDGET", "RECORDED_STEPS", "ReplayEpisodes", "replay_episodes"]
@@ -82,6 +88,8 @@ class ReplayEpisodes(NamedTuple):
     """Long enough tracks excluded because their path is longer than ``v_pref * budget * dt``."""
     stationary: int
     """Long enough tracks, not too fast, whose goal is closer than ``min_distance`` to their start."""
+    in_contact: int
+    """Long enough tracks, neither too fast nor stationary, that start within ``radius_sum`` of someone."""
 
 
 class _Tracks(NamedTuple):
@@ -107,9 +115,9 @@ def _slots(first: np.ndarray, last: np.ndarray) -> np.ndarray:
     return slot
 
 
-def _tracks(grid: _Grid, min_steps: int, margin: float, v_pref: float, min_distance: float,
-            dt: float) -> tuple[_Tracks, int, int]:
-    """The eligible tracks of ``grid`` and the counts of too fast and stationary ones."""
+def _tracks(grid: _Grid, min_steps: int, margin: float, v_pref: float, min_distance: float, radius_sum: float,
+            dt: float) -> tuple[_Tracks, int, int, int]:
+    """The eligible tracks of ``grid`` and the counts of too fast, stationary and in-contact ones."""
     occupied = grid.occupied
     length = occupied.sum(0)
     first = occupied.argmax(0)
@@ -123,10 +131,15 @@ def _tracks(grid: _Grid, min_steps: int, margin: float, v_pref: float, min_dista
     track = np.arange(len(cols))
     distance = np.linalg.norm(filled[last[cols], track] - filled[first[cols], track], axis=-1)
     stationary = ~too_fast & (distance < min_distance)
-    keep = ~too_fast & ~stationary
+    start = first[cols]  # [K]
+    others = occupied[start].copy()  # [K, P] present at each track's start, itself excluded
+    others[track, cols] = False
+    gap = np.linalg.norm(grid.filled[start].astype(np.float64) - filled[start, track][:, None], axis=-1)  # [K, P]
+    in_contact = ~too_fast & ~stationary & (others & (gap < radius_sum)).any(-1)
+    keep = ~too_fast & ~stationary & ~in_contact
     slot = _slots(first, last)
-    found = _Tracks(grid, cols[keep], first[cols][keep], steps[keep], budget[keep], slot, int(slot.max(initial=-1)) + 1)
-    return found, int(too_fast.sum()), int(stationary.sum())
+    found = _Tracks(grid, cols[keep], start[keep], steps[keep], budget[keep], slot, int(slot.max(initial=-1)) + 1)
+    return found, int(too_fast.sum()), int(stationary.sum()), int(in_contact.sum())
 
 
 def _check(name: str, value, ok: bool, rule: str) -> None:
@@ -146,6 +159,8 @@ def replay_episodes(
     margin: float = 0.5,
     v_pref: float = 1.0,
     min_distance: float = 1.0,
+    radius_sum: float = ROBOT_RADIUS + HUMAN_RADIUS,
+    at_most: bool = False,
     dt: float = 0.4,
     frame_step: int = 10,
 ) -> ReplayEpisodes:
@@ -154,8 +169,10 @@ def replay_episodes(
     Args:
         count: how many episodes to select (all eligible when None); a fixed subset for each
             ``seed``, in file and pedestrian order.
-        min_steps, margin, v_pref, min_distance: the rules of the module docstring; ``v_pref`` is
-            the robot's (:class:`~gtfp.envs.replay.ReplayConfig`'s ``robot_v_pref``, 1 m/s).
+        min_steps, margin, v_pref, min_distance, radius_sum: the rules of the module docstring;
+            ``v_pref`` is the robot's (:class:`~gtfp.envs.replay.ReplayConfig`'s ``robot_v_pref``,
+            1 m/s), ``radius_sum`` its robot + human radius.
+        at_most: ``count`` is an upper bound: all eligible tracks when fewer (eth has 7).
         dt: seconds per time step (0.4 s: ``frame_step`` frames at 25 fps).
         frame_step: frame-id spacing of consecutive observations of a track.
 
@@ -173,34 +190,37 @@ def replay_episodes(
     """
     _check("min_steps", min_steps, isinstance(min_steps, int) and not isinstance(min_steps, bool) and min_steps >= 2,
            "an int >= 2 (a track needs a step)")
-    for name, value in (("margin", margin), ("min_distance", min_distance)):
+    for name, value in (("margin", margin), ("min_distance", min_distance), ("radius_sum", radius_sum)):
         _check(name, value, isinstance(value, (int, float)) and math.isfinite(value) and value >= 0, "a finite number >= 0")
     for name, value in (("v_pref", v_pref), ("dt", dt)):
         _check(name, value, isinstance(value, (int, float)) and math.isfinite(value) and value > 0, "a finite number > 0")
     _check("count", count, count is None or (isinstance(count, int) and not isinstance(count, bool) and count >= 1),
            "None or an int >= 1")
+    _check("at_most", at_most, isinstance(at_most, bool), "a bool")
     files = eth_ucy_files(root, scene, split)
     grids = [(i, _grid(path, frame_step)) for i, path in enumerate(files)]
-    found = [(i, *_tracks(g, min_steps, margin, v_pref, min_distance, dt)) for i, g in grids if g is not None]
-    too_fast = sum(fast for _, _, fast, _ in found)
-    stationary = sum(still for _, _, _, still in found)
-    eligible = sum(len(tr.cols) for _, tr, _, _ in found)
+    found = [(i, *_tracks(g, min_steps, margin, v_pref, min_distance, radius_sum, dt))
+             for i, g in grids if g is not None]
+    too_fast, stationary, in_contact = (sum(f[k] for f in found) for k in (2, 3, 4))
+    eligible = sum(len(tr.cols) for _, tr, *_ in found)
+    if at_most and count is not None:
+        count = min(count, eligible)
     if eligible == 0 or (count is not None and count > eligible):
         need = "at least one" if count is None else f"count={count}"
         raise ValueError(f"replay_episodes: {scene}/{split} has {eligible} eligible tracks, {need} needed "
-                         f"({too_fast} too fast and {stationary} stationary excluded)")
+                         f"({too_fast} too fast, {stationary} stationary and {in_contact} in contact excluded)")
     if count is None:
         chosen = np.arange(eligible)
     else:
         generator = torch.Generator().manual_seed(seed)
         chosen = np.sort(torch.randperm(eligible, generator=generator)[:count].numpy())
-    offsets = np.cumsum([0] + [len(tr.cols) for _, tr, _, _ in found])
-    picks = [(i, tr, chosen[(chosen >= a) & (chosen < b)] - a) for (i, tr, _, _), a, b in zip(found, offsets, offsets[1:])]
+    offsets = np.cumsum([0] + [len(tr.cols) for _, tr, *_ in found])
+    picks = [(i, tr, chosen[(chosen >= a) & (chosen < b)] - a) for (i, tr, *_), a, b in zip(found, offsets, offsets[1:])]
     picks = [(i, tr, rows) for i, tr, rows in picks if len(rows)]
     n_t = int(max(tr.budget[rows].max() for _, tr, rows in picks)) + 1
     n_h = max(tr.slots for _, tr, _ in picks)
     episodes = torch.cat([_episodes(i, tr, rows, n_t, n_h, frame_step) for i, tr, rows in picks])
-    return ReplayEpisodes(episodes, eligible, too_fast, stationary)
+    return ReplayEpisodes(episodes, eligible, too_fast, stationary, in_contact)
 
 
 def _episodes(file_index: int, tracks: _Tracks, rows: np.ndarray, n_t: int, n_h: int,

@@ -13,6 +13,7 @@ _EXPORTS = {
     "CrowdNavParallelEnv": "gtfp.envs.pettingzoo",
     "JointStateTransform": "gtfp.envs.transforms",
     "PositionHistory": "gtfp.envs.transforms",
+    "PresenceHistory": "gtfp.envs.transforms",
     "ReplayConfig": "gtfp.envs.replay",
     "ReplayEnv": "gtfp.envs.replay",
     "crowdnav_cases": "gtfp.envs.cases",

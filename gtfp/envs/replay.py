@@ -9,8 +9,9 @@ it takes the episodes as cases.
 Rules, as :class:`~gtfp.envs.crowd_nav.CrowdNavEnv` where they apply:
 
 * robot: holonomic, action a velocity clipped by norm to ``v_pref`` (unless
-  ``ReplayConfig.clip_action=False``), radius 0.3 m, ``v_pref`` 1 m/s, at rest after a reset;
-  humans: radius 0.3 m (CrowdNav's defaults); one step is the recordings' 0.4 s.
+  ``ReplayConfig.clip_action=False``), radius :data:`ROBOT_RADIUS`, ``v_pref`` 1 m/s, at rest
+  after a reset; humans: radius :data:`HUMAN_RADIUS` (0.1 m each, not CrowdNav's 0.3 m: below);
+  one step is the recordings' 0.4 s.
 * collision: the robot-human centre distance minus both radii below 0 at any time during the step
   (:func:`~gtfp.envs.outcome.step_outcome`'s segment test), with each human moving along its
   *recorded* displacement over the step, not CrowdNav's last velocity. A human present at only one
@@ -22,10 +23,27 @@ Rules, as :class:`~gtfp.envs.crowd_nav.CrowdNavEnv` where they apply:
 * reward: CrowdNav's (success, collision, discomfort within ``discomfort_dist``); 0 on a timeout.
 * an ended episode stays ended, its state kept and its reward 0, until its row is reset.
 
-The recorded pedestrians walk closer than CrowdNav's radii allow (groups keep under 0.6 m centre to
-centre): with the defaults, the recorded pedestrian itself, replayed as the robot, collides in 52%
-of zara1's and 93% of univ's test episodes, and 25% of univ's start in contact (``dmin < 0`` after
-the reset, so the first step collides whatever the robot does); with 0.1 m radii, 0% and 11%.
+Radii: the recorded pedestrians walk closer than CrowdNav's radii allow (groups keep under 0.6 m
+centre to centre), so the defaults are measured on the data: the recorded pedestrian itself, replayed
+as the robot (unclipped), "collides" in this share of each scene's test episodes (every track the
+speed and stationary rules keep: eth 7, hotel 59, univ 708, zara1 132, zara2 170), with the share
+that starts in contact in brackets:
+
+=================  =====  ===========  =============  =============  ===========
+robot + human (m)  eth    hotel        univ           zara1          zara2
+=================  =====  ===========  =============  =============  ===========
+0.3 + 0.3          43 %   46 % (20 %)  93 % (25 %)    51.5 % (10 %)  81 % (14 %)
+0.2 + 0.2          0 %    12 %         57.5 % (8 %)   14 %           35 % (2 %)
+0.15 + 0.15        0 %    5 %          33 % (4 %)     5 %            7 %
+0.1 + 0.1          0 %    3.4 %        11 % (0.3 %)   0 %            3.5 %
+=================  =====  ===========  =============  =============  ===========
+
+A test the data fails half the time measures the recording's groups, not the robot, so the defaults
+are 0.1 + 0.1 m (centres 0.2 m apart: bodies overlapping, not people walking side by side), where
+the recorded pedestrian's own rate is 0-11 %: a robot that collides more often than that comes
+closer to people than people do. :func:`~gtfp.data.replay_tracks.replay_episodes` excludes the
+episodes that start in contact at these radii (2 of univ's 708), whose first step would collide
+whatever the robot does. The goal test uses the robot radius too: a robot succeeds within 0.1 m.
 
 Observations: ``("robot", "position" | "velocity" | "goal")`` ``[N, 2]``,
 ``("robot", "radius" | "v_pref")`` ``[N, 1]``; ``("humans", "position" | "velocity" |
@@ -58,7 +76,7 @@ from gtfp.envs.crowd_nav import MAGNITUDE_LIMIT, _done, _rows
 from gtfp.envs.outcome import RUNNING, TIMEOUT, step_outcome
 from gtfp.envs.transition import _clip_speed
 
-__all__ = ["ABSENT_POSITION", "SCENE_LIMIT", "ReplayConfig", "ReplayEnv"]
+__all__ = ["ABSENT_POSITION", "HUMAN_RADIUS", "ROBOT_RADIUS", "SCENE_LIMIT", "ReplayConfig", "ReplayEnv"]
 
 ABSENT_POSITION = 1e4
 """Both coordinates (m) at which an absent human is observed: 9 km beyond any recorded position
@@ -69,18 +87,23 @@ SCENE_LIMIT = 1e3
 """The largest coordinate (m) of a case's positions: ETH-UCY spans under 30 m, and
 :mod:`gtfp.data.eth_ucy` moves every file to within 512 m of its origin."""
 
+ROBOT_RADIUS = 0.1
+"""The robot's default radius (m): the measurement of the module docstring."""
+HUMAN_RADIUS = 0.1
+"""The recorded pedestrians' default radius (m)."""
+
 _ACTION = ("robot", "action")
 _ACTION_NAME = '("robot", "action")'
 
 
 @dataclasses.dataclass
 class ReplayConfig:
-    """The replay env's settings: CrowdNav's robot, radii and rewards on the recordings' time step."""
+    """The replay env's settings: CrowdNav's robot and rewards, radii measured on the data, the recordings' time step."""
 
     time_step: float = 0.4
     """Seconds per step: the ETH-UCY frame spacing (10 frames at 25 fps); the cases must be sampled at it."""
-    robot_radius: float = 0.3
-    human_radius: float = 0.3
+    robot_radius: float = ROBOT_RADIUS
+    human_radius: float = HUMAN_RADIUS
     robot_v_pref: float = 1.0
     success_reward: float = 1.0
     collision_penalty: float = -0.25
@@ -286,7 +309,7 @@ class ReplayEnv(EnvBase):
         human, seen = self._frame(zeros.squeeze(-1))
         gap = torch.linalg.vector_norm(human - start.unsqueeze(-2), dim=-1) - cfg.human_radius - cfg.robot_radius
         # an extra inf column: H may be 0
-        gap = torch.cat([gap.masked_fill(~seen, math.inf), torch.full_like(gap[:, :1], math.inf)], dim=-1)
+        gap = torch.cat([gap.masked_fill(~seen, math.inf), gap.new_full((n, 1), math.inf)], dim=-1)
         fresh = (robot, zeros, zeros.clone(), gap.amin(-1, keepdim=True))
         if self._state is not None:
             keep = ~rows.unsqueeze(-1)

@@ -1,4 +1,5 @@
-"""Observation transforms for :class:`~gtfp.envs.CrowdNavEnv`: position histories and SARL's joint state.
+"""Observation transforms for :class:`~gtfp.envs.CrowdNavEnv` and :class:`~gtfp.envs.replay.ReplayEnv`:
+position and presence histories and SARL's joint state.
 
 Both keep their output in the data rather than in the transform (torchrl's "stateless" style), so
 batched envs, collectors and replay buffers carry them like any other observation.
@@ -11,13 +12,14 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torch import Tensor
-from torchrl.data import Composite, Unbounded
+from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Transform, TransformedEnv
 
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.crowd_nav import CrowdNavEnv
 
-__all__ = ["JOINT_STATE_DIM", "JointStateTransform", "PositionHistory", "joint_state_env", "robot_centric_features"]
+__all__ = ["JOINT_STATE_DIM", "JointStateTransform", "PositionHistory", "PresenceHistory", "joint_state_env",
+           "robot_centric_features"]
 
 JOINT_STATE_DIM = 13
 """SARL's per-human feature count: 6 robot features, then 7 human features (CrowdNav's ``rotate``)."""
@@ -85,6 +87,63 @@ class PositionHistory(Transform):
             src = observation_spec[in_key]
             observation_spec[out_key] = Unbounded(
                 shape=(*src.shape[:-1], self.history, src.shape[-1]), dtype=src.dtype, device=src.device)
+        return observation_spec
+
+
+class PresenceHistory(Transform):
+    """Which humans were present at each of the last ``history`` steps since the reset, oldest first.
+
+    :class:`~gtfp.envs.replay.ReplayEnv`'s recorded pedestrians come and go, and an absent one is
+    observed at :data:`~gtfp.envs.replay.ABSENT_POSITION`; a model reading
+    :class:`PositionHistory` windows needs to know which entries are real (the ETH-UCY windows'
+    ``("humans", "history_mask")``). After a reset only the current step can be True (the
+    position window repeats the first position, as :class:`~gtfp.modules.plan_policy.PlanningPolicy`
+    marks it); each step drops the oldest entry and appends the current presence. Stateless like
+    :class:`PositionHistory`.
+
+    Args:
+        history: steps kept (the position window's).
+        in_key: presence now ``[*B, H]`` bool.
+        out_key: presence window ``[*B, H, history]`` bool.
+
+    Example:
+        >>> from tensordict import TensorDict
+        >>> t = PresenceHistory(history=3)
+        >>> now = TensorDict({("humans", "mask"): torch.tensor([[True, False]])}, [1])
+        >>> window = t._reset(now, now.clone())
+        >>> window["humans", "presence"][0].tolist()
+        [[False, False, True], [False, False, False]]
+        >>> t._step(window, TensorDict({("humans", "mask"): torch.tensor([[False, True]])}, [1]))[
+        ...     "humans", "presence"][0].tolist()
+        [[False, True, False], [False, False, True]]
+    """
+
+    def __init__(self, history: int = 8, in_key: NestedKey = ("humans", "mask"),
+                 out_key: NestedKey = ("humans", "presence")):
+        if isinstance(history, bool) or not isinstance(history, int) or history < 1:
+            raise ValueError(f"PresenceHistory: history must be an int >= 1, got {history!r}")
+        super().__init__(in_keys=[in_key], out_keys=[out_key])
+        self.history = history
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        now = tensordict_reset.get(self.in_keys[0])
+        window = torch.zeros(*now.shape, self.history, dtype=torch.bool, device=now.device)
+        window[..., -1] = now
+        tensordict_reset.set(self.out_keys[0], window)
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        window = tensordict.get(self.out_keys[0], None)
+        if window is None:
+            raise KeyError(f"PresenceHistory: the step input lacks {self.out_keys[0]}; pass the reset/previous step output")
+        now = next_tensordict.get(self.in_keys[0]).to(torch.bool)
+        next_tensordict.set(self.out_keys[0], torch.cat([window[..., 1:], now.unsqueeze(-1)], dim=-1))
+        return next_tensordict
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        src = observation_spec[self.in_keys[0]]
+        observation_spec[self.out_keys[0]] = Categorical(2, shape=(*src.shape, self.history), dtype=torch.bool,
+                                                         device=src.device)
         return observation_spec
 
 

@@ -4,6 +4,7 @@ from gtfp.modules.forecaster import Forecaster, ForecasterConfig
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.modules.plan_refiner import PlanRefiner
 from gtfp.modules.planner import Planner, PlannerConfig
+from gtfp.modules.replay_policies import RecordedPedestrian, StraightToGoal, WindowPlanningPolicy
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 from gtfp.modules.sarl import SARLPolicy, SARLValueNet, holonomic_action_space
 from gtfp.modules.trajectron import TrajectronConfig, TrajectronForecaster, TrajectronPlanner
@@ -19,6 +20,9 @@ __all__ = [
     "PlannerConfig",
     "PlanningPolicy",
     "PlanRefiner",
+    "RecordedPedestrian",
+    "StraightToGoal",
+    "WindowPlanningPolicy",
     "SARLPolicy",
     "SARLValueNet",
     "holonomic_action_space",

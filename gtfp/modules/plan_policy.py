@@ -41,6 +41,10 @@ class PlanningPolicy(TensorDictModuleBase):
             :class:`~gtfp.modules.plan_refiner.PlanRefiner`); ``radii`` are the observed robot + human
             radii (``("robot", "radius")`` ``[*B, 1]`` and ``("humans", "radius")`` ``[*B, H, 1]``, then
             read too). The refined plan is the one written and executed.
+        presence_key: optional ``[*B, H, Th]`` bool, which humans were present at each history
+            step (e.g. :class:`~gtfp.envs.transforms.PresenceHistory` on
+            :class:`~gtfp.envs.replay.ReplayEnv`, whose recorded pedestrians come and go); it is
+            ANDed into the history mask, and a human absent now pushes nothing in the refiner.
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -74,6 +78,7 @@ class PlanningPolicy(TensorDictModuleBase):
         action_key: NestedKey = ("robot", "action"),
         robot_radius_key: NestedKey = ("robot", "radius"),
         human_radius_key: NestedKey = ("humans", "radius"),
+        presence_key: NestedKey | None = None,
     ) -> None:
         super().__init__()
         for name, module in (("forecaster", forecaster), ("planner", planner)):
@@ -91,8 +96,10 @@ class PlanningPolicy(TensorDictModuleBase):
         self.mask_key, self.episode_step_key = mask_key, episode_step_key
         self.plan_key, self.action_key = plan_key, action_key
         self.radius_keys = (robot_radius_key, human_radius_key)
+        self.presence_key = presence_key
         self.in_keys = [robot_history_key, goal_key, v_pref_key, history_key, episode_step_key,
-                        *(self.radius_keys if refiner is not None else ())]
+                        *(self.radius_keys if refiner is not None else ()),
+                        *((presence_key,) if presence_key is not None else ())]
         self.out_keys = [mask_key, forecast_key, plan_key, action_key]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -100,14 +107,18 @@ class PlanningPolicy(TensorDictModuleBase):
         window = history.shape[-2]
         steps = tensordict.get(self.episode_step_key)  # [*B, 1]
         observed = torch.arange(window, device=history.device) >= (window - 1 - steps)  # [*B, Th]
-        tensordict.set(self.mask_key, observed.unsqueeze(-2).expand(history.shape[:-1]))
+        mask = observed.unsqueeze(-2).expand(history.shape[:-1])  # [*B, H, Th]
+        presence = None if self.presence_key is None else tensordict.get(self.presence_key)
+        tensordict.set(self.mask_key, mask if presence is None else mask & presence)
         with torch.no_grad():
             tensordict = self.planner(self.forecaster(tensordict))
             if self.refiner is not None:
                 robot, humans = (tensordict.get(key) for key in self.radius_keys)  # [*B, 1], [*B, H, 1]
                 radii = (robot.unsqueeze(-2) + humans).squeeze(-1)  # [*B, H]
-                tensordict.set(self.plan_key, self.refiner(tensordict.get(self.plan_key),
-                                                           tensordict.get(self.forecast_key), radii=radii))
+                forecast = tensordict.get(self.forecast_key)
+                extra = {} if presence is None else {"mask": presence[..., -1:].expand(forecast.shape[:-1])}
+                tensordict.set(self.plan_key, self.refiner(tensordict.get(self.plan_key), forecast, radii=radii,
+                                                           **extra))
         first = tensordict.get(self.plan_key)[..., 0, :]
         velocity = (first - tensordict.get(self.robot_history_key)[..., -1, :]) / self.time_step
         v_pref = tensordict.get(self.v_pref_key).to(velocity.dtype)

@@ -38,6 +38,8 @@ __all__ = [
     "MLESection",
     "OnlineSection",
     "PLANNER_METRICS",
+    "RefineSection",
+    "ReplaySection",
     "SelectionSection",
     "TrainSection",
     "WindowsSection",
@@ -363,10 +365,23 @@ class EthUcyModelSection:
 
 
 @dataclasses.dataclass
+class ReplaySection:
+    """The closed-loop test among the held-out scene's replayed pedestrians (:mod:`gtfp.eval.replay`): how many
+    test episodes, and the refinement of the refined planners and of the constant-velocity baseline."""
+
+    episodes: int
+    refine: RefineSection
+
+    def __post_init__(self):
+        check_field("episodes", self.episodes >= 0, ">= 0 (0: no replay test)", self.episodes)
+
+
+@dataclasses.dataclass
 class EthUcyEvalSection:
-    """Windows per forward pass in validation hooks and the test."""
+    """Windows per forward pass in validation hooks and the test, and the closed loop among replayed pedestrians."""
 
     batch_size: int
+    replay: ReplaySection
 
     def __post_init__(self):
         check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)

@@ -3,8 +3,9 @@
 Per held-out scene (``<data>/<scene>/{train,val,test}``: trained on the other four scenes, selected
 on their val part, tested on the held-out one) the training stages are
 :mod:`gtfp.pipeline.training`'s, with :func:`gtfp.data.augment.augment` as their batch hook; these
-are the ones only ETH-UCY has: :func:`load_scene`, the model factories, :func:`evaluate_scene` and
-:func:`scene_key`, which names the scene's results after the config and the scene's files.
+are the ones only ETH-UCY has: :func:`load_scene`, the model factories, :func:`evaluate_scene`,
+:func:`replay_scene` (closed loop among the scene's replayed pedestrians) and :func:`scene_key`, which
+names the scene's results after the config and the scene's files.
 """
 from __future__ import annotations
 
@@ -12,23 +13,32 @@ import functools
 import hashlib
 from pathlib import Path
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 
 from gtfp.data.augment import augment
 from gtfp.data.eth_ucy import eth_ucy_files, forecastable, load_eth_ucy
+from gtfp.data.replay_tracks import replay_episodes
+from gtfp.envs.replay import ReplayConfig
+from gtfp.eval.attribution import collided, encode_events, paired_verdict
 from gtfp.eval.open_loop import evaluate_open_loop
 from gtfp.eval.protocol import standard_errors
+from gtfp.eval.replay import evaluate_replay, replay_baselines, replay_planners, replay_transform
 from gtfp.model_ids import MODELS, PLANNERS
 from gtfp.pipeline.config import CostSection, EthUcyEvalSection, EthUcyGameConfig, EthUcyModelSection, WindowsSection
-from gtfp.pipeline.run_folder import results_key
+from gtfp.pipeline.factories import make_refiner
+from gtfp.pipeline.run_folder import CASES_KEY, REPLAY_SET, results_key
 from gtfp.pipeline.training import TrainedGame
 
-__all__ = ["REPORTED", "SPLITS", "batch_hook", "combine_scenes", "evaluate_scene", "load_scene", "scene_key"]
+__all__ = ["REPLAY_PAIRS", "REPORTED", "SPLITS", "batch_hook", "combine_scenes", "evaluate_scene", "load_scene",
+           "replay_paired", "replay_policies", "replay_scene", "scene_key"]
 
 SPLITS = ("train", "val", "test")
 REPORTED = (*(str(m) for m in MODELS), "constant_velocity")
 """The models of the ADE / FDE table, in its order."""
+REPLAY_PAIRS = {"safe_minus_nom": ("safe_planner", "nom_planner"), "safe_minus_cost": ("safe_planner", "cost_planner")}
+"""``name: (a, b)``: the replay's paired collision comparisons, rate(a) - rate(b) on the same episodes."""
 
 
 def load_scene(root: str | Path, scene: str, windows: WindowsSection, model: EthUcyModelSection,
@@ -72,6 +82,61 @@ def evaluate_scene(test: TensorDictBase, cost: CostSection, eval_section: EthUcy
             "cost": result.cost, "collision_rate": result.collision_rate, "open_loop": result.to_json()}
 
 
+def replay_policies(game: TrainedGame | None, episodes: TensorDictBase, eval_section: EthUcyEvalSection,
+                    model: EthUcyModelSection, cost: CostSection, windows: WindowsSection) -> dict:
+    """``{name: (policy, ReplayConfig)}``: the baselines (:func:`~gtfp.eval.replay.replay_baselines`) and, with a
+    ``game``, its planners raw and refined by ``eval.replay.refine`` (:func:`~gtfp.eval.replay.replay_planners`),
+    seeing the ``windows.max_neighbors`` nearest humans as the test windows do."""
+    config = ReplayConfig(time_step=model.DT)
+    refiner = make_refiner(eval_section.replay.refine, cost)
+    policies = replay_baselines(episodes, config, refiner=refiner, max_humans=windows.max_neighbors,
+                                horizon=model.HORIZON)
+    if game is not None:
+        planners = replay_planners(game.pairs(), time_step=model.DT, horizon=model.HORIZON, refiner=refiner,
+                                   max_humans=windows.max_neighbors)
+        policies.update({name: (policy, config) for name, policy in planners.items()})
+    return policies
+
+
+def replay_scene(root: str | Path, scene: str, eval_section: EthUcyEvalSection, model: EthUcyModelSection,
+                 cost: CostSection, windows: WindowsSection, game: TrainedGame, *, progress_bar: bool = False) -> dict:
+    """The scene's closed loop among its replayed test pedestrians (:mod:`gtfp.eval.replay`), every policy of
+    :func:`replay_policies` on the same ``eval.replay.episodes`` episodes (seed 0; all when fewer are eligible).
+
+    Returns ``closed_loop_replay[policy]`` (:class:`~gtfp.eval.replay.ReplayMetrics`), the per-episode outcomes
+    ``closed_loop_cases["replay"][policy]`` and ``replay_episodes``: how many ran, were eligible and each rule
+    of :func:`~gtfp.data.replay_tracks.replay_episodes` excluded.
+    """
+    found = replay_episodes(root, scene, "test", count=eval_section.replay.episodes, seed=0, at_most=True)
+    rows, letters = {}, {}
+    for name, (policy, config) in replay_policies(game, found.episodes, eval_section, model, cost, windows).items():
+        metrics, outcomes = evaluate_replay(policy, found.episodes, config=config,
+                                            transform=replay_transform(model.HISTORY),
+                                            progress=f"{scene} replay {name}" if progress_bar else None)
+        rows[name], letters[name] = metrics.to_json(), encode_events(outcomes["event"])
+    counts = {"episodes": int(found.episodes.batch_size[0]), "eligible": found.eligible, "too_fast": found.too_fast,
+              "stationary": found.stationary, "in_contact": found.in_contact}
+    return {"closed_loop_replay": rows, CASES_KEY: {REPLAY_SET: letters}, "replay_episodes": counts}
+
+
+def replay_paired(per_seed: list[dict], scenes: list[str]) -> dict:
+    """``{scene: {pair: {"raw" | "refined": entry}}}``: :func:`~gtfp.eval.attribution.paired_verdict` of each
+    :data:`REPLAY_PAIRS` comparison's collisions on the same replay episodes, over the seeds (each a
+    :func:`combine_scenes` report holding ``closed_loop_cases``); a scene or form some seed lacks is left out."""
+    block: dict = {}
+    for scene in scenes:
+        cases = [seed.get(CASES_KEY, {}).get(scene, {}).get(REPLAY_SET) for seed in per_seed]
+        if any(c is None for c in cases):
+            continue
+        for pair, (a, b) in REPLAY_PAIRS.items():
+            for form, suffix in (("raw", ""), ("refined", "_refined")):
+                names = (a + suffix, b + suffix)
+                if all(n in c for c in cases for n in names):
+                    flags = [np.stack([collided(c[n]) for c in cases]) for n in names]
+                    block.setdefault(scene, {}).setdefault(pair, {})[form] = paired_verdict(*flags)
+    return block
+
+
 def scene_key(cfg: EthUcyGameConfig, scene: str, seed: int) -> str:
     """What one scene's results depend on: the config (minus what changes no number), the seed and the
     names and contents of the scene's files (:func:`~gtfp.pipeline.run_folder.results_key`)."""
@@ -84,7 +149,8 @@ def combine_scenes(per_scene: dict[str, dict]) -> dict:
     """One seed's report over the held-out scenes.
 
     ``ade[model][scene]`` / ``fde[model][scene]`` gain the scene mean as ``average``; the other
-    fields become ``field[scene]``; each ablation's entry is combined the same way.
+    fields become ``field[scene]``, ``closed_loop_replay[scene][policy]`` with the scene mean of each metric as
+    ``average`` (None where a scene's is, ``episodes`` their sum); each ablation's entry is combined the same way.
     """
     report: dict = {}
     for metric in ("ade", "fde"):
@@ -92,9 +158,17 @@ def combine_scenes(per_scene: dict[str, dict]) -> dict:
         for row in table.values():
             row["average"] = sum(row.values()) / len(row)
         report[metric] = table
-    for field in ("cost", "collision_rate", "open_loop", "selected_epoch", "num_windows"):
+    for field in ("cost", "collision_rate", "open_loop", "selected_epoch", "num_windows", "closed_loop_replay",
+                  "replay_episodes", CASES_KEY):
         if all(field in r for r in per_scene.values()):
             report[field] = {scene: r[field] for scene, r in per_scene.items()}
+    if "closed_loop_replay" in report:
+        rows = list(report["closed_loop_replay"].values())
+        report["closed_loop_replay"]["average"] = {policy: {
+            metric: (sum(r[policy][metric] for r in rows) if metric == "episodes"
+                     else None if any(r[policy][metric] is None for r in rows)
+                     else sum(r[policy][metric] for r in rows) / len(rows)) for metric in row}
+            for policy, row in rows[0].items()}
     names = next(iter(per_scene.values())).get("ablations", {})
     if names:
         report["ablations"] = {name: combine_scenes({scene: r["ablations"][name] for scene, r in per_scene.items()})

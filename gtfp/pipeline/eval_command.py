@@ -27,6 +27,18 @@ each a metric, or with several seeds ``{mean, ci95, std, n, values}`` over them 
 With ``--run`` every policy is evaluated in the run's own env (``env`` of its ``config.yaml``: the
 number of humans, their radii, the scenario as the default ``--scenario``), as it was trained; a
 planner never meets a crowd its run was not configured for without saying so.
+
+``--replay SCENE`` drives the robot among the replayed pedestrians of an ETH-UCY scene's test split
+instead (:mod:`gtfp.eval.replay`), with its own metrics::
+
+    python -m gtfp.eval --replay zara1 --data ../shared/data/eth_ucy --policy recorded straight orca
+    python -m gtfp.eval --replay zara1 --run runs/eth_ucy_game --policy cv_refined nom cost safe --refine
+
+Its policies: ``recorded`` (the pedestrian itself), ``straight``, ``orca``, and with an ETH-UCY run folder
+(``--run``: ``seed_<n>/<scene>/``) ``cv_refined`` and the scene's held-out ``nom`` / ``cost`` / ``safe``
+planners (``--refine``: refined by the run's ``eval.replay.refine``), as the recipe runs them; the data
+root is the run's ``data`` unless ``--data`` is given, the episodes the run's first ``eval.replay.episodes``
+(``--episodes``: that many; all eligible without a run).
 """
 from __future__ import annotations
 
@@ -42,20 +54,29 @@ from tensordict.nn import TensorDictModuleBase
 from gtfp.atomic import save_text_atomic, write_target
 from gtfp.command import DefaultsHelpFormatter
 from gtfp.config import load_config
+from gtfp.data.replay_tracks import replay_episodes
 from gtfp.envs.config import SCENARIOS, CrowdNavConfig
+from gtfp.envs.replay import ReplayConfig
 from gtfp.envs.scenarios import STRESS_SCENARIOS
 from gtfp.envs.cases import SPLITS
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_scenario
+from gtfp.eval.replay import evaluate_replay, replay_baselines, replay_transform
 from gtfp.eval.stats import summarize
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
-from gtfp.pipeline.config import CrowdNavGameConfig
+from gtfp.model_ids import ModelId
+from gtfp.pipeline.config import ETH_UCY_SCENES, CrowdNavGameConfig, EthUcyGameConfig
 from gtfp.pipeline.crowdnav import TRAINED_POLICIES, trained_policy, trained_seeds
+from gtfp.pipeline.eth_ucy import replay_policies
+from gtfp.pipeline.training import load_trained_game
 
 __all__ = ["main", "make_policy"]
 
 BUILTIN = ("orca", "linear", "sarl")
+REPLAY_BUILTIN = ("recorded", "straight", "orca")
+"""``--replay`` policies that need no run folder; ``cv_refined`` and the planners need one."""
+REPLAY_RUN = ("cv_refined", "nom", "cost", "safe")
 SUITES = {"stress": tuple(STRESS_SCENARIOS)}
 
 
@@ -125,11 +146,101 @@ def _policies(args, parser, config: CrowdNavConfig) -> dict[str, list[tuple[int 
     return out
 
 
+def _emit(result: Any, args) -> None:
+    """Write ``result`` where ``--json`` says (``-``: stdout)."""
+    if args.json == Path("-"):
+        sys.stdout.write(json.dumps(result, indent=2) + "\n")
+    elif args.json is not None:
+        save_text_atomic(json.dumps(result, indent=2) + "\n", args.json)
+
+
+def replay_main(args, parser: argparse.ArgumentParser) -> dict:
+    """``--replay SCENE``: each policy (and each seed of a run's planners) on the scene's replay test episodes."""
+    unknown = [p for p in args.policy if p not in REPLAY_BUILTIN + REPLAY_RUN]
+    if unknown:
+        parser.error(f"--policy with --replay: {unknown} are none of {REPLAY_BUILTIN + REPLAY_RUN}")
+    for flag, given in (("--scenario", args.scenario), ("--suite", args.suite), ("--render", args.render)):
+        if given is not None:
+            parser.error(f"{flag} is CrowdNav's; --replay runs an ETH-UCY scene")
+    need_run = [p for p in args.policy if p in REPLAY_RUN]
+    if need_run and args.run is None:
+        parser.error(f"--policy {' '.join(need_run)} with --replay needs --run, an ETH-UCY pipeline run folder")
+    if args.refine and not set(args.policy) & {"nom", "cost", "safe"}:
+        parser.error("--refine refines the planners of a --run (nom, cost, safe); none was given")
+    cfg = None
+    if args.run is not None:
+        if not (args.run / "config.yaml").is_file():
+            parser.error(f"--run {args.run} is not a pipeline run folder (no config.yaml)")
+        try:
+            cfg = load_config(EthUcyGameConfig, args.run / "config.yaml")
+        except (OSError, ValueError) as err:
+            parser.error(f"--run: {err} (an ETH-UCY run folder of recipes/eth_ucy_game.py?)")
+    root = args.data if args.data is not None else (Path(cfg.data) if cfg is not None else None)
+    if root is None:
+        parser.error("--replay needs --data, the ETH-UCY folder, or a --run whose config names it")
+    count = args.episodes if args.episodes is not None else (cfg.eval.replay.episodes or None) if cfg else None
+    if count is not None and count < 1:
+        parser.error(f"--episodes must be >= 1, got {count}")
+    try:
+        found = replay_episodes(root, args.replay, "test", count=count, seed=0, at_most=True)
+    except (FileNotFoundError, ValueError) as err:
+        parser.error(f"--replay {args.replay}: {err}")
+    episodes = found.episodes
+    report = sys.stderr if args.json == Path("-") else sys.stdout
+    print(f"{args.replay}: {episodes.batch_size[0]} of {found.eligible} eligible test episodes ({found.too_fast} too "
+          f"fast, {found.stationary} stationary, {found.in_contact} in contact excluded)", file=report)
+    runs: dict[str, list[tuple[int | None, Any, ReplayConfig]]] = {}
+    if cfg is None:
+        baselines = replay_baselines(episodes, ReplayConfig())
+    else:
+        baselines = replay_policies(None, episodes, cfg.eval, cfg.model, cfg.cost, cfg.windows)
+        seeds = args.seeds or sorted(int(p.parent.parent.parent.name.removeprefix("seed_"))
+                                     for p in args.run.glob(f"seed_*/{args.replay}/game/best.pt"))
+        planners = [p for p in args.policy if p in ("nom", "cost", "safe")]
+        if planners and not seeds:
+            parser.error(f"--run {args.run}: no seed with a trained game for {args.replay} "
+                         f"(seed_<n>/{args.replay}/game/best.pt)")
+        if args.refine and not cfg.eval.replay.refine.steps:
+            parser.error(f"{args.run / 'config.yaml'}: eval.replay.refine.steps is 0, so its planners have no refinement")
+        for seed in seeds if planners else ():
+            try:
+                game = load_trained_game(args.run / f"seed_{seed}" / args.replay, cfg.game.objective)
+            except (FileNotFoundError, ValueError, RuntimeError) as err:
+                parser.error(f"--run, seed {seed}: {err}")
+            built = replay_policies(game, episodes, cfg.eval, cfg.model, cfg.cost, cfg.windows)
+            for name in planners:
+                key = str(ModelId.from_short(name)) + ("_refined" if args.refine else "")
+                runs.setdefault(name, []).append((seed, *built[key]))
+    for name in args.policy:
+        if name not in runs:
+            if name not in baselines:
+                parser.error(f"--policy {name}: the run's eval.replay.refine.steps is 0, so there is no {name}")
+            runs[name] = [(None, *baselines[name])]
+    results: dict[str, Any] = {}
+    history = cfg.model.HISTORY if cfg is not None else 8
+    for name in args.policy:
+        per_seed = []
+        for seed, policy, config in runs[name]:
+            metrics, _ = evaluate_replay(policy, episodes, config=config, transform=replay_transform(history))
+            tag = ("" if seed is None else f", seed {seed}") + (", refined" if args.refine and seed is not None else "")
+            print(f"policy {name}{tag}, {args.replay} replay: {metrics.summary()}", file=report)
+            per_seed.append(metrics.to_json())
+        results.setdefault(name, {})[args.replay] = per_seed[0] if len(per_seed) == 1 else summarize(per_seed)
+    single = len(args.policy) == 1 and len(runs[args.policy[0]]) == 1
+    result = results[args.policy[0]][args.replay] if single else results
+    _emit(result, args)
+    return result
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(prog="python -m gtfp.eval", description=__doc__.splitlines()[0],
                                      formatter_class=DefaultsHelpFormatter)
-    parser.add_argument("--policy", nargs="+", default=["sarl"],
-                        help=f"one or more of {BUILTIN + TRAINED_POLICIES} or SARL checkpoint paths")
+    parser.add_argument("--policy", nargs="+", default=None,
+                        help=f"one or more of {BUILTIN + TRAINED_POLICIES} or SARL checkpoint paths (default sarl); "
+                             f"with --replay of {REPLAY_BUILTIN + REPLAY_RUN} (default: those the arguments allow)")
+    parser.add_argument("--replay", choices=ETH_UCY_SCENES, default=None,
+                        help="drive the robot among this ETH-UCY scene's replayed test pedestrians instead")
+    parser.add_argument("--data", type=Path, default=None, help="with --replay: the ETH-UCY folder (default: the --run's)")
     parser.add_argument("--run", type=Path, default=None, help="the pipeline run folder of --policy nom, cost, safe, ...")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="the --run seeds (default: all trained)")
     parser.add_argument("--refine", action="store_true",
@@ -147,13 +258,6 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--render", type=Path, default=None, help="write GIFs of the first episodes here")
     parser.add_argument("--render-count", type=int, default=5, help="how many episodes --render writes")
     args = parser.parse_args(argv)
-    size = SPLITS[args.cases][1]
-    if args.episodes is not None and not 1 <= args.episodes <= size:
-        parser.error(f"--episodes must be in [1, {size}] for --cases {args.cases}, got {args.episodes}")
-    if args.refine and not set(args.policy) & set(TRAINED_POLICIES):
-        parser.error(f"--refine refines the planners of a --run ({', '.join(TRAINED_POLICIES)}); none was given")
-    if args.render_count < 1:
-        parser.error(f"--render-count must be >= 1, got {args.render_count}")
     to_stdout = args.json == Path("-")
     if args.json is not None and not to_stdout:
         if args.json.is_dir():
@@ -162,6 +266,20 @@ def main(argv: list[str] | None = None) -> dict:
             write_target(args.json)
         except ValueError as err:
             parser.error(f"--json: {err}")
+    if args.replay is not None:
+        if args.policy is None:
+            args.policy = list(REPLAY_BUILTIN + (REPLAY_RUN if args.run is not None else ()))
+        return replay_main(args, parser)
+    if args.data is not None:
+        parser.error("--data is the ETH-UCY folder of --replay")
+    args.policy = args.policy or ["sarl"]
+    size = SPLITS[args.cases][1]
+    if args.episodes is not None and not 1 <= args.episodes <= size:
+        parser.error(f"--episodes must be in [1, {size}] for --cases {args.cases}, got {args.episodes}")
+    if args.refine and not set(args.policy) & set(TRAINED_POLICIES):
+        parser.error(f"--refine refines the planners of a --run ({', '.join(TRAINED_POLICIES)}); none was given")
+    if args.render_count < 1:
+        parser.error(f"--render-count must be >= 1, got {args.render_count}")
     if args.render is not None and args.render.exists() and not args.render.is_dir():
         parser.error(f"--render {args.render} is a file; give a directory for the GIFs")
 
@@ -193,8 +311,5 @@ def main(argv: list[str] | None = None) -> dict:
             results.setdefault(name, {})[scenario] = per_seed[0] if len(per_seed) == 1 else summarize(per_seed)
     single = len(policies) == 1 and len(names) == 1 and all(len(runs) == 1 for runs in policies.values())
     result = results[args.policy[0]][names[0]] if single else results
-    if to_stdout:
-        sys.stdout.write(json.dumps(result, indent=2) + "\n")
-    elif args.json is not None:
-        save_text_atomic(json.dumps(result, indent=2) + "\n", args.json)
+    _emit(result, args)
     return result

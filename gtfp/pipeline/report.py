@@ -21,8 +21,8 @@ from gtfp.loggers import LoggerSection, close_logger, log_media, make_logger, ru
 from gtfp.pipeline.run_folder import CASES_KEY, relative_to
 
 __all__ = ["CROWDNAV_PAPER_ERRORS", "ETH_UCY_PAPER_ERRORS", "claims_markdown", "crowdnav_claims", "crowdnav_markdown",
-           "eth_ucy_claims", "eth_ucy_markdown", "fmt", "means", "paired_markdown", "rate_cell", "report_tables", "seed_summary", "write_report",
-           "SCALAR_FIELDS"]
+           "eth_ucy_claims", "eth_ucy_markdown", "fmt", "means", "paired_markdown", "rate_cell", "replay_markdown",
+           "report_tables", "seed_summary", "write_report", "SCALAR_FIELDS"]
 
 CROWDNAV_PAPER_ERRORS = {"mle_forecaster": (0.268, 0.371), "adv_forecaster": (0.274, 0.383),
                          "nom_planner": (0.184, 0.268), "safe_planner": (0.193, 0.283)}
@@ -88,8 +88,8 @@ def eth_ucy_claims(per_seed: Sequence[Mapping[str, Any]], main: str, ablations: 
     return block
 
 
-SCALAR_FIELDS = ("cost", "collision_rate", "ade", "fde", "closed_loop", "closed_loop_stress", "online", "claims",
-                 "ablations")
+SCALAR_FIELDS = ("cost", "collision_rate", "ade", "fde", "closed_loop", "closed_loop_stress", "closed_loop_replay",
+                 "online", "claims", "ablations")
 """The report's fields whose numbers the evaluation's logger run gets as scalars."""
 
 
@@ -232,13 +232,7 @@ def paired_markdown(claims: Mapping[str, Mapping[str, Any]]) -> list[str]:
         return []
 
     def cell(entry: Mapping[str, Any] | None) -> str:
-        if entry is None:
-            return "-"
-        low, high = entry["ci95"]
-        seeds = entry["seeds_ci95"]
-        return (f"{entry['difference']:+.3f} [{low:+.3f}, {high:+.3f}]"
-                + (f" seeds [{seeds[0]:+.3f}, {seeds[1]:+.3f}]" if seeds else "")
-                + f", p {entry['p_value']:.2g}: **{entry['verdict']}**")
+        return "-" if entry is None else _paired_cell(entry)
 
     first = claims[objectives[0]]
     rows = [[f"`{claim}`", case_set, form,
@@ -248,7 +242,7 @@ def paired_markdown(claims: Mapping[str, Mapping[str, Any]]) -> list[str]:
             *(f"- `{claim}`: {description} (holds when < 0)." for claim, (_, _, description) in PAIRED_CLAIMS.items()),
             "", "Difference of the collision rates on the same cases [95 % bootstrap over cases within seeds] "
             "(seeds [95 % Student-t over the seeds' differences]), McNemar's p on the discordant cases: holds / "
-            "fails when every interval lies below / above 0, not shown otherwise.", "",
+            "fails when every interval lies below / above 0 and p < 0.05, not shown otherwise.", "",
             *_table(["claim", "case set", "policy", *(f"objective {o}" for o in objectives)], rows)]
 
 
@@ -299,10 +293,57 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
     return "\n".join(lines)
 
 
+_REPLAY_COLUMNS = {"success_rate": ("success", 3), "collision_rate": ("collision", 3), "timeout_rate": ("timeout", 3),
+                   "time_to_goal": ("time (s)", 1), "time_ratio": ("time ratio", 2), "path_length": ("path (m)", 1),
+                   "path_ratio": ("path ratio", 2), "min_clearance": ("min clearance (m)", 2),
+                   "discomfort_frac": ("discomfort", 3), "jerk": ("jerk (m/s³)", 2)}
+
+
+def _paired_cell(entry: Mapping[str, Any]) -> str:
+    low, high = entry["ci95"]
+    seeds = entry["seeds_ci95"]
+    return (f"{entry['difference']:+.3f} [{low:+.3f}, {high:+.3f}]"
+            + (f" seeds [{seeds[0]:+.3f}, {seeds[1]:+.3f}]" if seeds else "")
+            + f", p {entry['p_value']:.2g}: **{entry['verdict']}**")
+
+
+def replay_markdown(report: Mapping[str, Any]) -> list[str]:
+    """The closed loop among replayed pedestrians (``closed_loop_replay``, ``replay_episodes``,
+    ``closed_loop_replay_paired``): one table per scene and the scene average, then the paired collisions;
+    none when the run has no replay test."""
+    if "closed_loop_replay" not in report:
+        return []
+    lines = ["## Closed loop among replayed pedestrians", "",
+             "The robot takes a recorded test pedestrian's start, goal and 1.5 x its time among the others replayed as "
+             "recorded (they do not react; radii 0.1 + 0.1 m, success within 0.1 m of the goal; "
+             "`gtfp.eval.replay`). `recorded` is that pedestrian itself at its own speed: the data's own contact "
+             "rate, and the reference of the ratios (time and path of the successful episodes over the recorded "
+             "pedestrian's). Min clearance is the mean of each episode's smallest; discomfort the fraction of steps "
+             "within 0.2 m of someone.", ""]
+    for scene, policies in report["closed_loop_replay"].items():
+        if scene == "average":
+            title = "### Scene average"
+        else:
+            n = {k: int(round(_number(v))) for k, v in report["replay_episodes"][scene].items()}
+            title = (f"### {scene}: {n['episodes']} of {n['eligible']} eligible test episodes ({n['too_fast']} too "
+                     f"fast, {n['stationary']} stationary, {n['in_contact']} starting in contact excluded)")
+        rows = [[name, *(fmt(m[k], d) for k, (_, d) in _REPLAY_COLUMNS.items())] for name, m in policies.items()]
+        lines += [title, "", *_table(["policy", *(h for h, _ in _REPLAY_COLUMNS.values())], rows)]
+    paired = report.get("closed_loop_replay_paired", {})
+    if paired:
+        rows = [[scene, f"`{pair}`", form, _paired_cell(entry)]
+                for scene, pairs in paired.items() for pair, forms in pairs.items() for form, entry in forms.items()]
+        lines += ["### Paired collisions on the same episodes", "",
+                  "Difference of the collision rates [95 % bootstrap over episodes within seeds] (seeds [95 % "
+                  "Student-t over the seeds' differences]), McNemar's p: holds / fails when every interval lies "
+                  "below / above 0 and p < 0.05.", "", *_table(["scene", "comparison", "policy", "collision-rate difference"], rows)]
+    return lines
+
+
 def eth_ucy_markdown(report: Mapping[str, Any], *, reported: Sequence[str], cost_coeff: float,
                      epochs: Mapping[str, int]) -> str:
     """``results.md`` of the ETH-UCY pipeline: ADE / FDE per model and scene with the paper's averages,
-    the matrices and the claims per scene."""
+    the matrices and the claims per scene, and the closed loop among replayed pedestrians (:func:`replay_markdown`)."""
     scenes = list(report["cost"])
     lines = ["# ETH-UCY game pipeline (leave one scene out)", "",
              f"Seeds {report['seeds']}; Trajectron++-style unimodal base; lambda = {cost_coeff}; epochs MLE "
@@ -325,6 +366,7 @@ def eth_ucy_markdown(report: Mapping[str, Any], *, reported: Sequence[str], cost
             for plan, row in report["cost"][scene].items()])
         lines += claims_markdown({o: block[scene] for o, block in report["claims"].items()},
                                  title=f"### {scene}: the paper's claims")
+    lines += replay_markdown(report)
     for name, entry in report.get("ablations", {}).items():
         lines += [f"## Ablation: {name}", ""]
         lines += _table(["model", *scenes, "average"], [

@@ -22,7 +22,7 @@ from gtfp.config import check_run_folder, digest, lock_run_folder, trained_setti
 from gtfp.loggers import run_group
 from gtfp.model_ids import FORECASTS, MODELS, PLANS
 
-__all__ = ["CASES_KEY", "RESULTS_SCHEMA", "InconsistentResults", "check_results", "load_results",
+__all__ = ["CASES_KEY", "REPLAY_SET", "RESULTS_SCHEMA", "InconsistentResults", "check_results", "load_results",
            "open_run_folder", "relative_to", "results_key", "save_results"]
 
 RESULTS_SCHEMA = 3
@@ -36,6 +36,9 @@ closed-loop outcomes (:data:`CASES_KEY`), path length and jerk.
 CASES_KEY = "closed_loop_cases"
 """A seed entry's ``{set: {policy: letters}}``: each closed-loop case's outcome
 (:func:`gtfp.eval.attribution.encode_events`), what paired comparisons read; kept out of the seeds' summary."""
+
+REPLAY_SET = "replay"
+"""The :data:`CASES_KEY` set of an ETH-UCY scene's episodes among replayed pedestrians (rows: ``closed_loop_replay``)."""
 
 RATES = ("success", "collision", "timeout")
 """The closed-loop outcomes: every episode ends in exactly one (``<outcome>_rate`` fields)."""
@@ -137,7 +140,8 @@ def check_results(results: Mapping[str, Any], path: str | os.PathLike, *, episod
       ``fde`` (what the claims are read from), an ETH-UCY entry's ``cost`` and ``collision_rate`` are its open-loop result's, and its test windows number
       ``windows`` (by default the results' ``num_windows.test``, when they have one);
     * every per-case record (:data:`CASES_KEY`) holds one outcome letter per case of its set, with as many
-      collisions as its closed-loop row (``closed_loop`` for the standard set, ``closed_loop_stress.<set>``);
+      collisions as its closed-loop row (``closed_loop`` for the standard set, ``closed_loop_replay`` for
+      :data:`REPLAY_SET`, ``closed_loop_stress.<set>``);
     * every plot path lies inside the run folder (relative, as :func:`relative_to` stores it).
     """
     for field, row in _closed_loop_rows(results):
@@ -184,8 +188,9 @@ def check_results(results: Mapping[str, Any], path: str | os.PathLike, *, episod
             raise InconsistentResults(path, f"{prefix}windows", f"{count} test windows, but the run has {expected}")
     for prefix, entry in entries.items():
         for case_set, policies in entry.get(CASES_KEY, {}).items():
-            rows = entry.get("closed_loop", {}) if case_set == "standard" else entry.get("closed_loop_stress", {}).get(
-                case_set, {})
+            rows = (entry.get("closed_loop", {}) if case_set == "standard"
+                    else entry.get("closed_loop_replay", {}) if case_set == REPLAY_SET
+                    else entry.get("closed_loop_stress", {}).get(case_set, {}))
             for policy, letters in policies.items():
                 name = f"{prefix}{CASES_KEY}.{case_set}.{policy}"
                 row = rows.get(policy)
