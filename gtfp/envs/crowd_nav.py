@@ -198,14 +198,7 @@ class CrowdNavEnv(EnvBase):
             self.full_observation_spec["script"] = Composite(
                 switched=Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev),
                 switcher=Unbounded(shape=(n, 1), dtype=torch.int64, device=dev), shape=(n,), device=dev)
-        v = self.config.robot_v_pref
-        action = Bounded(-v, v, shape=(n, 2), dtype=dt, device=dev) if self.config.clip_action else vec(2)
-        self.full_action_spec = Composite(robot=Composite(action=action, shape=(n,), device=dev), shape=(n,), device=dev)
-        self.full_reward_spec = Composite(reward=vec(1), shape=(n,), device=dev)
-        self.full_done_spec = Composite(
-            {k: Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev) for k in ("done", "terminated", "truncated")},
-            shape=(n,), device=dev,
-        )
+        _set_robot_specs(self, self.config.robot_v_pref, self.config.clip_action)
 
     def _set_seed(self, seed: int | None) -> None:
         if seed is None:
@@ -368,14 +361,7 @@ class CrowdNavEnv(EnvBase):
         One reduction and sync per step: the transition assumes a finite action (clipped, it moves
         the robot at most ``v_pref * time_step``), so a NaN can never reach the state.
         """
-        n = self.num_envs
-        action = tensordict.get(_ACTION, None)
-        if action is None:
-            raise KeyError(f"CrowdNavEnv.step: the input lacks {_ACTION_NAME}, the robot's velocities [{n}, 2]")
-        if not isinstance(action, Tensor) or tuple(action.shape) != (n, 2):
-            got = list(action.shape) if isinstance(action, Tensor) else type(action).__name__
-            raise ValueError(f"CrowdNavEnv.step: {_ACTION_NAME} must have shape [num_envs, 2] = [{n}, 2], got {got}")
-        action = action.to(device=self.device, dtype=self.dtype)
+        action = _read_action(self, tensordict)
         if self.config.clip_action:
             ok = action.isfinite()
         else:  # NaN fails the comparisons too
@@ -392,6 +378,34 @@ class CrowdNavEnv(EnvBase):
 # TorchRL's env metaclass has ``__call__(*args, **kwargs)``, which is what ``help`` and ``inspect`` would show.
 CrowdNavEnv.__signature__ = inspect.signature(CrowdNavEnv.__init__).replace(
     parameters=list(inspect.signature(CrowdNavEnv.__init__).parameters.values())[1:])
+
+
+def _read_action(env: EnvBase, tensordict: TensorDictBase) -> Tensor:
+    """The robot's action ``[N, 2]`` of a step's input in the env's dtype and device; a clear error, naming the
+    env class, when it is missing or shaped otherwise."""
+    n, name = env.num_envs, type(env).__name__
+    action = tensordict.get(_ACTION, None)
+    if action is None:
+        raise KeyError(f"{name}.step: the input lacks {_ACTION_NAME}, the robot's velocities [{n}, 2]")
+    if not isinstance(action, Tensor) or tuple(action.shape) != (n, 2):
+        got = list(action.shape) if isinstance(action, Tensor) else type(action).__name__
+        raise ValueError(f"{name}.step: {_ACTION_NAME} must have shape [num_envs, 2] = [{n}, 2], got {got}")
+    return action.to(device=env.device, dtype=env.dtype)
+
+
+def _set_robot_specs(env: EnvBase, v_pref: float, clip_action: bool) -> None:
+    """The action, reward and done specs of a batched robot env (``env.num_envs`` rows): the robot's velocity
+    ``[N, 2]``, the ``[-v_pref, v_pref]`` box around its norm-clipped disc (``Unbounded`` unclipped), the
+    reward ``[N, 1]`` and the three done flags ``[N, 1]``; CrowdNav's and the replay env's alike."""
+    n, dt, dev = env.num_envs, env.dtype, env.device
+    action = (Bounded(-v_pref, v_pref, shape=(n, 2), dtype=dt, device=dev) if clip_action
+              else Unbounded(shape=(n, 2), dtype=dt, device=dev))
+    env.full_action_spec = Composite(robot=Composite(action=action, shape=(n,), device=dev), shape=(n,), device=dev)
+    env.full_reward_spec = Composite(reward=Unbounded(shape=(n, 1), dtype=dt, device=dev), shape=(n,), device=dev)
+    env.full_done_spec = Composite(
+        {k: Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev) for k in ("done", "terminated", "truncated")},
+        shape=(n,), device=dev,
+    )
 
 
 def _done(event: Tensor) -> dict[str, Tensor]:

@@ -69,10 +69,10 @@ import math
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from gtfp.envs.crowd_nav import MAGNITUDE_LIMIT, _done, _rows
+from gtfp.envs.crowd_nav import _ACTION_NAME, MAGNITUDE_LIMIT, _done, _read_action, _rows, _set_robot_specs
 from gtfp.envs.outcome import RUNNING, TIMEOUT, step_outcome
 from gtfp.envs.transition import _clip_speed
 
@@ -91,9 +91,6 @@ ROBOT_RADIUS = 0.1
 """The robot's default radius (m): the measurement of the module docstring."""
 HUMAN_RADIUS = 0.1
 """The recorded pedestrians' default radius (m)."""
-
-_ACTION = ("robot", "action")
-_ACTION_NAME = '("robot", "action")'
 
 
 @dataclasses.dataclass
@@ -200,14 +197,7 @@ class ReplayEnv(EnvBase):
             dmin=vec(1),
             shape=(n,), device=dev,
         )
-        v = self.config.robot_v_pref
-        action = Bounded(-v, v, shape=(n, 2), dtype=dt, device=dev) if self.config.clip_action else vec(2)
-        self.full_action_spec = Composite(robot=Composite(action=action, shape=(n,), device=dev), shape=(n,), device=dev)
-        self.full_reward_spec = Composite(reward=vec(1), shape=(n,), device=dev)
-        self.full_done_spec = Composite(
-            {k: Categorical(2, shape=(n, 1), dtype=torch.bool, device=dev) for k in ("done", "terminated", "truncated")},
-            shape=(n,), device=dev,
-        )
+        _set_robot_specs(self, self.config.robot_v_pref, self.config.clip_action)
 
     def _set_seed(self, seed: int | None) -> None:
         """Nothing to seed: the humans replay their recordings and the robot is the policy's."""
@@ -351,14 +341,7 @@ class ReplayEnv(EnvBase):
 
     def _action(self, tensordict: TensorDictBase, robot: dict[str, Tensor]) -> Tensor:
         """The step's robot action ``[N, 2]`` in the state dtype, clipped by norm to ``v_pref`` if configured."""
-        n = self.num_envs
-        action = tensordict.get(_ACTION, None)
-        if action is None:
-            raise KeyError(f"ReplayEnv.step: the input lacks {_ACTION_NAME}, the robot's velocities [{n}, 2]")
-        if not isinstance(action, Tensor) or tuple(action.shape) != (n, 2):
-            got = list(action.shape) if isinstance(action, Tensor) else type(action).__name__
-            raise ValueError(f"ReplayEnv.step: {_ACTION_NAME} must have shape [num_envs, 2] = [{n}, 2], got {got}")
-        action = action.to(device=self.device, dtype=self.dtype)
+        action = _read_action(self, tensordict)
         finite = action.isfinite().all(-1)
         if not bool(finite.all()):
             raise ValueError(f"ReplayEnv.step: {_ACTION_NAME} is not finite in env(s) {_rows(~finite)}")
