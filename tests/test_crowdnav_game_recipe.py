@@ -62,7 +62,7 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert all(set(g) == {"standard", *stress} and set(g["standard"]) == {"raw", "refined"} for g in gains.values())
     assert set(saved["claims"]["released"]["adversary_gain"]) == {"standard"}  # an ablation runs the standard cases
     assert gains["adversary_gain"]["standard"]["raw"]["verdict"] in ("holds", "fails", "not shown")
-    seed = json.loads((out / "seed_0" / "results.json").read_text())
+    seed = json.loads((out / "seed_0" / "results.json").read_text())["results"]
     assert len(seed["closed_loop_cases"]["dense"]["cost_planner_refined"]) == 4 and "closed_loop_cases" not in saved
     assert all((out / p).stat().st_size > 5000 for p in saved["plots"])
     md = (out / "results.md").read_text()

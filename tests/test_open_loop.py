@@ -1,6 +1,7 @@
 """Open-loop matrix and errors on hand-made windows, the closed-loop PlanningPolicy, stats and plot helpers."""
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
@@ -285,6 +286,8 @@ def test_mean_ci_is_the_student_t_interval():
     assert out["a"]["x"]["mean"] == 2.0 and out["a"]["ok"]["mean"] == 0.5 and out["a"]["name"] == "n"
     assert out["a"]["ok"]["count"] == 1 and "count" not in out["a"]["x"]
     assert out["a"]["x"]["ci95"] == pytest.approx(12.706204736174707 * math.sqrt(2) / math.sqrt(2))
+    one = summarize([{"path": None}, {"path": 8.5}])["path"]  # defined on one seed only: no spread, valid JSON
+    assert one["mean"] == 8.5 and one["ci95"] is None and one["std"] is None and json.dumps(one, allow_nan=False)
     with pytest.raises(ValueError, match="a.name differs"):
         summarize([{"a": {"name": "n"}}, {"a": {"name": "m"}}])
     with pytest.raises(ValueError, match="run 1 has keys"):

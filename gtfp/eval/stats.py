@@ -57,7 +57,8 @@ def summarize(runs: Sequence[Mapping[str, Any]], _path: str = "") -> dict[str, A
     Every run must have the same keys. Bools count as 0 / 1, so a verdict's mean is the fraction of
     runs where it holds (and ``count`` the number of them); other leaves (strings) must agree across runs and are kept as they are.
     ``None`` among numbers (e.g. an undefined metric) is left out of the statistics; a leaf that
-    is None everywhere stays None.
+    is None everywhere stays None, and one defined on a single run has no spread (``ci95`` and ``std`` None,
+    which JSON can hold: a path length when only one seed's planner reached the goal).
     """
     if not runs:
         raise ValueError("summarize: no runs")
@@ -76,8 +77,8 @@ def summarize(runs: Sequence[Mapping[str, Any]], _path: str = "") -> dict[str, A
             numbers = [float(v) for v in leaves if v is not None]
             mean, half = mean_ci(numbers)
             n = len(numbers)
-            std = math.sqrt(math.fsum((v - mean) ** 2 for v in numbers) / (n - 1)) if n > 1 else math.nan
-            out[key] = {"mean": mean, "ci95": half, "std": std, "n": n, "values": numbers}
+            std = math.sqrt(math.fsum((v - mean) ** 2 for v in numbers) / (n - 1)) if n > 1 else None
+            out[key] = {"mean": mean, "ci95": half if n > 1 else None, "std": std, "n": n, "values": numbers}
             if all(isinstance(v, bool) for v in leaves):  # a verdict: also how many runs it holds on
                 out[key]["count"] = sum(leaves)
         elif all(v == value for v in leaves):
