@@ -36,7 +36,8 @@ mean, ``cost[scene][plan][forecast]``, ``collision_rate``, ``observations``, ``o
 ``replay_episodes[scene]`` (how many ran and were excluded), ``closed_loop_replay_paired[scene][pair][form]``
 (Safe - Nom and Safe - Cost collisions paired on the same episodes), ``ablations``, ``timing_s`` per seed,
 scene and stage; mean and 95 % CI over seeds when several), ``results.md``, ``plots/<scene>_matrix.png``,
-``seed_<n>/<scene>/`` (checkpoints, histories, per-scene results, logger runs) and ``config.yaml``.
+``plots/<scene>_replay_<planner>.gif`` (the first seed's raw planners on one replay episode, the same for
+each), ``seed_<n>/<scene>/`` (checkpoints, histories, per-scene results, logger runs) and ``config.yaml``.
 
 Scale-out (the ``ray`` extra): ``--ray [ADDRESS]`` runs every scene x seed :func:`run_scene` as
 a Ray task of ``num_threads`` CPUs (:mod:`gtfp.pipeline.sweep`) and gathers the same report; each
@@ -57,6 +58,7 @@ import time
 from pathlib import Path
 
 import torch
+from tqdm.auto import tqdm
 
 from gtfp.command import run_command
 from gtfp.config import config_dict
@@ -66,12 +68,12 @@ from gtfp.loggers import run_group
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session
 from gtfp.pipeline.config import ETH_UCY_SCENES, EthUcyGameConfig
 from gtfp.pipeline.eth_ucy import (REPORTED, SPLITS, batch_hook, combine_scenes, evaluate_scene, load_scene,
-                                   replay_paired, replay_scene, scene_key)
+                                   replay_gifs, replay_paired, replay_scene, scene_key)
 from gtfp.pipeline.factories import make_forecaster, make_planner
 from gtfp.pipeline.report import eth_ucy_claims, eth_ucy_markdown, means, seed_summary, write_report
-from gtfp.pipeline.run_folder import load_results, open_run_folder, save_results
+from gtfp.pipeline.run_folder import CASES_KEY, REPLAY_SET, load_results, open_run_folder, save_results
 from gtfp.pipeline.sweep import SweepTask, run_sweep
-from gtfp.pipeline.training import StageContext, stage_loggers, trained_games
+from gtfp.pipeline.training import StageContext, load_trained_game, stage_loggers, trained_games
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 
@@ -155,6 +157,11 @@ def run(cfg: EthUcyGameConfig, parser: argparse.ArgumentParser, args: argparse.N
                          cost_ci=means(summary["cost"][s], "ci95") if several else None,
                          collision_ci=means(summary["collision_rate"][s], "ci95") if several else None,
                          title=f"ETH-UCY {s} (held out), test windows, seeds {cfg.seeds}") for s in cfg.scenes]
+    if cfg.eval.replay.episodes:  # the first seed's GIFs, drawn from its checkpoints (seconds a scene)
+        for scene in tqdm(cfg.scenes, desc="replay GIFs", unit="scene", disable=not cfg.progress_bar):
+            game = load_trained_game(out / f"seed_{cfg.seeds[0]}" / scene, cfg.game.objective)
+            plots += replay_gifs(cfg.data, scene, cfg.eval, cfg.model, cfg.cost, cfg.windows, game,
+                                 done[cfg.seeds[0], scene][CASES_KEY][REPLAY_SET], out / "plots")
     paired = replay_paired(per_seed, cfg.scenes)
     report = {"seeds": cfg.seeds, **summary, **({"closed_loop_replay_paired": paired} if paired else {}),
               "claims": eth_ucy_claims(per_seed, cfg.game.objective, cfg.ablations, cfg.scenes),

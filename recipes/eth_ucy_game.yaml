@@ -67,6 +67,7 @@ eval:
   replay:                    # closed loop among the held-out scene's replayed pedestrians (gtfp.eval.replay); about
                              # 2 min more over the five scenes (estimated: univ's 200 episodes, every policy, ~40 s)
     episodes: 200            # test episodes per scene, a fixed random subset (all when fewer: eth has 7); 0: off
+                             # (with it the first seed's plots/<scene>_replay_<planner>.gif, one episode each)
     refine:                  # the refined planners and the constant-velocity baseline, as CrowdNav's eval.refine
       steps: 10              # gradient steps on CHOMP's cost per plan (0: no refined policies)
       step_size: 0.05        # m per unit gradient

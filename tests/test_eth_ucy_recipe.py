@@ -7,6 +7,7 @@ import shutil
 
 import pytest
 import torch
+from PIL import Image
 
 from conftest import run_recipe
 from gtfp.data.augment import augment
@@ -56,7 +57,12 @@ def test_quick_run_writes_every_output(quick_run):
         assert list((out / "seed_0" / "zara1" / stage / "wandb").glob("offline-run-*")), stage
     md = (out / "results.md").read_text()
     assert all(model in md for model in MODELS) and "| zara1 | average |" in md
-    assert results["plots"] == ["plots/zara1_matrix.png"] and (out / "plots" / "zara1_matrix.png").stat().st_size > 0
+    gifs = [f"plots/zara1_replay_{p}.gif" for p in ("nom", "cost", "safe")]
+    assert results["plots"] == ["plots/zara1_matrix.png", *gifs]
+    assert all((out / p).stat().st_size > 0 for p in results["plots"])
+    for gif in gifs:
+        with Image.open(out / gif) as image:
+            assert image.n_frames > 1, gif
     assert (out / "config.yaml").is_file()
 
 

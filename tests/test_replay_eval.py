@@ -6,11 +6,13 @@ import math
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 
 from gtfp.data.replay_tracks import replay_episodes
 from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
+from gtfp.envs.render import episode_frames, render_episode, scene_limits
 from gtfp.envs.replay import ABSENT_POSITION, ReplayConfig
 from gtfp.eval.attribution import encode_events
 from gtfp.eval.replay import evaluate_replay, replay_baselines, replay_metrics, replay_transform
@@ -60,6 +62,31 @@ def test_the_recorded_pedestrian_is_its_own_reference():
     assert metrics.path_ratio == pytest.approx(1.0) and metrics.path_length == pytest.approx(5.0)
     assert math.isnan(metrics.min_clearance) and metrics.to_json()["min_clearance"] is None  # nobody met
     assert metrics.jerk > 0  # the V's corner
+
+
+def test_a_recorded_rollout_holds_the_episode_and_animates_it(tmp_path):
+    """``record=True``: the rollout's positions are the ones the metrics measured, its plans and forecasts the
+    policy's while it runs, and the GIF shows the episode with an absent pedestrian kept out of the frame."""
+    episode = _v_episode()
+    episode["humans", "path"] = torch.cat([episode["humans", "path"], episode["humans", "path"]], dim=2)
+    episode["humans", "path_mask"] = torch.cat([episode["humans", "path_mask"],
+                                                torch.zeros_like(episode["humans", "path_mask"])], dim=2)
+    policy = WindowPlanningPolicy(ConstantVelocityForecaster(12), StraightPlanner(horizon=12, time_step=DT),
+                                  time_step=DT)
+    metrics, outcomes, rollout = evaluate_replay(policy, episode, transform=replay_transform(), record=True)
+    steps = int(outcomes["steps"])
+    assert rollout.batch_size == (1, steps) and rollout["next", "done"][0, :, 0].tolist() == [False] * (steps - 1) + [True]
+    walked = torch.cat([rollout["robot", "position"][0], rollout["next", "robot", "position"][0, -1:]]).double()
+    assert walked[:, None].sub(walked[None]).norm(dim=-1).diagonal(1).sum().item() == pytest.approx(
+        metrics.path_length, rel=1e-5)
+    assert rollout["robot", "plan"].isfinite().all() and rollout["humans", "forecast"][0, :, 0].isfinite().all()
+    assert rollout["humans", "forecast"][0, :, 1].isnan().all()  # the absent one is never forecast
+    frames = episode_frames(rollout, batch_index=0)
+    assert len(frames) == steps + 1 and max(abs(v) for lim in scene_limits(frames) for v in lim) < 10
+    gif = render_episode(rollout, tmp_path / "episode.gif", batch_index=0, time_step=DT,
+                         plans=rollout["robot", "plan"][0], forecasts=rollout["humans", "forecast"][0])
+    with Image.open(gif) as image:
+        assert image.n_frames == steps + 1
 
 
 def test_standing_times_out_and_walking_into_a_human_collides():
@@ -187,6 +214,9 @@ def test_the_window_policy_feeds_the_nearest_present_humans_and_a_goal_a_horizon
     assert bool(spy.seen[-1]["humans", "history_mask"][0, :, -1].all())
     torch.testing.assert_close(goal_seen[-1], torch.tensor([[4.8, 0.0]]))  # 12 steps at 1 m/s toward (10, 0)
     torch.testing.assert_close(td["robot", "action"], torch.tensor([[1.0, 0.0]]))
+    forecast = td["humans", "forecast"]  # back in the env's human order: the two forecast standing, the rest NaN
+    assert forecast.shape == (1, 4, 12, 2) and forecast[0, [0, 3]].isnan().all()
+    torch.testing.assert_close(forecast[0, 1:3], torch.tensor([[0.5, 0.0], [1.0, 1.0]]).view(2, 1, 2).expand(2, 12, 2))
     near = policy(_observation([(0.5, 0.0)], [True], goal=(0.3, 0.1)))  # within one step: onto the goal
     torch.testing.assert_close(goal_seen[-1], torch.tensor([[0.3, 0.1]]) / math.hypot(0.3, 0.1) * 4.8)
     torch.testing.assert_close(near["robot", "action"], torch.tensor([[0.75, 0.25]]))
@@ -218,16 +248,18 @@ def test_the_scene_report_averages_and_pairs_the_replay():
                 "replay_episodes": {"episodes": 4}}
 
     seeds = [combine_scenes({"hotel": scene({"nom_planner": "CCSS", "cost_planner": "CSSS", "safe_planner": "SSSS"}),
-                             "univ": scene({"nom_planner": "SSSS", "cost_planner": "SSSS", "safe_planner": "SSSS"})})
+                             "univ": scene({"nom_planner": "S" * 8, "cost_planner": "S" * 8, "safe_planner": "S" * 8})})
              for _ in range(2)]
     average = seeds[0]["closed_loop_replay"]["average"]
-    assert average["nom_planner"]["collision_rate"] == 0.25 and average["nom_planner"]["episodes"] == 8
+    assert average["nom_planner"]["collision_rate"] == 0.25 and average["nom_planner"]["episodes"] == 12
     assert average["nom_planner"]["time_ratio"] is None and average["safe_planner"]["time_ratio"] == 1.0
     paired = replay_paired(seeds, ["hotel", "univ"])
     assert set(paired["hotel"]) == {"safe_minus_nom", "safe_minus_cost"} and set(paired["hotel"]["safe_minus_nom"]) == {"raw"}
     assert paired["hotel"]["safe_minus_nom"]["raw"]["difference"] == -0.5
     assert paired["univ"]["safe_minus_cost"]["raw"]["per_seed"] == [0.0, 0.0]
     assert np.isclose(paired["hotel"]["safe_minus_cost"]["raw"]["difference"], -0.25)
+    assert np.isclose(paired["all"]["safe_minus_nom"]["raw"]["difference"], -2 / 12)  # episodes pooled, not scenes
+    assert "over 12 cases x 2 seeds" in paired["all"]["safe_minus_nom"]["raw"]["basis"]
 
 
 def test_the_eval_command_replays_a_scene(eth_ucy_root, tmp_path, capsys):

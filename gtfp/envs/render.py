@@ -49,7 +49,7 @@ SUFFIXES = (".gif", ".mp4")
 
 _ROBOT_KEYS = (("robot", "position"), ("robot", "radius"), ("robot", "goal"))
 _HUMAN_KEYS = (("humans", "position"), ("humans", "radius"))
-_OPTIONAL_KEYS = (("humans", "goal"), "episode_step", "event")
+_OPTIONAL_KEYS = (("humans", "goal"), ("humans", "mask"), "episode_step", "event")
 
 
 def _points(x, name: str, shape: str) -> Tensor:
@@ -272,9 +272,12 @@ def episode_frames(rollout: TensorDictBase, batch_index: int | None = None) -> T
 
 
 def scene_limits(frames: TensorDictBase, margin: float = 0.5) -> tuple[tuple[float, float], ...]:
-    """Square axis limits covering every agent and goal of ``frames [F]`` (radius + ``margin`` padded)."""
-    pts = [frames["robot", "position"].reshape(-1, 2), frames["robot", "goal"].reshape(-1, 2),
-           frames["humans", "position"].reshape(-1, 2)]
+    """Square axis limits covering every agent and goal of ``frames [F]`` (radius + ``margin`` padded); with
+    ``("humans", "mask")`` ``[F, H]``, only the humans present."""
+    humans = frames["humans", "position"]
+    if ("humans", "mask") in frames.keys(include_nested=True):
+        humans = humans[frames["humans", "mask"]]
+    pts = [frames["robot", "position"].reshape(-1, 2), frames["robot", "goal"].reshape(-1, 2), humans.reshape(-1, 2)]
     if ("humans", "goal") in frames.keys(include_nested=True):
         pts.append(frames["humans", "goal"].reshape(-1, 2))
     pts = torch.cat(pts).double()
@@ -302,19 +305,23 @@ def draw_frame(
 
     Trails are the last ``trail`` positions (all when None). ``forecasts`` (``name -> [H, Tf, 2]``)
     and ``plans`` (``name -> [Tf, 2]``) are the ones made at this frame; when plans are given the
-    true human future (the next ``Tf`` frames, masked past the end) is drawn and checked too.
+    true human future (the next ``Tf`` frames, masked past the end) is drawn and checked too. With
+    ``("humans", "mask")`` ``[F, H]`` (humans who come and go, as replayed pedestrians), a human is drawn
+    only on the frames where it is present.
     """
     start = 0 if trail is None else max(0, index + 1 - trail)
+    keys = frames.keys(include_nested=True)
     robot = frames["robot", "position"].double()
     humans = frames["humans", "position"].double().transpose(0, 1)  # [H, F, 2]
+    present = (frames["humans", "mask"].transpose(0, 1) if ("humans", "mask") in keys
+               else torch.ones(humans.shape[:2], dtype=torch.bool))  # [H, F]
     plans, forecasts = _named(plans, "plan"), _named(forecasts, "forecast")
     future = future_mask = None
     if plans:
         horizon = next(iter(plans.values())).shape[-2]
         steps = torch.arange(index + 1, index + 1 + horizon)
         future = humans[:, steps.clamp(max=humans.shape[1] - 1)]
-        future_mask = (steps < humans.shape[1]).expand(humans.shape[0], horizon)
-    keys = frames.keys(include_nested=True)
+        future_mask = (steps < humans.shape[1]) & present[:, steps.clamp(max=humans.shape[1] - 1)]
     step = int(frames["episode_step"][index].item()) if "episode_step" in keys else index
     event = int(frames["event"][index].item()) if "event" in keys else RUNNING
     label = f"step {step}   t = {step * time_step:.2f} s"
@@ -329,6 +336,7 @@ def draw_frame(
         humans[:, start : index + 1],
         future,
         forecasts,
+        history_mask=present[:, start : index + 1],
         future_mask=future_mask,
         robot_goal=frames["robot", "goal"][index],
         human_goals=frames["humans", "goal"][index] if ("humans", "goal") in keys else None,

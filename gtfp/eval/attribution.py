@@ -30,7 +30,8 @@ import torch
 from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
 from gtfp.eval.stats import mean_ci, paired_rates
 
-__all__ = ["ALPHA", "EVENT_LETTERS", "PAIRED_CLAIMS", "collided", "encode_events", "paired_claims", "paired_verdict"]
+__all__ = ["ALPHA", "EVENT_LETTERS", "PAIRED_CLAIMS", "collided", "decode_events", "encode_events", "paired_claims",
+           "paired_verdict"]
 
 ALPHA = 0.05
 """McNemar's level a paired verdict also needs."""
@@ -56,6 +57,19 @@ def encode_events(events: torch.Tensor) -> str:
     if unknown:
         raise ValueError(f"encode_events: event codes {unknown} are not an ended episode's {sorted(EVENT_LETTERS)}")
     return "".join(EVENT_LETTERS[c] for c in codes)
+
+
+def decode_events(cases: str) -> torch.Tensor:
+    """``[E]`` int64 CrowdNav event codes of an :func:`encode_events` string, its inverse.
+
+    >>> decode_events("SCT").tolist() == [SUCCESS, COLLISION, TIMEOUT]
+    True
+    """
+    codes = {letter: code for code, letter in EVENT_LETTERS.items()}
+    unknown = sorted(set(cases) - set(codes))
+    if unknown:
+        raise ValueError(f"decode_events: {cases[:20]!r}... holds letters {unknown}, none of {sorted(codes)}")
+    return torch.tensor([codes[c] for c in cases], dtype=torch.int64)
 
 
 def collided(cases: str) -> np.ndarray:

@@ -25,12 +25,13 @@ from gtfp._compile import compiling
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from gtfp.envs.replay import ReplayConfig, ReplayEnv
 from gtfp.envs.transforms import PositionHistory, PresenceHistory
+from gtfp.keys import HUMANS_FORECAST, ROBOT_PLAN
 from gtfp.modules.constant_velocity import ConstantVelocityForecaster
 from gtfp.modules.replay_policies import (EPISODE, ORCAAmongRecorded, RecordedPedestrian, StraightPlanner,
                                           StraightToGoal, WindowPlanningPolicy)
 
-__all__ = ["ReplayMetrics", "evaluate_replay", "reference", "replay_baselines", "replay_metrics", "replay_planners",
-           "replay_transform"]
+__all__ = ["RECORDED", "ReplayMetrics", "evaluate_replay", "reference", "replay_baselines", "replay_metrics",
+           "replay_planners", "replay_transform"]
 
 _ACTION = ("robot", "action")
 
@@ -134,7 +135,7 @@ def replay_transform(history: int = 8) -> Transform:
 
 def evaluate_replay(policy: TensorDictModuleBase, episodes: TensorDictBase, *, config: ReplayConfig | None = None,
                     transform: Transform | None = None, dtype: torch.dtype = torch.float32,
-                    progress: str | None = None) -> tuple[ReplayMetrics, TensorDict]:
+                    progress: str | None = None, record: bool = False):
     """Run ``policy`` once on each episode of ``episodes [E]`` (:func:`~gtfp.data.replay_tracks.replay_episodes`).
 
     Args:
@@ -144,12 +145,17 @@ def evaluate_replay(policy: TensorDictModuleBase, episodes: TensorDictBase, *, c
         transform: applied to the env (e.g. :func:`replay_transform` for a planner).
         dtype: the env's float dtype.
         progress: a tqdm bar of this label over the steps (None: silent).
+        record: also return the rollout ``[E, T]`` (:data:`RECORDED` keys of every step and of its ``"next"``
+            state, with ``("next", "done")``): what :func:`~gtfp.envs.render.render_episode` animates.
 
     Returns:
         ``(metrics, outcomes [E])``: per episode ``event``, ``steps``, ``path_length`` (m), ``reference_steps`` and
         ``reference_length`` (:func:`reference`), ``min_clearance`` (m, ``inf`` when nobody was met),
         ``discomfort_steps``, ``jerk_sum`` and ``jerk_steps`` (:class:`ReplayMetrics`), the robot's path and jerk
         from its positions in float64. ``encode_events(outcomes["event"])`` pairs two policies on the same episodes.
+        With ``record``, ``(metrics, outcomes, rollout)``: the rollout's ``("robot", "plan")`` ``[E, T, Tf, 2]`` and
+        ``("humans", "forecast")`` ``[E, T, H, Tf, 2]`` are the policy's (when it writes them), NaN in a row that
+        had ended.
     """
     config = ReplayConfig() if config is None else config
     n = episodes.batch_size[0] if episodes.batch_dims == 1 else 0
@@ -168,6 +174,7 @@ def evaluate_replay(policy: TensorDictModuleBase, episodes: TensorDictBase, *, c
     p0 = p1 = p2 = td["robot", "position"].double()  # p_t, p_{t-1}, p_{t-2} [E, 2], the reset position at first
     limit = int(episodes["budget"].max())
     bar = tqdm(total=limit, desc=progress, unit="step", disable=progress is None, leave=False)
+    steps_recorded = []
     with torch.no_grad(), bar:
         for t in range(limit):
             running = event == RUNNING
@@ -176,10 +183,13 @@ def evaluate_replay(policy: TensorDictModuleBase, episodes: TensorDictBase, *, c
             inputs.set(EPISODE, rows)
             action = torch.zeros(n, 2, dtype=dtype, device=env.device)
             with compiling(False):  # the rows shrink as episodes end: a compile per batch size would never pay
-                action[rows] = policy(inputs).get(_ACTION).to(dtype)
+                out = policy(inputs)
+            action[rows] = out.get(_ACTION).to(dtype)
             td.set(_ACTION, action)
             td = env.step(td)
             nxt = td["next"]
+            if record:
+                steps_recorded.append(_recorded_step(td, out, rows))
             now, clearance = nxt["event"].squeeze(-1), nxt["dmin"].squeeze(-1).double()
             min_clearance = torch.where(running, torch.minimum(min_clearance, clearance), min_clearance)
             discomfort += (running & (clearance < config.discomfort_dist)).to(torch.int64)
@@ -204,7 +214,28 @@ def evaluate_replay(policy: TensorDictModuleBase, episodes: TensorDictBase, *, c
                            "reference_length": reference_length.to(env.device), "min_clearance": min_clearance,
                            "discomfort_steps": discomfort, "jerk_sum": jerk_sum, "jerk_steps": jerk_steps},
                           batch_size=[n])
+    if record:
+        return replay_metrics(outcomes, dt), outcomes, torch.stack(steps_recorded, dim=1)
     return replay_metrics(outcomes, dt), outcomes
+
+
+RECORDED = (("robot", "position"), ("robot", "goal"), ("robot", "radius"), ("humans", "position"),
+            ("humans", "radius"), ("humans", "mask"), "episode_step", "event")
+"""The state keys :func:`evaluate_replay` records, of each step and of its ``"next"`` state."""
+
+
+def _recorded_step(td: TensorDictBase, out: TensorDictBase, rows: torch.Tensor) -> TensorDict:
+    """One step of the recorded rollout ``[E]``: :data:`RECORDED` of ``td`` and of its ``"next"`` (with ``done``),
+    and the plan / forecasts the policy wrote in ``out`` for the running ``rows``, NaN for the others."""
+    step = td.select(*RECORDED)
+    step.set("next", td.get("next").select(*RECORDED, "done"))
+    for key in (ROBOT_PLAN, HUMANS_FORECAST):
+        made = out.get(key, None)
+        if made is not None:
+            full = made.new_full((td.batch_size[0], *made.shape[1:]), torch.nan)
+            full[rows] = made
+            step.set(key, full)
+    return step
 
 
 def replay_baselines(episodes: TensorDictBase, config: ReplayConfig, *, refiner: Callable | None = None,

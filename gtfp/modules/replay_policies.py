@@ -15,7 +15,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from gtfp.keys import ROBOT_HISTORY, ROBOT_PLAN
+from gtfp.keys import HUMANS_FORECAST, ROBOT_HISTORY, ROBOT_PLAN
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.modules.robot_policies import ORCARobotPolicy
 
@@ -139,7 +139,9 @@ class WindowPlanningPolicy(TensorDictModuleBase):
 
     Reads ``("robot", "history" | "position" | "goal" | "v_pref" | "radius")``, ``("humans", "history"
     | "presence" | "radius")`` (``[*B, H, Th, 2]``, ``[*B, H, Th]``, ``[*B, H, 1]``) and
-    ``"episode_step"``; writes ``("robot", "plan")`` ``[*B, Tf, 2]`` and ``("robot", "action")``.
+    ``"episode_step"``; writes ``("robot", "plan")`` ``[*B, Tf, 2]``, ``("robot", "action")`` and
+    ``("humans", "forecast")`` ``[*B, H, Tf, 2]`` in the env's human order, NaN for the humans not among
+    the ``max_humans`` it forecast (what a GIF of the episode draws).
 
     Args:
         forecaster, planner, time_step, refiner: the :class:`~gtfp.modules.plan_policy.PlanningPolicy`'s.
@@ -160,7 +162,7 @@ class WindowPlanningPolicy(TensorDictModuleBase):
         self.time_step, self.max_humans, self.goal_steps = float(time_step), max_humans, goal_steps
         robot = [("robot", k) for k in ("history", "position", "goal", "v_pref", "radius")]
         self.in_keys = [*robot, *(("humans", k) for k in ("history", "presence", "radius")), "episode_step"]
-        self.out_keys = [ROBOT_PLAN, _ACTION]
+        self.out_keys = [ROBOT_PLAN, _ACTION, HUMANS_FORECAST]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         position, goal, v_pref = (tensordict.get(k) for k in (_POSITION, _GOAL, _V_PREF))
@@ -186,8 +188,13 @@ class WindowPlanningPolicy(TensorDictModuleBase):
         inner = self.policy(inner)
         arrive = reach <= v_pref.to(reach.dtype) * self.time_step
         action = torch.where(arrive, to_goal / self.time_step, inner.get(_ACTION))
+        forecast = inner.get(HUMANS_FORECAST)  # [*B, k, Tf, 2]; an absent one's (fewer than k present) is NaN
+        forecast = torch.where(inner.get(("humans", "presence"))[..., -1, None, None], forecast, torch.nan)
+        every = forecast.new_full((*history.shape[:-2], *forecast.shape[-2:]), torch.nan)
+        every.scatter_(-3, nearest[..., None, None].expand(forecast.shape), forecast)
         tensordict.set(ROBOT_PLAN, inner.get(ROBOT_PLAN))
         tensordict.set(_ACTION, action)
+        tensordict.set(HUMANS_FORECAST, every)
         return tensordict
 
 

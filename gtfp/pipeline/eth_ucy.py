@@ -4,7 +4,7 @@ Per held-out scene (``<data>/<scene>/{train,val,test}``: trained on the other fo
 on their val part, tested on the held-out one) the training stages are
 :mod:`gtfp.pipeline.training`'s, with :func:`gtfp.data.augment.augment` as their batch hook; these
 are the ones only ETH-UCY has: :func:`load_scene`, the model factories, :func:`evaluate_scene`,
-:func:`replay_scene` (closed loop among the scene's replayed pedestrians) and :func:`scene_key`, which
+:func:`replay_scene` (closed loop among the scene's replayed pedestrians), :func:`replay_gifs` and :func:`scene_key`, which
 names the scene's results after the config and the scene's files.
 """
 from __future__ import annotations
@@ -21,22 +21,26 @@ from gtfp.data.augment import augment
 from gtfp.data.eth_ucy import eth_ucy_files, forecastable, load_eth_ucy
 from gtfp.data.replay_tracks import replay_episodes
 from gtfp.envs.replay import ReplayConfig
-from gtfp.eval.attribution import collided, encode_events, paired_verdict
+from gtfp.envs.render import render_episode
+from gtfp.eval.attribution import collided, decode_events, encode_events, paired_verdict
 from gtfp.eval.open_loop import evaluate_open_loop
 from gtfp.eval.protocol import standard_errors
 from gtfp.eval.replay import evaluate_replay, replay_baselines, replay_planners, replay_transform
-from gtfp.model_ids import MODELS, PLANNERS
+from gtfp.eval.plots import pick_contrast_case
+from gtfp.model_ids import MODELS, PLANNERS, ModelId
 from gtfp.pipeline.config import CostSection, EthUcyEvalSection, EthUcyGameConfig, EthUcyModelSection, WindowsSection
 from gtfp.pipeline.factories import make_refiner
 from gtfp.pipeline.run_folder import CASES_KEY, REPLAY_SET, results_key
 from gtfp.pipeline.training import TrainedGame
 
 __all__ = ["REPLAY_PAIRS", "REPORTED", "SPLITS", "batch_hook", "combine_scenes", "evaluate_scene", "load_scene",
-           "replay_paired", "replay_policies", "replay_scene", "scene_key"]
+           "replay_gifs", "replay_paired", "replay_policies", "replay_scene", "scene_key"]
 
 SPLITS = ("train", "val", "test")
 REPORTED = (*(str(m) for m in MODELS), "constant_velocity")
 """The models of the ADE / FDE table, in its order."""
+_GIF_MARGIN = 2.0
+"""Metres of the scene a replay GIF shows around the robot's path and goal."""
 REPLAY_PAIRS = {"safe_minus_nom": ("safe_planner", "nom_planner"), "safe_minus_cost": ("safe_planner", "cost_planner")}
 """``name: (a, b)``: the replay's paired collision comparisons, rate(a) - rate(b) on the same episodes."""
 
@@ -119,15 +123,50 @@ def replay_scene(root: str | Path, scene: str, eval_section: EthUcyEvalSection, 
     return {"closed_loop_replay": rows, CASES_KEY: {REPLAY_SET: letters}, "replay_episodes": counts}
 
 
+def replay_gifs(root: str | Path, scene: str, eval_section: EthUcyEvalSection, model: EthUcyModelSection,
+                cost: CostSection, windows: WindowsSection, game: TrainedGame, letters: dict[str, str],
+                plots: Path) -> list[Path]:
+    """One replay episode of ``scene``, where the Nom-Planner collides and the Safe-Planner arrives when one does
+    (:func:`~gtfp.eval.plots.pick_contrast_case` on :func:`replay_scene`'s ``letters``), animated for each raw
+    planner with its forecasts and plan: ``plots/<scene>_replay_<planner>.gif``, framed on the robot's path."""
+    found = replay_episodes(root, scene, "test", count=eval_section.replay.episodes, seed=0, at_most=True)
+    k = pick_contrast_case(decode_events(letters[str(ModelId.NOM_PLANNER)]),
+                           decode_events(letters[str(ModelId.SAFE_PLANNER)]))
+    episode = found.episodes[k:k + 1]
+    policies = replay_policies(game, episode, eval_section, model, cost, windows)
+    written = []
+    for planner in PLANNERS:
+        policy, config = policies[str(planner)]
+        _, _, rollout = evaluate_replay(policy, episode, config=config,
+                                        transform=replay_transform(model.HISTORY), record=True)
+        path = rollout["robot", "position"][0]
+        lo = torch.minimum(path.min(0).values, episode["robot", "goal"][0]) - _GIF_MARGIN
+        hi = torch.maximum(path.max(0).values, episode["robot", "goal"][0]) + _GIF_MARGIN
+        centre, half = (lo + hi) / 2, float((hi - lo).max()) / 2
+        written.append(render_episode(
+            rollout, plots / f"{scene}_replay_{planner.short}.gif", batch_index=0, time_step=config.time_step,
+            plans={planner.short: rollout["robot", "plan"][0]},
+            forecasts={planner.forecaster.short: rollout["humans", "forecast"][0]},
+            radius_sum=config.robot_radius + config.human_radius,
+            limits=tuple((c - half, c + half) for c in centre.tolist()),
+            title=f"{planner}, {scene} replay episode {k}"))
+    return written
+
+
 def replay_paired(per_seed: list[dict], scenes: list[str]) -> dict:
-    """``{scene: {pair: {"raw" | "refined": entry}}}``: :func:`~gtfp.eval.attribution.paired_verdict` of each
-    :data:`REPLAY_PAIRS` comparison's collisions on the same replay episodes, over the seeds (each a
-    :func:`combine_scenes` report holding ``closed_loop_cases``); a scene or form some seed lacks is left out."""
+    """``{scene | "all": {pair: {"raw" | "refined": entry}}}``: :func:`~gtfp.eval.attribution.paired_verdict` of
+    each :data:`REPLAY_PAIRS` comparison's collisions on the same replay episodes, over the seeds (each a
+    :func:`combine_scenes` report holding ``closed_loop_cases``); ``"all"`` (with several scenes) pools every
+    scene's episodes, so each counts once, not each scene; a scene or form some seed lacks is left out."""
+    per_scene = {scene: [seed.get(CASES_KEY, {}).get(scene, {}).get(REPLAY_SET) for seed in per_seed]
+                 for scene in scenes}
+    per_scene = {scene: cases for scene, cases in per_scene.items() if all(c is not None for c in cases)}
+    if len(scenes) > 1 and len(per_scene) == len(scenes):
+        names = set.intersection(*(set(c) for cases in per_scene.values() for c in cases))
+        per_scene["all"] = [{name: "".join(per_scene[scene][k][name] for scene in scenes) for name in names}
+                            for k in range(len(per_seed))]
     block: dict = {}
-    for scene in scenes:
-        cases = [seed.get(CASES_KEY, {}).get(scene, {}).get(REPLAY_SET) for seed in per_seed]
-        if any(c is None for c in cases):
-            continue
+    for scene, cases in per_scene.items():
         for pair, (a, b) in REPLAY_PAIRS.items():
             for form, suffix in (("raw", ""), ("refined", "_refined")):
                 names = (a + suffix, b + suffix)
