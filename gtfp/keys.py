@@ -9,21 +9,27 @@ Shapes: ``B`` is the batch (any number of leading dims), ``H`` the number of oth
 ("humans", masked), ``Th`` the history length, ``Tf`` the future length. Masks are optional where
 a loss reads them: absent, every step exists.
 
-=================================  ===============  ==============================================
-key                                shape            meaning
-=================================  ===============  ==============================================
-``("robot", "history")``           ``[B, Th, 2]``   planning agent's past positions, ending now
-``("robot", "future")``            ``[B, Tf, 2]``   demonstrated future positions (xi_R)
-``("robot", "future_mask")``       ``[B, Tf]``      True where the demonstrated step exists
-``("robot", "goal")``              ``[B, 2]``       private goal of the planning agent
-``("robot", "plan")``              ``[B, Tf, 2]``   written by a planner
-``("humans", "history")``          ``[B, H, Th, 2]`` other agents' past positions
-``("humans", "history_mask")``     ``[B, H, Th]``   True where observed
-``("humans", "future")``           ``[B, H, Tf, 2]`` observed futures (xi_H)
-``("humans", "future_mask")``      ``[B, H, Tf]``   True where the future exists
-``("humans", "forecast")``         ``[B, H, Tf, 2]`` written by a forecaster
-``("humans", "forecast_scale")``   ``[B, H, Tf, 2]`` its std, written by a Gaussian forecaster
-=================================  ===============  ==============================================
+======================================  ====================  ================================================
+key                                     shape                 meaning
+======================================  ====================  ================================================
+``("robot", "history")``                ``[B, Th, 2]``        planning agent's past positions, ending now
+``("robot", "future")``                 ``[B, Tf, 2]``        demonstrated future positions (xi_R)
+``("robot", "future_mask")``            ``[B, Tf]``           True where the demonstrated step exists
+``("robot", "goal")``                   ``[B, 2]``            private goal of the planning agent
+``("robot", "plan")``                   ``[B, Tf, 2]``        written by a planner
+``("humans", "history")``               ``[B, H, Th, 2]``     other agents' past positions
+``("humans", "history_mask")``          ``[B, H, Th]``        True where observed
+``("humans", "future")``                ``[B, H, Tf, 2]``     observed futures (xi_H)
+``("humans", "future_mask")``           ``[B, H, Tf]``        True where the future exists
+``("humans", "forecast")``              ``[B, H, Tf, 2]``     written by a forecaster
+``("humans", "forecast_scale")``        ``[B, H, Tf, 2]``     its std, written by a Gaussian forecaster
+``("humans", "forecast_modes")``        ``[B, H, K, Tf, 2]``  a K-mode forecaster's modes (K > 1 only)
+``("humans", "forecast_modes_scale")``  ``[B, H, K, Tf, 2]``  each mode's position std
+``("humans", "forecast_log_prob")``     ``[B, H, K]``         each mode's log probability (logsumexp 0 over K)
+======================================  ====================  ================================================
+
+A K-mode forecaster also writes its most likely mode as ``("humans", "forecast")`` (and its std as
+``forecast_scale``), so a caller that reads one forecast per human works unchanged.
 
 CrowdNav windows pad the robot's future past an episode's end with its final position (it stays
 where the episode left it) and mark those steps False in ``("robot", "future_mask")``; the planner
@@ -45,6 +51,9 @@ __all__ = [
     "HUMANS_FUTURE_MASK",
     "HUMANS_FORECAST",
     "HUMANS_FORECAST_SCALE",
+    "HUMANS_FORECAST_MODES",
+    "HUMANS_FORECAST_MODES_SCALE",
+    "HUMANS_FORECAST_LOG_PROB",
 ]
 
 ROBOT = "robot"
@@ -61,3 +70,6 @@ HUMANS_FUTURE = (HUMANS, "future")
 HUMANS_FUTURE_MASK = (HUMANS, "future_mask")
 HUMANS_FORECAST = (HUMANS, "forecast")
 HUMANS_FORECAST_SCALE = (HUMANS, "forecast_scale")
+HUMANS_FORECAST_MODES = (HUMANS, "forecast_modes")
+HUMANS_FORECAST_MODES_SCALE = (HUMANS, "forecast_modes_scale")
+HUMANS_FORECAST_LOG_PROB = (HUMANS, "forecast_log_prob")

@@ -33,6 +33,7 @@ model:
   horizon: 8                 # Tf: forecast and plan steps (2 s)
   hidden: 64                 # LSTM / attention width of forecaster and planner
   forecaster_robot_context: false  # the forecasters also see the robot's history (the case's shared context)
+  modes: 1                   # K futures per human (a Gaussian mixture over trajectories); K > 1 needs mle.loss: mixture_nll
 
 cost:                        # CHOMP cost (Eq. 7) and collision test, in training and evaluation
   radius_sum: ${add:${env.robot_radius},${env.human_radius}}  # robot radius + human radius (m): 0.6
@@ -44,7 +45,8 @@ mle:                         # MLE-Forecaster (Eq. 2)
   lr: 0.001
   scheduler: plateau         # plateau (the released ReduceLROnPlateau), exponential (lr *= lr_decay) or none
   lr_decay: 1.0              # per-epoch factor of the exponential schedule
-  loss: mse                  # likelihood term: mse (the released code), nll (with the forecast std) or ade
+  loss: mse                  # likelihood term: mse (the released code), nll (with the forecast std), ade or
+                             # mixture_nll (model.modes > 1)
   min_steps: 0               # at least this many optimizer steps (0: the epochs alone)
 
 nom:                         # Nom-Planner (Eq. 3) on the frozen MLE-Forecaster

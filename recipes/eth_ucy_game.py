@@ -163,7 +163,7 @@ def run(cfg: EthUcyGameConfig, parser: argparse.ArgumentParser, args: argparse.N
             plots += replay_gifs(cfg.data, scene, cfg.eval, cfg.model, cfg.cost, cfg.windows, game,
                                  done[cfg.seeds[0], scene][CASES_KEY][REPLAY_SET], out / "plots")
     paired = replay_paired(per_seed, cfg.scenes)
-    report = {"seeds": cfg.seeds, **summary, **({"closed_loop_replay_paired": paired} if paired else {}),
+    report = {"seeds": cfg.seeds, **({"modes": cfg.model.modes} if cfg.model.modes > 1 else {}), **summary, **({"closed_loop_replay_paired": paired} if paired else {}),
               "claims": eth_ucy_claims(per_seed, cfg.game.objective, cfg.ablations, cfg.scenes),
               "plots": plots, "timing_s": timing,
               "pipeline_time_s": sum(sum(t.values()) for scenes in timing.values() for t in scenes.values()),

@@ -21,6 +21,8 @@ model:                       # TrajectronConfig (history 8, horizon 12, dt 0.4 a
   edge_hidden: 32            # Trajectron++ enc_rnn_dim_edge
   decoder_hidden: 128        # Trajectron++ dec_rnn_dim
   attention_radius: 3.0      # Trajectron++ PEDESTRIAN-PEDESTRIAN radius (m)
+  modes: 1                   # K futures per pedestrian (Trajectron++'s discrete latent, enumerated; 20: best-of-20);
+                             # K > 1 needs mle.loss: mixture_nll
 
 cost:                        # CHOMP cost (Eq. 7) and collision test, in training and evaluation
   radius_sum: 0.6            # two pedestrian radii (m), as the robot + human of CrowdNav
@@ -32,7 +34,8 @@ mle:                         # MLE-Forecaster (Eq. 2)
   lr: 0.002
   scheduler: exponential     # plateau (the released ReduceLROnPlateau), exponential (lr *= lr_decay per epoch) or none
   lr_decay: 0.7              # Trajectron++ decays its lr too (0.9999 per step); ends on a quieter model
-  loss: ade                  # ade (mean Euclidean error: its optimum is the point ADE/FDE score), mse (fixed-variance Gaussian) or nll
+  loss: ade                  # ade (mean Euclidean error: its optimum is the point ADE/FDE score), mse (fixed-variance Gaussian), nll
+                             # or mixture_nll (model.modes > 1)
   min_steps: 2000            # at least this many steps: univ held out has 1/3 of the windows, so 13 epochs (decay spread)
 
 nom:                         # Nom-Planner (Eq. 3) on the frozen MLE-Forecaster

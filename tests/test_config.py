@@ -182,3 +182,17 @@ def test_a_logger_backend_whose_package_is_missing_fails_before_any_work(monkeyp
                                          r"whose package is installed \(tensorboard is not: pip install tensorboard"):
         crowdnav("logger.backend=tensorboard")
     assert crowdnav("logger.backend=csv").logger.backend == "csv"
+
+
+@pytest.mark.parametrize("overrides, named", [
+    (["model.modes=3"], "mle.loss"), (["mle.loss=mixture_nll"], "mle.loss"), (["model.modes=0"], "model.modes"),
+    (["model.modes=3", "mle.loss=mixture_nll", "game.mle_loss=mse"], "game.mle_loss"),
+])
+def test_a_k_mode_forecaster_trains_by_its_mixture_and_only_it_does(overrides, named):
+    with pytest.raises(ValueError, match="modes" if named == "model.modes" else "mixture_nll") as err:
+        crowdnav(*overrides)
+    assert named in str(err.value)
+    cfg = crowdnav("model.modes=3", "mle.loss=mixture_nll")
+    assert cfg.game.mle_loss == "mixture_nll" and cfg.model.modes == 3
+    eth = load_config(EthUcyGameConfig, ETH_UCY, ["data=x", "model.modes=20", "mle.loss=mixture_nll"])
+    assert eth.model.trajectron().modes == 20

@@ -145,3 +145,21 @@ def test_augmentation_touches_histories_only_and_forecastable_masks(eth_ucy_root
     dist = lambda td: (td["robot", "future"] - td["robot", "history"][:, -1:]).norm(dim=-1)  # noqa: E731
     torch.testing.assert_close(dist(turned), dist(windows))
     assert not torch.allclose(turned["robot", "future"], windows["robot", "future"])
+
+
+def test_a_three_mode_quick_run_reports_the_best_of_its_modes(eth_ucy_root, tmp_path):
+    """``model.modes=3``: the mixture-trained forecasters drive every stage, and the report adds minADE / minFDE
+    (each pedestrian's best mode, never worse than the most likely one) beside the usual table."""
+    out = tmp_path / "run"
+    done = run_recipe("eth_ucy_game.py", "--data", str(eth_ucy_root), "--scene", "eth", "--quick", "--out", str(out),
+                      "progress_bar=false", "logger.backend=none", "model.modes=3", "mle.loss=mixture_nll", tmp=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    results = json.loads((out / "results.json").read_text())
+    assert results["modes"] == 3 and set(results["min_ade"]) == set(results["min_fde"]) == {"mle_forecaster",
+                                                                                            "adv_forecaster"}
+    for model in ("mle_forecaster", "adv_forecaster"):
+        assert 0 < results["min_ade"][model]["eth"] <= results["ade"][model]["eth"] + 1e-6
+        assert 0 < results["min_fde"][model]["eth"] <= results["fde"][model]["eth"] + 1e-6
+    assert "## Best of 3 modes" in (out / "results.md").read_text()
+    history = json.loads((out / "seed_0" / "eth" / "mle_forecaster" / "history.json").read_text())
+    assert {"val/min_ade", "val/min_fde"} <= set(history[-1])

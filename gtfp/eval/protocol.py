@@ -16,21 +16,23 @@ from tensordict import TensorDictBase
 
 from gtfp.keys import HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_FUTURE, ROBOT_HISTORY
 from gtfp.modules.constant_velocity import constant_velocity_forecast
-from gtfp.objectives.errors import ade, fde
+from gtfp.objectives.errors import ade, fde, min_ade, min_fde
 
-__all__ = ["robot_forecast", "standard_errors"]
+__all__ = ["best_of_modes_errors", "robot_forecast", "standard_errors"]
 
 
 @torch.no_grad()
-def robot_forecast(forecaster, windows: TensorDictBase, batch_size: int = 1024) -> torch.Tensor:
-    """``[W, Tf, 2]``: the forecaster's forecast of each window's robot, the humans its neighbours.
+def robot_forecast(forecaster, windows: TensorDictBase, batch_size: int = 1024, *, modes: bool = False) -> torch.Tensor:
+    """``[W, Tf, 2]``: the forecaster's forecast of each window's robot, the humans its neighbours (``modes``:
+    a K-mode forecaster's K modes of it, ``[W, K, Tf, 2]``).
 
-    ``forecaster`` must offer ``forecast_agents(history [B, A, Th, 2], mask [B, A, Th])`` (as
-    :class:`~gtfp.modules.trajectron.TrajectronForecaster` does); the robot is agent 0, always
-    observed. Runs in eval mode and restores the forecaster's mode.
+    ``forecaster`` must offer ``forecast_agents(history [B, A, Th, 2], mask [B, A, Th])`` (and, for
+    ``modes``, ``forecast_agents_modes``, as :class:`~gtfp.modules.trajectron.TrajectronForecaster`
+    does); the robot is agent 0, always observed. Runs in eval mode and restores the forecaster's mode.
     """
-    if not callable(getattr(forecaster, "forecast_agents", None)):
-        raise TypeError(f"robot_forecast: {type(forecaster).__name__} has no forecast_agents(history, mask)")
+    method = "forecast_agents_modes" if modes else "forecast_agents"
+    if not callable(getattr(forecaster, method, None)):
+        raise TypeError(f"robot_forecast: {type(forecaster).__name__} has no {method}(history, mask)")
     mode = forecaster.training
     forecaster.eval()
     try:
@@ -39,7 +41,7 @@ def robot_forecast(forecaster, windows: TensorDictBase, batch_size: int = 1024) 
             humans = chunk.get(HUMANS_HISTORY_MASK)
             agents = torch.cat([chunk.get(ROBOT_HISTORY).unsqueeze(1), chunk.get(HUMANS_HISTORY)], dim=1)
             masks = torch.cat([humans.new_ones(humans.shape[0], 1, humans.shape[-1]), humans], dim=1)
-            out.append(forecaster.forecast_agents(agents, masks)[0][:, 0])
+            out.append(getattr(forecaster, method)(agents, masks)[0][:, 0])
         return torch.cat(out)
     finally:
         forecaster.train(mode)
@@ -63,3 +65,17 @@ def standard_errors(windows: TensorDictBase, forecasters: Mapping[str, object], 
     predictions.update(plans)
     return ({name: ade(p, future).item() for name, p in predictions.items()},
             {name: fde(p, future).item() for name, p in predictions.items()})
+
+
+def best_of_modes_errors(windows: TensorDictBase, forecasters: Mapping[str, object],
+                         batch_size: int = 1024) -> tuple[dict[str, float], dict[str, float]]:
+    """minADE_K and minFDE_K (m) by the standard protocol: each pedestrian's best of a K-mode forecaster's modes
+    (:func:`~gtfp.objectives.errors.min_ade`), the field's best-of-K figure (best of 20 with ``modes=20``).
+
+    ``forecasters``: ``name -> forecaster`` with ``forecast_agents_modes``; returns ``(min_ade, min_fde)``,
+    each ``name -> float``.
+    """
+    future = windows.get(ROBOT_FUTURE)
+    modes = {name: robot_forecast(f, windows, batch_size, modes=True) for name, f in forecasters.items()}
+    return ({name: min_ade(m, future).item() for name, m in modes.items()},
+            {name: min_fde(m, future).item() for name, m in modes.items()})

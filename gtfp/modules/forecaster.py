@@ -18,8 +18,10 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from gtfp.keys import HUMANS_FORECAST, HUMANS_FORECAST_SCALE, HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_HISTORY
+from gtfp.keys import (HUMANS_FORECAST, HUMANS_FORECAST_LOG_PROB, HUMANS_FORECAST_MODES, HUMANS_FORECAST_MODES_SCALE,
+                       HUMANS_FORECAST_SCALE, HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_HISTORY)
 from gtfp.modules._tracks import TrackEncoder, integrate, masked_attention, mlp, track_features
+from gtfp.modules.modes import check_modes, most_likely
 
 __all__ = ["ForecasterConfig", "Forecaster"]
 
@@ -38,6 +40,9 @@ class ForecasterConfig:
             paper's graph makes the robot one more node of the shared scene context (its goal
             stays private to the planner). Humans that ignore the robot give an MLE forecaster
             nothing to learn from it, but an adversarial forecaster needs it to aim at the robot.
+        modes: K trajectory modes per human (a Gaussian mixture over trajectories: K displacement
+            heads with their stds and a mode-probability head on the same features); 1 is the
+            unimodal model, bit for bit (the same parameters and outputs).
     """
 
     history: int = 8
@@ -46,8 +51,10 @@ class ForecasterConfig:
     gaussian: bool = False
     min_std: float = 1e-3
     robot_context: bool = False
+    modes: int = 1
 
     def __post_init__(self) -> None:
+        check_modes("ForecasterConfig", self.modes)
         for name in ("history", "horizon", "hidden"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -63,7 +70,9 @@ class Forecaster(TensorDictModuleBase):
     where observed) and, with ``robot_context=True``, ``robot_history_key`` ``[*B, Th, 2]``.
     Writes ``out_key`` ``[*B, H, Tf, 2]`` and, with ``gaussian=True``, ``scale_key``
     ``[*B, H, Tf, 2]``: the std of each forecast position, assuming independent Gaussian step
-    displacements (so it grows with the horizon). A human is present when its
+    displacements (so it grows with the horizon). With ``modes=K > 1`` it also writes the K modes
+    ``modes_key`` and their stds ``modes_scale_key`` ``[*B, H, K, Tf, 2]`` and ``log_prob_key``
+    ``[*B, H, K]``, and ``out_key`` / ``scale_key`` are the most likely mode's. A human is present when its
     current (last) step is observed; absent humans are ignored by everyone's attention and get a
     finite but meaningless forecast.
 
@@ -78,6 +87,8 @@ class Forecaster(TensorDictModuleBase):
     torch.Size([4, 3, 12, 2])
     >>> sum(p.numel() for p in Forecaster().parameters())
     45200
+    >>> Forecaster(modes=3)(td)["humans", "forecast_modes"].shape
+    torch.Size([4, 3, 3, 8, 2])
     """
 
     def __init__(
@@ -89,14 +100,19 @@ class Forecaster(TensorDictModuleBase):
         robot_history_key: NestedKey = ROBOT_HISTORY,
         out_key: NestedKey = HUMANS_FORECAST,
         scale_key: NestedKey = HUMANS_FORECAST_SCALE,
+        modes_key: NestedKey = HUMANS_FORECAST_MODES,
+        modes_scale_key: NestedKey = HUMANS_FORECAST_MODES_SCALE,
+        log_prob_key: NestedKey = HUMANS_FORECAST_LOG_PROB,
         **overrides,
     ) -> None:
         super().__init__()
         config = dataclasses.replace(config or ForecasterConfig(), **overrides)
         self.config = config
-        hidden = config.hidden
+        hidden, k = config.hidden, config.modes
         self.in_keys = [history_key, mask_key] + ([robot_history_key] if config.robot_context else [])
-        self.out_keys = [out_key, scale_key] if config.gaussian else [out_key]
+        self.out_keys = [out_key, scale_key] if config.gaussian or k > 1 else [out_key]
+        if k > 1:
+            self.out_keys += [modes_key, modes_scale_key, log_prob_key]
         self.encoder = TrackEncoder(5, hidden)
         self.embed = mlp([hidden, hidden, hidden, hidden])
         self.query = nn.Linear(hidden, hidden)
@@ -104,8 +120,9 @@ class Forecaster(TensorDictModuleBase):
         self.value = nn.Linear(hidden, hidden)
         self.robot_encoder = TrackEncoder(4, hidden) if config.robot_context else None
         width = (3 if config.robot_context else 2) * hidden
-        self.head = nn.Linear(width, 2 * config.horizon)
-        self.std_head = nn.Linear(width, 2 * config.horizon) if config.gaussian else None
+        self.head = nn.Linear(width, 2 * config.horizon * k)
+        self.std_head = nn.Linear(width, 2 * config.horizon * k) if config.gaussian or k > 1 else None
+        self.mode_head = nn.Linear(width, k) if k > 1 else None
 
     def forecast(
         self,
@@ -114,7 +131,25 @@ class Forecaster(TensorDictModuleBase):
         robot_history: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Tensor API: ``[*B, H, Th, 2]``, ``[*B, H, Th]`` and, with ``robot_context``, the robot's
-        ``[*B, Th, 2]`` -> (forecast, scale or None), each ``[*B, H, Tf, 2]``."""
+        ``[*B, Th, 2]`` -> (forecast, scale or None), each ``[*B, H, Tf, 2]`` (K > 1: the most likely mode's)."""
+        if self.mode_head is None:
+            return self._forecast(history, history_mask, robot_history)
+        modes, scales, log_probs = self._forecast(history, history_mask, robot_history)
+        return most_likely(log_probs, modes, scales)
+
+    def forecast_modes(
+        self,
+        history: torch.Tensor,
+        history_mask: torch.Tensor,
+        robot_history: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Tensor API of a K-mode forecaster (``modes > 1``): the modes and their stds ``[*B, H, K, Tf, 2]``
+        and their log probabilities ``[*B, H, K]``."""
+        if self.mode_head is None:
+            raise ValueError(f"Forecaster.forecast_modes: this forecaster has one mode (modes={self.config.modes})")
+        return self._forecast(history, history_mask, robot_history)
+
+    def _forecast(self, history, history_mask, robot_history):
         self._check(history, history_mask, robot_history)
         present = history_mask[..., -1]
         current = torch.where(present.unsqueeze(-1), history[..., -1, :], 0.0)
@@ -127,16 +162,28 @@ class Forecaster(TensorDictModuleBase):
             robot = robot_history.unsqueeze(-3).expand(history.shape)
             parts.append(self.robot_encoder(track_features(robot, current)))
         features = torch.cat(parts, dim=-1)
-        steps = self.head(features).unflatten(-1, (self.config.horizon, 2))
-        forecast = integrate(current, steps)
+        k, shape = self.config.modes, (self.config.horizon, 2) if self.mode_head is None else (
+            self.config.modes, self.config.horizon, 2)
+        steps = self.head(features).unflatten(-1, shape)
+        forecast = integrate(current if k == 1 else current.unsqueeze(-2), steps)
         if self.std_head is None:
             return forecast, None
-        step_std = F.softplus(self.std_head(features)).unflatten(-1, (self.config.horizon, 2))
+        step_std = F.softplus(self.std_head(features)).unflatten(-1, shape)
         step_std = step_std + self.config.min_std
-        return forecast, step_std.pow(2).cumsum(dim=-2).sqrt()
+        scale = step_std.pow(2).cumsum(dim=-2).sqrt()
+        if self.mode_head is None:
+            return forecast, scale
+        return forecast, scale, F.log_softmax(self.mode_head(features), dim=-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        forecast, scale = self.forecast(*(tensordict.get(key) for key in self.in_keys))
+        inputs = [tensordict.get(key) for key in self.in_keys]
+        if self.mode_head is None:
+            forecast, scale = self.forecast(*inputs)
+        else:
+            modes, scales, log_probs = self.forecast_modes(*inputs)
+            forecast, scale = most_likely(log_probs, modes, scales)
+            for key, value in zip(self.out_keys[2:], (modes, scales, log_probs)):
+                tensordict.set(key, value)
         tensordict.set(self.out_keys[0], forecast)
         if scale is not None:
             tensordict.set(self.out_keys[1], scale)

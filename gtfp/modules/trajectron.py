@@ -42,6 +42,9 @@ from torch import nn
 
 from gtfp.keys import (
     HUMANS_FORECAST,
+    HUMANS_FORECAST_LOG_PROB,
+    HUMANS_FORECAST_MODES,
+    HUMANS_FORECAST_MODES_SCALE,
     HUMANS_FORECAST_SCALE,
     HUMANS_HISTORY,
     HUMANS_HISTORY_MASK,
@@ -50,6 +53,7 @@ from gtfp.keys import (
     ROBOT_PLAN,
 )
 from gtfp.modules._tracks import masked_attention, mlp
+from gtfp.modules.modes import check_modes, most_likely
 
 __all__ = ["TrajectronConfig", "TrajectronForecaster", "TrajectronPlanner", "agent_states"]
 
@@ -68,6 +72,10 @@ class TrajectronConfig:
         attention_radius: neighbours farther than this now (m) are ignored; None keeps all.
         position_std, velocity_std, acceleration_std: standardisation (Trajectron++: 3, 2, 1).
         min_std: floor on each step's velocity std (m/s), keeps the NLL bounded.
+        modes: K futures per agent (Trajectron++'s discrete latent, enumerated: the decoder runs once
+            per mode with the mode's one-hot beside its input, and a head on the same encoding gives
+            the mode probabilities, so the mixture's likelihood is exact); 1 is the unimodal
+            forecaster, bit for bit. The planner ignores it.
     """
 
     history: int = 8
@@ -81,8 +89,10 @@ class TrajectronConfig:
     velocity_std: float = 2.0
     acceleration_std: float = 1.0
     min_std: float = 0.01
+    modes: int = 1
 
     def __post_init__(self) -> None:
+        check_modes("TrajectronConfig", self.modes)
         for name, low in (("history", 2), ("horizon", 1), ("history_hidden", 1), ("edge_hidden", 1),
                           ("decoder_hidden", 1)):
             value = getattr(self, name)
@@ -228,7 +238,10 @@ class TrajectronForecaster(TensorDictModuleBase):
     ``robot_history_key`` is None, the robot's fully observed ``[*B, Th, 2]``, which joins the
     agents as a neighbour (on ETH-UCY the "robot" is a pedestrian too). Writes the mean forecast at
     ``out_key`` ``[*B, H, Tf, 2]`` and, unless ``scale_key`` is None, its position std
-    ``[*B, H, Tf, 2]``. A human whose current step is unobserved is nobody's neighbour and gets a
+    ``[*B, H, Tf, 2]``; with ``modes=K > 1`` also the K modes and their stds at ``modes_key`` /
+    ``modes_scale_key`` ``[*B, H, K, Tf, 2]`` and their log probabilities at ``log_prob_key``
+    ``[*B, H, K]``, the mean and std being the most likely mode's (:mod:`gtfp.modules.modes`).
+    A human whose current step is unobserved is nobody's neighbour and gets a
     meaningless forecast (zeros, with the velocity-std prior); unobserved entries are never read,
     so padding humans or changing what they hold changes no one else's forecast. :meth:`forecast_agents` forecasts any agents,
     e.g. the robot itself, for the standard ETH-UCY ADE / FDE.
@@ -245,6 +258,8 @@ class TrajectronForecaster(TensorDictModuleBase):
     (torch.Size([4, 3, 12, 2]), torch.Size([4, 3, 12, 2]))
     >>> sum(p.numel() for p in TrajectronForecaster().parameters())
     98244
+    >>> TrajectronForecaster(modes=5)(td)["humans", "forecast_log_prob"].shape
+    torch.Size([4, 3, 5])
     """
 
     def __init__(
@@ -256,6 +271,9 @@ class TrajectronForecaster(TensorDictModuleBase):
         robot_history_key: NestedKey | None = ROBOT_HISTORY,
         out_key: NestedKey = HUMANS_FORECAST,
         scale_key: NestedKey | None = HUMANS_FORECAST_SCALE,
+        modes_key: NestedKey = HUMANS_FORECAST_MODES,
+        modes_scale_key: NestedKey = HUMANS_FORECAST_MODES_SCALE,
+        log_prob_key: NestedKey = HUMANS_FORECAST_LOG_PROB,
         **overrides,
     ) -> None:
         super().__init__()
@@ -263,20 +281,38 @@ class TrajectronForecaster(TensorDictModuleBase):
         self.config = config
         self.in_keys = [history_key, mask_key] + ([robot_history_key] if robot_history_key is not None else [])
         self.out_keys = [out_key] + ([scale_key] if scale_key is not None else [])
+        self.modes_keys = [modes_key, modes_scale_key, log_prob_key] if config.modes > 1 else []
+        self.out_keys += self.modes_keys
         self.history_encoder = _HistoryEncoder(7, config.history_hidden)
         self.edge_encoder = mlp([7 * config.history, 2 * config.edge_hidden, config.edge_hidden])
         self.query = nn.Linear(config.history_hidden, config.edge_hidden)
         self.key = nn.Linear(config.edge_hidden, config.edge_hidden)
         self.value = nn.Linear(config.edge_hidden, config.edge_hidden)
-        self.decoder = _VelocityDecoder(config.history_hidden + config.edge_hidden, config)
+        k = config.modes
+        encoding = config.history_hidden + config.edge_hidden
+        self.decoder = _VelocityDecoder(encoding + (k if k > 1 else 0), config)
+        self.mode_head = nn.Linear(encoding, k) if k > 1 else None
 
     def forecast_agents(self, history: torch.Tensor, history_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Tensor API: ``[*B, A, Th, 2]``, ``[*B, A, Th]`` -> mean and std ``[*B, A, Tf, 2]`` of every agent.
+        """Tensor API: ``[*B, A, Th, 2]``, ``[*B, A, Th]`` -> mean and std ``[*B, A, Tf, 2]`` of every agent
+        (K > 1: the most likely mode's).
 
         Only agents present now (and their pairs with present neighbours in the radius) are
         encoded and decoded, gathered with boolean indexing; absent agents get mean 0 and the
-        velocity std prior.
+        velocity std prior (and, K > 1, equal mode probabilities).
         """
+        out = self._agents(history, history_mask)
+        return out if self.mode_head is None else most_likely(out[2], out[0], out[1])
+
+    def forecast_agents_modes(self, history: torch.Tensor,
+                              history_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Tensor API of a K-mode forecaster: every agent's modes and stds ``[*B, A, K, Tf, 2]`` and log
+        probabilities ``[*B, A, K]``."""
+        if self.mode_head is None:
+            raise ValueError(f"{type(self).__name__}.forecast_agents_modes: this forecaster has one mode")
+        return self._agents(history, history_mask)
+
+    def _agents(self, history: torch.Tensor, history_mask: torch.Tensor) -> tuple[torch.Tensor, ...]:
         _check_tracks(type(self).__name__, self.in_keys[0], history, history_mask, self.in_keys[1],
                       self.config.history, "history")
         cfg = self.config
@@ -304,32 +340,62 @@ class TrajectronForecaster(TensorDictModuleBase):
 
         x = torch.cat([own, social.squeeze(-2)], dim=-1)[present]
         velocity = now[..., 2:4][present]
-        mean_v, std_v = self.decoder(x, velocity, velocity)
+        if self.mode_head is None:
+            mean_v, std_v = self.decoder(x, velocity, velocity)
+            mean_v = _scatter(mean_v, present)
+            std_v = _scatter(std_v, present, fill=cfg.velocity_std)
+            mean, std = _integrate(now[..., :2], mean_v, std_v, cfg.dt)
+            return mean.reshape(*lead, cfg.horizon, 2), std.reshape(*lead, cfg.horizon, 2)
+        k, p = cfg.modes, x.shape[0]
+        one_hot = torch.eye(k, dtype=x.dtype, device=x.device).expand(p, k, k)
+        per_mode = torch.cat([x.unsqueeze(-2).expand(p, k, x.shape[-1]), one_hot], dim=-1).flatten(0, 1)
+        start = velocity.repeat_interleave(k, dim=0)
+        mean_v, std_v = (v.unflatten(0, (p, k)) for v in self.decoder(per_mode, start, start))  # [P, K, Tf, 2]
+        log_probs = _scatter(F.log_softmax(self.mode_head(x), dim=-1), present, fill=-math.log(k))
         mean_v = _scatter(mean_v, present)
         std_v = _scatter(std_v, present, fill=cfg.velocity_std)
-        mean, std = _integrate(now[..., :2], mean_v, std_v, cfg.dt)
-        return mean.reshape(*lead, cfg.horizon, 2), std.reshape(*lead, cfg.horizon, 2)
+        mean, std = _integrate(now[..., None, :2], mean_v, std_v, cfg.dt)
+        shape = (*lead, k, cfg.horizon, 2)
+        return mean.reshape(shape), std.reshape(shape), log_probs.reshape(*lead, k)
 
     def forecast(
         self, history: torch.Tensor, history_mask: torch.Tensor, robot_history: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Tensor API of :meth:`forward`: the humans' mean and std ``[*B, H, Tf, 2]``, the robot a neighbour."""
+        """Tensor API of :meth:`forward`: the humans' mean and std ``[*B, H, Tf, 2]``, the robot a neighbour
+        (K > 1: the most likely mode's)."""
+        out = self._humans(history, history_mask, robot_history)
+        return out if self.mode_head is None else most_likely(out[2], out[0], out[1])
+
+    def forecast_modes(self, history: torch.Tensor, history_mask: torch.Tensor,
+                       robot_history: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Tensor API of a K-mode forecaster: the humans' modes and stds ``[*B, H, K, Tf, 2]`` and log
+        probabilities ``[*B, H, K]``."""
+        if self.mode_head is None:
+            raise ValueError(f"{type(self).__name__}.forecast_modes: this forecaster has one mode")
+        return self._humans(history, history_mask, robot_history)
+
+    def _humans(self, history, history_mask, robot_history) -> tuple[torch.Tensor, ...]:
         if robot_history is None:
-            return self.forecast_agents(history, history_mask)
+            return self._agents(history, history_mask)
         if robot_history.shape != history.shape[:-3] + history.shape[-2:]:
             raise ValueError(f"{type(self).__name__}: {self.in_keys[2]!r} must have shape "
                              f"{tuple(history.shape[:-3] + history.shape[-2:])}, got {tuple(robot_history.shape)}")
         agents = torch.cat([robot_history.unsqueeze(-3), history], dim=-3)
         robot_mask = history_mask.new_ones(*history_mask.shape[:-2], 1, history_mask.shape[-1])
         masks = torch.cat([robot_mask, history_mask], dim=-2)
-        mean, std = self.forecast_agents(agents, masks)
-        return mean[..., 1:, :, :], std[..., 1:, :, :]
+        out = self._agents(agents, masks)
+        agent_dim = history.ndim - 3  # the A dim of every output
+        return tuple(v.narrow(agent_dim, 1, v.shape[agent_dim] - 1) for v in out)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        mean, std = self.forecast(*(tensordict.get(key) for key in self.in_keys))
-        tensordict.set(self.out_keys[0], mean)
-        if len(self.out_keys) > 1:
-            tensordict.set(self.out_keys[1], std)
+        out = self._humans(*(tensordict.get(key) for key in self.in_keys))
+        if self.mode_head is not None:
+            for key, value in zip(self.modes_keys, out):
+                tensordict.set(key, value)
+            out = most_likely(out[2], out[0], out[1])
+        tensordict.set(self.out_keys[0], out[0])
+        if len(self.out_keys) > len(self.modes_keys) + 1:
+            tensordict.set(self.out_keys[1], out[1])
         return tensordict
 
 

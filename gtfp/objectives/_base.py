@@ -168,6 +168,23 @@ class ForecastPlanLoss(LossModule):
         where = " at steps its mask keeps" if mask is not None else ""
         require(finite if mask is None else finite | ~mask, str(self._fail(field, f"has non-finite values{where}")))
 
+    def _likelihood_inputs(self, td: TensorDictBase, kind: str, forecast: torch.Tensor):
+        """``(scale, modes)`` the likelihood ``kind`` reads besides the forecast (None where it reads none):
+        the forecast std for ``"nll"``, a K-mode forecaster's ``(modes, stds, log probabilities)`` for
+        ``"mixture_nll"`` (:func:`~gtfp.objectives.errors.forecast_loss`), checked against ``forecast``."""
+        scale = modes = None
+        if kind == "nll":
+            scale = self._output(td, "forecast_scale", "forecaster")
+            self._check_shape(scale, "forecast_scale", forecast.shape, "the forecast's [*B, H, Tf, 2]")
+        elif kind == "mixture_nll":
+            modes = tuple(self._output(td, field, "forecaster")
+                          for field in ("forecast_modes", "forecast_modes_scale", "forecast_log_prob"))
+            k = modes[2].shape[-1]
+            expected = [*forecast.shape[:-2], k, *forecast.shape[-2:]]
+            for value, field in zip(modes[:2], ("forecast_modes", "forecast_modes_scale")):
+                self._check_shape(value, field, expected, "the forecast's [*B, H, K, Tf, 2]")
+        return scale, modes
+
     def _forecast_targets(self, td: TensorDictBase, forecast: torch.Tensor):
         """``(human_future, human_future_mask or None)``, checked against the ``forecast [*B, H, Tf, 2]``."""
         future = td.get(self.tensor_keys.human_future)

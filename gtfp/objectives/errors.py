@@ -1,4 +1,5 @@
-"""Masked trajectory errors: MSE, Gaussian NLL and ADE (training signals) and ADE / FDE (metrics).
+"""Masked trajectory errors: MSE, Gaussian and mixture NLL and ADE (training signals), ADE / FDE and their best
+over a K-mode forecast's modes (metrics).
 
 Trajectories are ``[*batch, T, 2]`` with an optional ``[*batch, T]`` mask (True = the target
 step exists). Masked entries are selected away with ``torch.where``, so padded targets may hold
@@ -8,6 +9,9 @@ only (0 when there are none).
 Each function pools over the whole input by default (one scalar). With ``batch_dims=k`` it keeps
 the first ``k`` dims and gives one value per sample, the mean over that sample's valid entries
 (what a loss with ``reduction="none"`` returns).
+
+A K-mode forecast holds its modes on a dim of its own, ``[*batch, K, T, 2]``, beside the target's
+``[*batch, T, 2]`` (:func:`mixture_nll`, :func:`min_ade`, :func:`min_fde`).
 """
 from __future__ import annotations
 
@@ -15,9 +19,10 @@ import math
 
 import torch
 
-__all__ = ["FORECAST_LOSSES", "masked_mse", "gaussian_nll", "ade", "fde", "forecast_loss"]
+__all__ = ["FORECAST_LOSSES", "masked_mse", "gaussian_nll", "mixture_nll", "ade", "fde", "min_ade", "min_fde",
+           "forecast_loss"]
 
-FORECAST_LOSSES = ("mse", "nll", "ade")
+FORECAST_LOSSES = ("mse", "nll", "ade", "mixture_nll")
 """Likelihood terms a forecaster can be trained with: see :func:`forecast_loss`."""
 
 
@@ -77,6 +82,90 @@ def gaussian_nll(
     return _masked_mean(nll, valid, batch_dims)
 
 
+def mixture_nll(
+    locs: torch.Tensor,
+    scales: torch.Tensor,
+    log_probs: torch.Tensor,
+    target: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    *,
+    batch_dims: int | None = None,
+) -> torch.Tensor:
+    """Negative log-likelihood of each track under a mixture of K trajectory modes, per valid coordinate.
+
+    Mode ``k`` is independent ``N(locs_k, scales_k^2)`` per coordinate; a track's likelihood is
+    ``sum_k exp(log_probs_k) prod_{valid t, d} N(target_td | locs_ktd, scales_ktd)``, so the modes
+    compete for whole tracks, not for steps. Its negative log is divided by the track's valid
+    coordinates, which puts one mode (``K = 1``) on :func:`gaussian_nll`'s scale: per track it is
+    exactly :func:`gaussian_nll` of that track. The pooled value is the mean over tracks with a
+    valid step (each weighted by its coordinates, as :func:`gaussian_nll` pools).
+
+    Args:
+        locs, scales: ``[*batch, K, T, 2]``; log_probs: ``[*batch, K]`` (normalised over K).
+        target: ``[*batch, T, 2]``; mask: ``[*batch, T]``.
+
+    >>> loc = torch.zeros(1, 2, 1, 2); scale = torch.ones(1, 2, 1, 2)
+    >>> half = torch.full((1, 2), 0.5).log()                      # two equal modes: one mode's NLL
+    >>> mixture_nll(loc, scale, half, torch.zeros(1, 1, 2))       # log(2 pi) / 2
+    tensor(0.9189)
+    """
+    valid = _valid(target, mask)
+    if locs.shape[:-3] != target.shape[:-2] or locs.shape[-2:] != target.shape[-2:] or scales.shape != locs.shape:
+        raise ValueError(f"mixture_nll: modes {tuple(locs.shape)} / scales {tuple(scales.shape)} do not match "
+                         f"[*batch, K, T, 2] for trajectories {tuple(target.shape)}")
+    if log_probs.shape != locs.shape[:-2]:
+        raise ValueError(f"mixture_nll: log_probs {tuple(log_probs.shape)} must be {tuple(locs.shape[:-2])}")
+    target = torch.where(valid.unsqueeze(-1), target, 0.0).unsqueeze(-3)
+    per_step = (scales.log() + 0.5 * ((target - locs) / scales).pow(2) + 0.5 * math.log(2 * math.pi)).sum(-1)
+    per_mode = torch.where(valid.unsqueeze(-2), per_step, 0.0).sum(-1)  # [*batch, K], -log N of the track
+    coords = 2 * valid.sum(-1)  # [*batch]
+    nll = -torch.logsumexp(log_probs - per_mode, dim=-1)  # [*batch]
+    has = coords > 0
+    if batch_dims is None:
+        return torch.where(has, nll, 0.0).sum() / coords.sum().clamp_min(1)
+    per_track = torch.where(has, nll / coords.clamp_min(1), 0.0)
+    if per_track.ndim == batch_dims:
+        return per_track
+    weights = coords.flatten(batch_dims)
+    return (per_track.flatten(batch_dims) * weights).sum(-1) / weights.sum(-1).clamp_min(1)
+
+
+def _per_mode(metric, modes: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None,
+              batch_dims: int | None) -> torch.Tensor:
+    """``metric`` of each track's best mode: its value per track and mode, the min over K, pooled as ``metric``."""
+    if modes.ndim != target.ndim + 1 or modes.shape[:-3] != target.shape[:-2] or modes.shape[-2:] != target.shape[-2:]:
+        raise ValueError(f"modes {tuple(modes.shape)} must be [*batch, K, T, 2] for trajectories "
+                         f"{tuple(target.shape)}")
+    valid = _valid(target, mask)
+    expanded = target.unsqueeze(-3).expand(modes.shape)
+    per_mode = metric(modes, expanded, valid.unsqueeze(-2).expand(modes.shape[:-1]), batch_dims=target.ndim - 1)
+    best = per_mode.min(dim=-1).values  # [*batch]: each track's best mode
+    has = valid.any(-1)
+    if batch_dims is not None and best.ndim == batch_dims:
+        return torch.where(has, best, 0.0)
+    return _masked_mean(best, has, batch_dims)
+
+
+def min_ade(modes: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, *,
+            batch_dims: int | None = None) -> torch.Tensor:
+    """The best of K modes' ADE per track (minADE_K), mean over tracks with a valid step: ``[*batch, K, T, 2]``.
+
+    A track's ADE is over its own valid steps, so tracks weigh equally (with one mode and full tracks this
+    is :func:`ade`).
+
+    >>> modes = torch.stack([torch.zeros(1, 2, 2), torch.ones(1, 2, 2)], dim=1)  # [1, K=2, T=2, 2]
+    >>> min_ade(modes, torch.ones(1, 2, 2)), ade(modes[:, 0], torch.ones(1, 2, 2))
+    (tensor(0.), tensor(1.4142))
+    """
+    return _per_mode(ade, modes, target, mask, batch_dims)
+
+
+def min_fde(modes: torch.Tensor, target: torch.Tensor, mask: torch.Tensor | None = None, *,
+            batch_dims: int | None = None) -> torch.Tensor:
+    """The best of K modes' FDE per track (minFDE_K), at each track's last valid step (:func:`fde`)."""
+    return _per_mode(fde, modes, target, mask, batch_dims)
+
+
 def _distance(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return (pred - torch.where(valid.unsqueeze(-1), target, pred)).norm(dim=-1)
 
@@ -114,8 +203,9 @@ def fde(
 
 
 def forecast_loss(kind: str, forecast: torch.Tensor, future: torch.Tensor, mask: torch.Tensor | None = None,
-                  scale: torch.Tensor | None = None, *, batch_dims: int | None = None) -> torch.Tensor:
-    """The negative log-likelihood term of a forecast under one of three noise models.
+                  scale: torch.Tensor | None = None, *, batch_dims: int | None = None,
+                  modes: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+    """The negative log-likelihood term of a forecast under one of four noise models.
 
     * ``"mse"``: a fixed-variance Gaussian per coordinate (:func:`masked_mse`); its optimum is the
       conditional mean, which shortens forecasts whose direction is uncertain.
@@ -123,6 +213,8 @@ def forecast_loss(kind: str, forecast: torch.Tensor, future: torch.Tensor, mask:
     * ``"ade"``: an isotropic 2-D density ``exp(-|e| / b)`` with fixed ``b``, whose likelihood is
       maximised by minimising the mean Euclidean error, i.e. :func:`ade` itself; its optimum is
       the spatial median, the point forecast the ADE / FDE benchmarks score.
+    * ``"mixture_nll"``: a K-mode forecaster's Gaussian mixture over whole tracks (:func:`mixture_nll`);
+      ``modes`` is its ``(locs, scales, log_probs)`` and ``forecast`` / ``scale`` are unused.
 
     >>> pred, target = torch.zeros(1, 2, 2), torch.tensor([[[3.0, 4.0], [0.0, 0.0]]])
     >>> forecast_loss("mse", pred, target), forecast_loss("ade", pred, target)
@@ -136,4 +228,9 @@ def forecast_loss(kind: str, forecast: torch.Tensor, future: torch.Tensor, mask:
         if scale is None:
             raise ValueError("forecast_loss('nll') needs the forecast scale")
         return gaussian_nll(forecast, scale, future, mask, batch_dims=batch_dims)
+    if kind == "mixture_nll":
+        if modes is None:
+            raise ValueError("forecast_loss('mixture_nll') needs the modes: (locs, scales, log_probs) of a K-mode "
+                             "forecaster")
+        return mixture_nll(*modes, future, mask, batch_dims=batch_dims)
     raise ValueError(f"forecast_loss: kind must be one of {FORECAST_LOSSES}, got {kind!r}")

@@ -27,6 +27,9 @@ from tensordict.utils import NestedKey
 
 from gtfp.keys import (
     HUMANS_FORECAST,
+    HUMANS_FORECAST_LOG_PROB,
+    HUMANS_FORECAST_MODES,
+    HUMANS_FORECAST_MODES_SCALE,
     HUMANS_FORECAST_SCALE,
     HUMANS_FUTURE,
     HUMANS_FUTURE_MASK,
@@ -88,9 +91,10 @@ class AdvForecasterLoss(_GameLoss):
         cost_coeff: lambda, weight of the cost difference (0.1 in the paper's code); schedulable.
         mle_coeff: weight of the likelihood term; schedulable.
         objective: ``"paper"`` (maximise regret) or ``"released"`` (the released code's sign: minimise it).
-        mle_loss: ``"mse"``, ``"nll"`` (Gaussian NLL with ``forecast_scale``, paper Eq. 6's log-likelihood)
-            or ``"ade"`` (see :func:`~gtfp.objectives.errors.forecast_loss`); the same choice as the
-            MLE-Forecaster's keeps the anchor where the MLE-Forecaster was trained.
+        mle_loss: ``"mse"``, ``"nll"`` (Gaussian NLL with ``forecast_scale``, paper Eq. 6's log-likelihood),
+            ``"ade"`` or ``"mixture_nll"`` (a K-mode forecaster's mixture; see
+            :func:`~gtfp.objectives.errors.forecast_loss`); the same choice as the MLE-Forecaster's
+            keeps the anchor where the MLE-Forecaster was trained.
         through_planner: differentiate through pi_psi(y_hat) (default). False treats the plan as data,
             the literal reading of Algorithm 1 where xi_hat^i comes from the round's dataset.
         radius_sum, epsilon: CHOMP clearance offset and margin (m).
@@ -125,6 +129,10 @@ class AdvForecasterLoss(_GameLoss):
         Attributes:
             forecast (NestedKey): where the forecaster writes (and the planner reads) the forecasts.
             forecast_scale (NestedKey): the forecast std, read only with ``mle_loss="nll"``.
+            forecast_modes, forecast_modes_scale, forecast_log_prob (NestedKey): a K-mode forecaster's
+                modes, their stds and log probabilities, read only with ``mle_loss="mixture_nll"``
+                (the likelihood term is the mixture's; the regret is scored on ``forecast``, the most
+                likely mode).
             plan (NestedKey): where the planner writes its plan ``[*B, Tf, 2]``.
             robot_future (NestedKey): the demonstration xi* ``[*B, Tf, 2]``.
             human_future (NestedKey): observed human futures ``[*B, H, Tf, 2]``.
@@ -137,6 +145,9 @@ class AdvForecasterLoss(_GameLoss):
 
         forecast: NestedKey = HUMANS_FORECAST
         forecast_scale: NestedKey = HUMANS_FORECAST_SCALE
+        forecast_modes: NestedKey = HUMANS_FORECAST_MODES
+        forecast_modes_scale: NestedKey = HUMANS_FORECAST_MODES_SCALE
+        forecast_log_prob: NestedKey = HUMANS_FORECAST_LOG_PROB
         plan: NestedKey = ROBOT_PLAN
         robot_future: NestedKey = ROBOT_FUTURE
         human_future: NestedKey = HUMANS_FUTURE
@@ -189,10 +200,7 @@ class AdvForecasterLoss(_GameLoss):
         td = self._run("forecaster", self._prepare(tensordict), trainable=True)
         forecast = self._output(td, "forecast", "forecaster")
         future, mask = self._forecast_targets(td, forecast)
-        scale = None
-        if self.mle_loss == "nll":
-            scale = self._output(td, "forecast_scale", "forecaster")
-            self._check_shape(scale, "forecast_scale", forecast.shape, "the forecast's [*B, H, Tf, 2]")
+        scale, modes = self._likelihood_inputs(td, self.mle_loss, forecast)
         if not self.through_planner:
             td.set(self.tensor_keys.forecast, forecast.detach())
         td = self._run("planner", td, trainable=False)
@@ -206,7 +214,7 @@ class AdvForecasterLoss(_GameLoss):
         dims = self._sample_dims(forecast.ndim - 3)
         mse = self._total(masked_mse(forecast, future, mask, batch_dims=dims))
         likelihood = mse if self.mle_loss == "mse" else self._total(
-            forecast_loss(self.mle_loss, forecast, future, mask, scale, batch_dims=dims))
+            forecast_loss(self.mle_loss, forecast, future, mask, scale, batch_dims=dims, modes=modes))
         sign = -1.0 if self.objective == "paper" else 1.0
         loss = self.mle_coeff * likelihood + sign * self.cost_coeff * regret
         with torch.no_grad():

@@ -16,6 +16,9 @@ from tensordict.utils import NestedKey
 
 from gtfp.keys import (
     HUMANS_FORECAST,
+    HUMANS_FORECAST_LOG_PROB,
+    HUMANS_FORECAST_MODES,
+    HUMANS_FORECAST_MODES_SCALE,
     HUMANS_FORECAST_SCALE,
     HUMANS_FUTURE,
     HUMANS_FUTURE_MASK,
@@ -23,7 +26,7 @@ from gtfp.keys import (
     ROBOT_PLAN,
 )
 from gtfp.objectives._base import ForecastPlanLoss
-from gtfp.objectives.errors import FORECAST_LOSSES, ade, fde, forecast_loss
+from gtfp.objectives.errors import FORECAST_LOSSES, ade, fde, forecast_loss, min_ade, min_fde
 
 __all__ = ["MLEForecasterLoss", "NominalPlannerLoss"]
 
@@ -37,9 +40,13 @@ class MLEForecasterLoss(ForecastPlanLoss):
     that writes it, e.g. ``Forecaster(gaussian=True)``).
     ``loss="ade"``: the mean Euclidean error, the likelihood of an isotropic Laplace-type density
     (:func:`~gtfp.objectives.errors.forecast_loss`); its optimum is the point ADE / FDE score.
+    ``loss="mixture_nll"``: the NLL of a K-mode forecaster's mixture over whole tracks
+    (:func:`~gtfp.objectives.errors.mixture_nll`; ``modes > 1``, reading its modes, their stds and
+    log probabilities).
 
     Metrics: ``ade`` (mean L2 over valid human steps) and ``fde`` (L2 at each human's last valid
-    future step, mean over humans with any), both detached.
+    future step, mean over humans with any) of ``forecast`` (a K-mode forecaster's most likely
+    mode), and with ``mixture_nll`` also ``min_ade`` / ``min_fde``, each human's best mode; all detached.
 
     Args:
         forecaster: writes ``forecast`` (``[*B, H, Tf, 2]``) and, for NLL, ``forecast_scale``.
@@ -71,16 +78,23 @@ class MLEForecasterLoss(ForecastPlanLoss):
             human_future (NestedKey): observed human futures ``[*B, H, Tf, 2]``.
             human_future_mask (NestedKey): optional ``[*B, H, Tf]`` bool, True where the future step
                 exists; absent, every step does.
+            forecast_modes, forecast_modes_scale (NestedKey): a K-mode forecaster's modes and their
+                stds ``[*B, H, K, Tf, 2]`` (``loss="mixture_nll"`` only).
+            forecast_log_prob (NestedKey): their log probabilities ``[*B, H, K]``.
         """
 
         forecast: NestedKey = HUMANS_FORECAST
         forecast_scale: NestedKey = HUMANS_FORECAST_SCALE
         human_future: NestedKey = HUMANS_FUTURE
         human_future_mask: NestedKey = HUMANS_FUTURE_MASK
+        forecast_modes: NestedKey = HUMANS_FORECAST_MODES
+        forecast_modes_scale: NestedKey = HUMANS_FORECAST_MODES_SCALE
+        forecast_log_prob: NestedKey = HUMANS_FORECAST_LOG_PROB
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
     out_keys = ["loss_forecaster", "ade", "fde"]
+    """The entries of every output; ``loss="mixture_nll"`` adds ``min_ade`` and ``min_fde``."""
 
     forecaster: TensorDictModule
     forecaster_params: TensorDictParams
@@ -101,15 +115,15 @@ class MLEForecasterLoss(ForecastPlanLoss):
         td = self._run("forecaster", self._prepare(tensordict), trainable=True)
         forecast = self._output(td, "forecast", "forecaster")
         future, mask = self._forecast_targets(td, forecast)
-        scale = None
-        if self.loss == "nll":
-            scale = self._output(td, "forecast_scale", "forecaster")
-            self._check_shape(scale, "forecast_scale", forecast.shape, "the forecast's [*B, H, Tf, 2]")
+        scale, modes = self._likelihood_inputs(td, self.loss, forecast)
         dims = self._sample_dims(forecast.ndim - 3)
-        value = self._total(forecast_loss(self.loss, forecast, future, mask, scale, batch_dims=dims))
+        value = self._total(forecast_loss(self.loss, forecast, future, mask, scale, batch_dims=dims, modes=modes))
         with torch.no_grad():
             metrics = {"ade": self._total(ade(forecast, future, mask, batch_dims=dims)),
                        "fde": self._total(fde(forecast, future, mask, batch_dims=dims))}
+            if modes is not None:
+                metrics.update(min_ade=self._total(min_ade(modes[0], future, mask, batch_dims=dims)),
+                               min_fde=self._total(min_fde(modes[0], future, mask, batch_dims=dims)))
         return TensorDict({"loss_forecaster": value, **metrics}, batch_size=[])
 
 

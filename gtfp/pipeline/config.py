@@ -60,6 +60,14 @@ def _check_seeds(seeds: list[int]) -> None:
                 "a non-empty list of distinct ints in [0, 2**32)", seeds)
 
 
+def _check_modes(modes: int, mle_loss: str, game_mle_loss: str) -> None:
+    """A K-mode forecaster trains by its mixture's likelihood, and only it does (in the MLE stage and the game)."""
+    for field, loss in (("mle.loss", mle_loss), ("game.mle_loss", game_mle_loss)):
+        if (modes > 1) != (loss == "mixture_nll"):
+            rule = "mixture_nll with model.modes > 1" if modes > 1 else "not mixture_nll with model.modes = 1"
+            check_field(field, False, f"{rule} (model.modes is {modes})", loss)
+
+
 def _check_run(out: str, num_threads: int) -> None:
     check_field("out", bool(out), "a non-empty path", out)
     check_field("num_threads", num_threads >= 1, ">= 1", num_threads)
@@ -214,16 +222,17 @@ class ExpertSection:
 
 @dataclasses.dataclass
 class CrowdNavModelSection:
-    """The window lengths and the width of the Forecaster and Planner."""
+    """The window lengths, the width of the Forecaster and Planner and the forecasters' modes (1: unimodal)."""
 
     history: int
     horizon: int
     hidden: int
     forecaster_robot_context: bool
+    modes: int
 
     def __post_init__(self):
         check_field("history", self.history >= 2, ">= 2", self.history)
-        for name in ("horizon", "hidden"):
+        for name in ("horizon", "hidden", "modes"):
             check_field(name, getattr(self, name) >= 1, ">= 1", getattr(self, name))
 
 
@@ -320,6 +329,7 @@ class CrowdNavGameConfig:
         _check_seeds(self.seeds)
         _check_run(self.out, self.num_threads)
         _check_ablations(self.ablations, self.game)
+        _check_modes(self.model.modes, self.mle.loss, self.game.mle_loss)
 
 
 # ----------------------------------------------------------------------------- ETH-UCY
@@ -344,12 +354,14 @@ class WindowsSection:
 
 @dataclasses.dataclass
 class EthUcyModelSection:
-    """The Trajectron++-style unimodal forecaster and planner (history 8, horizon 12, dt 0.4 are the benchmark's)."""
+    """The Trajectron++-style forecaster (``modes`` futures per agent, 1: unimodal) and planner (history 8, horizon
+    12, dt 0.4 are the benchmark's)."""
 
     history_hidden: int
     edge_hidden: int
     decoder_hidden: int
     attention_radius: float
+    modes: int
 
     HISTORY: ClassVar[int] = 8
     HORIZON: ClassVar[int] = 12
@@ -429,3 +441,4 @@ class EthUcyGameConfig:
         _check_seeds(self.seeds)
         _check_run(self.out, self.num_threads)
         _check_ablations(self.ablations, self.game)
+        _check_modes(self.model.modes, self.mle.loss, self.game.mle_loss)

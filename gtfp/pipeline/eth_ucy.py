@@ -24,7 +24,7 @@ from gtfp.envs.replay import ReplayConfig
 from gtfp.envs.render import render_episode
 from gtfp.eval.attribution import collided, decode_events, encode_events, paired_verdict
 from gtfp.eval.open_loop import evaluate_open_loop
-from gtfp.eval.protocol import standard_errors
+from gtfp.eval.protocol import best_of_modes_errors, standard_errors
 from gtfp.eval.replay import evaluate_replay, replay_baselines, replay_planners, replay_transform
 from gtfp.eval.plots import pick_contrast_case
 from gtfp.model_ids import MODELS, PLANNERS, ModelId
@@ -82,8 +82,12 @@ def evaluate_scene(test: TensorDictBase, cost: CostSection, eval_section: EthUcy
     errors_ade, errors_fde = standard_errors(
         test, {"mle_forecaster": game.mle, "adv_forecaster": game.adv},
         {str(p): per_window.get(("plan", p.short)) for p in PLANNERS}, eval_section.batch_size)
-    return {"ade": {m: errors_ade[m] for m in REPORTED}, "fde": {m: errors_fde[m] for m in REPORTED},
-            "cost": result.cost, "collision_rate": result.collision_rate, "open_loop": result.to_json()}
+    entry = {"ade": {m: errors_ade[m] for m in REPORTED}, "fde": {m: errors_fde[m] for m in REPORTED},
+             "cost": result.cost, "collision_rate": result.collision_rate, "open_loop": result.to_json()}
+    if game.mle.config.modes > 1:
+        entry["min_ade"], entry["min_fde"] = best_of_modes_errors(
+            test, {"mle_forecaster": game.mle, "adv_forecaster": game.adv}, eval_section.batch_size)
+    return entry
 
 
 def replay_policies(game: TrainedGame | None, episodes: TensorDictBase, eval_section: EthUcyEvalSection,
@@ -187,13 +191,15 @@ def scene_key(cfg: EthUcyGameConfig, scene: str, seed: int) -> str:
 def combine_scenes(per_scene: dict[str, dict]) -> dict:
     """One seed's report over the held-out scenes.
 
-    ``ade[model][scene]`` / ``fde[model][scene]`` gain the scene mean as ``average``; the other
+    ``ade[model][scene]`` / ``fde[model][scene]`` (and a K-mode run's ``min_ade`` / ``min_fde`` of its
+    forecasters, best of K) gain the scene mean as ``average``; the other
     fields become ``field[scene]``, ``closed_loop_replay[scene][policy]`` with the scene mean of each metric as
     ``average`` (None where a scene's is, ``episodes`` their sum); each ablation's entry is combined the same way.
     """
     report: dict = {}
-    for metric in ("ade", "fde"):
-        table = {model: {scene: r[metric][model] for scene, r in per_scene.items()} for model in REPORTED}
+    first = next(iter(per_scene.values()))
+    for metric in ("ade", "fde", *(("min_ade", "min_fde") if "min_ade" in first else ())):
+        table = {model: {scene: r[metric][model] for scene, r in per_scene.items()} for model in first[metric]}
         for row in table.values():
             row["average"] = sum(row.values()) / len(row)
         report[metric] = table

@@ -47,7 +47,7 @@ def make_forecaster(model: CrowdNavModelSection | EthUcyModelSection) -> Forecas
     if isinstance(model, EthUcyModelSection):
         return TrajectronForecaster(model.trajectron())
     return Forecaster(history=model.history, horizon=model.horizon, hidden=model.hidden,
-                      robot_context=model.forecaster_robot_context)
+                      robot_context=model.forecaster_robot_context, modes=model.modes)
 
 
 def make_planner(model: CrowdNavModelSection | EthUcyModelSection) -> Planner | TrajectronPlanner:

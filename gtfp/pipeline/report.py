@@ -20,7 +20,7 @@ from gtfp.model_ids import FORECASTS, MODELS
 from gtfp.loggers import LoggerSection, close_logger, log_media, make_logger, run_group, summary_scalars
 from gtfp.pipeline.run_folder import CASES_KEY, relative_to
 
-__all__ = ["CROWDNAV_PAPER_ERRORS", "ETH_UCY_PAPER_ERRORS", "claims_markdown", "crowdnav_claims", "crowdnav_markdown",
+__all__ = ["BEST_OF_20_ANCHORS", "CROWDNAV_PAPER_ERRORS", "ETH_UCY_PAPER_ERRORS", "claims_markdown", "crowdnav_claims", "crowdnav_markdown",
            "eth_ucy_claims", "eth_ucy_markdown", "fmt", "means", "paired_markdown", "rate_cell", "replay_markdown",
            "report_tables", "seed_summary", "write_report", "SCALAR_FIELDS"]
 
@@ -30,6 +30,9 @@ CROWDNAV_PAPER_ERRORS = {"mle_forecaster": (0.268, 0.371), "adv_forecaster": (0.
 ETH_UCY_PAPER_ERRORS = {"mle_forecaster": (0.387, 0.947), "adv_forecaster": (0.405, 0.950),
                         "nom_planner": (0.387, 0.947), "safe_planner": (0.391, 0.956)}
 """The paper's ETH-UCY ADE / FDE (Table I, scene average), shown next to ours."""
+BEST_OF_20_ANCHORS = {"Social-GAN": (0.58, 1.18), "Trajectron++ (with its known future leak)": (0.19, 0.41),
+                      "AgentFormer": (0.23, 0.39)}
+"""Published ETH-UCY minADE_20 / minFDE_20 (mean over the five scenes), beside a 20-mode run's."""
 
 
 def _without_cases(entry: Mapping[str, Any]) -> dict[str, Any]:
@@ -88,7 +91,7 @@ def eth_ucy_claims(per_seed: Sequence[Mapping[str, Any]], main: str, ablations: 
     return block
 
 
-SCALAR_FIELDS = ("cost", "collision_rate", "ade", "fde", "closed_loop", "closed_loop_stress", "closed_loop_replay",
+SCALAR_FIELDS = ("cost", "collision_rate", "ade", "fde", "min_ade", "min_fde", "closed_loop", "closed_loop_stress", "closed_loop_replay",
                  "online", "claims", "ablations")
 """The report's fields whose numbers the evaluation's logger run gets as scalars."""
 
@@ -340,13 +343,17 @@ def replay_markdown(report: Mapping[str, Any]) -> list[str]:
     return lines
 
 
+def _modes_name(modes: int) -> str:
+    return "unimodal" if modes == 1 else f"{modes}-mode"
+
+
 def eth_ucy_markdown(report: Mapping[str, Any], *, reported: Sequence[str], cost_coeff: float,
                      epochs: Mapping[str, int]) -> str:
     """``results.md`` of the ETH-UCY pipeline: ADE / FDE per model and scene with the paper's averages,
     the matrices and the claims per scene, and the closed loop among replayed pedestrians (:func:`replay_markdown`)."""
     scenes = list(report["cost"])
     lines = ["# ETH-UCY game pipeline (leave one scene out)", "",
-             f"Seeds {report['seeds']}; Trajectron++-style unimodal base; lambda = {cost_coeff}; epochs MLE "
+             f"Seeds {report['seeds']}; Trajectron++-style {_modes_name(report.get('modes', 1))} base; lambda = {cost_coeff}; epochs MLE "
              f"{epochs['mle']}, Nom {epochs['nom']}, game {epochs['game']}; wall time "
              f"{report['wall_time_s'] / 60:.1f} min. ADE / FDE (m) by the standard protocol (every fully observed "
              "pedestrian once, causal derivatives, no future leak). Values are mean ± 95 % CI over seeds when "
@@ -357,6 +364,15 @@ def eth_ucy_markdown(report: Mapping[str, Any], *, reported: Sequence[str], cost
         rows.append([model, *(f"{fmt(report['ade'][model][s])} / {fmt(report['fde'][model][s])}"
                               for s in [*scenes, "average"]), "-" if paper is None else f"{paper[0]} / {paper[1]}"])
     lines += _table(["model", *scenes, "average", "paper average"], rows)
+    if "min_ade" in report:
+        k = report.get("modes", "K")
+        lines += [f"## Best of {k} modes: minADE / minFDE (m) on the held-out scenes", "",
+                  f"Each pedestrian's closest of the forecaster's {k} modes (the table above scores the most likely "
+                  "one). Published best-of-20 scene means: " + "; ".join(
+                      f"{name} {a} / {f}" for name, (a, f) in BEST_OF_20_ANCHORS.items()) + ".", ""]
+        lines += _table(["model", *scenes, "average"], [
+            [model, *(f"{fmt(report['min_ade'][model][s])} / {fmt(report['min_fde'][model][s])}"
+                      for s in [*scenes, "average"])] for model in report["min_ade"]])
     lines += claims_markdown({o: block["average"] for o, block in report["claims"].items()},
                              title="## The paper's claims (scene average)")
     for scene in scenes:

@@ -1,0 +1,153 @@
+"""K-mode forecasts: one mode is today's model bit for bit, the mixture likelihood and best-of-K errors on known
+answers and random inputs, and a two-mode forecaster that learns a left-or-right crowd a unimodal one averages."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from gtfp.modules.forecaster import Forecaster
+from gtfp.modules.modes import most_likely
+from gtfp.modules.trajectron import TrajectronForecaster
+from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss
+from gtfp.objectives.errors import ade, fde, gaussian_nll, min_ade, min_fde, mixture_nll
+from gtfp.modules.planner import Planner
+
+MODE_KEYS = {("humans", "forecast_modes"), ("humans", "forecast_modes_scale"), ("humans", "forecast_log_prob")}
+
+
+def _windows(n=6, h=4, th=8, tf=8, seed=0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict({"robot": {"history": torch.randn(n, th, 2, generator=g), "goal": torch.randn(n, 2, generator=g),
+                                 "future": torch.randn(n, tf, 2, generator=g)},
+                       "humans": {"history": torch.randn(n, h, th, 2, generator=g),
+                                  "history_mask": torch.rand(n, h, th, generator=g) > 0.2,
+                                  "future": torch.randn(n, h, tf, 2, generator=g),
+                                  "future_mask": torch.rand(n, h, tf, generator=g) > 0.2}}, [n])
+
+
+@pytest.mark.parametrize("make", [lambda: Forecaster(gaussian=True, robot_context=True), lambda: TrajectronForecaster(horizon=8)],
+                         ids=["crowdnav", "trajectron"])
+def test_one_mode_is_the_unimodal_forecaster(make):
+    """``modes=1`` builds the same parameters from the same random stream and writes only the unimodal keys, so
+    every checkpoint and result of the unimodal model stays what it was."""
+    torch.manual_seed(3)
+    default = make()
+    torch.manual_seed(3)
+    one = type(default)(default.config, modes=1)
+    assert {k: v.shape for k, v in one.state_dict().items()} == {k: v.shape for k, v in default.state_dict().items()}
+    assert all(torch.equal(a, b) for a, b in zip(one.state_dict().values(), default.state_dict().values()))
+    td = _windows()
+    out = one(td.clone())
+    assert not MODE_KEYS & set(out.keys(include_nested=True))
+    assert torch.equal(out["humans", "forecast"], default(td.clone())["humans", "forecast"])
+
+
+@pytest.mark.parametrize("make", [lambda k: Forecaster(modes=k, robot_context=True),
+                                  lambda k: TrajectronForecaster(horizon=8, modes=k)], ids=["crowdnav", "trajectron"])
+def test_k_modes_write_the_key_contract_and_their_most_likely_one(make):
+    td = _windows()
+    out = make(3)(td.clone())
+    modes, scales, log_probs = (out[k] for k in (("humans", "forecast_modes"), ("humans", "forecast_modes_scale"),
+                                                 ("humans", "forecast_log_prob")))
+    assert modes.shape == scales.shape == (6, 4, 3, 8, 2) and log_probs.shape == (6, 4, 3)
+    torch.testing.assert_close(log_probs.logsumexp(-1), torch.zeros(6, 4))
+    assert bool((scales > 0).all())
+    best, best_scale = most_likely(log_probs, modes, scales)
+    assert torch.equal(out["humans", "forecast"], best) and torch.equal(out["humans", "forecast_scale"], best_scale)
+    present = td["humans", "history_mask"][..., -1]
+    pick = log_probs.argmax(-1)
+    assert torch.equal(best[present], modes[present, pick[present]])
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_mixture_likelihood_on_random_tracks(seed):
+    """Per track: one mode is :func:`gaussian_nll`; the modes' order does not matter; a mode split in two equal
+    halves changes nothing; masked steps are never read (NaN there); the pooled value weighs tracks by coordinates."""
+    g = torch.Generator().manual_seed(seed)
+    b, k, t = 7, 4, 6
+    locs, scales = torch.randn(b, k, t, 2, generator=g), torch.rand(b, k, t, 2, generator=g) + 0.2
+    log_probs = torch.log_softmax(torch.randn(b, k, generator=g), -1)
+    target, mask = torch.randn(b, t, 2, generator=g), torch.rand(b, t, generator=g) > 0.3
+    mask[0] = False  # a track with no valid step counts for nothing
+    per_track = mixture_nll(locs[:, :1], scales[:, :1], torch.zeros(b, 1), target, mask, batch_dims=1)
+    torch.testing.assert_close(per_track[1:], gaussian_nll(locs[:, 0], scales[:, 0], target, mask, batch_dims=1)[1:])
+    assert per_track[0] == 0
+    value = mixture_nll(locs, scales, log_probs, target.masked_fill(~mask.unsqueeze(-1), torch.nan), mask)
+    perm = torch.randperm(k, generator=g)
+    torch.testing.assert_close(mixture_nll(locs[:, perm], scales[:, perm], log_probs[:, perm], target, mask), value)
+    split = (torch.cat([locs, locs[:, :1]], 1), torch.cat([scales, scales[:, :1]], 1),
+             torch.cat([log_probs[:, :1] - math.log(2), log_probs[:, 1:], log_probs[:, :1] - math.log(2)], 1))
+    torch.testing.assert_close(mixture_nll(*split, target, mask), value)
+    coords = 2 * mask.sum(-1)
+    pooled = (mixture_nll(locs, scales, log_probs, target, mask, batch_dims=1) * coords).sum() / coords.sum()
+    torch.testing.assert_close(value, pooled)
+    # The mixture is at least as likely as its likeliest mode weighted by its probability, at most as the best mode.
+    each = torch.stack([mixture_nll(locs[:, j:j + 1], scales[:, j:j + 1], torch.zeros(b, 1), target, mask,
+                                    batch_dims=1) for j in range(k)], -1) * coords[:, None]
+    mixed = mixture_nll(locs, scales, log_probs, target, mask, batch_dims=1) * coords
+    assert bool((mixed[1:] <= (each - log_probs)[1:].min(-1).values + 1e-5).all())
+    assert bool((mixed[1:] >= each[1:].min(-1).values - 1e-5).all())
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_best_of_k_errors_on_random_tracks(seed):
+    g = torch.Generator().manual_seed(seed)
+    modes, target = torch.randn(5, 3, 4, 6, 2, generator=g), torch.randn(5, 3, 6, 2, generator=g)
+    mask = torch.ones(5, 3, 6, dtype=torch.bool)
+    per_mode = torch.stack([ade(modes[:, :, j], target, mask, batch_dims=2) for j in range(4)], -1)
+    torch.testing.assert_close(min_ade(modes, target, mask, batch_dims=2), per_mode.min(-1).values)
+    torch.testing.assert_close(min_ade(modes[:, :, :1], target), ade(modes[:, :, 0], target))
+    torch.testing.assert_close(min_fde(modes[:, :, :1], target), fde(modes[:, :, 0], target))
+    assert min_fde(modes, target) <= min(fde(modes[:, :, j], target) for j in range(4))
+    with pytest.raises(ValueError, match="K, T, 2"):
+        min_ade(modes[:, :, 0], target)
+
+
+def _left_or_right(n: int, seed: int) -> TensorDict:
+    """Windows of one human walking +x at 1 m a step, then turning to +y or -y with probability 1/2."""
+    g = torch.Generator().manual_seed(seed)
+    steps = torch.arange(-7, 1, dtype=torch.float32)
+    history = torch.stack([steps, torch.zeros(8)], -1).expand(n, 1, 8, 2)
+    side = torch.where(torch.rand(n, generator=g) < 0.5, 1.0, -1.0)
+    ahead = torch.arange(1, 9, dtype=torch.float32)
+    future = torch.stack([torch.zeros(n, 8), side[:, None] * ahead], -1).unsqueeze(1)
+    return TensorDict({"humans": {"history": history.clone(), "history_mask": torch.ones(n, 1, 8, dtype=torch.bool),
+                                  "future": future, "future_mask": torch.ones(n, 1, 8, dtype=torch.bool)}}, [n])
+
+
+def test_two_modes_learn_the_two_turns_that_one_mode_averages():
+    torch.manual_seed(0)
+    train, test = _left_or_right(256, 0), _left_or_right(256, 1)
+    results = {}
+    for k, kind in ((1, "nll"), (2, "mixture_nll")):
+        forecaster = Forecaster(modes=k, gaussian=True, hidden=32)
+        loss = MLEForecasterLoss(forecaster, loss=kind)
+        optim = torch.optim.Adam(loss.parameters(), lr=3e-3)
+        for _ in range(300):
+            optim.zero_grad()
+            loss(train)["loss_forecaster"].backward()
+            optim.step()
+        with torch.no_grad():
+            results[k] = loss(test)
+            if k == 2:
+                probs = forecaster(test.clone())["humans", "forecast_log_prob"].exp()
+    assert results[1]["ade"] > 1.5  # the unimodal forecast goes between the turns
+    assert results[2]["min_ade"] < 0.5 < results[2]["ade"]  # each turn has its mode; the likeliest is one of them
+    assert results[2]["loss_forecaster"] < results[1]["loss_forecaster"]
+    torch.testing.assert_close(probs.mean((0, 1)), torch.full((2,), 0.5), atol=0.1, rtol=0)
+
+
+def test_the_adversary_keeps_near_the_mixture_and_scores_its_most_likely_mode():
+    td = _windows()
+    forecaster = Forecaster(modes=3)
+    loss = AdvForecasterLoss(forecaster, Planner(), mle_loss="mixture_nll")
+    out = loss(td)
+    out["loss_forecaster"].backward()
+    assert forecaster.mode_head.weight.grad is not None and forecaster.mode_head.weight.grad.abs().sum() > 0
+    mle = MLEForecasterLoss(forecaster, loss="mixture_nll")(td)
+    torch.testing.assert_close(out["loss_forecaster"] + 0.1 * out["regret"], mle["loss_forecaster"])
+    with pytest.raises(KeyError, match="forecast_modes"):
+        MLEForecasterLoss(Forecaster(), loss="mixture_nll")(td)
