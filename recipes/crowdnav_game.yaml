@@ -38,6 +38,8 @@ model:
 cost:                        # CHOMP cost (Eq. 7) and collision test, in training and evaluation
   radius_sum: ${add:${env.robot_radius},${env.human_radius}}  # robot radius + human radius (m): 0.6
   epsilon: 0.2               # width of the quadratic margin (m)
+  risk: mean                 # with model.modes > 1, the planners' cost over the modes: mean (expected), cvar or max
+  alpha: 0.2                 # cvar's tail mass: the expected cost over the worst 20 % of the mode probability
 
 mle:                         # MLE-Forecaster (Eq. 2)
   epochs: 10                 # paper: 200; 10 x ~18 s on 2 cores (2.6-3.1 min per run measured)

@@ -27,6 +27,8 @@ model:                       # TrajectronConfig (history 8, horizon 12, dt 0.4 a
 cost:                        # CHOMP cost (Eq. 7) and collision test, in training and evaluation
   radius_sum: 0.6            # two pedestrian radii (m), as the robot + human of CrowdNav
   epsilon: 0.2               # width of the quadratic margin (m)
+  risk: mean                 # with model.modes > 1, the planners' cost over the modes: mean (expected), cvar or max
+  alpha: 0.2                 # cvar's tail mass: the expected cost over the worst 20 % of the mode probability
 
 mle:                         # MLE-Forecaster (Eq. 2)
   epochs: 5                  # ~450 steps of 64 windows (x 5 forecast agents) each; see the recipe's timing notes

@@ -20,7 +20,7 @@ from gtfp.pipeline.training import (StageContext, cost_planner_trainer, train_co
                                     train_nom_planner)
 
 H, TH, TF = 3, 4, 4
-COST = CostSection(radius_sum=0.6, epsilon=0.2)
+COST = CostSection(radius_sum=0.6, epsilon=0.2, risk="mean", alpha=0.2)
 GAME = GameSection(epochs=3, batch_size=16, lr=1e-2, scheduler="none", lr_decay=1.0, planner_lr=1e-2, cost_coeff=0.5,
                    forecaster_cost_coeff=0.5, mle_coeff=1.0, mle_loss="mse", objective="paper", through_planner=True,
                    constraint_tolerance=10.0)

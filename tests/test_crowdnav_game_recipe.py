@@ -168,3 +168,20 @@ def test_per_seed_demonstrations_give_each_seed_its_own_episodes(tmp_path):
     seeds = [json.loads((out / f"seed_{s}" / "results.json").read_text())["results"] for s in (0, 1)]
     assert seeds[0]["windows"] == per_seed["0"]["test"] and seeds[1]["windows"] == per_seed["1"]["test"]
     assert seeds[0]["cost"]["demo"] != seeds[1]["cost"]["demo"]  # other episodes, other demonstrated plans
+
+
+@pytest.mark.slow
+def test_a_three_mode_quick_run_trains_the_game_over_the_modes(tmp_path):
+    """``model.modes=3``: the mixture-trained forecasters, the Cost- and Safe-Planner's CVaR cost over the modes and
+    the Adv-Forecaster moving them run every stage; the report adds each forecaster's best of its modes."""
+    out = tmp_path / "run"
+    done = run_recipe("crowdnav_game.py", "--quick", "expert.policy=orca", "--out", str(out), "eval.gif=false",
+                      "eval.panels=0", "logger.backend=none", "model.modes=3", "mle.loss=mixture_nll", "cost.risk=cvar",
+                      tmp=tmp_path)
+    assert done.returncode == 0, done.stderr[-3000:]
+    results = json.loads((out / "results.json").read_text())
+    assert set(results["min_ade"]) == {"mle_forecaster", "adv_forecaster"}
+    for model in results["min_ade"]:
+        assert 0 < results["min_ade"][model] <= results["ade"][model] + 1e-6
+    assert "Best of the K-mode forecasters' modes" in (out / "results.md").read_text()
+    _check_entry(results, lambda v: v)

@@ -7,13 +7,17 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
 
 from gtfp.modules.forecaster import Forecaster
 from gtfp.modules.modes import most_likely
 from gtfp.modules.trajectron import TrajectronForecaster
-from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss
-from gtfp.objectives.errors import ade, fde, gaussian_nll, min_ade, min_fde, mixture_nll
+from gtfp.eval.open_loop import performance_gap
 from gtfp.modules.planner import Planner
+from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, SafePlannerLoss
+from gtfp.objectives.chomp import chomp_cost
+from gtfp.objectives.errors import ade, fde, gaussian_nll, min_ade, min_fde, mixture_nll
+from gtfp.objectives.risk import RISKS, chomp_risk, risk_measure
 
 MODE_KEYS = {("humans", "forecast_modes"), ("humans", "forecast_modes_scale"), ("humans", "forecast_log_prob")}
 
@@ -151,3 +155,69 @@ def test_the_adversary_keeps_near_the_mixture_and_scores_its_most_likely_mode():
     torch.testing.assert_close(out["loss_forecaster"] + 0.1 * out["regret"], mle["loss_forecaster"])
     with pytest.raises(KeyError, match="forecast_modes"):
         MLEForecasterLoss(Forecaster(), loss="mixture_nll")(td)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_risk_measures_order_and_meet_at_their_ends(seed):
+    """mean <= CVaR_alpha <= max, CVaR falls as alpha grows, is the mean at alpha = 1 and the worst mode once alpha
+    is within the worst mode's mass; with one mode all three are its value."""
+    g = torch.Generator().manual_seed(seed)
+    values = torch.rand(6, 5, generator=g) * 3
+    log_probs = torch.log_softmax(torch.randn(6, 5, generator=g) * 2, -1)
+    mean, worst = risk_measure(values, log_probs, "mean"), risk_measure(values, log_probs, "max")
+    alphas = (0.05, 0.2, 0.5, 0.8, 1.0)
+    cvars = torch.stack([risk_measure(values, log_probs, "cvar", a) for a in alphas])
+    assert bool((mean <= cvars + 1e-6).all() and (cvars <= worst + 1e-6).all())
+    assert bool((cvars[1:] <= cvars[:-1] + 1e-6).all())
+    torch.testing.assert_close(cvars[-1], mean)
+    top = values.argmax(-1, keepdim=True)
+    mass = log_probs.exp().gather(-1, top).squeeze(-1)
+    small = torch.stack([risk_measure(values[i], log_probs[i], "cvar", float(mass[i]) * 0.99) for i in range(6)])
+    torch.testing.assert_close(small, worst)
+    for risk in RISKS:
+        torch.testing.assert_close(risk_measure(values[:, :1], torch.zeros(6, 1), risk, 0.3), values[:, 0])
+    with pytest.raises(ValueError, match="alpha"):
+        risk_measure(values, log_probs, "cvar", 0.0)
+
+
+def test_the_risk_cost_of_one_mode_is_chomps_and_of_copies_the_same():
+    td = _windows()
+    plan, forecast = td["robot", "future"], td["humans", "future"] * 0.3
+    mask = td["humans", "future_mask"]
+    one = chomp_cost(plan, forecast, mask=mask)
+    for risk in RISKS:
+        torch.testing.assert_close(chomp_risk(plan, forecast.unsqueeze(-3), torch.zeros(6, 4, 1), mask=mask,
+                                              risk=risk, alpha=0.3), one)
+        copies = forecast.unsqueeze(-3).expand(6, 4, 3, 8, 2)
+        torch.testing.assert_close(chomp_risk(plan, copies, torch.full((6, 4, 3), -math.log(3)), mask=mask,
+                                              risk=risk, alpha=0.3), one)
+
+
+class _OneForecast(TensorDictModuleBase):
+    """A K-mode forecaster seen as one forecast per human: its modes' keys are dropped."""
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner, self.in_keys = inner, inner.in_keys
+        self.out_keys = [k for k in inner.out_keys if k not in MODE_KEYS]
+
+    def forward(self, td):
+        return self.inner(td).exclude(*MODE_KEYS)
+
+
+def test_the_planners_cost_is_the_risk_over_the_modes_and_the_adversary_moves_their_probabilities():
+    td = _windows()
+    torch.manual_seed(0)
+    forecaster, planner = Forecaster(modes=3), Planner()
+    costs = {risk: SafePlannerLoss(planner, forecaster, risk=risk, alpha=0.3)(td)["cost_plan"] for risk in RISKS}
+    assert costs["mean"] <= costs["cvar"] + 1e-6 and costs["cvar"] <= costs["max"] + 1e-6
+    single = SafePlannerLoss(planner, _OneForecast(forecaster))(td)["cost_plan"]
+    off = SafePlannerLoss(planner, forecaster, risk=None)
+    torch.testing.assert_close(off(td)["cost_plan"], single)  # no risk: the most likely mode alone
+    adversary = AdvForecasterLoss(forecaster, planner, mle_loss="mixture_nll", mle_coeff=0.0, risk="mean")
+    adversary(td)["loss_forecaster"].backward()
+    assert forecaster.mode_head.weight.grad.abs().sum() > 0  # the regret alone reaches the mode probabilities
+    # The val selection scores plans on the true futures: a K-mode forecaster's modes play no part in it.
+    weights = dict(cost_coeff=0.1, mle_coeff=1.0)
+    assert performance_gap(td, forecaster, planner, **weights) == performance_gap(td, _OneForecast(forecaster),
+                                                                                  planner, **weights)

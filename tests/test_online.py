@@ -78,7 +78,7 @@ def _run(data, run_dir):
     f, p = Forecaster(history=TH, horizon=TF, hidden=16), Planner(history=TH, horizon=TF, hidden=16)
     ctx = StageContext(seed=1, logger=lambda s, d: None, eval_batch_size=256, progress_bar=False)
     game = TrainedGame("paper", "game", mle=f, nom=p, cost=p, adv=f, safe=p, selected_epoch={})
-    return online.train_online("safe_planner", game, SECTION, GAME, CostSection(0.6, 0.2), data, run_dir, ctx,
+    return online.train_online("safe_planner", game, SECTION, GAME, CostSection(0.6, 0.2, "mean", 0.2), data, run_dir, ctx,
                                expert=EXPERT, env=ENV, history=TH, horizon=TF)
 
 

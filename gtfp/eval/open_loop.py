@@ -41,6 +41,7 @@ from torch import Tensor, nn
 
 from gtfp.keys import (
     HUMANS_FORECAST,
+    HUMANS_FORECAST_MODES,
     HUMANS_FUTURE,
     HUMANS_FUTURE_MASK,
     HUMANS_HISTORY,
@@ -55,7 +56,7 @@ from gtfp.eval.claims import claim_values
 from gtfp.model_ids import FORECASTS
 from gtfp.modules.constant_velocity import constant_velocity_forecast
 from gtfp.objectives.chomp import chomp_cost, collisions
-from gtfp.objectives.errors import ade, fde
+from gtfp.objectives.errors import ade, fde, min_ade, min_fde
 from gtfp.objectives.game import SafePlannerLoss
 
 __all__ = [
@@ -80,6 +81,8 @@ class OpenLoopResult:
             (constant velocity), ``cv_planner`` (the robot at constant velocity) and, when a step
             length is given, ``goal_planner`` (straight to the goal).
         windows: number of windows.
+        min_ade, min_fde: with K-mode forecasters, each one's best of its modes per human
+            (:func:`~gtfp.objectives.errors.min_ade`); empty otherwise.
     """
 
     cost: dict[str, dict[str, float]]
@@ -87,10 +90,12 @@ class OpenLoopResult:
     ade: dict[str, float]
     fde: dict[str, float]
     windows: int
+    min_ade: dict[str, float] = dataclasses.field(default_factory=dict)
+    min_fde: dict[str, float] = dataclasses.field(default_factory=dict)
 
     def to_json(self) -> dict:
-        """Plain nested dicts of floats."""
-        return dataclasses.asdict(self)
+        """Plain nested dicts of floats (the best-of-K errors only where there are some)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if v != {} or k not in ("min_ade", "min_fde")}
 
 
 @contextlib.contextmanager
@@ -128,7 +133,8 @@ def predict(
 
     The forecasters write ``forecast_key`` (which the planners read) and the planners ``plan_key``; the
     Cost-Planner, when given, plans on the MLE forecasts as the Nom-Planner does. Returns ``[W]`` with
-    ``("forecast", "mle" | "adv")`` ``[W, H, Tf, 2]`` and ``("plan", "nom" | "cost" | "safe")`` ``[W, Tf, 2]``.
+    ``("forecast", "mle" | "adv")`` ``[W, H, Tf, 2]`` and ``("plan", "nom" | "cost" | "safe")`` ``[W, Tf, 2]``,
+    and from K-mode forecasters ``("modes", "mle" | "adv")`` ``[W, H, K, Tf, 2]``.
     The modules run in eval mode; the windows are not modified.
     """
     modules = {"mle_forecaster": mle_forecaster, "adv_forecaster": adv_forecaster, "nom_planner": nom_planner,
@@ -151,6 +157,9 @@ def predict(
             if cost_planner is not None:
                 entries["plan", "cost"] = cost_planner(chunk.copy().set(forecast_key, mle)).get(plan_key)
             entries["plan", "safe"] = safe.get(plan_key)
+            for name, td in (("mle", forecast), ("adv", safe)):
+                if HUMANS_FORECAST_MODES in td.keys(include_nested=True):
+                    entries["modes", name] = td.get(HUMANS_FORECAST_MODES)
             out.append(TensorDict(entries, batch_size=chunk.batch_size))
     return torch.cat(out)
 
@@ -291,7 +300,7 @@ def performance_gap(
     _check_module(forecaster, "forecaster")
     _check_module(planner, "planner")
     loss = SafePlannerLoss(TensorDictSequential(forecaster, planner), cost_coeff=cost_coeff, mle_coeff=mle_coeff,
-                           radius_sum=radius_sum, epsilon=epsilon, reduction="none")
+                           radius_sum=radius_sum, epsilon=epsilon, reduction="none", risk=None)  # y, not modes
     loss.set_keys(forecast=HUMANS_FUTURE, plan=plan_key)
     sums = {"gt_cost": 0.0, "gt_regret": 0.0, "mse": 0.0, "gt_loss": 0.0}
     with _eval_mode(forecaster, planner):
@@ -393,4 +402,10 @@ def evaluate_open_loop(
         fde=errors_fde,
         windows=int(windows.shape[0]),
     )
+    if "modes" in predictions.keys():
+        gt, mask = forecasts["gt"], windows.get(HUMANS_FUTURE_MASK)
+        for name in predictions.get("modes").keys():
+            modes = predictions.get(("modes", name))
+            result.min_ade[f"{name}_forecaster"] = min_ade(modes, gt, mask).item()
+            result.min_fde[f"{name}_forecaster"] = min_fde(modes, gt, mask).item()
     return result, predictions.update(matrix)

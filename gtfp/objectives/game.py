@@ -39,6 +39,7 @@ from gtfp.keys import (
 from gtfp.objectives._base import ForecastPlanLoss
 from gtfp.objectives.chomp import chomp_cost
 from gtfp.objectives.errors import FORECAST_LOSSES, ade, fde, forecast_loss, masked_mse
+from gtfp.objectives.risk import RISKS, chomp_risk
 
 __all__ = ["AdvForecasterLoss", "SafePlannerLoss"]
 
@@ -48,8 +49,14 @@ class _GameLoss(ForecastPlanLoss):
 
     _schedulable_buffers = frozenset({"cost_coeff", "mle_coeff"})
 
-    def _init_game(self, *, cost_coeff: float, mle_coeff: float, radius_sum: float, epsilon: float) -> None:
+    def _init_game(self, *, cost_coeff: float, mle_coeff: float, radius_sum: float, epsilon: float,
+                   risk: str | None = "mean", alpha: float = 1.0) -> None:
         name = type(self).__name__
+        if risk is not None and risk not in RISKS:
+            raise ValueError(f"{name}: risk must be one of {RISKS} or None, got {risk!r}")
+        if not (isinstance(alpha, (int, float)) and 0 < alpha <= 1):
+            raise ValueError(f"{name}: alpha must be in (0, 1], got {alpha!r}")
+        self.risk, self.alpha = risk, float(alpha)
         for what, value in (("cost_coeff", cost_coeff), ("mle_coeff", mle_coeff), ("radius_sum", radius_sum)):
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}: {what} must be finite and >= 0, got {value!r}")
@@ -70,9 +77,26 @@ class _GameLoss(ForecastPlanLoss):
         step = robot_mask.unsqueeze(-2).expand(forecast.shape[:-1])
         return torch.where(robot_mask.unsqueeze(-1), demo, 0.0), step if mask is None else mask & step
 
-    def _cost(self, plan: torch.Tensor, forecast: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-        """The reduced CHOMP cost of ``plan`` against the existing forecast steps."""
-        return self._reduce(chomp_cost(plan, forecast, mask=mask, radius_sum=self.radius_sum, epsilon=self.epsilon))
+    def _cost(self, plan: torch.Tensor, forecast: torch.Tensor, mask: torch.Tensor | None,
+              modes: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """The reduced CHOMP cost of ``plan`` against the existing forecast steps: against one forecast per
+        human, or with a K-mode forecaster's ``modes`` (``(modes, log_probs)``), the ``risk`` over its modes
+        (:func:`~gtfp.objectives.risk.chomp_risk`)."""
+        if modes is None:
+            cost = chomp_cost(plan, forecast, mask=mask, radius_sum=self.radius_sum, epsilon=self.epsilon)
+        else:
+            cost = chomp_risk(plan, *modes, mask=mask, risk=self.risk, alpha=self.alpha, radius_sum=self.radius_sum,
+                              epsilon=self.epsilon)
+        return self._reduce(cost)
+
+    def _modes(self, td: TensorDictBase, *, detach: bool) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``(modes, log_probs)`` where the forecasts come with their modes (a K-mode forecaster) and the loss has a
+        ``risk``, else None."""
+        keys = (self.tensor_keys.forecast_modes, self.tensor_keys.forecast_log_prob)
+        if self.risk is None or any(key not in td.keys(include_nested=True) for key in keys):
+            return None
+        values = tuple(td.get(key) for key in keys)
+        return tuple(v.detach() for v in values) if detach else values
 
 
 class AdvForecasterLoss(_GameLoss):
@@ -98,6 +122,9 @@ class AdvForecasterLoss(_GameLoss):
         through_planner: differentiate through pi_psi(y_hat) (default). False treats the plan as data,
             the literal reading of Algorithm 1 where xi_hat^i comes from the round's dataset.
         radius_sum, epsilon: CHOMP clearance offset and margin (m).
+        risk, alpha: with a K-mode forecaster, the measure over its modes of both costs (``"mean"``,
+            ``"cvar"`` with tail mass ``alpha``, ``"max"``; :mod:`gtfp.objectives.risk`): the adversary moves
+            the modes and, for the mean and CVaR, their probabilities.
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (``[*B]``), see :mod:`gtfp.objectives`.
 
     Examples:
@@ -175,6 +202,8 @@ class AdvForecasterLoss(_GameLoss):
         through_planner: bool = True,
         radius_sum: float = 0.6,
         epsilon: float = 0.2,
+        risk: str = "mean",
+        alpha: float = 1.0,
         reduction: str | None = None,
     ) -> None:
         super().__init__(reduction)
@@ -185,7 +214,8 @@ class AdvForecasterLoss(_GameLoss):
             raise ValueError(f"{name}: mle_loss must be one of {FORECAST_LOSSES}, got {mle_loss!r}")
         self._check_network(forecaster, "forecaster", name)
         self._check_network(planner, "planner", name)
-        self._init_game(cost_coeff=cost_coeff, mle_coeff=mle_coeff, radius_sum=radius_sum, epsilon=epsilon)
+        self._init_game(cost_coeff=cost_coeff, mle_coeff=mle_coeff, radius_sum=radius_sum, epsilon=epsilon,
+                        risk=risk, alpha=alpha)
         self.objective = objective
         self.mle_loss = mle_loss
         self.through_planner = bool(through_planner)
@@ -208,8 +238,9 @@ class AdvForecasterLoss(_GameLoss):
         self._check_shape(plan, "plan", [*forecast.shape[:-3], forecast.shape[-2], 2],
                           f"the forecast's [*B, H, Tf, 2] is {list(forecast.shape)}")
         demo, cost_mask = self._scored_steps(*self._plan_targets(td, plan), mask, forecast)
-        cost_demo = self._cost(demo, forecast, cost_mask)
-        cost_plan = self._cost(plan, forecast, cost_mask)
+        risk_modes = self._modes(td, detach=False)
+        cost_demo = self._cost(demo, forecast, cost_mask, risk_modes)
+        cost_plan = self._cost(plan, forecast, cost_mask, risk_modes)
         regret = cost_plan - cost_demo
         dims = self._sample_dims(forecast.ndim - 3)
         mse = self._total(masked_mse(forecast, future, mask, batch_dims=dims))
@@ -245,6 +276,9 @@ class SafePlannerLoss(_GameLoss):
 
     Keyword Args:
         cost_coeff, mle_coeff: weights (schedulable buffers). radius_sum, epsilon: CHOMP parameters (m).
+        risk, alpha: with a K-mode forecaster, the measure over its modes (``"mean"``, ``"cvar"`` with tail
+            mass ``alpha``, ``"max"``; :mod:`gtfp.objectives.risk`); unused with one forecast per human;
+            ``risk=None`` scores ``forecast`` alone whatever the forecaster writes (as against the true futures).
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` (``[*B]``), see :mod:`gtfp.objectives`.
 
     Examples:
@@ -273,6 +307,8 @@ class SafePlannerLoss(_GameLoss):
 
         Attributes:
             forecast (NestedKey): the (adversarial) forecasts the planner reads ``[*B, H, Tf, 2]``.
+            forecast_modes, forecast_log_prob (NestedKey): a K-mode forecaster's modes and their log
+                probabilities; where the forecasts have them, both costs are the ``risk`` over the modes.
             plan (NestedKey): where the planner writes its plan ``[*B, Tf, 2]``.
             robot_future (NestedKey): the demonstration xi* ``[*B, Tf, 2]``.
             human_future_mask (NestedKey): optional ``[*B, H, Tf]`` bool, True where the human
@@ -286,6 +322,8 @@ class SafePlannerLoss(_GameLoss):
         """
 
         forecast: NestedKey = HUMANS_FORECAST
+        forecast_modes: NestedKey = HUMANS_FORECAST_MODES
+        forecast_log_prob: NestedKey = HUMANS_FORECAST_LOG_PROB
         plan: NestedKey = ROBOT_PLAN
         robot_future: NestedKey = ROBOT_FUTURE
         human_future_mask: NestedKey = HUMANS_FUTURE_MASK
@@ -309,12 +347,15 @@ class SafePlannerLoss(_GameLoss):
         mle_coeff: float = 1.0,
         radius_sum: float = 0.6,
         epsilon: float = 0.2,
+        risk: str = "mean",
+        alpha: float = 1.0,
         reduction: str | None = None,
     ) -> None:
         super().__init__(reduction)
         name = type(self).__name__
         self._check_network(planner, "planner", name)
-        self._init_game(cost_coeff=cost_coeff, mle_coeff=mle_coeff, radius_sum=radius_sum, epsilon=epsilon)
+        self._init_game(cost_coeff=cost_coeff, mle_coeff=mle_coeff, radius_sum=radius_sum, epsilon=epsilon,
+                        risk=risk, alpha=alpha)
         self.convert_to_functional(planner, "planner")
         if forecaster is None:
             self.forecaster = None
@@ -338,8 +379,9 @@ class SafePlannerLoss(_GameLoss):
         mask = self._optional_mask(td, "human_future_mask", forecast.shape[:-1], "the forecast's [*B, H, Tf]")
         demo_steps, mask = self._scored_steps(demo, robot_mask, mask, forecast)
         self._check_finite(forecast, "forecast", mask)
-        cost_plan = self._cost(plan, forecast, mask)
-        cost_demo = self._cost(demo_steps, forecast, mask)
+        risk_modes = self._modes(td, detach=True)
+        cost_plan = self._cost(plan, forecast, mask, risk_modes)
+        cost_demo = self._cost(demo_steps, forecast, mask, risk_modes)
         mse = self._imitation(plan, demo, robot_mask)
         loss = self.mle_coeff * mse + self.cost_coeff * (cost_plan - cost_demo)
         dims = self._sample_dims(plan.ndim - 2)

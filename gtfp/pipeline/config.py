@@ -21,6 +21,7 @@ from gtfp.envs.crowd_nav import CrowdNavConfig
 from gtfp.loggers import LoggerSection
 from gtfp.modules.trajectron import TrajectronConfig
 from gtfp.objectives.errors import FORECAST_LOSSES
+from gtfp.objectives.risk import RISKS
 
 __all__ = [
     "OBJECTIVES",
@@ -78,14 +79,23 @@ def _check_run(out: str, num_threads: int) -> None:
 
 @dataclasses.dataclass
 class CostSection:
-    """The CHOMP cost (Eq. 7) and the collision test, in training and evaluation."""
+    """The CHOMP cost (Eq. 7) and the collision test, in training and evaluation, and with a K-mode forecaster the
+    risk over its modes of the Cost- and Safe-Planner's and the Adv-Forecaster's costs (:mod:`gtfp.objectives.risk`)."""
 
     radius_sum: float
     epsilon: float
+    risk: str
+    alpha: float
 
     def __post_init__(self):
         check_number("radius_sum", self.radius_sum, low=0)
         check_number("epsilon", self.epsilon, low=0, low_open=True)
+        check_field("risk", self.risk in RISKS, " | ".join(RISKS), self.risk)
+        check_number("alpha", self.alpha, low=0, high=1, low_open=True)
+
+    def risk_weights(self) -> dict:
+        """The ``risk`` / ``alpha`` keyword arguments of the game losses."""
+        return {"risk": self.risk, "alpha": self.alpha}
 
 
 @dataclasses.dataclass

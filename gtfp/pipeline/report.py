@@ -91,8 +91,8 @@ def eth_ucy_claims(per_seed: Sequence[Mapping[str, Any]], main: str, ablations: 
     return block
 
 
-SCALAR_FIELDS = ("cost", "collision_rate", "ade", "fde", "min_ade", "min_fde", "closed_loop", "closed_loop_stress", "closed_loop_replay",
-                 "online", "claims", "ablations")
+SCALAR_FIELDS = ("cost", "collision_rate", "ade", "fde", "min_ade", "min_fde", "closed_loop", "closed_loop_stress",
+                 "closed_loop_replay", "online", "claims", "ablations")
 """The report's fields whose numbers the evaluation's logger run gets as scalars."""
 
 
@@ -266,6 +266,10 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
     lines += _table(["model", "ADE", "FDE", "paper ADE", "paper FDE"],
                     [[m, fmt(report["ade"][m]), fmt(report["fde"][m]),
                       *map(fmt, CROWDNAV_PAPER_ERRORS.get(m, (None, None)))] for m in report["ade"]])
+    if "min_ade" in report:
+        lines += ["Best of the K-mode forecasters' modes (minADE / minFDE, each human's closest mode; the table "
+                  "scores the most likely one): " + "; ".join(
+                      f"{m} {fmt(report['min_ade'][m])} / {fmt(report['min_fde'][m])}" for m in report["min_ade"]), ""]
     lines += [f"## Closed loop ({closed_loop_episodes} CrowdNav test cases, replanning every step)", ""]
     lines += _closed_md(report["closed_loop"], expert)
     timing = report["timing_s"]

@@ -161,7 +161,7 @@ def cost_planner_trainer(forecaster: TensorDictModuleBase, planner: TensorDictMo
     build. ``kwargs`` go to :class:`~gtfp.trainers.SupervisedTrainer`; its rate is always ``planner_lr``, as the
     Safe-Planner's is."""
     weights, _ = section.weights(cost)
-    return SupervisedTrainer(SafePlannerLoss(planner, forecaster, **weights), planner,
+    return SupervisedTrainer(SafePlannerLoss(planner, forecaster, **weights, **cost.risk_weights()), planner,
                              **{**kwargs, "lr": section.planner_lr})
 
 
@@ -171,8 +171,9 @@ def game_trainer(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase
     ``section``) and the Safe-Planner's, alternating, the one both the offline game and the on-policy rounds
     build; ``kwargs`` (the selection rule, data, run folder, ...) go to :class:`~gtfp.trainers.GameTrainer`."""
     weights, adv_weights = section.weights(cost)
-    return GameTrainer(AdvForecasterLoss(forecaster, planner, objective=objective, **adv_weights),
-                       SafePlannerLoss(planner, forecaster, **weights), forecaster_params=forecaster,
+    return GameTrainer(AdvForecasterLoss(forecaster, planner, objective=objective, **adv_weights,
+                                         **cost.risk_weights()),
+                       SafePlannerLoss(planner, forecaster, **weights, **cost.risk_weights()), forecaster_params=forecaster,
                        planner_params=planner, planner_lr=section.planner_lr, **kwargs)
 
 
