@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from gtfp.modules.forecaster import Forecaster
 from gtfp.modules.modes import most_likely
-from gtfp.modules.trajectron import TrajectronForecaster
+from gtfp.modules.trajectron import TrajectronForecaster, TrajectronPlanner
 from gtfp.eval.open_loop import performance_gap
 from gtfp.modules.planner import Planner
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, SafePlannerLoss
@@ -221,3 +221,24 @@ def test_the_planners_cost_is_the_risk_over_the_modes_and_the_adversary_moves_th
     weights = dict(cost_coeff=0.1, mle_coeff=1.0)
     assert performance_gap(td, forecaster, planner, **weights) == performance_gap(td, _OneForecast(forecaster),
                                                                                   planner, **weights)
+
+
+@pytest.mark.parametrize("make", [lambda k: Planner(modes=k), lambda k: TrajectronPlanner(horizon=8, modes=k)],
+                         ids=["crowdnav", "trajectron"])
+def test_a_k_mode_planner_sees_every_mode_and_copies_of_one_are_that_one(make):
+    """Each mode is one more agent of the planner's attention: K identical modes weigh as one, so the plan is the
+    unimodal planner's (with the same weights); a moved mode moves the plan; the parameters do not depend on K."""
+    td = _windows()
+    td["humans", "forecast"] = td["humans", "future"] * 0.5
+    td["humans", "history_mask"][..., -1] = True
+    one, three = make(1), make(3)
+    with torch.no_grad():  # Trajectron's decoder starts at zero residual, which reads no forecast
+        for p in one.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    three.load_state_dict(one.state_dict())
+    assert three.in_keys[-1] == ("humans", "forecast_modes") and one.in_keys[-1] == ("humans", "forecast")
+    td["humans", "forecast_modes"] = td["humans", "forecast"].unsqueeze(-3).expand(6, 4, 3, 8, 2).clone()
+    plan = one(td.clone())["robot", "plan"]
+    torch.testing.assert_close(three(td.clone())["robot", "plan"], plan, rtol=1e-5, atol=1e-5)
+    td["humans", "forecast_modes"][:, :, 1] += 1.0
+    assert not torch.allclose(three(td.clone())["robot", "plan"], plan, atol=1e-4)

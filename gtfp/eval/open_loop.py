@@ -155,7 +155,10 @@ def predict(
             entries = {("forecast", "mle"): mle, ("forecast", "adv"): safe.get(forecast_key),
                        ("plan", "nom"): nominal.get(plan_key)}
             if cost_planner is not None:
-                entries["plan", "cost"] = cost_planner(chunk.copy().set(forecast_key, mle)).get(plan_key)
+                fed = chunk.copy().set(forecast_key, mle)
+                if HUMANS_FORECAST_MODES in forecast.keys(include_nested=True):  # a K-mode planner reads them
+                    fed.set(HUMANS_FORECAST_MODES, forecast.get(HUMANS_FORECAST_MODES))
+                entries["plan", "cost"] = cost_planner(fed).get(plan_key)
             entries["plan", "safe"] = safe.get(plan_key)
             for name, td in (("mle", forecast), ("adv", safe)):
                 if HUMANS_FORECAST_MODES in td.keys(include_nested=True):

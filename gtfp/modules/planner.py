@@ -17,8 +17,10 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from gtfp.keys import HUMANS_FORECAST, HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_GOAL, ROBOT_HISTORY, ROBOT_PLAN
+from gtfp.keys import (HUMANS_FORECAST, HUMANS_FORECAST_MODES, HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_GOAL,
+                       ROBOT_HISTORY, ROBOT_PLAN)
 from gtfp.modules._tracks import TrackEncoder, integrate, masked_attention, mlp, track_features
+from gtfp.modules.modes import check_modes, modes_as_agents
 
 __all__ = ["PlannerConfig", "Planner"]
 
@@ -32,13 +34,18 @@ class PlannerConfig:
             its last step displacement).
         horizon: Tf, plan and forecast steps.
         hidden: width of the LSTMs, MLPs and attention.
+        modes: with a K-mode forecaster (``K > 1``), read its modes instead of its most likely forecast, each
+            mode one more agent of the attention (:func:`~gtfp.modules.modes.modes_as_agents`); 1 reads one
+            forecast per human, bit for bit the unimodal planner (the parameters do not depend on it).
     """
 
     history: int = 8
     horizon: int = 8
     hidden: int = 64
+    modes: int = 1
 
     def __post_init__(self) -> None:
+        check_modes("PlannerConfig", self.modes)
         for name, low in (("history", 2), ("horizon", 1), ("hidden", 1)):
             value = getattr(self, name)
             if not isinstance(value, int) or value < low:
@@ -50,7 +57,8 @@ class Planner(TensorDictModuleBase):
 
     Reads (world frame) ``robot_history_key`` ``[*B, Th, 2]``, ``goal_key`` ``[*B, 2]``,
     ``history_key`` ``[*B, H, Th, 2]``, ``mask_key`` ``[*B, H, Th]`` and ``forecast_key``
-    ``[*B, H, Tf, 2]``; writes ``out_key`` ``[*B, Tf, 2]``. Humans whose current step is
+    ``[*B, H, Tf, 2]`` (with ``modes=K > 1``, ``modes_key`` ``[*B, H, K, Tf, 2]`` instead, every mode an
+    agent); writes ``out_key`` ``[*B, Tf, 2]``. Humans whose current step is
     unobserved are masked out of the attention (their history and forecast may hold anything).
     The plan is differentiable in the forecasts, which the adversarial forecaster relies on.
 
@@ -78,6 +86,7 @@ class Planner(TensorDictModuleBase):
         history_key: NestedKey = HUMANS_HISTORY,
         mask_key: NestedKey = HUMANS_HISTORY_MASK,
         forecast_key: NestedKey = HUMANS_FORECAST,
+        modes_key: NestedKey = HUMANS_FORECAST_MODES,
         out_key: NestedKey = ROBOT_PLAN,
         **overrides,
     ) -> None:
@@ -85,7 +94,8 @@ class Planner(TensorDictModuleBase):
         config = dataclasses.replace(config or PlannerConfig(), **overrides)
         self.config = config
         hidden = config.hidden
-        self.in_keys = [robot_history_key, goal_key, history_key, mask_key, forecast_key]
+        self.in_keys = [robot_history_key, goal_key, history_key, mask_key,
+                        forecast_key if config.modes == 1 else modes_key]
         self.out_keys = [out_key]
         self.robot_encoder = mlp([4, hidden, hidden, hidden])
         self.history_encoder = TrackEncoder(5, hidden)
@@ -123,7 +133,10 @@ class Planner(TensorDictModuleBase):
         return integrate(position, steps)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.out_keys[0], self.plan(*(tensordict.get(key) for key in self.in_keys)))
+        robot_history, goal, history, mask, forecast = (tensordict.get(key) for key in self.in_keys)
+        if self.config.modes > 1:
+            history, mask, forecast = modes_as_agents(history, mask, forecast)
+        tensordict.set(self.out_keys[0], self.plan(robot_history, goal, history, mask, forecast))
         return tensordict
 
     def _check(

@@ -53,7 +53,7 @@ from gtfp.keys import (
     ROBOT_PLAN,
 )
 from gtfp.modules._tracks import masked_attention, mlp
-from gtfp.modules.modes import check_modes, most_likely
+from gtfp.modules.modes import check_modes, modes_as_agents, most_likely
 
 __all__ = ["TrajectronConfig", "TrajectronForecaster", "TrajectronPlanner", "agent_states"]
 
@@ -75,7 +75,8 @@ class TrajectronConfig:
         modes: K futures per agent (Trajectron++'s discrete latent, enumerated: the decoder runs once
             per mode with the mode's one-hot beside its input, and a head on the same encoding gives
             the mode probabilities, so the mixture's likelihood is exact); 1 is the unimodal
-            forecaster, bit for bit. The planner ignores it.
+            forecaster, bit for bit. The planner then reads the K modes, each one more edge of its
+            attention (:func:`~gtfp.modules.modes.modes_as_agents`); its parameters do not depend on K.
     """
 
     history: int = 8
@@ -408,7 +409,8 @@ class TrajectronPlanner(TensorDictModuleBase):
     and the GRU velocity decoder, residual on the straight line to the goal at constant speed.
     Reads (world frame) ``robot_history_key`` ``[*B, Th, 2]``, ``goal_key`` ``[*B, 2]``,
     ``history_key`` ``[*B, H, Th, 2]``, ``mask_key`` ``[*B, H, Th]``, ``forecast_key``
-    ``[*B, H, Tf, 2]``; writes the mean plan at ``out_key`` ``[*B, Tf, 2]``. The plan is
+    ``[*B, H, Tf, 2]`` (with ``modes=K > 1``, ``modes_key`` ``[*B, H, K, Tf, 2]`` instead, every mode an
+    edge); writes the mean plan at ``out_key`` ``[*B, Tf, 2]``. The plan is
     differentiable in the forecasts (the adversarial forecaster needs that); absent humans'
     histories and forecasts are never read.
 
@@ -431,13 +433,15 @@ class TrajectronPlanner(TensorDictModuleBase):
         history_key: NestedKey = HUMANS_HISTORY,
         mask_key: NestedKey = HUMANS_HISTORY_MASK,
         forecast_key: NestedKey = HUMANS_FORECAST,
+        modes_key: NestedKey = HUMANS_FORECAST_MODES,
         out_key: NestedKey = ROBOT_PLAN,
         **overrides,
     ) -> None:
         super().__init__()
         config = dataclasses.replace(config or TrajectronConfig(), **overrides)
         self.config = config
-        self.in_keys = [robot_history_key, goal_key, history_key, mask_key, forecast_key]
+        self.in_keys = [robot_history_key, goal_key, history_key, mask_key,
+                        forecast_key if config.modes == 1 else modes_key]
         self.out_keys = [out_key]
         hidden, edge = config.history_hidden, config.edge_hidden
         self.history_encoder = _HistoryEncoder(7, hidden)
@@ -493,7 +497,10 @@ class TrajectronPlanner(TensorDictModuleBase):
         return plan.reshape(*lead, cfg.horizon, 2)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.out_keys[0], self.plan(*(tensordict.get(key) for key in self.in_keys)))
+        robot_history, goal, history, mask, forecast = (tensordict.get(key) for key in self.in_keys)
+        if self.config.modes > 1:
+            history, mask, forecast = modes_as_agents(history, mask, forecast)
+        tensordict.set(self.out_keys[0], self.plan(robot_history, goal, history, mask, forecast))
         return tensordict
 
     def _check(self, robot_history, goal, history, history_mask, forecast) -> None:

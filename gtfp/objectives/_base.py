@@ -108,14 +108,16 @@ class ForecastPlanLoss(LossModule):
         return tensordict.get(key)
 
     def _frozen_forecasts(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """``tensordict`` with gradient-free forecasts at ``tensor_keys.forecast`` (planner losses).
+        """``tensordict`` with gradient-free forecasts at ``tensor_keys.forecast`` (and a K-mode forecaster's modes)
+        (planner losses).
 
         Runs the forecaster with detached parameters under ``no_grad``, or detaches the forecasts
         already in the input when the loss has no forecaster.
         """
         if self.forecaster is None:
-            key = self.tensor_keys.forecast
-            tensordict.set(key, tensordict.get(key).detach())
+            for key in (self.tensor_keys.forecast, getattr(self.tensor_keys, "forecast_modes", None)):
+                if key is not None and key in tensordict.keys(include_nested=True):
+                    tensordict.set(key, tensordict.get(key).detach())
             return tensordict
         with torch.no_grad():
             tensordict = self._run("forecaster", tensordict, trainable=False)

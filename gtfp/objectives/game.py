@@ -232,7 +232,9 @@ class AdvForecasterLoss(_GameLoss):
         future, mask = self._forecast_targets(td, forecast)
         scale, modes = self._likelihood_inputs(td, self.mle_loss, forecast)
         if not self.through_planner:
-            td.set(self.tensor_keys.forecast, forecast.detach())
+            for key in (self.tensor_keys.forecast, self.tensor_keys.forecast_modes):
+                if key in td.keys(include_nested=True):
+                    td.set(key, td.get(key).detach())
         td = self._run("planner", td, trainable=False)
         plan = self._output(td, "plan", "planner")
         self._check_shape(plan, "plan", [*forecast.shape[:-3], forecast.shape[-2], 2],

@@ -54,7 +54,7 @@ def make_planner(model: CrowdNavModelSection | EthUcyModelSection) -> Planner | 
     """The planner of a benchmark's model section (as :func:`make_forecaster`)."""
     if isinstance(model, EthUcyModelSection):
         return TrajectronPlanner(model.trajectron())
-    return Planner(history=model.history, horizon=model.horizon, hidden=model.hidden)
+    return Planner(history=model.history, horizon=model.horizon, hidden=model.hidden, modes=model.modes)
 
 
 def make_scheduler(section: TrainSection) -> Callable | None:
