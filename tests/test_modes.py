@@ -13,6 +13,7 @@ from gtfp.modules.forecaster import Forecaster
 from gtfp.modules.modes import most_likely
 from gtfp.modules.trajectron import TrajectronForecaster, TrajectronPlanner
 from gtfp.eval.open_loop import performance_gap
+from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.modules.planner import Planner
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, SafePlannerLoss
 from gtfp.objectives.chomp import chomp_cost
@@ -242,3 +243,23 @@ def test_a_k_mode_planner_sees_every_mode_and_copies_of_one_are_that_one(make):
     torch.testing.assert_close(three(td.clone())["robot", "plan"], plan, rtol=1e-5, atol=1e-5)
     td["humans", "forecast_modes"][:, :, 1] += 1.0
     assert not torch.allclose(three(td.clone())["robot", "plan"], plan, atol=1e-4)
+
+
+def test_the_refined_plan_clears_every_mode():
+    """With K modes the refiner sees each as a human of its radius; with one mode, what it saw before."""
+    seen = []
+
+    def refiner(plan, forecast, radii, mask=None):
+        seen.append((forecast, radii, mask))
+        return plan
+
+    td = _windows()
+    td["robot", "radius"], td["humans", "radius"] = torch.full((6, 1), 0.3), torch.rand(6, 4, 1)
+    td["episode_step"], td["robot", "v_pref"] = torch.full((6, 1), 10), torch.ones(6, 1)
+    td["humans", "presence"] = td["humans", "history_mask"].clone()
+    policy = PlanningPolicy(Forecaster(modes=3), Planner(modes=3), refiner=refiner, presence_key=("humans", "presence"))
+    out = policy(td)
+    forecast, radii, mask = seen[-1]
+    assert forecast.shape == (6, 12, 8, 2) and torch.equal(forecast, out["humans", "forecast_modes"].flatten(1, 2))
+    torch.testing.assert_close(radii, (0.3 + td["humans", "radius"].squeeze(-1)).repeat_interleave(3, -1))
+    assert torch.equal(mask[..., 0], td["humans", "presence"][..., -1].repeat_interleave(3, -1))

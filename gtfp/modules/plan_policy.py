@@ -15,7 +15,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from gtfp.keys import HUMANS_FORECAST, HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_GOAL, ROBOT_HISTORY, ROBOT_PLAN
+from gtfp.keys import (HUMANS_FORECAST, HUMANS_FORECAST_MODES, HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_GOAL,
+                       ROBOT_HISTORY, ROBOT_PLAN)
 
 __all__ = ["PlanningPolicy"]
 
@@ -40,7 +41,9 @@ class PlanningPolicy(TensorDictModuleBase):
             applied to every plan before its first step is taken (e.g.
             :class:`~gtfp.modules.plan_refiner.PlanRefiner`); ``radii`` are the observed robot + human
             radii (``("robot", "radius")`` ``[*B, 1]`` and ``("humans", "radius")`` ``[*B, H, 1]``, then
-            read too). The refined plan is the one written and executed.
+            read too). The refined plan is the one written and executed. Where the forecaster writes K
+            modes (``("humans", "forecast_modes")``), the plan is refined against all of them, each mode
+            one more human of its human's radius.
         presence_key: optional ``[*B, H, Th]`` bool, which humans were present at each history
             step (e.g. :class:`~gtfp.envs.transforms.PresenceHistory` on
             :class:`~gtfp.envs.replay.ReplayEnv`, whose recorded pedestrians come and go); it is
@@ -116,7 +119,13 @@ class PlanningPolicy(TensorDictModuleBase):
                 robot, humans = (tensordict.get(key) for key in self.radius_keys)  # [*B, 1], [*B, H, 1]
                 radii = (robot.unsqueeze(-2) + humans).squeeze(-1)  # [*B, H]
                 forecast = tensordict.get(self.forecast_key)
-                extra = {} if presence is None else {"mask": presence[..., -1:].expand(forecast.shape[:-1])}
+                present = None if presence is None else presence[..., -1]  # [*B, H]
+                modes = tensordict.get(HUMANS_FORECAST_MODES, None)
+                if modes is not None:  # a K-mode forecast: the plan clears every mode, as the planner saw them
+                    k = modes.shape[-3]
+                    forecast, radii = modes.flatten(-4, -3), radii.repeat_interleave(k, dim=-1)
+                    present = None if present is None else present.repeat_interleave(k, dim=-1)
+                extra = {} if present is None else {"mask": present.unsqueeze(-1).expand(forecast.shape[:-1])}
                 tensordict.set(self.plan_key, self.refiner(tensordict.get(self.plan_key), forecast, radii=radii,
                                                            **extra))
         first = tensordict.get(self.plan_key)[..., 0, :]
