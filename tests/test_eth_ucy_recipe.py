@@ -79,7 +79,8 @@ def test_quick_run_drives_every_policy_among_the_replayed_pedestrians(quick_run)
     assert recorded["success_rate"] > 0 and recorded["time_ratio"] == 1.0 and abs(recorded["path_ratio"] - 1) < 1e-4
     assert results["replay_episodes"]["zara1"] == {"episodes": 8, "eligible": 132, "too_fast": 10, "stationary": 0,
                                                    "in_contact": 0}
-    assert set(results["closed_loop_replay_paired"]["zara1"]) == {"safe_minus_nom", "safe_minus_cost"}
+    assert set(results["closed_loop_replay_paired"]["zara1"]) == {"safe_minus_nom", "safe_minus_cost",
+                                                                  "cost_minus_nom"}
     assert all(set(forms) == {"raw", "refined"} for forms in results["closed_loop_replay_paired"]["zara1"].values())
     assert "closed_loop_cases" not in results  # the summary has no per-episode outcomes; the scene's results do
     scene = json.loads((out / "seed_0" / "zara1" / "results.json").read_text())["results"]

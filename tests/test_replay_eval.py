@@ -254,7 +254,8 @@ def test_the_scene_report_averages_and_pairs_the_replay():
     assert average["nom_planner"]["collision_rate"] == 0.25 and average["nom_planner"]["episodes"] == 12
     assert average["nom_planner"]["time_ratio"] is None and average["safe_planner"]["time_ratio"] == 1.0
     paired = replay_paired(seeds, ["hotel", "univ"])
-    assert set(paired["hotel"]) == {"safe_minus_nom", "safe_minus_cost"} and set(paired["hotel"]["safe_minus_nom"]) == {"raw"}
+    assert set(paired["hotel"]) == {"safe_minus_nom", "safe_minus_cost", "cost_minus_nom"}
+    assert set(paired["hotel"]["safe_minus_nom"]) == {"raw"}
     assert paired["hotel"]["safe_minus_nom"]["raw"]["difference"] == -0.5
     assert paired["univ"]["safe_minus_cost"]["raw"]["per_seed"] == [0.0, 0.0]
     assert np.isclose(paired["hotel"]["safe_minus_cost"]["raw"]["difference"], -0.25)

@@ -41,7 +41,8 @@ REPORTED = (*(str(m) for m in MODELS), "constant_velocity")
 """The models of the ADE / FDE table, in its order."""
 _GIF_MARGIN = 2.0
 """Metres of the scene a replay GIF shows around the robot's path and goal."""
-REPLAY_PAIRS = {"safe_minus_nom": ("safe_planner", "nom_planner"), "safe_minus_cost": ("safe_planner", "cost_planner")}
+REPLAY_PAIRS = {"safe_minus_nom": ("safe_planner", "nom_planner"), "safe_minus_cost": ("safe_planner", "cost_planner"),
+                "cost_minus_nom": ("cost_planner", "nom_planner")}
 """``name: (a, b)``: the replay's paired collision comparisons, rate(a) - rate(b) on the same episodes."""
 
 
@@ -149,6 +150,7 @@ def replay_gifs(root: str | Path, scene: str, eval_section: EthUcyEvalSection, m
         centre, half = (lo + hi) / 2, float((hi - lo).max()) / 2
         written.append(render_episode(
             rollout, plots / f"{scene}_replay_{planner.short}.gif", batch_index=0, time_step=config.time_step,
+            trail=model.HISTORY,
             plans={planner.short: rollout["robot", "plan"][0]},
             forecasts={planner.forecaster.short: rollout["humans", "forecast"][0]},
             radius_sum=config.robot_radius + config.human_radius,
