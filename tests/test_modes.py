@@ -10,7 +10,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 
 from gtfp.modules.forecaster import Forecaster
-from gtfp.modules.modes import most_likely
+from gtfp.modules.modes import modes_as_agents, most_likely
 from gtfp.modules.trajectron import TrajectronForecaster, TrajectronPlanner
 from gtfp.eval.open_loop import performance_gap
 from gtfp.modules.plan_policy import PlanningPolicy
@@ -242,7 +242,10 @@ def test_a_k_mode_planner_sees_every_mode_and_copies_of_one_are_that_one(make):
     plan = one(td.clone())["robot", "plan"]
     torch.testing.assert_close(three(td.clone())["robot", "plan"], plan, rtol=1e-5, atol=1e-5)
     td["humans", "forecast_modes"][:, :, 1] += 1.0
-    assert not torch.allclose(three(td.clone())["robot", "plan"], plan, atol=1e-4)
+    moved = three(td.clone())["robot", "plan"]
+    assert not torch.allclose(moved, plan, atol=1e-4)
+    agents = modes_as_agents(td["humans", "history"], td["humans", "history_mask"], td["humans", "forecast_modes"])
+    torch.testing.assert_close(one.plan(td["robot", "history"], td["robot", "goal"], *agents), moved)
 
 
 def test_the_refined_plan_clears_every_mode():

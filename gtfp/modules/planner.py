@@ -20,7 +20,7 @@ from torch import nn
 from gtfp.keys import (HUMANS_FORECAST, HUMANS_FORECAST_MODES, HUMANS_HISTORY, HUMANS_HISTORY_MASK, ROBOT_GOAL,
                        ROBOT_HISTORY, ROBOT_PLAN)
 from gtfp.modules._tracks import TrackEncoder, integrate, masked_attention, mlp, track_features
-from gtfp.modules.modes import check_modes, modes_as_agents
+from gtfp.modules.modes import check_modes
 
 __all__ = ["PlannerConfig", "Planner"]
 
@@ -35,7 +35,7 @@ class PlannerConfig:
         horizon: Tf, plan and forecast steps.
         hidden: width of the LSTMs, MLPs and attention.
         modes: with a K-mode forecaster (``K > 1``), read its modes instead of its most likely forecast, each
-            mode one more agent of the attention (:func:`~gtfp.modules.modes.modes_as_agents`); 1 reads one
+            mode one more agent of the attention (see :meth:`Planner.plan`); 1 reads one
             forecast per human, bit for bit the unimodal planner (the parameters do not depend on it).
     """
 
@@ -114,17 +114,28 @@ class Planner(TensorDictModuleBase):
         history_mask: torch.Tensor,
         forecast: torch.Tensor,
     ) -> torch.Tensor:
-        """Tensor API with the shapes of the class docstring; returns the plan ``[*B, Tf, 2]``."""
-        self._check(robot_history, goal, history, history_mask, forecast)
+        """Tensor API with the shapes of the class docstring; returns the plan ``[*B, Tf, 2]``. ``forecast`` may
+        also be K modes per human, ``[*B, H, K, Tf, 2]``: each mode is one more agent of the attention, with its
+        human's history encoded once (what :func:`~gtfp.modules.modes.modes_as_agents` gives, for less)."""
+        modes = forecast.ndim == history.ndim + 1
+        self._check(robot_history, goal, history, history_mask, forecast[..., 0, :, :] if modes else forecast)
         position = robot_history[..., -1, :]
         velocity = position - robot_history[..., -2, :]
         robot = self.robot_encoder(torch.cat([goal - position, velocity], dim=-1))
         present = history_mask[..., -1]
         origin = position.unsqueeze(-2).expand(history.shape[:-2] + (2,))
         human_now = torch.where(present.unsqueeze(-1), history[..., -1, :], origin)
-        forecast = torch.where(present[..., None, None], forecast, human_now.unsqueeze(-2))
         past = self.history_encoder(track_features(history, origin, history_mask))
-        future = self.forecast_encoder(track_features(forecast, origin, start=human_now))
+        if modes:  # [*B, H, K, ...] -> [*B, H * K, ...]
+            k = forecast.shape[-3]
+            per_mode = lambda x: x.unsqueeze(-2).expand(*x.shape[:-1], k, x.shape[-1])  # noqa: E731
+            forecast = torch.where(present[..., None, None, None], forecast, human_now[..., None, None, :])
+            future = self.forecast_encoder(track_features(forecast, per_mode(origin), start=per_mode(human_now)))
+            past, future = per_mode(past).flatten(-3, -2), future.flatten(-3, -2)
+            present = present.unsqueeze(-1).expand(*present.shape, k).flatten(-2)
+        else:
+            forecast = torch.where(present[..., None, None], forecast, human_now.unsqueeze(-2))
+            future = self.forecast_encoder(track_features(forecast, origin, start=human_now))
         humans = self.human_encoder(torch.cat([past, future], dim=-1))
         social = masked_attention(
             self.query(robot).unsqueeze(-2), self.key(humans), self.value(humans), present
@@ -133,10 +144,7 @@ class Planner(TensorDictModuleBase):
         return integrate(position, steps)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        robot_history, goal, history, mask, forecast = (tensordict.get(key) for key in self.in_keys)
-        if self.config.modes > 1:
-            history, mask, forecast = modes_as_agents(history, mask, forecast)
-        tensordict.set(self.out_keys[0], self.plan(robot_history, goal, history, mask, forecast))
+        tensordict.set(self.out_keys[0], self.plan(*(tensordict.get(key) for key in self.in_keys)))
         return tensordict
 
     def _check(
