@@ -266,3 +266,25 @@ def test_the_refined_plan_clears_every_mode():
     assert forecast.shape == (6, 12, 8, 2) and torch.equal(forecast, out["humans", "forecast_modes"].flatten(1, 2))
     torch.testing.assert_close(radii, (0.3 + td["humans", "radius"].squeeze(-1)).repeat_interleave(3, -1))
     assert torch.equal(mask[..., 0], td["humans", "presence"][..., -1].repeat_interleave(3, -1))
+
+
+def test_a_panel_draws_every_mode_as_opaque_as_it_is_likely():
+    from matplotlib.collections import LineCollection
+    from matplotlib.figure import Figure
+
+    from gtfp.envs.render import plot_panel
+
+    ax = Figure().add_subplot()
+    history = torch.zeros(2, 3, 2)
+    mask = torch.tensor([[True] * 3, [False, False, False]])  # the second human is absent now: not drawn
+    modes = torch.stack([torch.zeros(4, 2), torch.ones(4, 2), -torch.ones(4, 2)]).expand(2, 3, 4, 2)
+    log_probs = torch.tensor([0.7, 0.2, 0.1]).log().expand(2, 3)
+    plot_panel(ax, torch.zeros(3, 2), None, history, forecasts={"mle": modes[:, 0]}, history_mask=mask,
+               forecast_modes={"mle": (modes, log_probs)})
+    drawn = [c for c in ax.collections if isinstance(c, LineCollection) and len(c.get_segments()) == 3]
+    assert len(drawn) == 1
+    alphas = [color[-1] for color in drawn[0].get_colors()]
+    assert alphas == pytest.approx([0.1 + 0.8 * p for p in (0.7, 0.2, 0.1)])
+    with pytest.raises(ValueError, match="forecast_modes"):
+        plot_panel(Figure().add_subplot(), torch.zeros(3, 2), None, history,
+                   forecast_modes={"mle": (modes, log_probs[:, :2])})

@@ -29,6 +29,7 @@ from matplotlib import animation
 from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import EllipseCollection, LineCollection
+from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
 from tensordict import TensorDictBase
 from torch import Tensor
@@ -116,6 +117,7 @@ def plot_panel(
     colors: Mapping[str, str] | None = None,
     legend: bool = True,
     title: str | None = None,
+    forecast_modes: Mapping[str, tuple] | None = None,
 ) -> dict[tuple[str, str], Tensor]:
     """Draw one case: agents as circles at their current (last history) position, histories solid,
     the true human future dotted, forecasts and plans dashed, and collisions in red.
@@ -137,6 +139,9 @@ def plot_panel(
         robot_radius: float; human_radius: float or ``[H]``.
         limits: ``((xmin, xmax), (ymin, ymax))``; default: every drawn point plus a margin.
         colors: overrides of the colour per plan/forecast name.
+        forecast_modes: a K-mode forecaster's modes, ``name -> (modes [H, K, Tf, 2], log_probs [H, K])``,
+            drawn thin in the colour of the forecast ``name`` (the most likely mode), each as opaque as it is
+            likely; they are not checked for collisions.
 
     Returns:
         ``{(plan_name, forecast_name): [H, Tf] bool}`` collision masks.
@@ -186,6 +191,20 @@ def plot_panel(
         ax.add_collection(LineCollection(_nan_where(path, ok), colors=color, linestyles=style))
         ax.plot([], [], color=color, ls=style, label=name)
         drawn.append(pts[valid[name]])
+    for name, (modes, log_probs) in (forecast_modes or {}).items():
+        modes = _points(modes, f"forecast_modes[{name!r}]", "H,K,Tf,2")
+        probs = torch.as_tensor(log_probs).detach().to("cpu", torch.float64).exp()
+        if modes.shape[0] != n_humans or probs.shape != modes.shape[:2]:
+            raise ValueError(f"forecast_modes[{name!r}]: modes {list(modes.shape)} and log_probs {list(probs.shape)} "
+                             f"must be [{n_humans}, K, Tf, 2] and [{n_humans}, K]")
+        index = list(others).index(name) if name in others else 0
+        color = colors.get(name, FORECAST_COLORS[(index - ("gt" in others)) % len(FORECAST_COLORS)])
+        starts = now_h[:, None, None].expand(-1, modes.shape[1], 1, 2)
+        paths = torch.cat([starts, modes], 2)[present].flatten(0, 1)  # [present * K, Tf + 1, 2]
+        alphas = (0.1 + 0.8 * probs[present].flatten()).clamp(max=1.0).tolist()
+        ax.add_collection(LineCollection(paths.numpy(), colors=[(*to_rgb(color), a) for a in alphas], linewidths=0.8,
+                                         linestyles="--"))
+        drawn.append(modes[present].reshape(-1, 2))
     for i, (name, plan) in enumerate(plans.items()):
         color = colors.get(name, PLAN_COLORS[i % len(PLAN_COLORS)])
         path = torch.cat([now_r[None], plan]).numpy()

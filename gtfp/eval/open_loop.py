@@ -41,6 +41,7 @@ from torch import Tensor, nn
 
 from gtfp.keys import (
     HUMANS_FORECAST,
+    HUMANS_FORECAST_LOG_PROB,
     HUMANS_FORECAST_MODES,
     HUMANS_FUTURE,
     HUMANS_FUTURE_MASK,
@@ -134,7 +135,8 @@ def predict(
     The forecasters write ``forecast_key`` (which the planners read) and the planners ``plan_key``; the
     Cost-Planner, when given, plans on the MLE forecasts as the Nom-Planner does. Returns ``[W]`` with
     ``("forecast", "mle" | "adv")`` ``[W, H, Tf, 2]`` and ``("plan", "nom" | "cost" | "safe")`` ``[W, Tf, 2]``,
-    and from K-mode forecasters ``("modes", "mle" | "adv")`` ``[W, H, K, Tf, 2]``.
+    and from K-mode forecasters ``("modes", "mle" | "adv")`` ``[W, H, K, Tf, 2]`` and ``("mode_log_prob", ...)``
+    ``[W, H, K]``.
     The modules run in eval mode; the windows are not modified.
     """
     modules = {"mle_forecaster": mle_forecaster, "adv_forecaster": adv_forecaster, "nom_planner": nom_planner,
@@ -163,6 +165,7 @@ def predict(
             for name, td in (("mle", forecast), ("adv", safe)):
                 if HUMANS_FORECAST_MODES in td.keys(include_nested=True):
                     entries["modes", name] = td.get(HUMANS_FORECAST_MODES)
+                    entries["mode_log_prob", name] = td.get(HUMANS_FORECAST_LOG_PROB)
             out.append(TensorDict(entries, batch_size=chunk.batch_size))
     return torch.cat(out)
 

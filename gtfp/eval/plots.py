@@ -187,7 +187,8 @@ def plot_panels(
 ) -> Path:
     """One panel per window of ``indices``: what :data:`PANEL_KINDS` ``[kind]`` lists, collisions in red.
 
-    The title states the observation as measured by ``result`` (the test set's
+    A K-mode run's panels draw every mode of each forecast thin, as opaque as it is likely. The title states the
+    observation as measured by ``result`` (the test set's
     :class:`~gtfp.eval.open_loop.OpenLoopResult`), and nothing when it is not given; the caption
     says how the windows were picked.
     """
@@ -206,13 +207,15 @@ def plot_panels(
         w, p = windows[i], per_window[i]
         plans = {PLAN_LABELS[n]: (w.get(ROBOT_FUTURE) if n == "demo" else p.get(("plan", n))) for n in spec["plans"]}
         forecasts = {FORECAST_LABELS[n]: p.get(("forecast", n)) for n in spec["forecasts"]}
+        modes = {FORECAST_LABELS[n]: (p.get(("modes", n)), p.get(("mode_log_prob", n))) for n in spec["forecasts"]
+                 if ("modes", n) in p.keys(include_nested=True)}
         ax = fig.add_subplot(rows, cols, k + 1)
         plot_panel(ax, w.get(ROBOT_HISTORY), plans, w.get(HUMANS_HISTORY),
                    w.get(HUMANS_FUTURE) if spec["gt"] else None, forecasts,
                    history_mask=w.get(HUMANS_HISTORY_MASK),
                    future_mask=w.get(HUMANS_FUTURE_MASK) if spec["gt"] else None,
                    robot_goal=w.get(ROBOT_GOAL), radius_sum=radius_sum, legend=False, title=f"window {i}",
-                   colors=colors)
+                   colors=colors, forecast_modes=modes)
     handles = {}
     for ax in fig.axes:  # one legend for the figure, with every entry any panel drew
         for handle, label in zip(*ax.get_legend_handles_labels()):
