@@ -43,8 +43,10 @@ Scale-out (the ``ray`` extra): ``--ray [ADDRESS]`` runs every scene x seed :func
 a Ray task of ``num_threads`` CPUs (:mod:`gtfp.pipeline.sweep`) and gathers the same report; each
 task reads ``--data`` itself, so every node needs it at the same path.
 
-Timing: the shipped YAML (MLE 5, Nom 3, game 2 epochs of 64-window minibatches, 4 humans per
-training window) runs all five scenes in ~25 min on 2 shared CPU cores with one torch thread.
+Timing: the shipped YAML (MLE 5, Nom 3, Cost and game 2 epochs of 64-window minibatches, 4 humans
+per training window, the replay test) took 97 min of stage time for the five scenes of one seed
+(17-22 min a scene: the game about half, univ's test and replay 10 min) with one torch thread, two
+Ray tasks at a time on 2 cores with other work beside them (2026-12-21, BENCHMARKS.md).
 Each window forecasts every one of its humans, so a window epoch is several passes over the
 pedestrians; the epoch counts are what that budget affords, not convergence.
 """
