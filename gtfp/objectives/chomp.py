@@ -15,7 +15,7 @@ import torch
 from gtfp._compile import require
 from gtfp.geometry import check_plan_and_forecasts, chomp_penalty, step_collisions
 
-__all__ = ["chomp_penalty", "chomp_cost", "collisions"]
+__all__ = ["chomp_penalty", "chomp_cost", "collisions", "per_human_cost"]
 
 
 def _check(plan: torch.Tensor, forecasts: torch.Tensor, mask: torch.Tensor | None) -> None:
@@ -74,6 +74,22 @@ def chomp_cost(
     >>> chomp_cost(plan, humans, mask=torch.tensor([[[False, True], [True, True]]]))
     tensor([0.0250])
     """
+    per_human = per_human_cost(plan, forecasts, mask=mask, radius_sum=radius_sum, epsilon=epsilon)
+    if per_human.shape[-1] == 0:
+        return per_human.sum(-1)
+    return per_human.amax(-1)
+
+
+def per_human_cost(
+    plan: torch.Tensor,
+    forecasts: torch.Tensor,
+    *,
+    mask: torch.Tensor | None = None,
+    radius_sum: float = 0.6,
+    epsilon: float = 0.2,
+) -> torch.Tensor:
+    """``[*batch, H]``: each human's ``sum_t c(||plan_t - forecast_{h,t}|| - radius_sum)``, what
+    :func:`chomp_cost` maxes over (inputs and checks as there)."""
     _check(plan, forecasts, mask)
     _check_parameters(radius_sum, epsilon)
     diff = plan.unsqueeze(-3) - forecasts
@@ -82,10 +98,7 @@ def chomp_cost(
     per_step = chomp_penalty(_safe_norm(diff) - radius_sum, epsilon)
     if mask is not None:
         per_step = torch.where(mask, per_step, torch.zeros_like(per_step))
-    per_human = per_step.sum(-1)
-    if per_human.shape[-1] == 0:
-        return per_human.sum(-1)
-    return per_human.amax(-1)
+    return per_step.sum(-1)
 
 
 def collisions(

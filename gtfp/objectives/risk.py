@@ -15,8 +15,7 @@ from __future__ import annotations
 
 import torch
 
-from gtfp.geometry import chomp_penalty
-from gtfp.objectives.chomp import _check_parameters, _safe_norm
+from gtfp.objectives.chomp import per_human_cost
 
 __all__ = ["RISKS", "chomp_risk", "risk_measure"]
 
@@ -73,7 +72,6 @@ def chomp_risk(plan: torch.Tensor, modes: torch.Tensor, log_probs: torch.Tensor,
     >>> chomp_risk(plan, modes, lp, risk="mean"), chomp_risk(plan, modes, lp, risk="max")  # 0.2 x 0.225; 0.225
     (tensor([0.0450]), tensor([0.2250]))
     """
-    _check_parameters(radius_sum, epsilon)
     if modes.ndim != plan.ndim + 2 or modes.shape[:-4] != plan.shape[:-2] or modes.shape[-2:] != plan.shape[-2:]:
         raise ValueError(f"chomp_risk: modes {tuple(modes.shape)} must be [*batch, H, K, T, 2] for the plan "
                          f"{tuple(plan.shape)}")
@@ -81,14 +79,11 @@ def chomp_risk(plan: torch.Tensor, modes: torch.Tensor, log_probs: torch.Tensor,
         raise ValueError(f"chomp_risk: log_probs {tuple(log_probs.shape)} must be {tuple(modes.shape[:-2])}")
     if mask is not None and mask.shape != modes.shape[:-3] + modes.shape[-2:-1]:
         raise ValueError(f"chomp_risk: mask {tuple(mask.shape)} must be {tuple(modes.shape[:-3] + modes.shape[-2:-1])}")
-    diff = plan[..., None, None, :, :] - modes  # [*batch, H, K, T, 2]
-    step_mask = None if mask is None else mask.unsqueeze(-2).expand(modes.shape[:-1])
-    if step_mask is not None:
-        diff = torch.where(step_mask.unsqueeze(-1), diff, 0.0)
-    per_step = chomp_penalty(_safe_norm(diff) - radius_sum, epsilon)
-    if step_mask is not None:
-        per_step = torch.where(step_mask, per_step, torch.zeros_like(per_step))
-    per_human = risk_measure(per_step.sum(-1), log_probs, risk, alpha)  # [*batch, H]
+    h, k = modes.shape[-4:-2]
+    step_mask = None if mask is None else mask.unsqueeze(-2).expand(modes.shape[:-1]).flatten(-3, -2)
+    per_mode = per_human_cost(plan, modes.flatten(-4, -3), mask=step_mask, radius_sum=radius_sum,
+                              epsilon=epsilon).unflatten(-1, (h, k))  # each mode a human: [*batch, H, K]
+    per_human = risk_measure(per_mode, log_probs, risk, alpha)  # [*batch, H]
     if per_human.shape[-1] == 0:
         return per_human.sum(-1)
     return per_human.amax(-1)
