@@ -18,7 +18,9 @@ training from its last checkpoint and reuses whatever is finished):
    seed's own, so that the intervals over seeds cover the data too.
 2. **MLE-Forecaster** (Eq. 2), then the **Nom-Planner** (Eq. 3) on its frozen forecasts, then the
    **Cost-Planner** (Eq. 3 with its cost term: the Safe-Planner's training with the frozen MLE
-   forecasts in place of an adversary's), the game's control.
+   forecasts in place of an adversary's), the game's control; with ``model.modes`` > 1, also the
+   risk-aware planners (``risk_baselines``: the Cost-Planner's stage under the expected cost, CVaR or the
+   worst of the MLE modes), the baselines a game over K modes must beat.
 3. **Game** (Algorithm 1, lambda = ``game.cost_coeff``) from the MLE-Forecaster and Nom-Planner:
    Adv-Forecaster and Safe-Planner, among the epochs whose Adv-Forecaster ADE stays within
    ``game.constraint_tolerance`` of the MLE one. Every planner's epoch is picked by the one val rule
@@ -30,7 +32,7 @@ training from its last checkpoint and reuses whatever is finished):
 
 Outputs in ``--out``: ``results.json`` (``cost[plan][forecast]``, ``collision_rate[plan][forecast]``,
 ``ade[model]``, ``fde[model]``, ``closed_loop[policy]``, ``closed_loop_stress[scenario][policy]``,
-``claims[objective][claim]`` with the paired ``adversary_gain`` / ``cost_gain``, ``ablations``; with
+``claims[objective][claim]`` with the paired ``adversary_gain`` / ``cost_gain`` (and ``game_vs_risk_*``), ``ablations``; with
 several seeds every number is ``{mean, ci95, std, n, values}``; paths relative to ``--out``),
 ``results.md``, ``plots/`` (Fig. 3), ``seed_<n>/`` (checkpoints, histories, per-seed results,
 logger runs and, for the first seed of an invocation, ``plots/`` with Fig. 4-6 and a GIF per

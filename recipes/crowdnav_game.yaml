@@ -74,6 +74,10 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   through_planner: true      # the forecaster's gradient flows through the planner's response (false: the plan is data)
   constraint_tolerance: 0.1  # only epochs whose Adv-Forecaster val ADE is within 10 % of the MLE one
 
+risk_baselines:              # with model.modes > 1: planners on the frozen MLE modes' risk, no game (else none trained)
+  risks: [mean, cvar, max]   # risk_mean (expected cost), risk_cvar (CVaR), risk_max (the worst mode); [] trains none
+  cvar_alphas: [0.1, 0.2, 0.5]  # risk_cvar's tail masses; the one the selection rule scores best on val is kept
+
 selection:                   # one val rule picks the epoch of every planner (Nom, Cost, Safe, the ablations' Safe)
   metric: gt_loss            # lowest val gt_loss = the planner's own loss (imitation + lambda * regret) vs the true futures
   nom: shared                # shared (the Nom-Planner by the same rule) or imitation (by its val MSE: the old asymmetric rule)

@@ -21,7 +21,8 @@ the same ``--out`` continues from the last checkpoint and reuses whatever is fin
    scenes are raw detections with centimetre jitter, the UCY ones spline-interpolated tracks.
 2. **MLE-Forecaster** (Eq. 2, likelihood ``mle.loss``), then the **Nom-Planner** (Eq. 3) on its
    frozen forecasts, then the **Cost-Planner** (Eq. 3 with its cost term: the Safe-Planner's training
-   against the frozen MLE forecasts, the control of the game); each planner's epoch by ``selection``.
+   against the frozen MLE forecasts, the control of the game), with ``model.modes`` > 1 the risk-aware
+   planners (``risk_baselines``); each planner's epoch by ``selection``.
 3. **Game** (Algorithm 1) from copies of the MLE-Forecaster and Nom-Planner (and one game per ``--ablation``).
 4. **Test**: the plan x forecast matrix, the paper's observations O1-O3, and ADE / FDE by the
    standard protocol (:mod:`gtfp.eval.protocol`), constant velocity alongside.
@@ -34,7 +35,8 @@ Outputs in ``--out``: ``results.json`` (``ade[model][scene]`` and ``fde`` with `
 mean, ``cost[scene][plan][forecast]``, ``collision_rate``, ``observations``, ``open_loop``,
 ``selected_epoch``, ``num_windows`` per scene, ``closed_loop_replay[scene | average][policy]``,
 ``replay_episodes[scene]`` (how many ran and were excluded), ``closed_loop_replay_paired[scene][pair][form]``
-(Safe - Nom and Safe - Cost collisions paired on the same episodes), ``ablations``, ``timing_s`` per seed,
+(Safe - Nom, Safe - Cost, Cost - Nom and Safe - each risk-aware planner, collisions paired on the same episodes),
+``ablations``, ``timing_s`` per seed,
 scene and stage; mean and 95 % CI over seeds when several), ``results.md``, ``plots/<scene>_matrix.png``,
 ``plots/<scene>_replay_<planner>.gif`` (the first seed's raw planners on one replay episode, the same for
 each), ``seed_<n>/<scene>/`` (checkpoints, histories, per-scene results, logger runs) and ``config.yaml``.
@@ -75,7 +77,7 @@ from gtfp.pipeline.factories import make_forecaster, make_planner
 from gtfp.pipeline.report import eth_ucy_claims, eth_ucy_markdown, means, seed_summary, write_report
 from gtfp.pipeline.run_folder import CASES_KEY, REPLAY_SET, load_results, open_run_folder, save_results
 from gtfp.pipeline.sweep import SweepTask, run_sweep
-from gtfp.pipeline.training import StageContext, load_trained_game, stage_loggers, trained_games
+from gtfp.pipeline.training import StageContext, load_trained_game, risk_planners, stage_loggers, trained_games
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 
@@ -161,7 +163,7 @@ def run(cfg: EthUcyGameConfig, parser: argparse.ArgumentParser, args: argparse.N
                          title=f"ETH-UCY {s} (held out), test windows, seeds {cfg.seeds}") for s in cfg.scenes]
     if cfg.eval.replay.episodes:  # the first seed's GIFs, drawn from its checkpoints (seconds a scene)
         for scene in tqdm(cfg.scenes, desc="replay GIFs", unit="scene", disable=not cfg.progress_bar):
-            game = load_trained_game(out / f"seed_{cfg.seeds[0]}" / scene, cfg.game.objective)
+            game = load_trained_game(out / f"seed_{cfg.seeds[0]}" / scene, cfg.game.objective, cfg=cfg)
             plots += replay_gifs(cfg.data, scene, cfg.eval, cfg.model, cfg.cost, cfg.windows, game,
                                  done[cfg.seeds[0], scene][CASES_KEY][REPLAY_SET], out / "plots")
     paired = replay_paired(per_seed, cfg.scenes)
@@ -170,7 +172,8 @@ def run(cfg: EthUcyGameConfig, parser: argparse.ArgumentParser, args: argparse.N
               "plots": plots, "timing_s": timing,
               "pipeline_time_s": sum(sum(t.values()) for scenes in timing.values() for t in scenes.values()),
               "wall_time_s": time.perf_counter() - start}
-    markdown = eth_ucy_markdown(report, reported=REPORTED, cost_coeff=cfg.game.cost_coeff,
+    reported = (*REPORTED, *(str(p) for p in risk_planners(cfg.model.modes, cfg.risk_baselines)))
+    markdown = eth_ucy_markdown(report, reported=reported, cost_coeff=cfg.game.cost_coeff,
                                 epochs={"mle": cfg.mle.epochs, "nom": cfg.nom.epochs, "game": cfg.game.epochs})
     report = write_report(out, report, markdown, logger=cfg.logger, config=config_dict(cfg))
     print(markdown)

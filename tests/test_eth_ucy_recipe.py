@@ -148,12 +148,14 @@ def test_augmentation_touches_histories_only_and_forecastable_masks(eth_ucy_root
     assert not torch.allclose(turned["robot", "future"], windows["robot", "future"])
 
 
-def test_a_three_mode_quick_run_reports_the_best_of_its_modes(eth_ucy_root, tmp_path):
+def test_a_three_mode_quick_run_reports_the_best_of_its_modes_and_the_risk_aware_planners(eth_ucy_root, tmp_path):
     """``model.modes=3``: the mixture-trained forecasters drive every stage, and the report adds minADE / minFDE
-    (each pedestrian's best mode, never worse than the most likely one) beside the usual table."""
+    (each pedestrian's best mode, never worse than the most likely one) beside the usual table; the risk-aware
+    planners join the tables and drive among the replayed pedestrians, paired with the Safe-Planner."""
     out = tmp_path / "run"
     done = run_recipe("eth_ucy_game.py", "--data", str(eth_ucy_root), "--scene", "eth", "--quick", "--out", str(out),
-                      "progress_bar=false", "logger.backend=none", "model.modes=3", "mle.loss=mixture_nll", tmp=tmp_path)
+                      "progress_bar=false", "logger.backend=none", "model.modes=3", "mle.loss=mixture_nll",
+                      "risk_baselines.cvar_alphas=[0.5]", tmp=tmp_path)
     assert done.returncode == 0, done.stderr[-3000:]
     results = json.loads((out / "results.json").read_text())
     assert results["modes"] == 3 and set(results["min_ade"]) == set(results["min_fde"]) == {"mle_forecaster",
@@ -161,6 +163,12 @@ def test_a_three_mode_quick_run_reports_the_best_of_its_modes(eth_ucy_root, tmp_
     for model in ("mle_forecaster", "adv_forecaster"):
         assert 0 < results["min_ade"][model]["eth"] <= results["ade"][model]["eth"] + 1e-6
         assert 0 < results["min_fde"][model]["eth"] <= results["fde"][model]["eth"] + 1e-6
-    assert "## Best of 3 modes" in (out / "results.md").read_text()
+    md = (out / "results.md").read_text()
+    assert "## Best of 3 modes" in md and "| risk_cvar_planner |" in md
+    for planner in ("risk_mean_planner", "risk_cvar_planner", "risk_max_planner"):
+        assert results["ade"][planner]["eth"] > 0 and results["selected_epoch"]["eth"][planner] >= 1
+        assert {planner, f"{planner}_refined"} <= set(results["closed_loop_replay"]["eth"])
+        pair = results["closed_loop_replay_paired"]["eth"][f"safe_minus_{planner.removesuffix('_planner')}"]
+        assert set(pair) == {"raw", "refined"}
     history = json.loads((out / "seed_0" / "eth" / "mle_forecaster" / "history.json").read_text())
     assert {"val/min_ade", "val/min_fde"} <= set(history[-1])

@@ -288,3 +288,26 @@ def test_a_panel_draws_every_mode_as_opaque_as_it_is_likely():
     with pytest.raises(ValueError, match="forecast_modes"):
         plot_panel(Figure().add_subplot(), torch.zeros(3, 2), None, history,
                    forecast_modes={"mle": (modes, log_probs[:, :2])})
+
+
+def test_the_cvar_baseline_keeps_the_alpha_whose_selected_epoch_scores_best_on_val(tmp_path):
+    """Known answer: alpha 0.5 holds the lowest val value of any epoch, but not at the epoch its rule selected;
+    alpha 0.1's selected epoch beats alpha 0.5's, so 0.1 is kept, and a tie goes to the first listed."""
+    from gtfp.atomic import save_json_atomic
+    from gtfp.pipeline.config import RiskBaselinesSection, SelectionSection
+    from gtfp.pipeline.training import _cvar_choice, risk_planners
+    from gtfp.model_ids import RISK_PLANNERS
+
+    def history(alpha, values, selected):
+        rows = [{"epoch": e, "val/planner/gt_loss": v, "best_epoch": selected} for e, v in enumerate(values)]
+        save_json_atomic(rows, tmp_path / f"alpha_{alpha:g}" / "history.json")
+
+    history(0.1, [0.9, 0.5, 0.3], 2)
+    history(0.5, [0.9, 0.4, 0.1], 1)
+    selection = SelectionSection(metric="gt_loss", nom="shared")
+    assert _cvar_choice(tmp_path, [0.1, 0.5], selection) == (0.1, {"0.1": 0.3, "0.5": 0.4})
+    history(0.5, [0.9, 0.3, 0.1], 1)
+    assert _cvar_choice(tmp_path, [0.5, 0.1], selection)[0] == 0.5
+    baselines = RiskBaselinesSection(risks=["max", "mean"], cvar_alphas=[0.2])
+    assert risk_planners(1, baselines) == ()  # one mode: each would be the Cost-Planner
+    assert risk_planners(3, baselines) == (RISK_PLANNERS[0], RISK_PLANNERS[2])

@@ -222,6 +222,56 @@ def test_the_window_policy_feeds_the_nearest_present_humans_and_a_goal_a_horizon
     torch.testing.assert_close(near["robot", "action"], torch.tensor([[0.75, 0.25]]))
 
 
+class _ThreeModes(TensorDictModuleBase):
+    """A K = 3 forecaster: constant velocity as its most likely mode, the same shifted 1 m either way in x."""
+
+    in_keys = ConstantVelocityForecaster(12).in_keys
+    out_keys = [("humans", "forecast"), ("humans", "forecast_modes"), ("humans", "forecast_log_prob")]
+
+    def __init__(self):
+        super().__init__()
+        self.cv = ConstantVelocityForecaster(12)
+
+    def forward(self, td):
+        forecast = self.cv(td).get(("humans", "forecast"))
+        shift = torch.tensor([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0]]).view(3, 1, 2)
+        td.set(("humans", "forecast_modes"), forecast.unsqueeze(-3) + shift)
+        td.set(("humans", "forecast_log_prob"), torch.tensor([0.6, 0.3, 0.1]).log().expand(*forecast.shape[:-2], 3))
+        return td
+
+
+def test_a_k_mode_window_policy_records_every_mode_in_the_envs_order_and_the_gif_draws_them(tmp_path):
+    from matplotlib.collections import LineCollection
+    from matplotlib.figure import Figure
+
+    from gtfp.envs.render import draw_frame, recorded_modes
+
+    policy = WindowPlanningPolicy(_ThreeModes(), _GoalPlanner(), time_step=DT, max_humans=2)
+    td = policy(_observation([(5.0, 5.0), (0.5, 0.0), (1.0, 1.0), (0.2, 0.0)], [True, True, True, False]))
+    modes, log_prob = td["humans", "forecast_modes"], td["humans", "forecast_log_prob"]
+    assert modes.shape == (1, 4, 3, 12, 2) and modes[0, [0, 3]].isnan().all() and log_prob[0, [0, 3]].isnan().all()
+    torch.testing.assert_close(modes[0, 2, :, 0], torch.tensor([[1.0, 1.0], [2.0, 1.0], [0.0, 1.0]]))
+    torch.testing.assert_close(log_prob[0, 1].exp(), torch.tensor([0.6, 0.3, 0.1]))
+
+    episode = _v_episode()
+    episode["humans", "path"] = torch.cat([episode["humans", "path"], episode["humans", "path"]], dim=2)
+    episode["humans", "path_mask"] = torch.cat([episode["humans", "path_mask"],
+                                                torch.zeros_like(episode["humans", "path_mask"])], dim=2)
+    walker = WindowPlanningPolicy(_ThreeModes(), StraightPlanner(horizon=12, time_step=DT), time_step=DT)
+    _, outcomes, rollout = evaluate_replay(walker, episode, transform=replay_transform(), record=True)
+    drawn = recorded_modes(rollout, "mle")
+    assert set(drawn) == {"mle"} and drawn["mle"][0].shape == (int(outcomes["steps"]), 2, 3, 12, 2)
+    assert drawn["mle"][0][:, 1].isnan().all() and drawn["mle"][0][:, 0].isfinite().all()  # the absent one: none
+    ax = Figure().add_subplot()
+    draw_frame(ax, episode_frames(rollout, batch_index=0), 0, forecast_modes={n: (m[0], p[0]) for n, (m, p) in drawn.items()})
+    assert sorted(len(c.get_segments()) for c in ax.collections if isinstance(c, LineCollection))[-1] == 3
+    gif = render_episode(rollout, tmp_path / "modes.gif", batch_index=0, time_step=DT,
+                         forecasts=rollout["humans", "forecast"][0], forecast_modes=drawn)
+    with Image.open(gif) as image:
+        assert image.n_frames == int(outcomes["steps"]) + 1
+    assert recorded_modes(rollout.exclude(("humans", "forecast_modes")), "mle") == {}
+
+
 def test_the_presence_mask_reaches_the_history_mask_and_the_refiner():
     calls = []
 

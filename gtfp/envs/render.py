@@ -37,8 +37,10 @@ from torch import Tensor
 from gtfp.atomic import atomic_path
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from gtfp.geometry import RADIUS_SUM, step_collisions
+from gtfp.keys import HUMANS_FORECAST_LOG_PROB, HUMANS_FORECAST_MODES
 
-__all__ = ["EVENT_NAMES", "draw_frame", "episode_frames", "figure_rgb", "plot_panel", "render_episode", "scene_limits"]
+__all__ = ["EVENT_NAMES", "draw_frame", "episode_frames", "figure_rgb", "plot_panel", "recorded_modes", "render_episode",
+           "scene_limits"]
 
 EVENT_NAMES = {RUNNING: "running", SUCCESS: "success", COLLISION: "collision", TIMEOUT: "timeout"}
 ROBOT_COLOR = "gold"
@@ -200,11 +202,12 @@ def plot_panel(
         index = list(others).index(name) if name in others else 0
         color = colors.get(name, FORECAST_COLORS[(index - ("gt" in others)) % len(FORECAST_COLORS)])
         starts = now_h[:, None, None].expand(-1, modes.shape[1], 1, 2)
-        paths = torch.cat([starts, modes], 2)[present].flatten(0, 1)  # [present * K, Tf + 1, 2]
-        alphas = (0.1 + 0.8 * probs[present].flatten()).clamp(max=1.0).tolist()
+        shown = present[:, None] & torch.isfinite(modes).flatten(-2).all(-1) & torch.isfinite(probs)  # [H, K]
+        paths = torch.cat([starts, modes], 2)[shown]  # [shown, Tf + 1, 2]; NaN: a human the policy did not forecast
+        alphas = (0.1 + 0.8 * probs[shown]).clamp(max=1.0).tolist()
         ax.add_collection(LineCollection(paths.numpy(), colors=[(*to_rgb(color), a) for a in alphas], linewidths=0.8,
                                          linestyles="--"))
-        drawn.append(modes[present].reshape(-1, 2))
+        drawn.append(modes[shown].reshape(-1, 2))
     for i, (name, plan) in enumerate(plans.items()):
         color = colors.get(name, PLAN_COLORS[i % len(PLAN_COLORS)])
         path = torch.cat([now_r[None], plan]).numpy()
@@ -319,11 +322,13 @@ def draw_frame(
     radius_sum: float = RADIUS_SUM,
     limits=None,
     title: str | None = None,
+    forecast_modes: Mapping[str, tuple] | None = None,
 ) -> dict[tuple[str, str], Tensor]:
     """Draw frame ``index`` of ``frames [F]`` (from :func:`episode_frames`) with :func:`plot_panel`.
 
-    Trails are the last ``trail`` positions (all when None). ``forecasts`` (``name -> [H, Tf, 2]``)
-    and ``plans`` (``name -> [Tf, 2]``) are the ones made at this frame; when plans are given the
+    Trails are the last ``trail`` positions (all when None). ``forecasts`` (``name -> [H, Tf, 2]``),
+    a K-mode forecaster's ``forecast_modes`` (``name -> (modes [H, K, Tf, 2], log_probs [H, K])``, as
+    :func:`plot_panel` draws them) and ``plans`` (``name -> [Tf, 2]``) are the ones made at this frame; when plans are given the
     true human future (the next ``Tf`` frames, masked past the end) is drawn and checked too. With
     ``("humans", "mask")`` ``[F, H]`` (humans who come and go, as replayed pedestrians), a human is drawn
     only on the frames where it is present.
@@ -364,6 +369,7 @@ def draw_frame(
         radius_sum=radius_sum,
         limits=limits if limits is not None else scene_limits(frames),
         title=title,
+        forecast_modes=forecast_modes,
     )
 
 
@@ -385,6 +391,15 @@ def _per_step(x, name: str, default: str, steps: int, frames: int, shape: str) -
     return out
 
 
+def recorded_modes(rollout: TensorDictBase, name: str, batch_index: int = 0) -> dict[str, tuple[Tensor, Tensor]]:
+    """``{name: (modes [T, H, K, Tf, 2], log_probs [T, H, K])}`` of env ``batch_index`` of a recorded ``[N, T]``
+    rollout whose policy had a K-mode forecaster (what :func:`render_episode`'s ``forecast_modes`` takes); ``{}``
+    for a unimodal one."""
+    if HUMANS_FORECAST_MODES not in rollout.keys(include_nested=True):
+        return {}
+    return {name: (rollout.get(HUMANS_FORECAST_MODES)[batch_index], rollout.get(HUMANS_FORECAST_LOG_PROB)[batch_index])}
+
+
 def render_episode(
     rollout: TensorDictBase,
     path: str | os.PathLike,
@@ -400,12 +415,15 @@ def render_episode(
     figsize: tuple[float, float] = (5.0, 5.0),
     dpi: int = 80,
     title: str | None = None,
+    forecast_modes: Mapping[str, tuple] | None = None,
 ) -> Path:
     """Write one episode of ``rollout`` to ``path`` (``.gif`` via Pillow, ``.mp4`` via ffmpeg).
 
     Args:
         rollout: ``[T]`` or ``[N, T]`` (then ``batch_index`` picks the env) with the CrowdNav keys.
         forecasts: ``[T, H, Tf, 2]`` or ``name -> [T, H, Tf, 2]``, made at each step.
+        forecast_modes: a K-mode forecaster's, ``name -> (modes [T, H, K, Tf, 2], log_probs [T, H, K])``, made at
+            each step; each mode drawn as opaque as it is likely (:func:`plot_panel`).
         plans: ``[T, Tf, 2]`` or ``name -> [T, Tf, 2]``, made at each step.
         time_step: seconds per env step, for the clock; ``fps`` defaults to real time.
         trail: how many past positions to draw (all when None).
@@ -432,6 +450,14 @@ def render_episode(
     for k, v in forecasts.items():
         if v.shape[1] != n_humans:
             raise ValueError(f"forecasts[{k!r}]: {v.shape[1]} humans, the rollout has {n_humans}")
+    modes = {}
+    for k, (m, lp) in (forecast_modes or {}).items():
+        m = _per_step(m, "forecast_modes", k, steps, len(frames), "H,K,Tf,2")[k]
+        lp = torch.as_tensor(lp)
+        if m.shape[1] != n_humans or lp.shape[0] != steps:
+            raise ValueError(f"forecast_modes[{k!r}]: modes {list(m.shape)} and log_probs {list(lp.shape)} must be "
+                             f"[{steps}, {n_humans}, K, Tf, 2] and [{steps}, {n_humans}, K]")
+        modes[k] = (m, lp[:len(frames)])
     limits = scene_limits(frames) if limits is None else limits
     outcome = EVENT_NAMES.get(int(frames["event"][-1].item()), "?") if "event" in frames.keys() else None
     heading = " - ".join(s for s in (title, outcome and f"episode: {outcome}") if s) or None
@@ -449,6 +475,7 @@ def render_episode(
                     forecasts={n: v[k] for n, v in forecasts.items() if k < len(v)},
                     plans={n: v[k] for n, v in plans.items() if k < len(v)},
                     time_step=time_step, trail=trail, radius_sum=radius_sum, limits=limits, title=heading,
+                    forecast_modes={n: (m[k], lp[k]) for n, (m, lp) in modes.items() if k < len(m)},
                 )
                 writer.grab_frame()
         except BaseException:

@@ -9,7 +9,13 @@ claim               value (closed-loop collision rate)         holds when
 ==================  =========================================  ==========
 ``adversary_gain``  Safe-Planner minus Cost-Planner            < 0
 ``cost_gain``       Cost-Planner minus Nom-Planner             < 0
+``game_vs_<risk>``  Safe-Planner minus a risk-aware planner    < 0
 ==================  =========================================  ==========
+
+With K-mode forecasts the game must also beat likelihood-based risk handling: ``game_vs_risk_mean`` /
+``_cvar`` / ``_max`` set the Safe-Planner against the planners that guard against the MLE modes' expected
+cost, CVaR or worst mode with no adversary (:data:`~gtfp.model_ids.RISK_PLANNERS`); a run with one mode has
+none of them, so it has none of these claims.
 
 Each is measured per case set (CrowdNav's test cases and each stress scenario) and per policy form
 (``raw``, and ``refined`` when the run refines plans), from the per-case outcomes a seed stores
@@ -29,10 +35,12 @@ import torch
 
 from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
 from gtfp.eval.stats import mean_ci, paired_rates
+from gtfp.model_ids import RISK_PLANNERS, ModelId
 
 __all__ = ["ALPHA", "EVENT_LETTERS", "PAIRED_CLAIMS", "collided", "decode_events", "encode_events", "paired_claims",
            "paired_verdict"]
 
+_RISK_WORDS = {"mean": "expected cost", "cvar": "CVaR", "max": "worst mode"}
 ALPHA = 0.05
 """McNemar's level a paired verdict also needs."""
 EVENT_LETTERS = {SUCCESS: "S", COLLISION: "C", TIMEOUT: "T"}
@@ -42,6 +50,9 @@ PAIRED_CLAIMS = {
                        "closed-loop collisions, Safe-Planner minus Cost-Planner, paired: what the adversary adds"),
     "cost_gain": ("cost_planner", "nom_planner",
                   "closed-loop collisions, Cost-Planner minus Nom-Planner, paired: what a cost term adds"),
+    **{f"game_vs_{p.short}": (str(ModelId.SAFE_PLANNER), str(p),
+                              f"closed-loop collisions, Safe-Planner minus {p.label}, paired: what the game adds "
+                              f"beyond guarding against the MLE modes' {_RISK_WORDS[p.risk]}") for p in RISK_PLANNERS},
 }
 """``claim: (planner a, planner b, description)``: the claim is rate(a) - rate(b) < 0."""
 

@@ -126,6 +126,7 @@ def predict(
     nom_planner: TensorDictModuleBase,
     safe_planner: TensorDictModuleBase,
     cost_planner: TensorDictModuleBase | None = None,
+    risk_planners: Mapping[str, TensorDictModuleBase] | None = None,
     batch_size: int = 4096,
     forecast_key: NestedKey = HUMANS_FORECAST,
     plan_key: NestedKey = ROBOT_PLAN,
@@ -133,14 +134,16 @@ def predict(
     """Forecasts and plans of the models on ``windows [W]``, ``batch_size`` windows at a time.
 
     The forecasters write ``forecast_key`` (which the planners read) and the planners ``plan_key``; the
-    Cost-Planner, when given, plans on the MLE forecasts as the Nom-Planner does. Returns ``[W]`` with
-    ``("forecast", "mle" | "adv")`` ``[W, H, Tf, 2]`` and ``("plan", "nom" | "cost" | "safe")`` ``[W, Tf, 2]``,
+    Cost-Planner and the ``risk_planners`` (``{short name: planner}``, e.g. ``risk_cvar``), when given, plan on
+    the MLE forecasts (all their modes) as the Nom-Planner does. Returns ``[W]`` with
+    ``("forecast", "mle" | "adv")`` ``[W, H, Tf, 2]`` and ``("plan", "nom" | "cost" | "safe" | <risk>)`` ``[W, Tf, 2]``,
     and from K-mode forecasters ``("modes", "mle" | "adv")`` ``[W, H, K, Tf, 2]`` and ``("mode_log_prob", ...)``
     ``[W, H, K]``.
     The modules run in eval mode; the windows are not modified.
     """
+    fed_mle = {**({} if cost_planner is None else {"cost": cost_planner}), **(risk_planners or {})}
     modules = {"mle_forecaster": mle_forecaster, "adv_forecaster": adv_forecaster, "nom_planner": nom_planner,
-               "safe_planner": safe_planner, **({} if cost_planner is None else {"cost_planner": cost_planner})}
+               "safe_planner": safe_planner, **{f"{name}_planner": m for name, m in fed_mle.items()}}
     for name, module in modules.items():
         _check_module(module, name)
     if windows.batch_dims != 1:
@@ -156,11 +159,11 @@ def predict(
             safe = safe_planner(adv_forecaster(chunk.copy()))
             entries = {("forecast", "mle"): mle, ("forecast", "adv"): safe.get(forecast_key),
                        ("plan", "nom"): nominal.get(plan_key)}
-            if cost_planner is not None:
+            for name, planner in fed_mle.items():
                 fed = chunk.copy().set(forecast_key, mle)
                 if HUMANS_FORECAST_MODES in forecast.keys(include_nested=True):  # a K-mode planner reads them
                     fed.set(HUMANS_FORECAST_MODES, forecast.get(HUMANS_FORECAST_MODES))
-                entries["plan", "cost"] = cost_planner(fed).get(plan_key)
+                entries["plan", name] = planner(fed).get(plan_key)
             entries["plan", "safe"] = safe.get(plan_key)
             for name, td in (("mle", forecast), ("adv", safe)):
                 if HUMANS_FORECAST_MODES in td.keys(include_nested=True):
@@ -360,6 +363,7 @@ def evaluate_open_loop(
     nom_planner: TensorDictModuleBase,
     safe_planner: TensorDictModuleBase,
     cost_planner: TensorDictModuleBase | None = None,
+    risk_planners: Mapping[str, TensorDictModuleBase] | None = None,
     radius_sum: float = 0.6,
     epsilon: float = 0.2,
     goal_step: float | None = None,
@@ -372,6 +376,7 @@ def evaluate_open_loop(
         windows: the :mod:`gtfp.keys` entries, with the observed futures.
         mle_forecaster, adv_forecaster, nom_planner, safe_planner: the paper's four models.
         cost_planner: the Cost-Planner (on the MLE forecasts), a row ``cost`` of the matrix; None leaves it out.
+        risk_planners: ``{short name: planner}`` of the risk-aware planners (on the MLE forecasts), a row each.
         radius_sum, epsilon: CHOMP clearance offset and margin (m); collisions are centre
             distances below ``radius_sum``.
         goal_step: metres per step of the straight-to-goal baseline (omitted when None).
@@ -385,7 +390,7 @@ def evaluate_open_loop(
     """
     predictions = predict(windows, mle_forecaster=mle_forecaster, adv_forecaster=adv_forecaster,
                           nom_planner=nom_planner, safe_planner=safe_planner, cost_planner=cost_planner,
-                          batch_size=batch_size)
+                          risk_planners=risk_planners, batch_size=batch_size)
     plans = {"demo": windows.get(ROBOT_FUTURE),
              **{name: predictions.get(("plan", name)) for name in predictions.get("plan").keys()}}
     forecasts = {"gt": windows.get(HUMANS_FUTURE), "mle": predictions.get(("forecast", "mle")),

@@ -23,7 +23,7 @@ from gtfp.atomic import atomic_path
 from gtfp.envs.outcome import COLLISION, SUCCESS
 from gtfp.envs.render import plot_panel
 from gtfp.eval.claims import CLAIMS, claim_values, verdict
-from gtfp.model_ids import FORECASTERS, FORECASTS, PLANNERS, PLANS
+from gtfp.model_ids import FORECASTERS, FORECASTS, PLANNERS, PLANS, RISK_PLANNERS
 from gtfp.keys import (
     HUMANS_FUTURE,
     HUMANS_FUTURE_MASK,
@@ -38,8 +38,9 @@ __all__ = ["PANEL_KINDS", "pick_contrast_case", "plot_matrix", "plot_rounds", "p
            "panel_title", "select_panels"]
 
 FORECAST_COLORS = {"gt": "tab:blue", "mle": "tab:purple", "adv": "tab:pink"}
-PLAN_COLORS = {"demo": "tab:gray", "nom": "tab:orange", "cost": "tab:brown", "safe": "tab:green"}
-PLAN_LABELS = {"demo": "Demonstration", **{p.short: p.label for p in PLANNERS}}
+PLAN_COLORS = {"demo": "tab:gray", "nom": "tab:orange", "cost": "tab:brown", "safe": "tab:green",
+               "risk_mean": "tab:purple", "risk_cvar": "tab:pink", "risk_max": "tab:olive"}
+PLAN_LABELS = {"demo": "Demonstration", **{p.short: p.label for p in (*PLANNERS, *RISK_PLANNERS)}}
 FORECAST_LABELS = {"gt": "ground truth", **{f.short: f.label for f in FORECASTERS}}
 
 PANEL_KINDS = {
@@ -245,7 +246,7 @@ def plot_rounds(records: Mapping[str, Mapping[str, Mapping[str, float]]], path: 
     ``results.json`` keeps them under ``online[name]["val_rounds"]``; ``selected[name]`` is marked.
     """
     fig = Figure(figsize=(8.0, 3.2))
-    colors = {str(p): PLAN_COLORS[p.short] for p in PLANNERS}
+    colors = {str(p): PLAN_COLORS[p.short] for p in (*PLANNERS, *RISK_PLANNERS)}
     for k, (metric, label) in enumerate((("collision_rate", "val collision rate"), ("success_rate", "val success rate"))):
         ax = fig.add_subplot(1, 2, k + 1)
         for name, rounds in records.items():

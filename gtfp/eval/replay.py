@@ -25,7 +25,7 @@ from gtfp._compile import compiling
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from gtfp.envs.replay import ReplayConfig, ReplayEnv
 from gtfp.envs.transforms import PositionHistory, PresenceHistory
-from gtfp.keys import HUMANS_FORECAST, ROBOT_PLAN
+from gtfp.keys import HUMANS_FORECAST, HUMANS_FORECAST_LOG_PROB, HUMANS_FORECAST_MODES, ROBOT_PLAN
 from gtfp.modules.constant_velocity import ConstantVelocityForecaster
 from gtfp.modules.replay_policies import (EPISODE, ORCAAmongRecorded, RecordedPedestrian, StraightPlanner,
                                           StraightToGoal, WindowPlanningPolicy)
@@ -226,10 +226,11 @@ RECORDED = (("robot", "position"), ("robot", "goal"), ("robot", "radius"), ("hum
 
 def _recorded_step(td: TensorDictBase, out: TensorDictBase, rows: torch.Tensor) -> TensorDict:
     """One step of the recorded rollout ``[E]``: :data:`RECORDED` of ``td`` and of its ``"next"`` (with ``done``),
-    and the plan / forecasts the policy wrote in ``out`` for the running ``rows``, NaN for the others."""
+    and the plan / forecasts (a K-mode forecaster's modes too) the policy wrote in ``out`` for the running
+    ``rows``, NaN for the others."""
     step = td.select(*RECORDED)
     step.set("next", td.get("next").select(*RECORDED, "done"))
-    for key in (ROBOT_PLAN, HUMANS_FORECAST):
+    for key in (ROBOT_PLAN, HUMANS_FORECAST, HUMANS_FORECAST_MODES, HUMANS_FORECAST_LOG_PROB):
         made = out.get(key, None)
         if made is not None:
             full = made.new_full((td.batch_size[0], *made.shape[1:]), torch.nan)

@@ -15,7 +15,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from gtfp.keys import HUMANS_FORECAST, ROBOT_HISTORY, ROBOT_PLAN
+from gtfp.keys import HUMANS_FORECAST, HUMANS_FORECAST_LOG_PROB, HUMANS_FORECAST_MODES, ROBOT_HISTORY, ROBOT_PLAN
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.modules.robot_policies import ORCARobotPolicy
 
@@ -141,7 +141,8 @@ class WindowPlanningPolicy(TensorDictModuleBase):
     | "presence" | "radius")`` (``[*B, H, Th, 2]``, ``[*B, H, Th]``, ``[*B, H, 1]``) and
     ``"episode_step"``; writes ``("robot", "plan")`` ``[*B, Tf, 2]``, ``("robot", "action")`` and
     ``("humans", "forecast")`` ``[*B, H, Tf, 2]`` in the env's human order, NaN for the humans not among
-    the ``max_humans`` it forecast (what a GIF of the episode draws).
+    the ``max_humans`` it forecast (what a GIF of the episode draws); a K-mode forecaster's modes and their
+    log probabilities (``[*B, H, K, Tf, 2]``, ``[*B, H, K]``) the same way.
 
     Args:
         forecaster, planner, time_step, refiner: the :class:`~gtfp.modules.plan_policy.PlanningPolicy`'s.
@@ -195,6 +196,14 @@ class WindowPlanningPolicy(TensorDictModuleBase):
         tensordict.set(ROBOT_PLAN, inner.get(ROBOT_PLAN))
         tensordict.set(_ACTION, action)
         tensordict.set(HUMANS_FORECAST, every)
+        modes = inner.get(HUMANS_FORECAST_MODES, None)  # [*B, k, K, Tf, 2] from a K-mode forecaster
+        if modes is not None:
+            shown = inner.get(("humans", "presence"))[..., -1]  # [*B, k]
+            for key, value in ((HUMANS_FORECAST_MODES, modes), (HUMANS_FORECAST_LOG_PROB, inner.get(HUMANS_FORECAST_LOG_PROB))):
+                value = torch.where(shown.reshape(*shown.shape, *(1,) * (value.dim() - shown.dim())), value, torch.nan)
+                full = value.new_full((*history.shape[:-2], *value.shape[nearest.dim():]), torch.nan)
+                index = nearest.reshape(*nearest.shape, *(1,) * (value.dim() - nearest.dim())).expand(value.shape)
+                tensordict.set(key, full.scatter_(nearest.dim() - 1, index, value))
         return tensordict
 
 

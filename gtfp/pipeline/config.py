@@ -40,6 +40,7 @@ __all__ = [
     "OnlineSection",
     "PLANNER_METRICS",
     "RefineSection",
+    "RiskBaselinesSection",
     "ReplaySection",
     "SelectionSection",
     "TrainSection",
@@ -96,6 +97,36 @@ class CostSection:
     def risk_weights(self) -> dict:
         """The ``risk`` / ``alpha`` keyword arguments of the game losses."""
         return {"risk": self.risk, "alpha": self.alpha}
+
+    def with_risk(self, risk: str, alpha: float | None = None) -> CostSection:
+        """This cost with the planners' risk over the modes set to ``risk`` (and ``alpha``, else this one's)."""
+        return dataclasses.replace(self, risk=risk, alpha=self.alpha if alpha is None else alpha)
+
+
+@dataclasses.dataclass
+class RiskBaselinesSection:
+    """The risk-aware planners a K-mode run trains (K > 1) beside the game: each the Cost-Planner's stage with its cost
+    over the MLE-Forecaster's frozen modes taken as ``risk_<risk>`` (:data:`~gtfp.model_ids.RISK_PLANNERS`).
+
+    Attributes:
+        risks: which of ``mean`` / ``cvar`` / ``max`` to train; ``[]`` trains none.
+        cvar_alphas: the tail masses ``risk_cvar`` is trained at; the one whose selected epoch scores best on val by
+            the shared selection rule is kept (the rule scores every planner against the true futures, so the
+            alphas compare).
+    """
+
+    risks: list[str]
+    cvar_alphas: list[float]
+
+    def __post_init__(self):
+        self.risks, self.cvar_alphas = list(self.risks), [float(a) for a in self.cvar_alphas]
+        check_field("risks", all(r in RISKS for r in self.risks) and len(set(self.risks)) == len(self.risks),
+                    f"distinct risks from {list(RISKS)}", self.risks)
+        check_field("cvar_alphas", len(set(self.cvar_alphas)) == len(self.cvar_alphas)
+                    and (bool(self.cvar_alphas) or "cvar" not in self.risks),
+                    "distinct tail masses, at least one when risks has cvar", self.cvar_alphas)
+        for alpha in self.cvar_alphas:
+            check_number("cvar_alphas", alpha, low=0, high=1, low_open=True)
 
 
 @dataclasses.dataclass
@@ -319,6 +350,7 @@ class CrowdNavGameConfig:
     mle: MLESection
     nom: TrainSection
     game: GameSection
+    risk_baselines: RiskBaselinesSection
     selection: SelectionSection
     online: OnlineSection
     eval: CrowdNavEvalSection
@@ -427,6 +459,7 @@ class EthUcyGameConfig:
     mle: MLESection
     nom: TrainSection
     game: GameSection
+    risk_baselines: RiskBaselinesSection
     selection: SelectionSection
     eval: EthUcyEvalSection
     logger: LoggerSection

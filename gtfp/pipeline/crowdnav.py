@@ -25,13 +25,14 @@ from tensordict import TensorDictBase
 from gtfp.config import load_config
 from gtfp.data import DemoConfig, load_demonstrations, make_windows, split_episodes
 from gtfp.envs import CrowdNavConfig, crowdnav_cases, render_episode
+from gtfp.envs.render import recorded_modes
 from gtfp.envs.scenarios import STRESS_SCENARIOS, scenario_cases, scenario_config
 from gtfp.envs.outcome import SUCCESS
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
 from gtfp.eval.open_loop import OpenLoopResult, evaluate_open_loop
 from gtfp.eval.plots import PANEL_KINDS, pick_contrast_case, plot_panels, select_panels
-from gtfp.model_ids import PLANNERS, ModelId
+from gtfp.model_ids import PLANNERS, RISK_PLANNERS, ModelId
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.pipeline.config import (CostSection, CrowdNavEvalSection, CrowdNavGameConfig, CrowdNavModelSection,
                                   OnlineSection)
@@ -56,8 +57,10 @@ __all__ = [
     "trained_seeds",
 ]
 
-TRAINED_POLICIES = (*(p.short for p in PLANNERS), *(f"{p.short}_online" for p in PLANNERS))
-"""What :func:`trained_policy` loads from a run folder (``*_online``: after the on-policy rounds)."""
+TRAINED_POLICIES = (*(p.short for p in (*PLANNERS, *RISK_PLANNERS)),
+                    *(f"{p.short}_online" for p in (*PLANNERS, *RISK_PLANNERS)))
+"""What :func:`trained_policy` loads from a run folder (``*_online``: after the on-policy rounds; ``risk_*``: the
+risk-aware planners of a K-mode run)."""
 
 
 def demonstrations(demo: DemoConfig, model: CrowdNavModelSection, env: CrowdNavConfig, expert, expert_id: str,
@@ -151,7 +154,7 @@ def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConf
     env = sets["standard"][0]
     result, per_window = evaluate_open_loop(
         windows, mle_forecaster=game.mle, adv_forecaster=game.adv, nom_planner=game.nom, safe_planner=game.safe,
-        cost_planner=game.cost, radius_sum=cost.radius_sum, epsilon=cost.epsilon,
+        cost_planner=game.cost, risk_planners=game.risk_by_short(), radius_sum=cost.radius_sum, epsilon=cost.epsilon,
         goal_step=env.robot_v_pref * env.time_step, batch_size=eval_section.batch_size)
     policies = planning_policies(game.pairs(), env, make_refiner(eval_section.refine, cost))
     closed: dict[str, dict] = {name: {} for name in sets}
@@ -189,7 +192,7 @@ def planning_policies(pairs: Mapping[str, tuple[Any, Any]], env: CrowdNavConfig,
 def closed_loop_gifs(policies: dict, events: dict, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
                      model: CrowdNavModelSection, plots: Path, *, progress_bar: bool = False) -> list[Path]:
     """Per case set, one test case where Nom collides and Safe succeeds (when there is one), animated for
-    every raw planner with its forecasts and plans: ``closed_loop_<set>_<planner>.gif`` (no set in the
+    every raw planner with its forecasts (every mode of a K-mode one) and plans: ``closed_loop_<set>_<planner>.gif`` (no set in the
     name for the standard cases)."""
     written = []
     for set_name, (config, cases) in tqdm(sets.items(), desc="closed-loop GIFs", unit="set", disable=not progress_bar):
@@ -203,6 +206,7 @@ def closed_loop_gifs(policies: dict, events: dict, sets: Mapping[str, tuple[Crow
                 rollout, plots / f"{stem}.gif", batch_index=0, time_step=config.time_step,
                 plans={planner.short: rollout["robot", "plan"][0]},
                 forecasts={planner.forecaster.short: rollout["humans", "forecast"][0]},
+                forecast_modes=recorded_modes(rollout, planner.forecaster.short),
                 title=f"{planner}, {set_name.replace('_', ' ')} test case {k}"))
     return written
 
@@ -212,7 +216,8 @@ def trained_policy(out: str | Path, which: str, seed: int, *,
     """The closed-loop policy of a finished pipeline run: ``"nom"`` or ``"cost"`` (the Nom- or Cost-Planner on the
     MLE-Forecaster) or ``"safe"`` (the Safe-Planner on the Adv-Forecaster) of ``seed``, from ``out/seed_<seed>``'s selected
     checkpoints (verified; :func:`~gtfp.pipeline.training.load_trained_game`), and the run's config
-    (``out/config.yaml``). ``"nom_online"`` / ``"cost_online"`` / ``"safe_online"`` are the same after the on-policy rounds
+    (``out/config.yaml``); a K-mode run's ``"risk_mean"`` / ``"risk_cvar"`` / ``"risk_max"`` (its risk-aware planners on the
+    MLE-Forecaster) too. ``"nom_online"`` / ``"cost_online"`` / ``"safe_online"`` / ... are the same after the on-policy rounds
     (``online.rounds``), at the round selected on val. With ``refine``, the policy refines its plans by the
     run's ``eval.refine``."""
     out = Path(out)
@@ -226,7 +231,7 @@ def trained_policy(out: str | Path, which: str, seed: int, *,
     if refine and refiner is None:
         raise ValueError(f"{out / 'config.yaml'}: eval.refine.steps is 0, so its planners have no refinement")
     planner_id = ModelId.from_short(which.removesuffix("_online"))
-    forecaster, planner = load_trained_game(seed_dir, cfg.game.objective).pair(planner_id)
+    forecaster, planner = load_trained_game(seed_dir, cfg.game.objective, cfg=cfg).pair(planner_id)
     if which.endswith("_online"):
         load_selected(planner_id, forecaster, planner, seed_dir / f"online_{planner_id}", cfg.online.rounds)
     return PlanningPolicy(forecaster.eval(), planner.eval(), time_step=cfg.env.time_step, refiner=refiner), cfg

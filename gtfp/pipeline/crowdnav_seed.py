@@ -61,6 +61,7 @@ def test_game(game: TrainedGame, windows: TensorDictBase, sets: CaseSets, expert
         windows, tested, cfg.model, cfg.cost, cfg.eval, game, progress_bar=cfg.progress_bar)
     timing[f"eval_{game.objective}"] = time.perf_counter() - start
     entry = {**result.to_json(), "selected_epoch": game.selected_epoch,
+             **({"risk_baselines": game.risk_record} if game.risk_record else {}),
              "closed_loop": {"expert": expert_metrics["standard"], **closed["standard"]},
              CASES_KEY: {name: {policy: encode_events(e) for policy, e in by_policy.items()}
                          for name, by_policy in events.items()}}
@@ -82,11 +83,11 @@ def game_figures(test: GameTest, windows: TensorDictBase, sets: CaseSets, cfg: C
 def online_rounds(game: TrainedGame, cfg: CrowdNavGameConfig, data: dict[str, TensorDictBase], sets: CaseSets,
                   seed_dir: Path, ctx: StageContext, timing: dict[str, float]) -> dict[str, dict]:
     """The offline ``game`` played on-policy (``online.rounds`` rounds) and its controls, the Nom- and Cost-Planner
-    with the same aggregation: ``{planner: {selected_round, val_rounds, closed_loop[, closed_loop_refined]}}``, each
+    and the risk-aware planners (K > 1 modes), with the same aggregation: ``{planner: {selected_round, val_rounds, closed_loop[, closed_loop_refined]}}``, each
     planner at its selected round on every case set; each one's round seconds in ``timing[online_<planner>]``."""
     expert, _ = make_expert(cfg.expert, cfg.env)
     block = {}
-    for planner in reversed(PLANNERS):  # the game, then its controls
+    for planner in (*reversed(PLANNERS), *game.planners()[len(PLANNERS):]):  # the game, then its controls
         section = cfg.game if planner.section == "game" else cfg.nom
         forecaster, trained, record = train_online(
             planner, game, cfg.online, section, cfg.cost, data, seed_dir / f"online_{planner}", ctx, expert=expert,

@@ -21,13 +21,13 @@ from gtfp.data.augment import augment
 from gtfp.data.eth_ucy import eth_ucy_files, forecastable, load_eth_ucy
 from gtfp.data.replay_tracks import replay_episodes
 from gtfp.envs.replay import ReplayConfig
-from gtfp.envs.render import render_episode
+from gtfp.envs.render import recorded_modes, render_episode
 from gtfp.eval.attribution import collided, decode_events, encode_events, paired_verdict
 from gtfp.eval.open_loop import evaluate_open_loop
 from gtfp.eval.protocol import best_of_modes_errors, standard_errors
 from gtfp.eval.replay import evaluate_replay, replay_baselines, replay_planners, replay_transform
 from gtfp.eval.plots import pick_contrast_case
-from gtfp.model_ids import MODELS, PLANNERS, ModelId
+from gtfp.model_ids import MODELS, PLANNERS, RISK_PLANNERS, ModelId
 from gtfp.pipeline.config import CostSection, EthUcyEvalSection, EthUcyGameConfig, EthUcyModelSection, WindowsSection
 from gtfp.pipeline.factories import make_refiner
 from gtfp.pipeline.run_folder import CASES_KEY, REPLAY_SET, results_key
@@ -42,8 +42,10 @@ REPORTED = (*(str(m) for m in MODELS), "constant_velocity")
 _GIF_MARGIN = 2.0
 """Metres of the scene a replay GIF shows around the robot's path and goal."""
 REPLAY_PAIRS = {"safe_minus_nom": ("safe_planner", "nom_planner"), "safe_minus_cost": ("safe_planner", "cost_planner"),
-                "cost_minus_nom": ("cost_planner", "nom_planner")}
-"""``name: (a, b)``: the replay's paired collision comparisons, rate(a) - rate(b) on the same episodes."""
+                "cost_minus_nom": ("cost_planner", "nom_planner"),
+                **{f"safe_minus_{p.short}": ("safe_planner", str(p)) for p in RISK_PLANNERS}}
+"""``name: (a, b)``: the replay's paired collision comparisons, rate(a) - rate(b) on the same episodes (those
+against a risk-aware planner only in a K-mode run, which has them)."""
 
 
 def load_scene(root: str | Path, scene: str, windows: WindowsSection, model: EthUcyModelSection,
@@ -78,12 +80,13 @@ def evaluate_scene(test: TensorDictBase, cost: CostSection, eval_section: EthUcy
     test windows (the claims are read from them at report time, :func:`gtfp.pipeline.report.eth_ucy_claims`)."""
     result, per_window = evaluate_open_loop(test, mle_forecaster=game.mle, adv_forecaster=game.adv,
                                             nom_planner=game.nom, safe_planner=game.safe, cost_planner=game.cost,
-                                            radius_sum=cost.radius_sum, epsilon=cost.epsilon,
-                                            batch_size=eval_section.batch_size)
+                                            risk_planners=game.risk_by_short(), radius_sum=cost.radius_sum,
+                                            epsilon=cost.epsilon, batch_size=eval_section.batch_size)
     errors_ade, errors_fde = standard_errors(
         test, {"mle_forecaster": game.mle, "adv_forecaster": game.adv},
-        {str(p): per_window.get(("plan", p.short)) for p in PLANNERS}, eval_section.batch_size)
-    entry = {"ade": {m: errors_ade[m] for m in REPORTED}, "fde": {m: errors_fde[m] for m in REPORTED},
+        {str(p): per_window.get(("plan", p.short)) for p in game.planners()}, eval_section.batch_size)
+    reported = (*REPORTED, *game.risk)
+    entry = {"ade": {m: errors_ade[m] for m in reported}, "fde": {m: errors_fde[m] for m in reported},
              "cost": result.cost, "collision_rate": result.collision_rate, "open_loop": result.to_json()}
     if game.mle.config.modes > 1:
         entry["min_ade"], entry["min_fde"] = best_of_modes_errors(
@@ -153,6 +156,7 @@ def replay_gifs(root: str | Path, scene: str, eval_section: EthUcyEvalSection, m
             trail=model.HISTORY,
             plans={planner.short: rollout["robot", "plan"][0]},
             forecasts={planner.forecaster.short: rollout["humans", "forecast"][0]},
+            forecast_modes=recorded_modes(rollout, planner.forecaster.short),
             radius_sum=config.robot_radius + config.human_radius,
             limits=tuple((c - half, c + half) for c in centre.tolist()),
             title=f"{planner}, {scene} replay episode {k}"))

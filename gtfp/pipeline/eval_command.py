@@ -204,7 +204,7 @@ def replay_main(args, parser: argparse.ArgumentParser) -> dict:
             parser.error(f"{args.run / 'config.yaml'}: eval.replay.refine.steps is 0, so its planners have no refinement")
         for seed in seeds if planners else ():
             try:
-                game = load_trained_game(args.run / f"seed_{seed}" / args.replay, cfg.game.objective)
+                game = load_trained_game(args.run / f"seed_{seed}" / args.replay, cfg.game.objective, cfg=cfg)
             except (FileNotFoundError, ValueError, RuntimeError) as err:
                 parser.error(f"--run, seed {seed}: {err}")
             built = replay_policies(game, episodes, cfg.eval, cfg.model, cfg.cost, cfg.windows)

@@ -41,7 +41,7 @@ from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.cases import crowdnav_cases
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
-from gtfp.model_ids import PLANNERS, ModelId
+from gtfp.model_ids import PLANNERS, RISK_PLANNERS, ModelId
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.pipeline.config import CostSection, GameSection, OnlineSection, TrainSection
 from gtfp.pipeline.training import StageContext, TrainedGame, cost_planner_trainer, game_trainer, nom_planner_trainer
@@ -90,7 +90,7 @@ def _trainer(kind: ModelId, forecaster, planner, section: TrainSection, cost: Co
                   lr=section.lr, scheduler=None, seed=ctx.seed, progress_bar=ctx.progress_bar, resume=True)
     if kind is ModelId.NOM_PLANNER:
         return nom_planner_trainer(forecaster, planner, **common)
-    if kind is ModelId.COST_PLANNER:
+    if kind is ModelId.COST_PLANNER or kind in RISK_PLANNERS:  # a risk-aware planner: ``cost`` holds its risk
         return cost_planner_trainer(forecaster, planner, section, cost, **common)
     return game_trainer(forecaster, planner, section, cost, objective, selection_metric="planner/loss_planner",
                         constraint_metric=None, **common)
@@ -111,7 +111,8 @@ def train_online(planner_id: ModelId | str, game: TrainedGame, section: OnlineSe
                  horizon: int) -> tuple[Any, Any, dict]:
     """``section.rounds`` on-policy rounds from copies of the offline ``game``'s pair of ``planner_id`` (the
     Safe-Planner on the Adv-Forecaster, the game played on-policy with ``game.objective``; the Nom- or
-    Cost-Planner on the MLE-Forecaster, its controls).
+    Cost-Planner or a risk-aware planner on the MLE-Forecaster, its controls). ``cost`` is the run's: a
+    risk-aware planner trains under its own risk (:meth:`~gtfp.pipeline.training.TrainedGame.cost_of`).
 
     ``game`` is left as it is. Returns the copies at the selected round's weights with the record
     ``{"selected_round", "rounds": [{round, val, windows, time_s, rollout_s, label_s}, ...]}``; round 0 is
@@ -120,6 +121,7 @@ def train_online(planner_id: ModelId | str, game: TrainedGame, section: OnlineSe
     kind = ModelId(planner_id)
     if not kind.is_planner:
         raise ValueError(f"train_online: {kind} is not a planner; one of {[str(p) for p in PLANNERS]}")
+    cost = game.cost_of(kind, cost)
     forecaster, planner = map(copy.deepcopy, game.pair(kind))
     objective = game.objective
     run_dir = Path(run_dir)

@@ -242,7 +242,8 @@ def paired_markdown(claims: Mapping[str, Mapping[str, Any]]) -> list[str]:
              *(cell(claims[o].get(claim, {}).get(case_set, {}).get(form)) for o in objectives)]
             for claim in PAIRED_CLAIMS if claim in first for case_set in first[claim] for form in first[claim][case_set]]
     return ["## What the adversary adds: paired closed-loop collisions", "",
-            *(f"- `{claim}`: {description} (holds when < 0)." for claim, (_, _, description) in PAIRED_CLAIMS.items()),
+            *(f"- `{claim}`: {description} (holds when < 0)." for claim, (_, _, description) in PAIRED_CLAIMS.items()
+              if claim in first),
             "", "Difference of the collision rates on the same cases [95 % bootstrap over cases within seeds] "
             "(seeds [95 % Student-t over the seeds' differences]), McNemar's p on the discordant cases: holds / "
             "fails when every interval lies below / above 0 and p < 0.05, not shown otherwise.", "",

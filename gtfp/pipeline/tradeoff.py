@@ -56,7 +56,7 @@ def tradeoff_points(runs: Mapping[float, str | Path], margins: Sequence[float], 
             raise FileNotFoundError(f"{run} has no trained seed (seed_<n>/game/best.pt)")
         sets = {k: v for k, v in case_sets(cfg.env, cfg.eval.closed_loop_episodes, stress_episodes).items()
                 if k in TRADEOFF_SETS}
-        games = [load_trained_game(run / f"seed_{seed}", cfg.game.objective) for seed in seeds]
+        games = [load_trained_game(run / f"seed_{seed}", cfg.game.objective, cfg=cfg) for seed in seeds]
         refine = cfg.eval.refine
         for planner in PLANNERS:
             for margin in (None, *margins):

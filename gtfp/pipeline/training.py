@@ -1,4 +1,5 @@
-"""The training stages both game pipelines run: MLE-Forecaster, Nom-Planner, Cost-Planner, the game.
+"""The training stages both game pipelines run: MLE-Forecaster, Nom-Planner, Cost-Planner, the game, and with
+K-mode forecasts the risk-aware planners.
 
 Each stage takes a factory of its network, its typed config section and the train / val windows,
 trains (or resumes, or reuses) in its own folder and returns the val-selected module with the
@@ -39,11 +40,12 @@ from tensordict.nn import TensorDictModuleBase
 from gtfp.atomic import DamagedArtifact, load_json
 from gtfp.eval.open_loop import game_validation, performance_gap
 from gtfp.loggers import LoggerSection, close_logger, make_logger
-from gtfp.model_ids import MODELS, PLANNERS, ModelId
+from gtfp.model_ids import MODELS, PLANNERS, RISK_PLANNERS, ModelId
 from gtfp.modules.network_spec import network_spec
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
 from gtfp.pipeline.factories import make_scheduler
-from gtfp.pipeline.config import CostSection, GameSection, MLESection, SelectionSection, TrainSection
+from gtfp.pipeline.config import (CostSection, GameSection, MLESection, RiskBaselinesSection, SelectionSection,
+                                  TrainSection)
 from gtfp.trainers import GameTrainer, SupervisedTrainer
 from gtfp.trainers.base import CheckpointMismatch, discard_run
 from gtfp.trainers.checkpoint import load_checkpoint, network_from, tensor_digest
@@ -51,8 +53,8 @@ from gtfp.trainers.checkpoint import load_checkpoint, network_from, tensor_diges
 T = TypeVar("T")
 
 __all__ = ["StageContext", "TrainedGame", "cost_planner_trainer", "game_trainer", "load_trained_game",
-           "nom_planner_trainer", "stage_loggers", "train_cost_planner", "train_game", "train_mle_forecaster",
-           "train_nom_planner", "train_time", "trained_games"]
+           "nom_planner_trainer", "risk_planners", "stage_loggers", "train_cost_planner", "train_game",
+           "train_mle_forecaster", "train_nom_planner", "train_risk_planner", "train_time", "trained_games"]
 
 RETRAIN = ("re-run with retrain=true to train each stage that changed again from scratch (those that did not "
            "are reused), or use a new --out")
@@ -244,13 +246,14 @@ def train_nom_planner(make_planner: Callable[[], TensorDictModuleBase], forecast
 
 def train_cost_planner(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, section: GameSection,
                        cost: CostSection, selection: SelectionSection, data: dict[str, TensorDictBase],
-                       run_dir: str | Path, ctx: StageContext, *,
-                       retrain: bool = False) -> tuple[TensorDictModuleBase, int]:
+                       run_dir: str | Path, ctx: StageContext, *, retrain: bool = False,
+                       stage: str = "cost_planner") -> tuple[TensorDictModuleBase, int]:
     """The Cost-Planner from a copy of the Nom-Planner ``planner`` on the frozen MLE-Forecaster ``forecaster``:
     the game's planner side with no adversary (:func:`cost_planner_trainer`), under everything the Safe-Planner
     gets (``section``'s epochs, batch, rate and schedule; ``selection``'s rule from game epoch 1 on), so that
     the two differ only in the forecasts they plan against. Its checkpoints record both upstream models'
-    digests; ``retrain`` as for :func:`train_mle_forecaster`.
+    digests; ``retrain`` as for :func:`train_mle_forecaster`. ``stage`` names it in messages and logs (a
+    risk-aware planner is this stage under its own ``cost.risk``, :func:`train_risk_planner`).
     """
     run_dir = Path(run_dir)
     settings = {"game": dataclasses.asdict(section), "cost": dataclasses.asdict(cost),
@@ -267,9 +270,58 @@ def train_cost_planner(forecaster: TensorDictModuleBase, planner: TensorDictModu
             trainer.register_op("eval", _gap_hook(forecaster, trained, data["val"], section.weights(cost)[0], ctx))
             return trainer
 
-        return trained, _fit(make_trainer, "cost_planner", ctx)
+        return trained, _fit(make_trainer, stage, ctx)
 
-    return _rebuilt(run_dir, "cost_planner", train)
+    return _rebuilt(run_dir, stage, train)
+
+
+def _alpha_dir(run_dir: Path, alpha: float) -> Path:
+    return run_dir / f"alpha_{alpha:g}"
+
+
+def _cvar_choice(run_dir: Path, alphas: list[float], selection: SelectionSection) -> tuple[float, dict[str, float]]:
+    """The tail mass ``risk_cvar`` keeps: of its stages at ``alphas`` (each ``run_dir/alpha_<a>``), the one whose
+    selected epoch has the lowest val ``selection`` metric (ties: the first listed), and each one's value."""
+    scores = {}
+    for alpha in alphas:
+        history = _history(_alpha_dir(run_dir, alpha))
+        chosen = history[-1]["best_epoch"]
+        scores[f"{alpha:g}"] = next(r for r in history if r["epoch"] == chosen)["val/" + selection.planner_metric]
+    best = min(alphas, key=lambda a: scores[f"{a:g}"])
+    return best, scores
+
+
+def train_risk_planner(planner_id: ModelId, forecaster: TensorDictModuleBase, planner: TensorDictModuleBase,
+                       section: GameSection, cost: CostSection, baselines: RiskBaselinesSection,
+                       selection: SelectionSection, data: dict[str, TensorDictBase], run_dir: str | Path,
+                       ctx: StageContext, *, retrain: bool = False) -> tuple[TensorDictModuleBase, int, dict]:
+    """A risk-aware planner (:data:`~gtfp.model_ids.RISK_PLANNERS`): the Cost-Planner's stage
+    (:func:`train_cost_planner`, from the Nom-Planner ``planner`` on the frozen K-mode ``forecaster``) with its cost
+    over the modes taken as ``planner_id.risk``, so that it differs from the Cost- and Safe-Planners only in how it
+    treats the modes. ``risk_cvar`` trains at every ``baselines.cvar_alphas`` (``run_dir/alpha_<a>``) and keeps the
+    alpha the shared val rule scores best.
+
+    Returns ``(planner, selected epoch, record)``; the record holds the risk, its alpha and, for CVaR, each alpha's
+    val score.
+    """
+    run_dir, risk = Path(run_dir), planner_id.risk
+    if risk is None:
+        raise ValueError(f"train_risk_planner: {planner_id} is not one of {[str(p) for p in RISK_PLANNERS]}")
+    if risk != "cvar":
+        trained, epoch = train_cost_planner(forecaster, planner, section, cost.with_risk(risk), selection, data,
+                                            run_dir, ctx, retrain=retrain, stage=str(planner_id))
+        return trained, epoch, {"risk": risk, "alpha": None}
+    trained = {alpha: train_cost_planner(forecaster, planner, section, cost.with_risk(risk, alpha), selection, data,
+                                         _alpha_dir(run_dir, alpha), ctx, retrain=retrain,
+                                         stage=f"{planner_id} alpha {alpha:g}") for alpha in baselines.cvar_alphas}
+    alpha, scores = _cvar_choice(run_dir, baselines.cvar_alphas, selection)
+    return *trained[alpha], {"risk": risk, "alpha": alpha, "val": {"metric": selection.planner_metric, **scores}}
+
+
+def risk_planners(modes: int, baselines: RiskBaselinesSection) -> tuple[ModelId, ...]:
+    """The risk-aware planners a run trains: those of ``baselines.risks`` with K > 1 ``modes`` (with one mode each
+    would be the Cost-Planner)."""
+    return tuple(p for p in RISK_PLANNERS if p.risk in baselines.risks) if modes > 1 else ()
 
 
 def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, section: GameSection,
@@ -321,7 +373,10 @@ class TrainedGame:
         objective: the game's ``AdvForecasterLoss`` objective; ``stage`` its folder (``game`` or ``game_<objective>``).
         mle, nom, cost, adv, safe: the MLE-Forecaster, Nom-Planner, Cost-Planner (shared by every game of the
             seed), Adv-Forecaster and Safe-Planner.
-        selected_epoch: the epoch each stage kept (``mle_forecaster``, ``nom_planner``, ``cost_planner``, ``game``).
+        selected_epoch: the epoch each stage kept (``mle_forecaster``, ``nom_planner``, ``cost_planner``, ``game``,
+            and each risk-aware planner's id).
+        risk: ``{planner id: planner}`` of the risk-aware planners (on the MLE-Forecaster), empty with one mode;
+            ``risk_record`` each one's risk and alpha (:func:`train_risk_planner`).
     """
 
     objective: str
@@ -332,54 +387,96 @@ class TrainedGame:
     adv: TensorDictModuleBase
     safe: TensorDictModuleBase
     selected_epoch: dict[str, int]
+    risk: dict[str, TensorDictModuleBase] = dataclasses.field(default_factory=dict)
+    risk_record: dict[str, dict] = dataclasses.field(default_factory=dict)
 
     def __getitem__(self, model: ModelId | str) -> TensorDictModuleBase:
-        return getattr(self, ModelId(model).short)
+        model = ModelId(model)
+        if model in RISK_PLANNERS:
+            if str(model) not in self.risk:
+                raise KeyError(f"this game has no {model} (risk-aware planners are trained with model.modes > 1); "
+                               f"it has {[str(m) for m in self.models()]}")
+            return self.risk[str(model)]
+        return getattr(self, model.short)
+
+    def models(self) -> tuple[ModelId, ...]:
+        """Every model of the game: :data:`~gtfp.model_ids.MODELS`, then its risk-aware planners."""
+        return (*MODELS, *(ModelId(p) for p in self.risk))
+
+    def risk_by_short(self) -> dict[str, TensorDictModuleBase]:
+        """``{short name: planner}`` of the risk-aware planners (``risk_mean``, ...): their rows of the matrix."""
+        return {ModelId(p).short: planner for p, planner in self.risk.items()}
+
+    def cost_of(self, planner: ModelId | str, cost: CostSection) -> CostSection:
+        """The run's ``cost`` as ``planner`` trains under it: a risk-aware planner's with its own risk and alpha."""
+        record = self.risk_record.get(str(ModelId(planner)))
+        return cost if record is None else cost.with_risk(record["risk"], record["alpha"])
+
+    def planners(self) -> tuple[ModelId, ...]:
+        """Its planners in report order: :data:`~gtfp.model_ids.PLANNERS`, then its risk-aware ones."""
+        return (*PLANNERS, *(ModelId(p) for p in self.risk))
 
     def pair(self, planner: ModelId | str) -> tuple[TensorDictModuleBase, TensorDictModuleBase]:
         """``(forecaster, planner)``: a planner and the forecaster it plans on."""
         planner = ModelId(planner)
         if not planner.is_planner:
-            raise ValueError(f"pair: {planner} is not a planner; one of {[str(p) for p in PLANNERS]}")
+            raise ValueError(f"pair: {planner} is not a planner; one of {[str(p) for p in self.planners()]}")
         return self[planner.forecaster], self[planner]
 
     def pairs(self) -> dict[str, tuple[TensorDictModuleBase, TensorDictModuleBase]]:
         """``{planner id: (forecaster, planner)}`` of every planner, in report order."""
-        return {str(p): self.pair(p) for p in PLANNERS}
+        return {str(p): self.pair(p) for p in self.planners()}
 
     def settings(self) -> dict[str, Any]:
         """Each model's :func:`~gtfp.modules.network_spec.network_spec`: the config that shapes it."""
-        return {str(model): network_spec(self[model]) for model in MODELS}
+        return {str(model): network_spec(self[model]) for model in self.models()}
 
 
-def load_trained_game(seed_dir: str | Path, objective: str, stage: str = "game") -> TrainedGame:
+def load_trained_game(seed_dir: str | Path, objective: str, stage: str = "game", *,
+                      cfg: Any | None = None) -> TrainedGame:
     """The :class:`TrainedGame` a finished seed folder holds: each model from its stage's verified ``best.pt``
-    (:func:`~gtfp.trainers.checkpoint.load_network`; no loss is rebuilt), in eval mode."""
+    (:func:`~gtfp.trainers.checkpoint.load_network`; no loss is rebuilt), in eval mode.
+
+    ``cfg``: the run's pipeline config, whose risk-aware planners (:func:`risk_planners`) are loaded too;
+    ``risk_cvar``'s alpha is chosen again from its stages' verified histories, as in training. None loads the five.
+    """
     seed_dir = Path(seed_dir)
     folders = {model: seed_dir / (stage if model.adversarial else model.stage) for model in MODELS}
+    records = {}
+    risk = () if cfg is None else risk_planners(cfg.model.modes, cfg.risk_baselines)
+    for planner in risk:
+        folders[planner], records[str(planner)] = seed_dir / planner.stage, {"risk": planner.risk, "alpha": None}
+        if planner.risk == "cvar":
+            alpha, scores = _cvar_choice(folders[planner], cfg.risk_baselines.cvar_alphas, cfg.selection)
+            folders[planner] = _alpha_dir(folders[planner], alpha)
+            records[str(planner)] = {"risk": "cvar", "alpha": alpha,
+                                     "val": {"metric": cfg.selection.planner_metric, **scores}}
     missing = sorted({str(f) for f in folders.values() if not (f / "best.pt").is_file()})
     if missing:
         raise FileNotFoundError(f"{seed_dir} has no trained {', '.join(Path(m).name for m in missing)} (no best.pt); "
                                 "run the pipeline first")
     states = {folder: load_checkpoint(folder / "best.pt") for folder in set(folders.values())}  # each file once
     models = {model: network_from(states[folders[model]], "planner" if model.is_planner else "forecaster",
-                                  folders[model] / "best.pt").eval() for model in MODELS}
+                                  folders[model] / "best.pt").eval() for model in folders}
     epochs = {name: int(states[folders[model]]["epoch"]) for name, model in (
         ("mle_forecaster", ModelId.MLE_FORECASTER), ("nom_planner", ModelId.NOM_PLANNER),
-        ("cost_planner", ModelId.COST_PLANNER), ("game", ModelId.SAFE_PLANNER))}
+        ("cost_planner", ModelId.COST_PLANNER), ("game", ModelId.SAFE_PLANNER), *((str(p), p) for p in risk))}
     return TrainedGame(objective, stage, *(models[m] for m in (ModelId.MLE_FORECASTER, ModelId.NOM_PLANNER,
                                                                  ModelId.COST_PLANNER, ModelId.ADV_FORECASTER,
-                                                                 ModelId.SAFE_PLANNER)), epochs)
+                                                                 ModelId.SAFE_PLANNER)), epochs,
+                       {str(p): models[p] for p in risk}, records)
 
 
 def trained_games(cfg: Any, make_forecaster: Callable[[], TensorDictModuleBase],
                   make_planner: Callable[[], TensorDictModuleBase], data: dict[str, TensorDictBase],
                   run_dir: str | Path, ctx: StageContext, timing: dict[str, float]) -> Iterator[TrainedGame]:
-    """Every training stage of one seed, in order: the MLE-Forecaster, the Nom-Planner, the Cost-Planner, then
-    one game per objective (``cfg.game.objective``, then ``cfg.ablations``), each yielded as soon as it is trained.
+    """Every training stage of one seed, in order: the MLE-Forecaster, the Nom-Planner, the Cost-Planner, the
+    risk-aware planners (K > 1 modes, :func:`risk_planners`), then one game per objective (``cfg.game.objective``,
+    then ``cfg.ablations``), each yielded as soon as it is trained.
 
-    ``cfg`` is a pipeline config (its ``mle``, ``nom``, ``game``, ``selection``, ``cost``, ``ablations`` and
-    ``retrain``); each stage's folder is under ``run_dir`` and its time (the timing rule) goes into ``timing``.
+    ``cfg`` is a pipeline config (its ``model.modes``, ``mle``, ``nom``, ``game``, ``risk_baselines``,
+    ``selection``, ``cost``, ``ablations`` and ``retrain``); each stage's folder is under ``run_dir`` and its time
+    (the timing rule) goes into ``timing`` (a CVaR planner's: all its alphas).
     """
     run_dir, retrain = Path(run_dir), cfg.retrain
     mle, mle_epoch = train_mle_forecaster(make_forecaster, cfg.mle, data, run_dir / "mle_forecaster", ctx,
@@ -389,6 +486,14 @@ def trained_games(cfg: Any, make_forecaster: Callable[[], TensorDictModuleBase],
     cost, cost_epoch = train_cost_planner(mle, nom, cfg.game, cfg.cost, cfg.selection, data, run_dir / "cost_planner",
                                           ctx, retrain=retrain)
     timing.update({stage: train_time(run_dir / stage) for stage in ("mle_forecaster", "nom_planner", "cost_planner")})
+    risk, risk_epochs, risk_records = {}, {}, {}
+    for planner in risk_planners(cfg.model.modes, cfg.risk_baselines):
+        risk[str(planner)], risk_epochs[str(planner)], risk_records[str(planner)] = train_risk_planner(
+            planner, mle, nom, cfg.game, cfg.cost, cfg.risk_baselines, cfg.selection, data, run_dir / planner.stage,
+            ctx, retrain=retrain)
+        timing[planner.stage] = (sum(train_time(_alpha_dir(run_dir / planner.stage, a))
+                                     for a in cfg.risk_baselines.cvar_alphas) if planner.risk == "cvar"
+                                 else train_time(run_dir / planner.stage))
     for objective in (cfg.game.objective, *cfg.ablations):
         stage = "game" if objective == cfg.game.objective else f"game_{objective}"
         adv, safe, game_epoch = train_game(mle, nom, cfg.game, cfg.cost, cfg.selection, data, run_dir / stage, ctx,
@@ -396,4 +501,4 @@ def trained_games(cfg: Any, make_forecaster: Callable[[], TensorDictModuleBase],
         timing[stage] = train_time(run_dir / stage)
         yield TrainedGame(objective, stage, mle, nom, cost, adv, safe,
                           {"mle_forecaster": mle_epoch, "nom_planner": nom_epoch, "cost_planner": cost_epoch,
-                           "game": game_epoch})
+                           "game": game_epoch, **risk_epochs}, risk, risk_records)
