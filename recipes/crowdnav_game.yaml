@@ -72,7 +72,7 @@ game:                        # Algorithm 1: alternating Safe-Planner / Adv-Forec
   mle_loss: ${mle.loss}      # the Adv-Forecaster's likelihood term: the MLE-Forecaster's own
   objective: paper           # paper (forecaster maximises the planner's regret) or released (opposite sign)
   through_planner: true      # the forecaster's gradient flows through the planner's response (false: the plan is data)
-  constraint_tolerance: 0.1  # only epochs whose Adv-Forecaster val ADE is within 10 % of the MLE one
+  constraint_tolerance: 0.1  # only epochs whose Adv-Forecaster val ADE is within 10 % of the MLE one (K modes: the most likely's)
 
 risk_baselines:              # with model.modes > 1: planners on the frozen MLE modes' risk, no game (else none trained)
   risks: [mean, cvar, max]   # risk_mean (expected cost), risk_cvar (CVaR), risk_max (the worst mode); [] trains none
