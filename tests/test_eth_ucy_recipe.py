@@ -97,6 +97,9 @@ def test_the_eval_command_replays_the_runs_planners(quick_run, capsys):
                 "--episodes", "4"])
     assert set(out) == {"cv_refined", "safe"} and out["safe"]["zara1"]["episodes"] == 4
     assert "policy safe, seed 0, refined, zara1 replay: success" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # a one-mode run has no risk-aware planner
+        main(["--replay", "zara1", "--run", str(tmp / "run"), "--policy", "risk_max", "--episodes", "4"])
+    assert "model.modes > 1" in capsys.readouterr().err
 
 
 def test_second_run_resumes_from_the_saved_results(quick_run):
@@ -170,5 +173,9 @@ def test_a_three_mode_quick_run_reports_the_best_of_its_modes_and_the_risk_aware
         assert {planner, f"{planner}_refined"} <= set(results["closed_loop_replay"]["eth"])
         pair = results["closed_loop_replay_paired"]["eth"][f"safe_minus_{planner.removesuffix('_planner')}"]
         assert set(pair) == {"raw", "refined"}
+    from gtfp.pipeline.eval_command import main
+
+    row = results["closed_loop_replay"]["eth"]["risk_max_planner"]
+    assert main(["--replay", "eth", "--run", str(out), "--policy", "risk_max", "--episodes", str(row["episodes"])]) == row
     history = json.loads((out / "seed_0" / "eth" / "mle_forecaster" / "history.json").read_text())
     assert {"val/min_ade", "val/min_fde"} <= set(history[-1])

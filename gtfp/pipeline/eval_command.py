@@ -65,7 +65,7 @@ from gtfp.eval.replay import evaluate_replay, replay_baselines, replay_transform
 from gtfp.eval.stats import summarize
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
-from gtfp.model_ids import ModelId
+from gtfp.model_ids import RISK_PLANNERS, ModelId
 from gtfp.pipeline.config import ETH_UCY_SCENES, CrowdNavGameConfig, EthUcyGameConfig
 from gtfp.pipeline.crowdnav import TRAINED_POLICIES, trained_policy, trained_seeds
 from gtfp.pipeline.eth_ucy import replay_policies
@@ -77,6 +77,8 @@ BUILTIN = ("orca", "linear", "sarl")
 REPLAY_BUILTIN = ("recorded", "straight", "orca")
 """``--replay`` policies that need no run folder; ``cv_refined`` and the planners need one."""
 REPLAY_RUN = ("cv_refined", "nom", "cost", "safe")
+REPLAY_PLANNERS = ("nom", "cost", "safe", *(p.short for p in RISK_PLANNERS))
+"""The run's planners ``--replay`` drives (the risk-aware ones where the run has them: K > 1 modes)."""
 SUITES = {"stress": tuple(STRESS_SCENARIOS)}
 
 
@@ -156,17 +158,18 @@ def _emit(result: Any, args) -> None:
 
 def replay_main(args, parser: argparse.ArgumentParser) -> dict:
     """``--replay SCENE``: each policy (and each seed of a run's planners) on the scene's replay test episodes."""
-    unknown = [p for p in args.policy if p not in REPLAY_BUILTIN + REPLAY_RUN]
+    known = (*REPLAY_BUILTIN, *REPLAY_RUN, *REPLAY_PLANNERS[3:])
+    unknown = [p for p in args.policy if p not in known]
     if unknown:
-        parser.error(f"--policy with --replay: {unknown} are none of {REPLAY_BUILTIN + REPLAY_RUN}")
+        parser.error(f"--policy with --replay: {unknown} are none of {known}")
     for flag, given in (("--scenario", args.scenario), ("--suite", args.suite), ("--render", args.render)):
         if given is not None:
             parser.error(f"{flag} is CrowdNav's; --replay runs an ETH-UCY scene")
-    need_run = [p for p in args.policy if p in REPLAY_RUN]
+    need_run = [p for p in args.policy if p in REPLAY_RUN or p in REPLAY_PLANNERS]
     if need_run and args.run is None:
         parser.error(f"--policy {' '.join(need_run)} with --replay needs --run, an ETH-UCY pipeline run folder")
-    if args.refine and not set(args.policy) & {"nom", "cost", "safe"}:
-        parser.error("--refine refines the planners of a --run (nom, cost, safe); none was given")
+    if args.refine and not set(args.policy) & set(REPLAY_PLANNERS):
+        parser.error(f"--refine refines the planners of a --run ({', '.join(REPLAY_PLANNERS)}); none was given")
     cfg = None
     if args.run is not None:
         if not (args.run / "config.yaml").is_file():
@@ -196,7 +199,7 @@ def replay_main(args, parser: argparse.ArgumentParser) -> dict:
         baselines = replay_policies(None, episodes, cfg.eval, cfg.model, cfg.cost, cfg.windows)
         seeds = args.seeds or sorted(int(p.parent.parent.parent.name.removeprefix("seed_"))
                                      for p in args.run.glob(f"seed_*/{args.replay}/game/best.pt"))
-        planners = [p for p in args.policy if p in ("nom", "cost", "safe")]
+        planners = [p for p in args.policy if p in REPLAY_PLANNERS]
         if planners and not seeds:
             parser.error(f"--run {args.run}: no seed with a trained game for {args.replay} "
                          f"(seed_<n>/{args.replay}/game/best.pt)")
@@ -210,6 +213,9 @@ def replay_main(args, parser: argparse.ArgumentParser) -> dict:
             built = replay_policies(game, episodes, cfg.eval, cfg.model, cfg.cost, cfg.windows)
             for name in planners:
                 key = str(ModelId.from_short(name)) + ("_refined" if args.refine else "")
+                if key not in built:
+                    parser.error(f"--policy {name}: {args.run} has no {ModelId.from_short(name)} (the risk-aware "
+                                 "planners are trained with model.modes > 1)")
                 runs.setdefault(name, []).append((seed, *built[key]))
     for name in args.policy:
         if name not in runs:
