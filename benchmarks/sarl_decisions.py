@@ -7,7 +7,9 @@ next states built in Python, one ``rotate`` over the humans and one network call
 Its cost per decision does not depend on the number of envs, so it is timed on a few envs and
 reported per decision. ``GFLOP/s`` counts the value network's multiply-adds per decision
 (:func:`decision_flops`, 49 MFLOP with 5 humans) and ``x GEMM`` divides it by ``torch.mm`` of two
-512 x 512 float32 matrices (they fit the cache) measured in the same run with the same threads.
+512 x 512 float32 matrices (they fit the cache) measured in the same run with the same threads, right before
+each row. Every time is the best of ``--rounds`` rounds, the GEMM's and the decisions' alike, since a shared
+host's rate moves by half within minutes.
 The last columns run the batched value network in bfloat16 autocast (``SARLPolicy(low_precision=True)``,
 what the training recipe explores with).
 
@@ -100,10 +102,10 @@ def decision_flops(net: SARLValueNet, humans: int, actions: int = 81) -> int:
     return 2 * actions * (humans * per_human + per_action)
 
 
-def gemm_flops_per_s(size: int = 512, repeats: int = 20) -> float:
+def gemm_flops_per_s(size: int = 512, repeats: int = 20, rounds: int = 3) -> float:
     """This machine's float32 ``torch.mm`` rate on two ``size x size`` matrices, at the current thread count."""
     a, b = torch.randn(size, size), torch.randn(size, size)
-    return 2 * size**3 / _time(lambda: torch.mm(a, b), repeats)
+    return 2 * size**3 / _time(lambda: torch.mm(a, b), repeats, rounds)
 
 
 def scenes(num_envs: int, steps: int = 6) -> TensorDictBase:
@@ -116,12 +118,16 @@ def scenes(num_envs: int, steps: int = 6) -> TensorDictBase:
     return td
 
 
-def _time(fn, repeats: int) -> float:
+def _time(fn, repeats: int, rounds: int = 1) -> float:
+    """Seconds per call of ``fn``: the best of ``rounds`` rounds of ``repeats`` calls, after one warm-up call."""
     fn()
-    start = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - start) / repeats
+    best = float("inf")
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(repeats):
+            fn()
+        best = min(best, (time.perf_counter() - start) / repeats)
+    return best
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -129,6 +135,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--envs", type=int, nargs="+", default=[1, 256, 4096])
     parser.add_argument("--threads", type=int, default=torch.get_num_threads())
     parser.add_argument("--loop-envs", type=int, default=4, help="envs the per-action loop is timed on")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of each timing; the best is reported")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -141,18 +148,18 @@ def main(argv: list[str] | None = None) -> None:
     print(f"CrowdNav-style loop: {loop_rate:8.1f} decisions/s ({1e3 / loop_rate:.1f} ms per decision)")
     low = SARLPolicy(policy.value_net, low_precision=True)
     flops = decision_flops(policy.value_net, humans=td["humans", "position"].shape[-2])
-    gemm = gemm_flops_per_s()
-    print(f"value network: {flops / 1e6:.1f} MFLOP per decision; torch.mm 512 x 512: {gemm / 1e9:.1f} GFLOP/s")
-    print(f"{'envs':>6} {'batched decisions/s':>20} {'ms per call':>12} {'x loop':>8} {'GFLOP/s':>8} {'x GEMM':>7} "
-          f"{'bf16 decisions/s':>17} {'x loop':>8}")
+    print(f"value network: {flops / 1e6:.1f} MFLOP per decision")
+    print(f"{'envs':>6} {'batched decisions/s':>20} {'ms per call':>12} {'x loop':>8} {'GFLOP/s':>8} "
+          f"{'GEMM GFLOP/s':>13} {'x GEMM':>7} {'bf16 decisions/s':>17} {'x loop':>8}")
     for n in args.envs:
         td = scenes(n)
         repeats = max(1, min(20, 2048 // n))
-        sec = _time(lambda: policy(td.clone(False)), repeats)
-        low_sec = _time(lambda: low(td.clone(False)), repeats)
+        gemm = gemm_flops_per_s(rounds=args.rounds)
+        sec = _time(lambda: policy(td.clone(False)), repeats, args.rounds)
+        low_sec = _time(lambda: low(td.clone(False)), repeats, args.rounds)
         rate = n / sec * flops
         print(f"{n:>6} {n / sec:>20.1f} {1e3 * sec:>12.2f} {n / sec / loop_rate:>8.1f} {rate / 1e9:>8.1f} "
-              f"{rate / gemm:>7.2f} {n / low_sec:>17.1f} {n / low_sec / loop_rate:>8.1f}")
+              f"{gemm / 1e9:>13.1f} {rate / gemm:>7.2f} {n / low_sec:>17.1f} {n / low_sec / loop_rate:>8.1f}")
 
 
 if __name__ == "__main__":

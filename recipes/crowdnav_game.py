@@ -126,7 +126,7 @@ def run(cfg: CrowdNavGameConfig, parser: argparse.ArgumentParser, args: argparse
         start: float) -> dict:
     """Every stage of every seed into the run folder ``out`` (held by :func:`main`), then the report."""
     with ray_session(parser, args, needed=args.demo_workers > 0):
-        expert, expert_id = make_expert(cfg.expert, cfg.env)
+        expert, expert_id = make_expert(cfg.expert, cfg.env, threads=cfg.expert_thread_count())
         collected = {}  # one collection per distinct demo config: one for all seeds, or one each (demo.per_seed)
         for seed in cfg.seeds:
             demo = cfg.demo.for_seed(seed)

@@ -55,7 +55,7 @@ def test_scientific_notation_works_on_the_command_line_and_in_yaml(tmp_path):
     ("eval.refine.steps=-1", "eval.refine.steps"), ("eval.refine.step_size=0", "eval.refine.step_size"),
     ("risk_baselines.risks=[mean,worst]", "risk_baselines.risks"), ("risk_baselines.risks=[max,max]", "risk_baselines.risks"),
     ("risk_baselines.cvar_alphas=[0]", "risk_baselines.cvar_alphas"),
-    ("risk_baselines.cvar_alphas=[]", "risk_baselines.cvar_alphas"),
+    ("risk_baselines.cvar_alphas=[]", "risk_baselines.cvar_alphas"), ("expert_threads=-1", "expert_threads"),
 ])
 def test_a_bad_override_is_named_by_override_and_field(override, named):
     with pytest.raises(ValueError) as err:

@@ -17,7 +17,7 @@ from gtfp.config import load_config
 from gtfp.envs import CrowdNavConfig, CrowdNavEnv, crowdnav_cases
 from gtfp.eval.closed_loop import policy_evaluator
 from gtfp.loggers import make_logger
-from gtfp.modules.sarl import CHUNK_ENVS, EXPERT_WEIGHTS, SARLPolicy, SARLValueNet, holonomic_action_space, sarl_checkpoint
+from gtfp.modules.sarl import BLOCK_ENVS, CHUNK_ENVS, EXPERT_WEIGHTS, SARLPolicy, SARLValueNet, holonomic_action_space, sarl_checkpoint
 from gtfp.pipeline.sarl import SARLTraining
 from gtfp.trainers.sarl_config import SARLConfig
 
@@ -140,25 +140,31 @@ def test_checkpoint_round_trip(tmp_path):
         SARLPolicy.from_checkpoint(tmp_path / "missing.pt")
 
 
-def test_a_batch_scored_in_chunks_chooses_the_one_pass_actions_and_skips_ended_chunks():
-    """The chunked look-ahead (:data:`CHUNK_ENVS` envs a pass) is the one pass on every CrowdNav test case's first
-    states: the same actions, the values within float32 rounding (bit for bit on the machines measured)."""
+def test_a_batch_scored_in_chunks_on_any_threads_chooses_the_one_pass_actions_and_skips_ended_chunks():
+    """The chunked look-ahead (:data:`CHUNK_ENVS` envs a pass, blocks shared among threads) is the one pass on
+    CrowdNav's 500 test cases at their first three steps: the same actions, the values within float32
+    rounding (bit for bit on the machines measured), on one thread or two."""
     policy = SARLPolicy.from_checkpoint(EXPERT_WEIGHTS)
+    pooled = SARLPolicy.from_checkpoint(EXPERT_WEIGHTS, threads=2)
     env = CrowdNavEnv(num_envs=500, seed=0, compile_step=False)
     td = env.reset(cases=crowdnav_cases("circle_crossing", "test"))
-    for _ in range(2):
+    for step in range(3):
         with torch.no_grad():
-            chunked, _ = policy.action_values(td)
             one, _ = policy._action_values(td)
-        torch.testing.assert_close(chunked, one, rtol=0, atol=1e-5)
-        assert torch.equal(chunked.argmax(-1), one.argmax(-1))
+            for scored in (policy, pooled):
+                chunked, _ = scored.action_values(td)
+                torch.testing.assert_close(chunked, one, rtol=0, atol=1e-5)
+                assert torch.equal(chunked.argmax(-1), one.argmax(-1)), step
         td = env.step(policy(td))["next"]
     ended = td.clone()
     ended["event"][:CHUNK_ENVS] = 1  # the first chunk's episodes are over: not scored
+    ended["event"][BLOCK_ENVS:BLOCK_ENVS + 2] = 1  # half of a chunk: scored
     with torch.no_grad():
-        values, _ = policy.action_values(ended)
+        values, _ = pooled.action_values(ended)
         live, _ = policy.action_values(td)
     assert values[:CHUNK_ENVS].eq(0).all() and torch.equal(values[CHUNK_ENVS:], live[CHUNK_ENVS:])
+    with pytest.raises(ValueError, match="threads"):
+        SARLPolicy(SARLValueNet(), threads=0)
 
 
 def test_committed_expert_loads():

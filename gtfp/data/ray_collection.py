@@ -2,6 +2,7 @@
 episodes the one-process collector gives (how: :mod:`gtfp.data.demonstrations`)."""
 from __future__ import annotations
 
+import copy
 import functools
 import warnings
 
@@ -42,7 +43,11 @@ def _worker_env(env_config: CrowdNavConfig, seed: int, start: int, stop: int, th
 
 def _worker_actor(policy: TensorDictModuleBase, noise: float, seed: int, start: int, stop: int,
                   total: int) -> TensorDictSequential:
-    """The expert of envs ``[start, stop)``, noised as rows ``[start, stop)`` of the unsplit batch."""
+    """The expert of envs ``[start, stop)``, noised as rows ``[start, stop)`` of the unsplit batch; a SARL expert
+    scores its look-ahead on the worker's own CPUs (its ``threads`` unset: torch's, which the worker's env set)."""
+    if getattr(policy, "threads", None) is not None:
+        policy = copy.copy(policy)
+        policy.threads = None
     return TensorDictSequential(policy, ExecutionNoise(noise, torch.Generator().manual_seed(seed),
                                                        rows=(start, stop, total)), _EnvRows(start, stop))
 

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import pickle
 import re
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +26,7 @@ from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.outcome import RUNNING, step_outcome
 from gtfp.envs.transforms import JOINT_STATE_DIM, robot_centric_features
 
-__all__ = ["CHECKPOINT_FORMAT", "CHUNK_ENVS", "EXPERT_WEIGHTS", "SARLPolicy", "SARLValueNet", "holonomic_action_space",
+__all__ = ["BLOCK_ENVS", "CHECKPOINT_FORMAT", "CHUNK_ENVS", "EXPERT_WEIGHTS", "SARLPolicy", "SARLValueNet", "holonomic_action_space",
            "not_plain_data", "sarl_checkpoint"]
 
 SELF_STATE_DIM = 6
@@ -32,8 +34,11 @@ CHECKPOINT_FORMAT = "gtfp.sarl/1"
 """The ``"format"`` entry of every checkpoint :meth:`SARLPolicy.from_checkpoint` reads."""
 EXPERT_WEIGHTS = Path(__file__).resolve().parents[1] / "assets" / "sarl_expert.pt"
 """The committed SARL expert, trained by ``recipes/train_sarl.py``."""
-CHUNK_ENVS = 16
-"""Envs per value-network pass of :meth:`SARLPolicy.action_values` (``16 x 81 x 5`` rows of 150 floats: 3.9 MB)."""
+CHUNK_ENVS = 4
+"""Envs per value-network pass of :meth:`SARLPolicy.action_values` (``4 x 81 x 5`` rows of 150 floats: 0.97 MB,
+within one core's L2)."""
+BLOCK_ENVS = 16
+"""Envs whose look-ahead states and rewards :meth:`SARLPolicy.action_values` forms at once (one thread's work)."""
 
 
 def _mlp(sizes: list[int], last_relu: bool) -> nn.Sequential:
@@ -87,6 +92,18 @@ class SARLValueNet(nn.Module):
         return self.mlp3(torch.cat([state[..., 0, :SELF_STATE_DIM], crowd], dim=-1))
 
 
+_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+
+
+def _block_pool(threads: int) -> ThreadPoolExecutor:
+    """This process's pool of ``threads`` Python threads for :meth:`SARLPolicy.action_values` (a forked child
+    gets its own: the parent's threads do not survive a fork)."""
+    key = (os.getpid(), threads)
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(threads, thread_name_prefix="sarl")
+    return _POOLS[key]
+
+
 def holonomic_action_space(v_pref: Tensor, speeds: int = 5, headings: int = 16) -> Tensor:
     """CrowdNav's holonomic action set: ``[*B, 1] -> [*B, 1 + speeds * headings, 2]`` velocities.
 
@@ -138,6 +155,9 @@ class SARLPolicy(TensorDictModuleBase):
         low_precision: run the value network's look-ahead in bfloat16 autocast (several times
             faster on CPUs with AMX; values lose digits, so near-ties may flip). Meant for
             exploratory collection; evaluation should keep float32.
+        threads: Python threads, of one torch thread each, that share a large batch's look-ahead
+            (:meth:`action_values`); None: ``torch.get_num_threads()`` at each call. Any count gives the
+            same values.
 
     Example:
         >>> from gtfp.envs import CrowdNavEnv
@@ -153,7 +173,7 @@ class SARLPolicy(TensorDictModuleBase):
 
     def __init__(self, value_net: SARLValueNet, *, privileged: bool = True, epsilon: float = 0.0, gamma: float = 0.9,
                  config: CrowdNavConfig | None = None, generator: torch.Generator | None = None,
-                 low_precision: bool = False):
+                 low_precision: bool = False, threads: int | None = None):
         super().__init__()
         if not isinstance(value_net, nn.Module):
             raise ValueError(f"SARLPolicy: value_net must be an nn.Module, got {type(value_net).__name__}")
@@ -164,7 +184,9 @@ class SARLPolicy(TensorDictModuleBase):
         self.value_net = value_net
         self.privileged, self.gamma = privileged, float(gamma)
         self.config = CrowdNavConfig() if config is None else config
-        self.generator, self.low_precision = generator, bool(low_precision)
+        if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+            raise ValueError(f"SARLPolicy: threads must be None or an int >= 1, got {threads!r}")
+        self.generator, self.low_precision, self.threads = generator, bool(low_precision), threads
         self.register_buffer("_epsilon", torch.zeros(()))
         self.epsilon = epsilon
 
@@ -186,27 +208,56 @@ class SARLPolicy(TensorDictModuleBase):
     def action_values(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
         """The look-ahead value of every action: ``(values [*B, 81], actions [*B, 81, 2])``.
 
-        A batch ``[N]`` of at least ``2 * CHUNK_ENVS`` envs is scored :data:`CHUNK_ENVS` envs at a time (the last
-        chunk takes the remainder): the ``[N, 81, H, 150]`` activations of one pass spill far out of the cache
-        (``benchmarks/sarl_decisions.py``), and chunks this size, aligned on multiples of it, give the one pass's
-        values bit for bit on the machines measured (smaller or shifted ones may differ in the last float32 bit).
-        A chunk whose envs have all ended (``event`` not running: their actions go nowhere) is not scored; its
-        values are 0.
+        A batch ``[N]`` of at least ``2 * CHUNK_ENVS`` envs runs the value network :data:`CHUNK_ENVS` envs a pass
+        (the last pass takes the remainder): the ``[N, 81, H, 150]`` activations of one pass spill far out of the
+        cache, and passes this size, aligned on multiples of it, give the one pass's values bit for bit on the
+        machines measured (passes of one or two envs may differ in the last float32 bit: the GEMM's tail rows
+        take another kernel). The look-ahead states and rewards are formed :data:`BLOCK_ENVS` envs at a time
+        (elementwise, so any size gives the same values). On a CPU the blocks are shared among ``threads`` (see the
+        class) Python threads of one torch thread each: small GEMMs split poorly across threads, whole blocks do
+        not (``benchmarks/sarl_decisions.py``). A pass whose envs have all ended
+        (``event`` not running: their actions go nowhere) is not run; its values are 0.
         """
         n = tensordict.batch_size[0] if tensordict.batch_dims == 1 else 0
         if n < 2 * CHUNK_ENVS:
             return self._action_values(tensordict)
-        starts = range(0, n - n % CHUNK_ENVS - CHUNK_ENVS + 1, CHUNK_ENVS)
+        edges = [*range(0, n - n % CHUNK_ENVS - CHUNK_ENVS + 1, CHUNK_ENVS), n]
+        chunks = list(zip(edges[:-1], edges[1:]))
         event = tensordict.get("event", None)
         live = None if event is None else (event.reshape(n, -1) == RUNNING).any(-1).tolist()
+        chunks = [(a, b) for a, b in chunks if live is None or any(live[a:b])]
+        per_block = BLOCK_ENVS // CHUNK_ENVS
+        blocks = [chunks[i:i + per_block] for i in range(0, len(chunks), per_block)]
         actions = holonomic_action_space(tensordict.get(("robot", "v_pref")))  # [N, A, 2]
         values = torch.zeros(actions.shape[:-1], dtype=actions.dtype, device=actions.device)
-        for a, b in zip(starts, [*starts[1:], n]):
-            if live is None or any(live[a:b]):
-                values[a:b] = self._action_values(tensordict[a:b])[0]
+        inputs = tensordict.select(*self.in_keys, strict=False)
+        grad, torch_threads = torch.is_grad_enabled(), torch.get_num_threads()
+        threads = torch_threads if self.threads is None else self.threads
+
+        def score(block: list[tuple[int, int]]) -> None:
+            start, stop = block[0][0], block[-1][1]
+            with torch.set_grad_enabled(grad):
+                reward, state, discount = self._lookahead(inputs[start:stop])
+                for a, b in block:
+                    value = self._value(state[a - start:b - start])
+                    values[a:b] = reward[a - start:b - start] + discount[a - start:b - start] * value
+        if actions.device.type != "cpu":
+            for block in blocks:
+                score(block)
+            return values, actions
+        torch.set_num_threads(1)  # 4-env passes split poorly across threads, even when there is one block
+        try:
+            if threads > 1:
+                list(_block_pool(threads).map(score, blocks))
+            else:
+                for block in blocks:
+                    score(block)
+        finally:
+            torch.set_num_threads(torch_threads)
         return values, actions
 
-    def _action_values(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
+    def _lookahead(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
+        """The rewards ``[*B, A]``, next joint states ``[*B, A, H, 13]`` and discounts ``[*B, 1]`` of every action."""
         get = tensordict.get
         cfg, dt = self.config, self.config.time_step
         position, goal = get(("robot", "position")), get(("robot", "goal"))
@@ -226,9 +277,17 @@ class SARLPolicy(TensorDictModuleBase):
             v_pref.unsqueeze(-2), (h_pos + h_next_vel * dt).unsqueeze(-3), h_next_vel.unsqueeze(-3),
             h_rad.unsqueeze(-3),
         )  # [*B, A, H, 13]
+        return reward, state, self.discount(v_pref)
+
+    def _value(self, state: Tensor) -> Tensor:
+        """``V`` of the next joint states ``[*B, A, H, 13] -> [*B, A]``, in the reward's float32."""
         with torch.autocast(state.device.type, dtype=torch.bfloat16, enabled=self.low_precision):
-            value = self.value_net(state).squeeze(-1).to(reward.dtype)  # [*B, A]
-        return reward + self.discount(v_pref) * value, actions
+            return self.value_net(state).squeeze(-1).to(state.dtype)
+
+    def _action_values(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
+        """:meth:`action_values` in one pass."""
+        reward, state, discount = self._lookahead(tensordict)
+        return reward + discount * self._value(state), holonomic_action_space(tensordict.get(("robot", "v_pref")))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():
@@ -252,11 +311,11 @@ class SARLPolicy(TensorDictModuleBase):
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, privileged: bool | None = None, epsilon: float = 0.0,
                         config: CrowdNavConfig | None = None, generator: torch.Generator | None = None,
-                        map_location: Any = "cpu") -> "SARLPolicy":
+                        map_location: Any = "cpu", threads: int | None = None) -> "SARLPolicy":
         """A policy from any checkpoint written by :func:`sarl_checkpoint` (the training recipe's
         snapshots and final weights, and ``gtfp/assets/sarl_expert.pt``).
 
-        ``privileged``, ``config`` default to the values the network was trained with. Only tensors and
+        ``privileged``, ``config`` default to the values the network was trained with; ``threads`` as in the class. Only tensors and
         plain data are unpickled (``weights_only=True``): a file that holds anything else is refused with
         a ValueError naming it, since unpickling it could run code.
         """
@@ -280,7 +339,7 @@ class SARLPolicy(TensorDictModuleBase):
         saved = ckpt["policy"]
         return cls(net, privileged=saved["privileged"] if privileged is None else privileged, epsilon=epsilon,
                    gamma=saved["gamma"], config=config or CrowdNavConfig.from_dict(saved["env_config"]),
-                   generator=generator)
+                   generator=generator, threads=threads)
 
 
 def not_plain_data(err: pickle.UnpicklingError) -> str:

@@ -26,8 +26,9 @@ from gtfp.trainers import reduce_on_plateau
 __all__ = ["make_expert", "make_forecaster", "make_planner", "make_refiner", "make_scheduler"]
 
 
-def make_expert(expert: ExpertSection, env: CrowdNavConfig):
-    """``(policy, policy_id)``: the demonstrator and a string that identifies its behaviour (cache keys)."""
+def make_expert(expert: ExpertSection, env: CrowdNavConfig, threads: int | None = None):
+    """``(policy, policy_id)``: the demonstrator and a string that identifies its behaviour (cache keys); a SARL
+    expert scores its look-ahead on ``threads`` threads (:class:`~gtfp.modules.sarl.SARLPolicy`; the same values)."""
     if expert.policy == "orca":
         return (ORCARobotPolicy(expert.orca_safety_space, time_step=env.time_step),
                 f"orca:{expert.orca_safety_space}")
@@ -35,7 +36,7 @@ def make_expert(expert: ExpertSection, env: CrowdNavConfig):
     if not path.is_file():
         raise FileNotFoundError(f"expert.policy={expert.policy!r}: no SARL weights at {path}; train them with "
                                 "recipes/train_sarl.py or pass expert.policy=orca")
-    policy = SARLPolicy.from_checkpoint(path, config=env)
+    policy = SARLPolicy.from_checkpoint(path, config=env, threads=threads)
     policy.low_precision = expert.low_precision
     weights = hashlib.sha1(path.read_bytes()).hexdigest()[:16]
     return policy, f"sarl:{weights}:{'bf16' if expert.low_precision else 'fp32'}"
