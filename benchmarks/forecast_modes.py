@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 
 import torch
 from tensordict import TensorDict
@@ -30,6 +29,7 @@ from gtfp.modules.plan_refiner import PlanRefiner
 from gtfp.modules.planner import Planner
 from gtfp.modules.trajectron import TrajectronForecaster, TrajectronPlanner
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, SafePlannerLoss
+from sarl_decisions import best_seconds  # benchmarks/ is on the path of a script run from it
 
 BENCHES = {  # name: (make forecaster, make planner, history, horizon, humans, train batch, envs)
     "crowdnav": (lambda k: Forecaster(modes=k), lambda k: Planner(modes=k), 8, 8, 5, 128, 500),
@@ -49,18 +49,6 @@ def _windows(n: int, humans: int, th: int, tf: int) -> TensorDict:
                                   "future_mask": torch.ones(n, humans, tf, dtype=torch.bool),
                                   "radius": torch.full((n, humans, 1), 0.3)},
                        "episode_step": torch.full((n, 1), th)}, [n])
-
-
-def _best(fn, steps: int, repeats: int) -> float:
-    """Best of ``repeats`` mean seconds of ``steps`` calls (one warm-up call first)."""
-    fn()
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        for _ in range(steps):
-            fn()
-        best = min(best, (time.perf_counter() - start) / steps)
-    return best
 
 
 def _rows(bench: str, k: int, steps: int, repeats: int) -> dict[str, float]:
@@ -83,11 +71,11 @@ def _rows(bench: str, k: int, steps: int, repeats: int) -> dict[str, float]:
 
     raw = PlanningPolicy(forecaster, planner, time_step=0.25)
     refined = PlanningPolicy(forecaster, planner, time_step=0.25, refiner=PlanRefiner(10, 0.05, 1.0))
-    out = {"mle_step": _best(step((mle, "loss_forecaster")), steps, repeats),
-           "game_step": _best(step((adv, "loss_forecaster"), (safe, "loss_planner")), steps, repeats)}
+    out = {"mle_step": best_seconds(step((mle, "loss_forecaster")), steps, repeats),
+           "game_step": best_seconds(step((adv, "loss_forecaster"), (safe, "loss_planner")), steps, repeats)}
     for name, policy in (("decision", raw), ("decision_refined", refined)):
         with torch.no_grad():
-            out[name] = _best(lambda: policy(obs.copy()), steps, repeats)
+            out[name] = best_seconds(lambda: policy(obs.copy()), steps, repeats)
     return out
 
 

@@ -105,7 +105,7 @@ def decision_flops(net: SARLValueNet, humans: int, actions: int = 81) -> int:
 def gemm_flops_per_s(size: int = 512, repeats: int = 20, rounds: int = 3) -> float:
     """This machine's float32 ``torch.mm`` rate on two ``size x size`` matrices, at the current thread count."""
     a, b = torch.randn(size, size), torch.randn(size, size)
-    return 2 * size**3 / _time(lambda: torch.mm(a, b), repeats, rounds)
+    return 2 * size**3 / best_seconds(lambda: torch.mm(a, b), repeats, rounds)
 
 
 def scenes(num_envs: int, steps: int = 6) -> TensorDictBase:
@@ -118,7 +118,7 @@ def scenes(num_envs: int, steps: int = 6) -> TensorDictBase:
     return td
 
 
-def _time(fn, repeats: int, rounds: int = 1) -> float:
+def best_seconds(fn, repeats: int, rounds: int = 1) -> float:
     """Seconds per call of ``fn``: the best of ``rounds`` rounds of ``repeats`` calls, after one warm-up call."""
     fn()
     best = float("inf")
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"torch {torch.__version__}, {args.threads} threads, {platform.processor() or platform.machine()}")
     td = scenes(args.loop_envs)
     with torch.no_grad():
-        loop_s = _time(lambda: [crowdnav_action_values(policy, td, i) for i in range(args.loop_envs)], 1)
+        loop_s = best_seconds(lambda: [crowdnav_action_values(policy, td, i) for i in range(args.loop_envs)], 1)
     loop_rate = args.loop_envs / loop_s
     print(f"CrowdNav-style loop: {loop_rate:8.1f} decisions/s ({1e3 / loop_rate:.1f} ms per decision)")
     low = SARLPolicy(policy.value_net, low_precision=True)
@@ -155,8 +155,8 @@ def main(argv: list[str] | None = None) -> None:
         td = scenes(n)
         repeats = max(1, min(20, 2048 // n))
         gemm = gemm_flops_per_s(rounds=args.rounds)
-        sec = _time(lambda: policy(td.clone(False)), repeats, args.rounds)
-        low_sec = _time(lambda: low(td.clone(False)), repeats, args.rounds)
+        sec = best_seconds(lambda: policy(td.clone(False)), repeats, args.rounds)
+        low_sec = best_seconds(lambda: low(td.clone(False)), repeats, args.rounds)
         rate = n / sec * flops
         print(f"{n:>6} {n / sec:>20.1f} {1e3 * sec:>12.2f} {n / sec / loop_rate:>8.1f} {rate / 1e9:>8.1f} "
               f"{gemm / 1e9:>13.1f} {rate / gemm:>7.2f} {n / low_sec:>17.1f} {n / low_sec / loop_rate:>8.1f}")
