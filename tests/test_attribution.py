@@ -25,6 +25,7 @@ GAME = GameSection(epochs=3, batch_size=16, lr=1e-2, scheduler="none", lr_decay=
                    forecaster_cost_coeff=0.5, mle_coeff=1.0, mle_loss="mse", objective="paper", through_planner=True,
                    constraint_tolerance=10.0)
 NOM = TrainSection(epochs=3, batch_size=16, lr=1e-2, scheduler="none", lr_decay=1.0)
+SELECTION = SelectionSection(metric="gt_loss", nom="shared")
 
 
 def _windows(n: int, seed: int) -> TensorDict:
@@ -84,6 +85,30 @@ def test_every_planner_is_selected_by_the_one_selection_field(tmp_path, metric):
     history = json.loads((tmp_path / "nom_imitation" / "history.json").read_text())
     assert "val/planner/gt_loss" not in history[0]  # the ablation: its own val loss only
     assert imitation is not None and _best(history, "loss_planner") == history[-1]["best_epoch"]
+
+
+@pytest.mark.parametrize("modes", [1, 3])
+def test_planner_stages_on_forecasts_computed_once_train_what_running_the_forecaster_trains(tmp_path, modes):
+    """With no batch hook the Nom- and Cost-Planner stages read the frozen forecasts computed once per stage; with
+    one (an identity here) the forecaster runs in the loss on every minibatch, as before: the same planners and
+    val records, bit for bit."""
+    risk = COST if modes == 1 else dataclasses.replace(COST, risk="cvar")
+    trained = {}
+    for name, ctx in (("once", CTX), ("per_batch", dataclasses.replace(CTX, batch_hook=lambda batch: None))):
+        torch.manual_seed(0)
+        forecaster = Forecaster(history=TH, horizon=TF, hidden=8, modes=modes)
+        planner = Planner(history=TH, horizon=TF, hidden=8, modes=modes)
+        nom, _ = train_nom_planner(lambda: planner, forecaster, NOM, DATA, tmp_path / name / "nom", ctx,
+                                   selection=SELECTION, game=GAME, cost=risk)
+        cost, _ = train_cost_planner(forecaster, nom, GAME, risk, SELECTION, DATA, tmp_path / name / "cost", ctx)
+        history = {stage: [{k: v for k, v in r.items() if not k.startswith("time/")} for r in
+                           json.loads((tmp_path / name / stage / "history.json").read_text())] for stage in ("nom", "cost")}
+        trained[name] = (nom.state_dict(), cost.state_dict(), history)
+    (nom_a, cost_a, history_a), (nom_b, cost_b, history_b) = trained["once"], trained["per_batch"]
+    for a, b in ((nom_a, nom_b), (cost_a, cost_b)):
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    assert any(not torch.equal(nom_a[k], cost_a[k]) for k in nom_a)  # the Cost-Planner did train
+    assert history_a == history_b
 
 
 def test_selection_rejects_what_no_planner_measures():

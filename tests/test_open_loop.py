@@ -16,8 +16,10 @@ from gtfp.envs.cases import crowdnav_cases
 from gtfp.envs.transforms import PositionHistory
 from gtfp.eval.closed_loop import evaluate_cases
 from gtfp.eval.open_loop import (
+    MLE_SIDE,
     evaluate_open_loop,
     game_validation,
+    mle_side,
     performance_gap,
     predict,
     straight_to_goal,
@@ -142,6 +144,32 @@ def test_predict_is_batch_size_invariant_and_leaves_the_windows_alone():
     assert whole["forecast", "mle"].shape == (W, H, TF, 2) and whole["plan", "safe"].shape == (W, TF, 2)
     with pytest.raises(TypeError, match="nom_planner must be a TensorDictModule"):
         predict(w, **{**models, "nom_planner": torch.nn.Linear(2, 2)})
+
+
+@pytest.mark.parametrize("modes", [1, 3])
+def test_predictions_reused_from_the_frozen_side_are_the_ones_predicted(modes):
+    """A game's validation takes the MLE-Forecaster's and Nom-Planner's predictions made once (``mle_side``) and
+    computes the rest, in the same batches: every entry of the matrix is bit for bit the one computed whole."""
+    torch.manual_seed(0)
+    w = _windows()
+    w[keys.HUMANS_FUTURE] = torch.nan_to_num(w[keys.HUMANS_FUTURE])
+    models = dict(mle_forecaster=Forecaster(history=TH, horizon=TF, modes=modes),
+                  adv_forecaster=Forecaster(history=TH, horizon=TF, modes=modes),
+                  nom_planner=Planner(history=TH, horizon=TF, modes=modes),
+                  safe_planner=Planner(history=TH, horizon=TF, modes=modes),
+                  cost_planner=Planner(history=TH, horizon=TF, modes=modes))
+    whole, per_window = evaluate_open_loop(w, **models, batch_size=5)
+    frozen = mle_side(w, models["mle_forecaster"], models["nom_planner"], batch_size=5)
+    assert sorted(frozen.keys(include_nested=True, leaves_only=True)) == sorted(
+        key for key in MLE_SIDE if key in per_window.keys(include_nested=True))
+    reused, reused_per_window = evaluate_open_loop(w, **models, batch_size=5, frozen=frozen)
+    assert reused == whole
+    assert (reused_per_window == per_window).all()
+    game = {k: v for k, v in models.items() if k != "cost_planner"}
+    assert game_validation(w, **game, cost_coeff=0.1, batch_size=5, frozen=frozen) == game_validation(
+        w, **game, cost_coeff=0.1, batch_size=5)
+    with pytest.raises(ValueError, match="frozen holds"):
+        predict(w, **models, frozen=frozen[:3])
 
 
 def test_performance_gap_of_the_demonstrator_is_zero():

@@ -14,11 +14,13 @@ from gtfp.eval.open_loop import (
     OpenLoopResult,
     evaluate_open_loop,
     game_validation,
+    mle_side,
     performance_gap,
     plan_forecast_matrix,
     predict,
     straight_to_goal,
     trajectory_errors,
+    with_forecasts,
 )
 from gtfp.eval.plots import pick_contrast_case, plot_matrix, plot_panels, panel_title, select_panels
 from gtfp.eval.protocol import robot_forecast, standard_errors
@@ -40,6 +42,7 @@ __all__ = [
     "game_validation",
     "max_episode_steps",
     "mean_ci",
+    "mle_side",
     "performance_gap",
     "pick_contrast_case",
     "plan_forecast_matrix",
@@ -54,5 +57,6 @@ __all__ = [
     "straight_to_goal",
     "summarize",
     "trajectory_errors",
+    "with_forecasts",
     "verdict",
 ]

@@ -61,14 +61,17 @@ from gtfp.objectives.errors import ade, fde, min_ade, min_fde
 from gtfp.objectives.game import SafePlannerLoss
 
 __all__ = [
+    "MLE_SIDE",
     "OpenLoopResult",
     "evaluate_open_loop",
     "game_validation",
+    "mle_side",
     "performance_gap",
     "plan_forecast_matrix",
     "predict",
     "straight_to_goal",
     "trajectory_errors",
+    "with_forecasts",
 ]
 
 @dataclasses.dataclass(frozen=True)
@@ -117,6 +120,34 @@ def _check_module(module, name: str) -> None:
         raise TypeError(f"{name} must be a TensorDictModule(Base), got {type(module).__name__}")
 
 
+MLE_SIDE = (("forecast", "mle"), ("plan", "nom"), ("modes", "mle"), ("mode_log_prob", "mle"))
+"""The entries of :func:`predict` that only the MLE-Forecaster and the Nom-Planner make (the modes with K > 1)."""
+
+
+def _mle_side(chunk: TensorDictBase, mle_forecaster: TensorDictModuleBase, nom_planner: TensorDictModuleBase,
+              forecast_key: NestedKey, plan_key: NestedKey) -> dict:
+    forecast = mle_forecaster(chunk.copy())
+    side = {("forecast", "mle"): forecast.get(forecast_key), ("plan", "nom"): nom_planner(forecast).get(plan_key)}
+    if HUMANS_FORECAST_MODES in forecast.keys(include_nested=True):
+        side["modes", "mle"] = forecast.get(HUMANS_FORECAST_MODES)
+        side["mode_log_prob", "mle"] = forecast.get(HUMANS_FORECAST_LOG_PROB)
+    return side
+
+
+@torch.no_grad()
+def mle_side(windows: TensorDictBase, mle_forecaster: TensorDictModuleBase, nom_planner: TensorDictModuleBase,
+             batch_size: int = 4096) -> TensorDict:
+    """The :data:`MLE_SIDE` entries of :func:`predict` on ``windows [W]`` alone, in eval mode: its ``frozen``.
+
+    A window's forecast can differ in the last bit between batches of a few windows (the LSTM's kernels depend on
+    the batch), so it is made in the batches :func:`predict` would use."""
+    _check_module(mle_forecaster, "mle_forecaster")
+    _check_module(nom_planner, "nom_planner")
+    with _eval_mode(mle_forecaster, nom_planner):
+        return torch.cat([TensorDict(_mle_side(chunk, mle_forecaster, nom_planner, HUMANS_FORECAST, ROBOT_PLAN),
+                                     batch_size=chunk.batch_size) for chunk in windows.split(batch_size)])
+
+
 @torch.no_grad()
 def predict(
     windows: TensorDictBase,
@@ -130,6 +161,7 @@ def predict(
     batch_size: int = 4096,
     forecast_key: NestedKey = HUMANS_FORECAST,
     plan_key: NestedKey = ROBOT_PLAN,
+    frozen: TensorDictBase | None = None,
 ) -> TensorDict:
     """Forecasts and plans of the models on ``windows [W]``, ``batch_size`` windows at a time.
 
@@ -139,7 +171,9 @@ def predict(
     ``("forecast", "mle" | "adv")`` ``[W, H, Tf, 2]`` and ``("plan", "nom" | "cost" | "safe" | <risk>)`` ``[W, Tf, 2]``,
     and from K-mode forecasters ``("modes", "mle" | "adv")`` ``[W, H, K, Tf, 2]`` and ``("mode_log_prob", ...)``
     ``[W, H, K]``.
-    The modules run in eval mode; the windows are not modified.
+    The modules run in eval mode; the windows are not modified. ``frozen``: :func:`mle_side` of these windows, the
+    same MLE-Forecaster and Nom-Planner and ``batch_size`` (so the very values), taken instead of running those two:
+    a game's validation, where they do not train.
     """
     fed_mle = {**({} if cost_planner is None else {"cost": cost_planner}), **(risk_planners or {})}
     modules = {"mle_forecaster": mle_forecaster, "adv_forecaster": adv_forecaster, "nom_planner": nom_planner,
@@ -150,27 +184,52 @@ def predict(
         raise ValueError(f"windows must have batch [W], got {list(windows.batch_size)}")
     if not isinstance(batch_size, int) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
+    if frozen is not None and frozen.batch_size != windows.batch_size:
+        raise ValueError(f"frozen holds {list(frozen.batch_size)} windows' predictions, not the {list(windows.batch_size)} given")
     out = []
     with _eval_mode(*modules.values()):
-        for chunk in windows.split(batch_size):
-            forecast = mle_forecaster(chunk.copy())
-            mle = forecast.get(forecast_key)
-            nominal = nom_planner(forecast)
+        for i, chunk in enumerate(windows.split(batch_size)):
+            if frozen is None:
+                side = _mle_side(chunk, mle_forecaster, nom_planner, forecast_key, plan_key)
+            else:
+                known = frozen[i * batch_size:(i + 1) * batch_size]
+                side = {key: known.get(key) for key in MLE_SIDE if key in known.keys(include_nested=True)}
+            mle = side["forecast", "mle"]
             safe = safe_planner(adv_forecaster(chunk.copy()))
             entries = {("forecast", "mle"): mle, ("forecast", "adv"): safe.get(forecast_key),
-                       ("plan", "nom"): nominal.get(plan_key)}
+                       ("plan", "nom"): side["plan", "nom"]}
             for name, planner in fed_mle.items():
                 fed = chunk.copy().set(forecast_key, mle)
-                if HUMANS_FORECAST_MODES in forecast.keys(include_nested=True):  # a K-mode planner reads them
-                    fed.set(HUMANS_FORECAST_MODES, forecast.get(HUMANS_FORECAST_MODES))
+                if ("modes", "mle") in side:  # a K-mode planner reads them
+                    fed.set(HUMANS_FORECAST_MODES, side["modes", "mle"])
                 entries["plan", name] = planner(fed).get(plan_key)
             entries["plan", "safe"] = safe.get(plan_key)
-            for name, td in (("mle", forecast), ("adv", safe)):
-                if HUMANS_FORECAST_MODES in td.keys(include_nested=True):
-                    entries["modes", name] = td.get(HUMANS_FORECAST_MODES)
-                    entries["mode_log_prob", name] = td.get(HUMANS_FORECAST_LOG_PROB)
+            if ("modes", "mle") in side:
+                entries["modes", "mle"], entries["mode_log_prob", "mle"] = side["modes", "mle"], side["mode_log_prob", "mle"]
+            if HUMANS_FORECAST_MODES in safe.keys(include_nested=True):
+                entries["modes", "adv"] = safe.get(HUMANS_FORECAST_MODES)
+                entries["mode_log_prob", "adv"] = safe.get(HUMANS_FORECAST_LOG_PROB)
             out.append(TensorDict(entries, batch_size=chunk.batch_size))
     return torch.cat(out)
+
+
+@torch.no_grad()
+def with_forecasts(windows: TensorDictBase, forecaster: TensorDictModuleBase, batch_size: int = 4096) -> TensorDictBase:
+    """``windows [W]`` with what the frozen ``forecaster`` writes (its ``out_keys``: the forecasts, and a K-mode
+    forecaster's modes), run once in eval mode, ``batch_size`` windows at a time; the windows are not modified.
+
+    A planner trained or scored on a frozen forecaster reads these instead of running it on every minibatch
+    and every val pass. A window's forecast is the same in any batch of more than a few windows (CrowdNav's
+    LSTM forecaster, 5 humans: every batch from 1 to 4096 windows, measured), so the planner sees the values
+    it would otherwise; in a minibatch of a few windows they can differ in the last bit.
+    """
+    _check_module(forecaster, "forecaster")
+    if windows.batch_dims != 1:
+        raise ValueError(f"windows must have batch [W], got {list(windows.batch_size)}")
+    with _eval_mode(forecaster):
+        written = torch.cat([forecaster(chunk.copy()).select(*forecaster.out_keys)
+                             for chunk in windows.split(batch_size)])
+    return windows.copy().update(written)
 
 
 def _step_mask(windows: TensorDictBase, human_mask_key: NestedKey, robot_mask_key: NestedKey) -> Tensor:
@@ -275,7 +334,7 @@ def trajectory_errors(
 @torch.no_grad()
 def performance_gap(
     windows: TensorDictBase,
-    forecaster: TensorDictModuleBase,
+    forecaster: TensorDictModuleBase | None,
     planner: TensorDictModuleBase,
     *,
     cost_coeff: float,
@@ -294,7 +353,8 @@ def performance_gap(
     (per window, ``reduction="none"``), the step mask of the evaluation matrix on both costs, and
     means over ``windows`` accumulated in float64: ``gt_cost`` = C(plan, y), ``gt_regret`` =
     C(plan, y) - C(xi*, y), ``mse`` = MSE(plan, xi*) and ``gt_loss = mle_coeff * mse + cost_coeff *
-    gt_regret``, the mean of the loss itself.
+    gt_regret``, the mean of the loss itself. ``forecaster=None``: the windows already hold the forecasts
+    the planner reads (:func:`with_forecasts`).
 
     >>> from gtfp.modules.forecaster import Forecaster
     >>> from gtfp.modules.planner import Planner
@@ -306,13 +366,15 @@ def performance_gap(
     >>> sorted(performance_gap(w, Forecaster(), Planner(), cost_coeff=0.1))
     ['gt_cost', 'gt_loss', 'gt_regret', 'mse']
     """
-    _check_module(forecaster, "forecaster")
+    if forecaster is not None:
+        _check_module(forecaster, "forecaster")
     _check_module(planner, "planner")
-    loss = SafePlannerLoss(TensorDictSequential(forecaster, planner), cost_coeff=cost_coeff, mle_coeff=mle_coeff,
+    models = (planner,) if forecaster is None else (forecaster, planner)
+    loss = SafePlannerLoss(TensorDictSequential(*models), cost_coeff=cost_coeff, mle_coeff=mle_coeff,
                            radius_sum=radius_sum, epsilon=epsilon, reduction="none", risk=None)  # y, not modes
     loss.set_keys(forecast=HUMANS_FUTURE, plan=plan_key)
     sums = {"gt_cost": 0.0, "gt_regret": 0.0, "mse": 0.0, "gt_loss": 0.0}
-    with _eval_mode(forecaster, planner):
+    with _eval_mode(*models):
         for chunk in windows.split(batch_size):
             chunk = chunk.copy().set(HUMANS_FUTURE_MASK, _step_mask(chunk, HUMANS_FUTURE_MASK, robot_mask_key))
             per_window = loss(chunk)
@@ -336,17 +398,19 @@ def game_validation(
     radius_sum: float = 0.6,
     epsilon: float = 0.2,
     batch_size: int = 4096,
+    frozen: TensorDictBase | None = None,
 ) -> dict[str, float]:
     """A game epoch's val metrics: :func:`performance_gap` of the Safe-Planner fed the
     Adv-Forecaster (``planner/*``, what the selection rule reads) and the paper's claims on the val
     windows' plan x forecast matrix (``claims/*``, :func:`gtfp.eval.claims.claim_values`; ``o1/*``:
     C(nom, adv), C(nom, mle) and their ratio), so each epoch's claims are on record next to the losses.
-    A claim undefined on these windows (a zero denominator) is left out."""
+    A claim undefined on these windows (a zero denominator) is left out. ``frozen``: :func:`mle_side` on
+    ``windows``, made once for every epoch of a game (its MLE-Forecaster and Nom-Planner do not train)."""
     gap = performance_gap(windows, adv_forecaster, safe_planner, cost_coeff=cost_coeff, mle_coeff=mle_coeff,
                           radius_sum=radius_sum, epsilon=epsilon, batch_size=batch_size)
     result, _ = evaluate_open_loop(windows, mle_forecaster=mle_forecaster, adv_forecaster=adv_forecaster,
                                    nom_planner=nom_planner, safe_planner=safe_planner, radius_sum=radius_sum,
-                                   epsilon=epsilon, batch_size=batch_size)
+                                   epsilon=epsilon, batch_size=batch_size, frozen=frozen)
     claims = claim_values(result.cost, result.collision_rate, result.ade)
     o1 = {"nom_adv_cost": result.cost["nom"]["adv"], "nom_mle_cost": result.cost["nom"]["mle"],
           "ratio": claims["o1_cost"]}
@@ -369,6 +433,7 @@ def evaluate_open_loop(
     goal_step: float | None = None,
     batch_size: int = 4096,
     robot_mask_key: NestedKey = ROBOT_FUTURE_MASK,
+    frozen: TensorDictBase | None = None,
 ) -> tuple[OpenLoopResult, TensorDict]:
     """The plan x forecast matrix and the trajectory errors of the models on ``windows [W]``.
 
@@ -382,6 +447,7 @@ def evaluate_open_loop(
         goal_step: metres per step of the straight-to-goal baseline (omitted when None).
         batch_size: windows per forward pass.
         robot_mask_key: the robot future mask, used when the windows have it.
+        frozen: the MLE-Forecaster's and Nom-Planner's predictions already made on ``windows`` (:func:`predict`).
 
     Returns:
         ``(result, per_window)``: the means, and ``[W]`` with the predictions of :func:`predict`,
@@ -390,7 +456,7 @@ def evaluate_open_loop(
     """
     predictions = predict(windows, mle_forecaster=mle_forecaster, adv_forecaster=adv_forecaster,
                           nom_planner=nom_planner, safe_planner=safe_planner, cost_planner=cost_planner,
-                          risk_planners=risk_planners, batch_size=batch_size)
+                          risk_planners=risk_planners, batch_size=batch_size, frozen=frozen)
     plans = {"demo": windows.get(ROBOT_FUTURE),
              **{name: predictions.get(("plan", name)) for name in predictions.get("plan").keys()}}
     forecasts = {"gt": windows.get(HUMANS_FUTURE), "mle": predictions.get(("forecast", "mle")),

@@ -38,7 +38,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from gtfp.atomic import DamagedArtifact, load_json
-from gtfp.eval.open_loop import game_validation, performance_gap
+from gtfp.eval.open_loop import game_validation, mle_side, performance_gap, with_forecasts
 from gtfp.loggers import LoggerSection, close_logger, make_logger
 from gtfp.model_ids import MODELS, PLANNERS, RISK_PLANNERS, ModelId
 from gtfp.modules.network_spec import network_spec
@@ -147,19 +147,19 @@ def _trainer_kwargs(section: TrainSection, data: dict[str, TensorDictBase], run_
                 settings={**settings, "batch_hook": _described(ctx.batch_hook)})
 
 
-def nom_planner_trainer(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase,
+def nom_planner_trainer(forecaster: TensorDictModuleBase | None, planner: TensorDictModuleBase,
                         **kwargs: Any) -> SupervisedTrainer:
     """The Nom-Planner's trainer (Eq. 3 as the released code trains it: MSE to the demonstrations on the frozen
-    ``forecaster``'s forecasts), the one both the offline stage and the on-policy rounds build; ``kwargs`` go to
-    :class:`~gtfp.trainers.SupervisedTrainer`."""
+    ``forecaster``'s forecasts, or with None those the windows hold), the one both the offline stage and the
+    on-policy rounds build; ``kwargs`` go to :class:`~gtfp.trainers.SupervisedTrainer`."""
     return SupervisedTrainer(NominalPlannerLoss(planner, forecaster), planner, **kwargs)
 
 
-def cost_planner_trainer(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, section: GameSection,
+def cost_planner_trainer(forecaster: TensorDictModuleBase | None, planner: TensorDictModuleBase, section: GameSection,
                          cost: CostSection, **kwargs: Any) -> SupervisedTrainer:
     """The Cost-Planner's trainer (the paper's Eq. 3 with its cost term, no adversary): the Safe-Planner's loss and
     rate (lambda, likelihood weight and ``planner_lr`` of ``section``) against the frozen ``forecaster``'s (the
-    MLE-Forecaster's) forecasts, which get no gradient; the one both the offline stage and the on-policy rounds
+    MLE-Forecaster's) forecasts, which get no gradient (None: those the windows hold); the one both the offline stage and the on-policy rounds
     build. ``kwargs`` go to :class:`~gtfp.trainers.SupervisedTrainer`; its rate is always ``planner_lr``, as the
     Safe-Planner's is."""
     weights, _ = section.weights(cost)
@@ -200,10 +200,22 @@ def train_mle_forecaster(make_forecaster: Callable[[], TensorDictModuleBase], se
     return _rebuilt(run_dir, "mle_forecaster", train)
 
 
-def _gap_hook(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, val: TensorDictBase,
+def _fed(forecaster: TensorDictModuleBase, data: dict[str, TensorDictBase],
+         ctx: StageContext) -> tuple[TensorDictModuleBase | None, dict[str, TensorDictBase]]:
+    """``(forecaster, data)`` of a planner's stage on the frozen ``forecaster``: with no batch hook, ``(None, the
+    windows with its forecasts)`` (:func:`~gtfp.eval.open_loop.with_forecasts`, once per stage, where its loss
+    would run it on every minibatch and val pass: a sixth of a Nom-Planner step; the same values); a batch hook
+    (ETH-UCY's augmentation) changes each minibatch before it is forecast, so the forecaster stays in the loss."""
+    if ctx.batch_hook is not None:
+        return forecaster, data
+    return None, {split: with_forecasts(windows, forecaster, ctx.eval_batch_size) for split, windows in data.items()}
+
+
+def _gap_hook(forecaster: TensorDictModuleBase | None, planner: TensorDictModuleBase, val: TensorDictBase,
               weights: dict, ctx: StageContext) -> Callable[[int], dict[str, float]]:
     """The ``eval`` hook of a planner's stage: its :func:`~gtfp.eval.open_loop.performance_gap` on the val
-    windows as ``planner/<metric>``, what the shared selection rule reads."""
+    windows as ``planner/<metric>``, what the shared selection rule reads (``forecaster=None``: ``val`` holds the
+    forecasts, :func:`_fed`)."""
     def gap(epoch: int) -> dict[str, float]:
         return {f"planner/{k}": v for k, v in performance_gap(val, forecaster, planner, batch_size=ctx.eval_batch_size,
                                                                **weights).items()}
@@ -230,13 +242,14 @@ def train_nom_planner(make_planner: Callable[[], TensorDictModuleBase], forecast
     def train():
         torch.manual_seed(ctx.seed)
         planner = make_planner()
+        frozen, fed = _fed(forecaster, data, ctx)
 
         def make_trainer():
             trainer = nom_planner_trainer(
-                forecaster, planner, inputs=inputs, selection_metric=selection.planner_metric if shared else None,
-                **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain))
+                frozen, planner, inputs=inputs, selection_metric=selection.planner_metric if shared else None,
+                **_trainer_kwargs(section, fed, run_dir, ctx, settings, retrain))
             if shared:
-                trainer.register_op("eval", _gap_hook(forecaster, planner, data["val"], game.weights(cost)[0], ctx))
+                trainer.register_op("eval", _gap_hook(frozen, planner, fed["val"], game.weights(cost)[0], ctx))
             return trainer
 
         return planner, _fit(make_trainer, "nom_planner", ctx)
@@ -262,12 +275,13 @@ def train_cost_planner(forecaster: TensorDictModuleBase, planner: TensorDictModu
 
     def train():
         trained = copy.deepcopy(planner)
+        frozen, fed = _fed(forecaster, data, ctx)
 
         def make_trainer():
             trainer = cost_planner_trainer(
-                forecaster, trained, section, cost, selection_metric=selection.planner_metric, selection_min_epoch=1,
-                inputs=inputs, **_trainer_kwargs(section, data, run_dir, ctx, settings, retrain))
-            trainer.register_op("eval", _gap_hook(forecaster, trained, data["val"], section.weights(cost)[0], ctx))
+                frozen, trained, section, cost, selection_metric=selection.planner_metric, selection_min_epoch=1,
+                inputs=inputs, **_trainer_kwargs(section, fed, run_dir, ctx, settings, retrain))
+            trainer.register_op("eval", _gap_hook(frozen, trained, fed["val"], section.weights(cost)[0], ctx))
             return trainer
 
         return trained, _fit(make_trainer, stage, ctx)
@@ -346,10 +360,13 @@ def train_game(forecaster: TensorDictModuleBase, planner: TensorDictModuleBase, 
 
     def train():
         adv, safe = copy.deepcopy(forecaster), copy.deepcopy(planner)
+        frozen = {}  # the MLE-Forecaster's and Nom-Planner's val predictions, made at the first validation
 
         def validation(epoch: int) -> dict[str, float]:
-            return game_validation(data["val"], mle_forecaster=forecaster, nom_planner=planner,
-                                   adv_forecaster=adv, safe_planner=safe, batch_size=ctx.eval_batch_size, **weights)
+            if not frozen:
+                frozen["val"] = mle_side(data["val"], forecaster, planner, ctx.eval_batch_size)
+            return game_validation(data["val"], mle_forecaster=forecaster, nom_planner=planner, adv_forecaster=adv,
+                                   safe_planner=safe, batch_size=ctx.eval_batch_size, frozen=frozen["val"], **weights)
 
         def make_trainer():
             trainer = game_trainer(
