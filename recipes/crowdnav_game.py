@@ -143,7 +143,8 @@ def run(cfg: CrowdNavGameConfig, parser: argparse.ArgumentParser, args: argparse
             per_seed = [run_seed(cfg, seed, data[seed], sets, expert_metrics, out, make_plots=(i == 0))
                         for i, seed in enumerate(cfg.seeds)]
         else:  # the same calls, each a Ray task; what they share goes into the object store once, with the function
-            task_cfg, task_out = dataclasses.replace(cfg, progress_bar=False), out.resolve()
+            task_cfg = dataclasses.replace(cfg, progress_bar=False, eval_threads=cfg.num_threads)  # a task's own CPUs
+            task_out = out.resolve()
             per_seed = run_sweep(
                 lambda seed, make_plots: run_seed(task_cfg, seed, data[seed], sets, expert_metrics, task_out, make_plots),
                 [SweepTask(f"seed {seed}", out / f"seed_{seed}", {"seed": seed, "make_plots": i == 0})

@@ -4,6 +4,7 @@ seeds: [0]                   # one pipeline per seed (model init, minibatch orde
 out: runs/crowdnav_game      # run folder: demos cache, per-seed checkpoints, results, plots, offline wandb
 num_threads: 1               # torch intra-op threads (1 is fastest on a shared 2-core machine)
 expert_threads: 0            # threads of SARL's look-ahead in the demonstrations and its closed loop (0: every CPU; same values)
+eval_threads: 0              # threads of the evaluation's forecasts and plans, open and closed loop (0: every CPU; same values)
 compile: false               # torch.compile the env's ORCA hot path (eager is faster at this scale)
 progress_bar: true           # tqdm bars for collection and every training stage
 retrain: false               # a stage trained under other settings, data or code: refused naming the field, or (true) retrained

@@ -265,6 +265,34 @@ def test_planning_policy_with_a_straight_planner_is_crowdnavs_linear_policy():
     assert rollout["robot", "plan"].shape[:2] == rollout.shape and rollout["humans", "forecast"].shape[-2:] == (8, 2)
 
 
+def test_the_models_passes_on_two_threads_give_the_numbers_of_one():
+    """The evaluation runs the models' passes on every CPU (``eval_threads``) and its sums on one: CrowdNav's
+    sizes, where the LSTMs split their work across threads, give the same matrix, means and closed-loop
+    outcomes, and the caller's thread count is back after each."""
+    torch.manual_seed(0)
+    models = dict(mle_forecaster=Forecaster(), adv_forecaster=Forecaster(), nom_planner=Planner(), safe_planner=Planner())
+    g = torch.Generator().manual_seed(1)
+    w = TensorDict({
+        "robot": {"history": torch.randn(600, 8, 2, generator=g), "goal": torch.randn(600, 2, generator=g),
+                  "future": torch.randn(600, 8, 2, generator=g)},
+        "humans": {"history": torch.randn(600, 5, 8, 2, generator=g), "history_mask": torch.ones(600, 5, 8, dtype=torch.bool),
+                   "future": torch.randn(600, 5, 8, 2, generator=g), "future_mask": torch.ones(600, 5, 8, dtype=torch.bool)}},
+        [600])
+    cases = crowdnav_cases("circle_crossing", "test", 64)
+    policy = PlanningPolicy(models["mle_forecaster"], models["nom_planner"], time_step=0.25)
+    before = torch.get_num_threads()
+    runs = {}
+    for threads in (1, 2):
+        result, per_window = evaluate_open_loop(w, **models, batch_size=256, threads=threads)
+        assert torch.get_num_threads() == before
+        metrics, outcomes, _ = evaluate_cases(policy, cases, transform=PositionHistory(history=8), policy_threads=threads)
+        assert torch.get_num_threads() == before
+        runs[threads] = (result, per_window, metrics, outcomes)
+    (r1, w1, m1, o1), (r2, w2, m2, o2) = runs[1], runs[2]
+    assert json.dumps(r1.to_json()) == json.dumps(r2.to_json()) and (w1 == w2).all()  # as text: NaN equals NaN
+    assert json.dumps(m1.to_json()) == json.dumps(m2.to_json()) and (o1 == o2).all()
+
+
 def test_a_refined_planning_policy_executes_the_refined_plan_and_collides_less():
     """A straight-to-goal planner crosses the circle's centre into the humans (nearly every case
     collides); refining its plans against constant-velocity forecasts steers around some of them. The humans'

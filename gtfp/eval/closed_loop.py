@@ -23,6 +23,7 @@ from gtfp.envs.crowd_nav import CrowdNavEnv
 from gtfp.envs.outcome import COLLISION, RUNNING, SUCCESS, TIMEOUT
 from gtfp.envs.scenarios import STRESS_SCENARIOS, scenario_cases, scenario_config
 from gtfp.envs.cases import crowdnav_cases
+from gtfp.threads import torch_threads
 
 __all__ = ["CrowdNavMetrics", "crowdnav_metrics", "evaluate_cases", "evaluate_policy", "evaluate_scenario",
            "max_episode_steps", "policy_evaluator"]
@@ -113,7 +114,8 @@ def crowdnav_metrics(outcomes: TensorDictBase, config: CrowdNavConfig) -> CrowdN
 def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, config: CrowdNavConfig | None = None,
                    gamma: float = 0.9, transform: Transform | None = None, dtype: torch.dtype = torch.float32,
                    device: Any = "cpu", record: bool = False, compile_step: bool | str = "auto",
-                   progress: str | None = None) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
+                   progress: str | None = None,
+                   policy_threads: int | None = None) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
     """Run ``policy`` once on each case of ``cases [E]`` (e.g. :func:`~gtfp.envs.crowdnav_cases`), all at once.
 
     Args:
@@ -132,6 +134,8 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
             never pays a compile (cold, 35 s or more) and a long one does; compiled and eager
             results are bit-equal.
         progress: a tqdm bar of this label over the steps, with the episodes still running (None: silent).
+        policy_threads: torch's threads for each call of the policy, its networks' passes over every case at
+            once (None: the caller's); the env's steps and the metrics' sums stay on the caller's.
 
     Returns:
         ``(metrics, outcomes [E], rollout or None)``; the outcomes are :func:`crowdnav_metrics`'s, with
@@ -162,7 +166,9 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
     with torch.no_grad(), bar:
         for t in range(max_episode_steps(config)):
             with compiling(base.compiled):  # the policy compiles when the env does
-                td = env.step(policy(td))
+                with torch_threads(policy_threads):
+                    td = policy(td)
+                td = env.step(td)
             nxt = td["next"]
             running = event == RUNNING
             now = nxt["event"].squeeze(-1)

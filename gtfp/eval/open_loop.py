@@ -59,6 +59,7 @@ from gtfp.modules.constant_velocity import constant_velocity_forecast
 from gtfp.objectives.chomp import chomp_cost, collisions
 from gtfp.objectives.errors import ade, fde, min_ade, min_fde
 from gtfp.objectives.game import SafePlannerLoss
+from gtfp.threads import torch_threads
 
 __all__ = [
     "MLE_SIDE",
@@ -434,6 +435,7 @@ def evaluate_open_loop(
     batch_size: int = 4096,
     robot_mask_key: NestedKey = ROBOT_FUTURE_MASK,
     frozen: TensorDictBase | None = None,
+    threads: int | None = None,
 ) -> tuple[OpenLoopResult, TensorDict]:
     """The plan x forecast matrix and the trajectory errors of the models on ``windows [W]``.
 
@@ -448,15 +450,18 @@ def evaluate_open_loop(
         batch_size: windows per forward pass.
         robot_mask_key: the robot future mask, used when the windows have it.
         frozen: the MLE-Forecaster's and Nom-Planner's predictions already made on ``windows`` (:func:`predict`).
+        threads: torch's threads for the models' forward passes (None: the caller's); the matrix and the means
+            are reduced on the caller's, whose sums over the windows a second thread would reorder.
 
     Returns:
         ``(result, per_window)``: the means, and ``[W]`` with the predictions of :func:`predict`,
         the entries of :func:`plan_forecast_matrix` and each window's ADE ``("ade", model)`` of the
         models (for picking scenes to plot).
     """
-    predictions = predict(windows, mle_forecaster=mle_forecaster, adv_forecaster=adv_forecaster,
-                          nom_planner=nom_planner, safe_planner=safe_planner, cost_planner=cost_planner,
-                          risk_planners=risk_planners, batch_size=batch_size, frozen=frozen)
+    with torch_threads(threads):
+        predictions = predict(windows, mle_forecaster=mle_forecaster, adv_forecaster=adv_forecaster,
+                              nom_planner=nom_planner, safe_planner=safe_planner, cost_planner=cost_planner,
+                              risk_planners=risk_planners, batch_size=batch_size, frozen=frozen)
     plans = {"demo": windows.get(ROBOT_FUTURE),
              **{name: predictions.get(("plan", name)) for name in predictions.get("plan").keys()}}
     forecasts = {"gt": windows.get(HUMANS_FUTURE), "mle": predictions.get(("forecast", "mle")),

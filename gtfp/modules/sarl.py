@@ -25,6 +25,7 @@ from torch.nn import functional as F
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.outcome import RUNNING, step_outcome
 from gtfp.envs.transforms import JOINT_STATE_DIM, robot_centric_features
+from gtfp.threads import torch_threads
 
 __all__ = ["BLOCK_ENVS", "CHECKPOINT_FORMAT", "CHUNK_ENVS", "EXPERT_WEIGHTS", "SARLPolicy", "SARLValueNet", "holonomic_action_space",
            "not_plain_data", "sarl_checkpoint"]
@@ -231,8 +232,8 @@ class SARLPolicy(TensorDictModuleBase):
         actions = holonomic_action_space(tensordict.get(("robot", "v_pref")))  # [N, A, 2]
         values = torch.zeros(actions.shape[:-1], dtype=actions.dtype, device=actions.device)
         inputs = tensordict.select(*self.in_keys, strict=False)
-        grad, torch_threads = torch.is_grad_enabled(), torch.get_num_threads()
-        threads = torch_threads if self.threads is None else self.threads
+        grad = torch.is_grad_enabled()
+        threads = torch.get_num_threads() if self.threads is None else self.threads
 
         def score(block: list[tuple[int, int]]) -> None:
             start, stop = block[0][0], block[-1][1]
@@ -245,15 +246,12 @@ class SARLPolicy(TensorDictModuleBase):
             for block in blocks:
                 score(block)
             return values, actions
-        torch.set_num_threads(1)  # 4-env passes split poorly across threads, even when there is one block
-        try:
+        with torch_threads(1):  # 4-env passes split poorly across threads, even when there is one block
             if threads > 1:
                 list(_block_pool(threads).map(score, blocks))
             else:
                 for block in blocks:
                     score(block)
-        finally:
-            torch.set_num_threads(torch_threads)
         return values, actions
 
     def _lookahead(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:

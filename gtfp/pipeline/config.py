@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from typing import ClassVar
 
 from gtfp.config import check_field, check_number
@@ -23,6 +22,7 @@ from gtfp.loggers import LoggerSection
 from gtfp.modules.trajectron import TrajectronConfig
 from gtfp.objectives.errors import FORECAST_LOSSES
 from gtfp.objectives.risk import RISKS
+from gtfp.threads import cpu_count
 
 __all__ = [
     "OBJECTIVES",
@@ -340,6 +340,7 @@ class CrowdNavGameConfig:
     out: str
     num_threads: int
     expert_threads: int
+    eval_threads: int
     compile: bool
     progress_bar: bool
     retrain: bool
@@ -358,10 +359,10 @@ class CrowdNavGameConfig:
     eval: CrowdNavEvalSection
     logger: LoggerSection
 
-    RUN_LOCAL: ClassVar[tuple[str, ...]] = ("seeds", "out", "num_threads", "expert_threads", "compile", "progress_bar",
-                                            "retrain", "logger")
-    """Fields that change no number (eager and compiled runs are bit-equal, so are SARL's look-ahead on any number
-    of threads; a seed's results are its own;
+    RUN_LOCAL: ClassVar[tuple[str, ...]] = ("seeds", "out", "num_threads", "expert_threads", "eval_threads", "compile",
+                                            "progress_bar", "retrain", "logger")
+    """Fields that change no number (eager and compiled runs are bit-equal, so are SARL's look-ahead and the
+    evaluation's model passes on any number of threads; a seed's results are its own;
     ``retrain`` only decides whether a stage trained under other settings is refused or trained again)."""
     EVALUATION: ClassVar[tuple[str, ...]] = ("ablations", "eval")
     """Fields that change what is evaluated, not what is trained (finished results are keyed on them)."""
@@ -373,15 +374,20 @@ class CrowdNavGameConfig:
         """The checks that span fields (each section has checked its own)."""
         _check_seeds(self.seeds)
         _check_run(self.out, self.num_threads)
-        check_field("expert_threads", self.expert_threads >= 0, ">= 0 (0: every CPU this process may use)",
-                    self.expert_threads)
+        for name in ("expert_threads", "eval_threads"):
+            check_field(name, getattr(self, name) >= 0, ">= 0 (0: every CPU this process may use)", getattr(self, name))
         _check_ablations(self.ablations, self.game)
         _check_modes(self.model.modes, self.mle.loss, self.game.mle_loss)
 
     def expert_thread_count(self) -> int:
         """The threads of the run-level SARL stages (demonstrations, the expert's closed loop): ``expert_threads``,
         or with 0 every CPU this process may use."""
-        return self.expert_threads or len(os.sched_getaffinity(0))
+        return self.expert_threads or cpu_count()
+
+    def eval_thread_count(self) -> int:
+        """The threads of the evaluation's model passes (the open-loop matrix's forecasts and plans, the planners'
+        calls in closed loop): ``eval_threads``, or with 0 every CPU this process may use."""
+        return self.eval_threads or cpu_count()
 
 
 # ----------------------------------------------------------------------------- ETH-UCY

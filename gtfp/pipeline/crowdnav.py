@@ -84,11 +84,12 @@ def demonstrations(demo: DemoConfig, model: CrowdNavModelSection, env: CrowdNavC
 
 
 def closed_loop(policy, cases: TensorDictBase, env: CrowdNavConfig, history: int | None,
-                progress: str | None = None) -> tuple[dict, torch.Tensor]:
+                progress: str | None = None, threads: int | None = None) -> tuple[dict, torch.Tensor]:
     """CrowdNav's metrics of ``policy`` on ``cases`` and each case's event (position histories when ``history``;
-    a progress bar of label ``progress``)."""
+    a progress bar of label ``progress``; the policy's calls on ``threads``, :func:`~gtfp.eval.evaluate_cases`)."""
     transform = PositionHistory(history=history) if history is not None else None
-    metrics, outcomes, _ = evaluate_cases(policy, cases, config=env, transform=transform, progress=progress)
+    metrics, outcomes, _ = evaluate_cases(policy, cases, config=env, transform=transform, progress=progress,
+                                          policy_threads=threads)
     return metrics.to_json(), outcomes["event"]
 
 
@@ -143,9 +144,10 @@ def expert_closed_loop(path: str | Path, expert, expert_id: str, sets: Mapping[s
 
 def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
                   model: CrowdNavModelSection, cost: CostSection, eval_section: CrowdNavEvalSection, game: TrainedGame,
-                  *, progress_bar: bool = False):
+                  *, progress_bar: bool = False, threads: int | None = None):
     """The test of one game: the open-loop result and per-window values on ``windows``, and every planner
     (the Nom-, Cost- and Safe-Planner) driving the robot on every closed-loop case set of :func:`case_sets`.
+    The models' passes run on ``threads`` (None: the caller's), the env and every sum on the caller's.
 
     Returns ``(result, per_window, closed, events, policies)``: :class:`OpenLoopResult`, the
     per-window TensorDict of :func:`evaluate_open_loop`, ``closed[set][planner]`` metrics,
@@ -155,14 +157,15 @@ def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConf
     result, per_window = evaluate_open_loop(
         windows, mle_forecaster=game.mle, adv_forecaster=game.adv, nom_planner=game.nom, safe_planner=game.safe,
         cost_planner=game.cost, risk_planners=game.risk_by_short(), radius_sum=cost.radius_sum, epsilon=cost.epsilon,
-        goal_step=env.robot_v_pref * env.time_step, batch_size=eval_section.batch_size)
+        goal_step=env.robot_v_pref * env.time_step, batch_size=eval_section.batch_size, threads=threads)
     policies = planning_policies(game.pairs(), env, make_refiner(eval_section.refine, cost))
     closed: dict[str, dict] = {name: {} for name in sets}
     events: dict[str, dict] = {name: {} for name in sets}
     for name, (config, cases) in sets.items():
         for planner, policy in policies.items():
             closed[name][planner], events[name][planner] = closed_loop(
-                policy, cases, config, model.history, f"{planner} closed loop: {name}" if progress_bar else None)
+                policy, cases, config, model.history, f"{planner} closed loop: {name}" if progress_bar else None,
+                threads=threads)
     return result, per_window, closed, events, policies
 
 

@@ -58,7 +58,8 @@ def test_game(game: TrainedGame, windows: TensorDictBase, sets: CaseSets, expert
     start = time.perf_counter()
     tested = sets if main else {"standard": sets["standard"]}
     result, per_window, closed, events, policies = evaluate_game(
-        windows, tested, cfg.model, cfg.cost, cfg.eval, game, progress_bar=cfg.progress_bar)
+        windows, tested, cfg.model, cfg.cost, cfg.eval, game, progress_bar=cfg.progress_bar,
+        threads=cfg.eval_thread_count())
     timing[f"eval_{game.objective}"] = time.perf_counter() - start
     entry = {**result.to_json(), "selected_epoch": game.selected_epoch,
              **({"risk_baselines": game.risk_record} if game.risk_record else {}),
