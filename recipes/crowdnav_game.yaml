@@ -1,4 +1,4 @@
-# The paper's CrowdNav pipeline (Kedia, Dan & Choudhury, IROS 2023) at the README's scale: 38–41 min measured on 2 shared CPU cores, about 31 quiet (BENCHMARKS.md).
+# The paper's CrowdNav pipeline (Kedia, Dan & Choudhury, IROS 2023) at the README's scale: about 24 min on 2 CPU cores alone, 31 with other work (BENCHMARKS.md).
 # Every field can be overridden on the command line: `python recipes/crowdnav_game.py game.cost_coeff=0.2`.
 seeds: [0]                   # one pipeline per seed (model init, minibatch order); --seed / --seeds override
 out: runs/crowdnav_game      # run folder: demos cache, per-seed checkpoints, results, plots, offline wandb
@@ -54,7 +54,7 @@ mle:                         # MLE-Forecaster (Eq. 2)
   min_steps: 0               # at least this many optimizer steps (0: the epochs alone)
 
 nom:                         # Nom-Planner (Eq. 3) on the frozen MLE-Forecaster
-  epochs: 8                  # paper: 200 (its evaluation used epoch 40); ~30 s each
+  epochs: 8                  # paper: 200 (its evaluation used epoch 40); ~30 s each (forecasts made once)
   batch_size: 128
   lr: 0.001
   scheduler: plateau
@@ -85,7 +85,7 @@ selection:                   # one val rule picks the epoch of every planner (No
   nom: shared                # shared (the Nom-Planner by the same rule) or imitation (by its val MSE: the old asymmetric rule)
 
 online:                      # the game played on-policy (DAgger rounds), and the Nom-Planner with the same data
-  rounds: 0                  # 0: off (keeps the README's command at its measured 31-41 min); 3 is the measured setting
+  rounds: 0                  # 0: off (keeps the README's command at its measured 24-31 min); 3 is the measured setting
   num_envs: 100              # training cases each round's rollout drives (never the val / test cases)
   states: 1500               # visited states labelled by the expert's continuation per round
   epochs: 1                  # epochs over the aggregated buffer (demonstrations + every round) per round

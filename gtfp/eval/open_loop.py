@@ -220,9 +220,9 @@ def with_forecasts(windows: TensorDictBase, forecaster: TensorDictModuleBase, ba
     forecaster's modes), run once in eval mode, ``batch_size`` windows at a time; the windows are not modified.
 
     A planner trained or scored on a frozen forecaster reads these instead of running it on every minibatch
-    and every val pass. A window's forecast is the same in any batch of more than a few windows (CrowdNav's
-    LSTM forecaster, 5 humans: every batch from 1 to 4096 windows, measured), so the planner sees the values
-    it would otherwise; in a minibatch of a few windows they can differ in the last bit.
+    and every val pass. A window's forecast is the same in the pipeline's batches (CrowdNav's LSTM forecaster,
+    5 humans: batches of 1, 3, 7, 65, 128 and 1024 windows against 4096, measured), so the planner sees the
+    values it would otherwise; in some batches of a few windows they differ in the last bit.
     """
     _check_module(forecaster, "forecaster")
     if windows.batch_dims != 1:
