@@ -159,8 +159,8 @@ def cost_planner_trainer(forecaster: TensorDictModuleBase | None, planner: Tenso
                          cost: CostSection, **kwargs: Any) -> SupervisedTrainer:
     """The Cost-Planner's trainer (the paper's Eq. 3 with its cost term, no adversary): the Safe-Planner's loss and
     rate (lambda, likelihood weight and ``planner_lr`` of ``section``) against the frozen ``forecaster``'s (the
-    MLE-Forecaster's) forecasts, which get no gradient (None: those the windows hold); the one both the offline stage and the on-policy rounds
-    build. ``kwargs`` go to :class:`~gtfp.trainers.SupervisedTrainer`; its rate is always ``planner_lr``, as the
+    MLE-Forecaster's) forecasts, which get no gradient (None: those the windows hold); the one both the offline
+    stage and the on-policy rounds build. ``kwargs`` go to :class:`~gtfp.trainers.SupervisedTrainer`; its rate is always ``planner_lr``, as the
     Safe-Planner's is."""
     weights, _ = section.weights(cost)
     return SupervisedTrainer(SafePlannerLoss(planner, forecaster, **weights, **cost.risk_weights()), planner,
@@ -203,12 +203,13 @@ def train_mle_forecaster(make_forecaster: Callable[[], TensorDictModuleBase], se
 def _fed(forecaster: TensorDictModuleBase, data: dict[str, TensorDictBase],
          ctx: StageContext) -> tuple[TensorDictModuleBase | None, dict[str, TensorDictBase]]:
     """``(forecaster, data)`` of a planner's stage on the frozen ``forecaster``: with no batch hook, ``(None, the
-    windows with its forecasts)`` (:func:`~gtfp.eval.open_loop.with_forecasts`, once per stage, where its loss
-    would run it on every minibatch and val pass: a sixth of a Nom-Planner step; the same values); a batch hook
+    train and val windows with its forecasts)`` (:func:`~gtfp.eval.open_loop.with_forecasts`, once per stage,
+    where its loss would run it on every minibatch and val pass: a sixth of a Nom-Planner step; the same values);
+    a batch hook
     (ETH-UCY's augmentation) changes each minibatch before it is forecast, so the forecaster stays in the loss."""
     if ctx.batch_hook is not None:
         return forecaster, data
-    return None, {split: with_forecasts(windows, forecaster, ctx.eval_batch_size) for split, windows in data.items()}
+    return None, {split: with_forecasts(data[split], forecaster, ctx.eval_batch_size) for split in ("train", "val")}
 
 
 def _gap_hook(forecaster: TensorDictModuleBase | None, planner: TensorDictModuleBase, val: TensorDictBase,
