@@ -27,6 +27,8 @@ the second core is busy (a 15k-element sqrt then takes ~15 ms instead of ~10 us)
     python benchmarks/env_throughput.py --cuda          # adds CUDA rows when a GPU is present
     python benchmarks/env_throughput.py --crowdnav ~/CrowdNav   # adds the unmodified-CrowdNav column
     python benchmarks/env_throughput.py --modes compiled --envs 4096 --workers 2   # adds 2 x 2048 in 2 processes
+    python benchmarks/env_throughput.py --modes compiled --envs 4096 --rollout --first-minute 4096
+                                        # adds step_and_maybe_reset rows and compile_step="auto"'s first minute
 """
 from __future__ import annotations
 
@@ -323,6 +325,53 @@ def env_rate(cases, config: CrowdNavConfig, num_envs: int, device: str, seconds:
     return num_envs * steps / (time.perf_counter() - t0)
 
 
+def rollout_rate(config: CrowdNavConfig, num_envs: int, seconds: float, warmup: int) -> float:
+    """Env-steps/s of a compiled CrowdNavEnv stepped as TorchRL's collectors step it: the ORCA
+    robot, then ``step_and_maybe_reset``, which resets the ended envs onto sampled training
+    scenes (the test cases are the other rows' references; a collector cannot replay them)."""
+    env = CrowdNavEnv(config, num_envs=num_envs, seed=0, compile_step=True)
+    policy = ORCARobotPolicy(time_step=config.time_step)
+    td = env.reset()
+    for _ in range(warmup):
+        _, td = env.step_and_maybe_reset(policy(td))
+    steps, t0 = 0, time.perf_counter()
+    while steps < 3 or time.perf_counter() - t0 < seconds:
+        _, td = env.step_and_maybe_reset(policy(td))
+        steps += 1
+    return num_envs * steps / (time.perf_counter() - t0)
+
+
+def first_minute(config: CrowdNavConfig, num_envs: int, threads: int, seconds: float = 60.0,
+                 window: float = 10.0) -> list[tuple]:
+    """What a user sees in the first minute of a ``compile_step="auto"`` env (the default), in a fresh
+    process (this one's compiled graphs would be reused; inductor's disk cache is kept): from the
+    constructor on, the ORCA robot through ``step_and_maybe_reset``, timed in ``window``-second slices.
+    Returns ``(start s, end s, env-steps/s, compiled at the end)`` per slice, and prints the second
+    the env switched to compiled steps."""
+    torch.set_num_threads(threads)
+    t0 = time.perf_counter()
+    env = CrowdNavEnv(config, num_envs=num_envs, seed=0)
+    policy = ORCARobotPolicy(time_step=config.time_step)
+    td = env.reset()
+    first_call = time.perf_counter()
+    td = policy(td)  # the ORCA robot compiles on its first call: it is not an env, so not "auto"
+    print(f"# first reset {first_call - t0:.1f} s, first robot-policy call {time.perf_counter() - first_call:.1f} s")
+    _, td = env.step_and_maybe_reset(td)
+    rows, start, steps, switched = [], t0, 1, None
+    while time.perf_counter() - t0 < seconds:
+        _, td = env.step_and_maybe_reset(policy(td))
+        steps += 1
+        now = time.perf_counter()
+        if switched is None and env.compiled:
+            switched = now - t0
+        if now - start >= window:
+            rows.append((start - t0, now - t0, num_envs * steps / (now - start), env.compiled))
+            start, steps = now, 0
+    print(f"# compile_step='auto', {num_envs} envs: compiled from {switched:.1f} s on" if switched is not None
+          else f"# compile_step='auto', {num_envs} envs: still eager after {seconds:.0f} s")
+    return rows
+
+
 def _worker(rank: int, workers: int, num_envs: int, seconds: float, warmup: int, barrier, results) -> None:
     torch.set_num_threads(1)
     config = CrowdNavConfig()
@@ -398,6 +447,12 @@ def main(argv=None) -> None:
     parser.add_argument("--workers", type=int, default=0,
                         help="also run each compiled CPU row split over this many processes, one torch thread "
                              "each: raw, and as a TorchRL MultiSyncCollector on sampled cases")
+    parser.add_argument("--rollout", action="store_true",
+                        help="add a compiled row per size through step_and_maybe_reset on sampled scenes, as a "
+                             "TorchRL collector steps the env")
+    parser.add_argument("--first-minute", type=int, metavar="ENVS", default=None,
+                        help="then step a compile_step='auto' env of ENVS envs for its first 60 s through "
+                             "step_and_maybe_reset and print its rate per 10 s")
     parser.add_argument("--crowdnav", metavar="DIR", default=None,
                         help="a CrowdNav checkout: adds unmodified CrowdNav (its CrowdSim and Explorer on pyrvo) "
                              "as a third reference column")
@@ -446,11 +501,19 @@ def main(argv=None) -> None:
             os.environ["GTFP_COMPILE"] = "1" if mode == "compiled" else "0"
             for n in args.envs:
                 row(f"CrowdNavEnv {mode}", device, n, env_rate(cases, config, n, device, args.seconds, args.warmup))
+                if args.rollout and device == "cpu" and mode == "compiled":
+                    row("  step_and_maybe_reset", device, n, rollout_rate(config, n, args.seconds, args.warmup))
                 if args.workers > 1 and device == "cpu" and mode == "compiled" and n % args.workers == 0:
                     row(f"  {args.workers} procs x {n // args.workers}", device, n,
                         split_rate(n, args.workers, args.seconds, args.warmup))
                     row(f"  collector {args.workers} x {n // args.workers}", device, n,
                         collector_rate(n, args.workers, args.seconds))
+    if args.first_minute is not None:
+        os.environ.pop("GTFP_COMPILE", None)
+        with mp.get_context("spawn").Pool(1) as pool:
+            slices = pool.apply(first_minute, (config, args.first_minute, torch.get_num_threads()))
+        for start, end, rate, compiled in slices:
+            row(f"  auto {start:4.0f}-{end:3.0f} s" + (" (c)" if compiled else ""), "cpu", args.first_minute, rate)
 
 
 if __name__ == "__main__":

@@ -21,12 +21,13 @@ import contextlib
 import contextvars
 import functools
 import os
+import types
 from pathlib import Path
 from typing import Callable, Iterator, TypeVar
 
 import torch
 
-__all__ = ["compile_enabled", "compile_settings", "compiling", "maybe_compile", "persistent_cache", "require"]
+__all__ = ["compile_enabled", "compile_settings", "compiling", "maybe_compile", "own_code", "persistent_cache", "require"]
 
 F = TypeVar("F", bound=Callable)
 
@@ -61,12 +62,17 @@ def _cache_dir() -> tuple[Path, bool]:
     default, a temp dir that importing ``torch._dynamo`` writes into the environment, does not count
     as the user's.
     """
+    env = os.environ
+    return _resolved_cache_dir(env.get("TORCHINDUCTOR_CACHE_DIR"), env.get("XDG_CACHE_HOME", ""), env.get("HOME"))
+
+
+@functools.lru_cache(maxsize=16)
+def _resolved_cache_dir(current: str | None, xdg: str, home: str | None) -> tuple[Path, bool]:
+    """:func:`_cache_dir` of these environment values, worked out once: every compiled call asks."""
     from torch._inductor.runtime.cache_dir_utils import default_cache_dir
 
-    current = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
     if current is not None and os.path.abspath(current) != os.path.abspath(default_cache_dir()):
         return Path(current), True
-    xdg = os.environ.get("XDG_CACHE_HOME", "")
     return (Path(xdg) if os.path.isabs(xdg) else Path.home() / ".cache") / "gtfp" / "inductor", False
 
 
@@ -89,26 +95,33 @@ def compile_settings() -> Iterator[Path]:
       would drop to eager.
 
     Nothing of it outlives the block, so a user's own ``torch.compile`` in the same process runs
-    under the user's settings, not gtfp's.
+    under the user's settings, not gtfp's. Every compiled call of an env step enters it, so it sets
+    and restores the fields directly (about 20 us) rather than through the configs' ``patch``
+    (about 130 us with the cache dir worked out anew).
     """
     import torch._dynamo.config as dynamo_config
     import torch._inductor.config as inductor_config
 
     directory, users = _cache_dir()
-    previous = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
-    patches = {} if "TORCHINDUCTOR_CPP_CACHE_PRECOMPILE_HEADERS" in os.environ else \
-        {"cpp_cache_precompile_headers": False}
+    environ = os.environ
+    previous = environ.get("TORCHINDUCTOR_CACHE_DIR")
+    headers = "TORCHINDUCTOR_CPP_CACHE_PRECOMPILE_HEADERS" not in environ
+    old_headers, old_limit = inductor_config.cpp_cache_precompile_headers, dynamo_config.recompile_limit
     if not users:
-        os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(directory)
+        environ["TORCHINDUCTOR_CACHE_DIR"] = str(directory)
+    if headers:
+        inductor_config.cpp_cache_precompile_headers = False
+    dynamo_config.recompile_limit = max(old_limit, 32)
     try:
-        with inductor_config.patch(patches), \
-                dynamo_config.patch(recompile_limit=max(dynamo_config.recompile_limit, 32)):
-            yield directory
+        yield directory
     finally:
+        dynamo_config.recompile_limit = old_limit
+        if headers:
+            inductor_config.cpp_cache_precompile_headers = old_headers
         if previous is None:
-            os.environ.pop("TORCHINDUCTOR_CACHE_DIR", None)
+            environ.pop("TORCHINDUCTOR_CACHE_DIR", None)
         else:
-            os.environ["TORCHINDUCTOR_CACHE_DIR"] = previous
+            environ["TORCHINDUCTOR_CACHE_DIR"] = previous
 
 
 def maybe_compile(fn: F, **compile_kwargs) -> F:
@@ -132,6 +145,18 @@ def maybe_compile(fn: F, **compile_kwargs) -> F:
 
     wrapper.eager = fn  # type: ignore[attr-defined]
     return wrapper  # type: ignore[return-value]
+
+
+def own_code(fn: F, name: str) -> F:
+    """``fn`` under a code object of its own, named ``name``, to compile apart from ``fn``.
+
+    Dynamo caches compiled graphs per code object, so one code compiled twice (static sizes and
+    generic rows, or other static sizes) would share, replace or slow the other's graphs. Calling
+    a :func:`maybe_compile` function from inside another one does not do it: the outer compile
+    would trace into the inner switch (a graph break).
+    """
+    code = fn.__code__.replace(co_name=name)
+    return types.FunctionType(code, fn.__globals__, name, fn.__defaults__, fn.__closure__)  # type: ignore[return-value]
 
 
 def require(condition: torch.Tensor, message: str, error: type[Exception] = ValueError) -> None:

@@ -30,12 +30,11 @@ from __future__ import annotations
 
 import functools
 import math
-import types
 
 import torch
 from torch import Tensor
 
-from gtfp._compile import maybe_compile
+from gtfp._compile import maybe_compile, own_code
 
 __all__ = [
     "at_least_two",
@@ -526,22 +525,19 @@ def rows_vary(*tensors: Tensor, dim: int) -> None:
         torch._dynamo.maybe_mark_dynamic(t, dim)
 
 
-def _lines_and_lp2_any_rows(*args):
-    """:func:`_lines_and_lp2` under its own code object, so its dynamic-shape compilation is
-    cached apart from the static one (dynamo keys compiled graphs on the code object)."""
-    return _lines_and_lp2(*args)
-
-
-_lines_and_lp2_any_rows = maybe_compile(_lines_and_lp2_any_rows)
+# The row-generic kernel: the raw function's code under its own name, one graph generic in the rows.
+_lines_and_lp2_any_rows = maybe_compile(own_code(_lines_and_lp2, "_lines_and_lp2_any_rows"))
 _lines_and_lp2 = maybe_compile(_lines_and_lp2, dynamic=False)
+
+
 def _lp3_entry(*args):
+    """:func:`_lp3`, looked up when called: the code :func:`_lp3_for` compiles under each line count's name."""
     return _lp3(*args)
 
 
 @functools.lru_cache(maxsize=None)
 def _lp3_for(k: int):
     """LP3 compiled generic in the row count, under a code object of its own for each line count
-    ``k``: dynamo caches graphs per code object, and the graph it recompiles for a second ``k``
-    runs about twice as slow as a first compile would."""
-    code = _lp3_entry.__code__.replace(co_name=f"_lp3_{k}_lines")
-    return maybe_compile(types.FunctionType(code, _lp3_entry.__globals__, code.co_name), dynamic=True)
+    ``k``: the graph dynamo recompiles for a second ``k`` runs about twice as slow as a first
+    compile would."""
+    return maybe_compile(own_code(_lp3_entry, f"_lp3_{k}_lines"), dynamic=True)

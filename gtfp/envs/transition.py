@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import Tensor
 
-from gtfp._compile import maybe_compile
+from gtfp._compile import maybe_compile, own_code
 from gtfp.envs.config import CrowdNavConfig
 from gtfp.envs.orca import exact_sqrt, orca_lines, orca_parameters, orca_resolve, rows_vary
 from gtfp.envs.outcome import RUNNING, step_outcome
@@ -257,13 +257,8 @@ def _start_rows(case: dict[str, Tensor], config: CrowdNavConfig):
     return robot, humans, human_orca_agents(robot, humans, config.robot_visible), _clearance(robot, humans)
 
 
-def _start_rows_any_rows(*args):
-    """:func:`_start_rows` under its own code object (generic in the row count, cached apart)."""
-    return _start_rows(*args)
-
-
 _start_rows_all = maybe_compile(_start_rows, dynamic=False)
-_start_rows_any = maybe_compile(_start_rows_any_rows)
+_start_rows_any = maybe_compile(own_code(_start_rows, "_start_rows_any_rows"))  # generic in the rows, cached apart
 
 
 def start_rows(case: dict[str, Tensor], config: CrowdNavConfig, *,
