@@ -430,32 +430,6 @@ def test_sampled_scenes_obey_crowdnav_rejection_rules(seed, episode, square, ran
         assert (s["radius"] == cfg.human_radius).all() and (s["v_pref"] == cfg.human_v_pref).all()
 
 
-@pytest.mark.parametrize("scenario", ["circle_crossing", "square_crossing"])
-def test_sampled_cases_placed_in_one_compiled_round_are_every_round_placed_eagerly(monkeypatch, scenario):
-    """A partial reset's training cases: the first round compiled for every case, then the further
-    rounds eagerly for the cases it could not place, equal CrowdNav's rejection over every round on
-    every case, eagerly and bit for bit; the trigonometry of the proposals stays eager (inductor's
-    cos differs in the last bit)."""
-    from gtfp.envs import cases as cases_module
-
-    monkeypatch.delenv("GTFP_COMPILE")
-    square = dict(square_width=4.0) if scenario == "square_crossing" else {}  # narrower: some cases need round 2
-    cfg = CrowdNavConfig(scenario=scenario, **square)
-    breaks = torch._dynamo.utils.counters["graph_break"]
-    before = sum(breaks.values())
-    for seed, rows in ((5, 1500), (2**40 + 3, 1500)):
-        index, episode = torch.arange(rows) * 7, torch.arange(rows) + 10**9
-        got = sample_cases(cfg, seed, index, episode)
-        with compiling(False):
-            draws = cases_module._Draws(cfg, cases_module._seed_lanes(seed), index, episode)
-            *_, one_round = cases_module._place(cfg, draws.radius, draws.first)
-            position, goal, placed = cases_module._place(cfg, draws.radius, draws.first, draws.proposals)
-        assert placed.all() and not one_round.all()  # some cases need a second round
-        assert torch.equal(got["position"], position) and torch.equal(got["goal"], goal)
-        assert torch.equal(got["radius"][..., 0], draws.radius) and torch.equal(got["v_pref"][..., 0], draws.v_pref)
-    assert sum(breaks.values()) == before
-
-
 def _ks(a: torch.Tensor, b: torch.Tensor) -> float:
     """Two-sample Kolmogorov-Smirnov statistic."""
     grid = torch.cat([a, b]).sort().values

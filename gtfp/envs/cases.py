@@ -7,14 +7,11 @@ fixed cases with numpy's legacy RNG in its draw order, so its test cases are Cro
 """
 from __future__ import annotations
 
-from typing import Callable
-
 import numpy as np
 import torch
 from tensordict import TensorDict
 from torch import Tensor
 
-from gtfp._compile import maybe_compile, own_code
 from gtfp.envs.config import SCENARIOS, CrowdNavConfig
 
 __all__ = ["SPLITS", "crowdnav_cases", "sample_cases"]
@@ -44,21 +41,15 @@ def _mix32(x):
     return x ^ (x >> 15)
 
 
-def _seed_lanes(seed: int) -> tuple[int, int]:
-    """The two 32-bit hash lanes of ``seed`` alone, which :func:`_episode_keys` goes on from."""
-    return tuple(_mix32(_mix32(_mix32(salt ^ (seed & _M32)) ^ ((seed >> 32) & _M32))) for salt in (0x2545F491, 0x9E3779B9))
-
-
-def _episode_keys(lanes, env_index: Tensor, episode: Tensor) -> tuple[Tensor, Tensor]:
-    """Two independent 32-bit hash lanes per ``(seed, env index, episode index)``, each ``[M]``,
-    from the seed's :func:`_seed_lanes` (ints, or int64 tensors: then a compiled caller is not
-    specialised on the seed)."""
-    keys = []
-    for key in lanes:
+def _episode_keys(seed: int, env_index: Tensor, episode: Tensor) -> tuple[Tensor, Tensor]:
+    """Two independent 32-bit hash lanes per ``(seed, env index, episode index)``, each ``[M]``."""
+    lanes = []
+    for salt in (0x2545F491, 0x9E3779B9):
+        key = _mix32(_mix32(_mix32(salt ^ (seed & _M32)) ^ ((seed >> 32) & _M32)))
         key = _mix32(key ^ (env_index & _M32))
         key = _mix32(key ^ (episode & _M32))
-        keys.append(_mix32(key ^ ((episode >> 32) & _M32)))
-    return keys[0], keys[1]
+        lanes.append(_mix32(key ^ ((episode >> 32) & _M32)))
+    return lanes[0], lanes[1]
 
 
 def _uniform(keys: tuple[Tensor, Tensor], counter: Tensor) -> Tensor:
@@ -87,99 +78,58 @@ def sample_cases(config: CrowdNavConfig, seed: int, env_index: Tensor, episode: 
     the first of ``_CANDIDATES`` proposals that passes; proposals for every human are drawn in
     one op, and a case whose proposals all fail draws a further round for that human only.
     Returns ``position, goal [M, H, 2]`` and ``radius, v_pref [M, H, 1]``.
-
-    Cases are independent rows, so the first round, which places every human of nearly every
-    case, runs as one compiled graph (a partial reset of a few hundred envs is otherwise a few
-    hundred small ops); only the cases it could not place run the further rounds, eagerly, from
-    the start: the same cases either way, bit for bit.
     """
-    if config.human_num > 4096:
-        raise ValueError(f"sample_cases: human_num must be <= 4096, got {config.human_num}")
-    lanes = _seed_lanes(seed)
-    draws = _Draws(config, lanes, env_index, episode)
-    for t in (draws.radius, *draws.first.values()):
-        torch._dynamo.maybe_mark_dynamic(t, 0)
-    pos, goal, placed = _first_round(config, draws.radius, draws.first)
-    if not bool(placed.all()):
-        rows = (~placed).nonzero().squeeze(-1)
-        again = _Draws(config, lanes, env_index[rows], episode[rows])
-        redone = _place(config, again.radius, again.first, again.proposals)
-        pos, goal = pos.index_put((rows,), redone[0]), goal.index_put((rows,), redone[1])
-    return dict(position=pos, goal=goal, radius=draws.radius.unsqueeze(-1), v_pref=draws.v_pref.unsqueeze(-1))
+    device, m, h_num = env_index.device, env_index.shape[0], config.human_num
+    if h_num > 4096:
+        raise ValueError(f"sample_cases: human_num must be <= 4096, got {h_num}")
+    keys = _episode_keys(seed, env_index, episode)
+    f64 = dict(dtype=torch.float64, device=device)
+    humans = torch.arange(h_num, device=device)
+    cand = torch.arange(_CANDIDATES, device=device)
+    radius = torch.full((m, h_num), config.human_radius, **f64)
+    v_pref = torch.full((m, h_num), config.human_v_pref, **f64)
+    if config.randomize_attributes:  # CrowdNav's sample_random_attributes: U(0.5, 1.5), U(0.3, 0.5)
+        u = _uniform(keys, _counter(_ATTR, humans[:, None], 0, 0, torch.arange(2, device=device), device))
+        v_pref, radius = 0.5 + u[..., 0], 0.3 + 0.2 * u[..., 1]
+    circle = config.scenario == "circle_crossing"
+    w = config.square_width
 
-
-class _Draws:
-    """The draws of ``M`` training cases: their keys, the humans' attributes (``radius, v_pref
-    [M, H]``), the square-crossing sides and the proposals of any round (:meth:`proposals`)."""
-
-    def __init__(self, config: CrowdNavConfig, lanes, env_index: Tensor, episode: Tensor):
-        device, m, h_num = env_index.device, env_index.shape[0], config.human_num
-        self.config, self.device = config, device
-        self.keys = _episode_keys(lanes, env_index, episode)
-        f64 = dict(dtype=torch.float64, device=device)
-        humans = torch.arange(h_num, device=device)
-        self.radius = torch.full((m, h_num), config.human_radius, **f64)
-        self.v_pref = torch.full((m, h_num), config.human_v_pref, **f64)
-        if config.randomize_attributes:  # CrowdNav's sample_random_attributes: U(0.5, 1.5), U(0.3, 0.5)
-            u = _uniform(self.keys, _counter(_ATTR, humans[:, None], 0, 0, torch.arange(2, device=device), device))
-            self.v_pref, self.radius = 0.5 + u[..., 0], 0.3 + 0.2 * u[..., 1]
-        self.circle = config.scenario == "circle_crossing"
-        self.side = None if self.circle else \
-            torch.where(_uniform(self.keys, _counter(_SIDE, humans, 0, 0, 0, device)) > 0.5, -1.0, 1.0)
-        self.first = {_START: self.proposals(_START, humans, 0)}  # [M, H, K, 2]
-        if not self.circle:
-            self.first[_GOAL] = self.proposals(_GOAL, humans, 0)
-
-    def proposals(self, stage: int, human, rnd) -> Tensor:
-        """Round ``rnd``'s candidates ``[M, *human.shape, K, 2]`` for the start or goal of ``human``."""
-        config, device = self.config, self.device
+    def proposals(stage: int, human, rnd) -> Tensor:  # [M, *human.shape, K, 2]
         human = torch.as_tensor(human, device=device)
-        cand = torch.arange(_CANDIDATES, device=device)
-        u = _uniform(self.keys, _counter(stage, human[..., None, None], rnd, cand[:, None], torch.arange(3, device=device),
-                                         device))
-        if self.circle:
-            vp = self.v_pref[:, human, None]
+        u = _uniform(keys, _counter(stage, human[..., None, None], rnd, cand[:, None], torch.arange(3, device=device), device))
+        if circle:
+            vp = v_pref[:, human, None]
             angle = u[..., 0] * np.pi * 2
             return torch.stack([config.circle_radius * torch.cos(angle) + (u[..., 1] - 0.5) * vp,
                                 config.circle_radius * torch.sin(angle) + (u[..., 2] - 0.5) * vp], -1)
-        s = self.side[:, human, None] * (1.0 if stage == _START else -1.0)
-        return torch.stack([u[..., 0] * config.square_width * 0.5 * s, (u[..., 1] - 0.5) * config.square_width], -1)
+        s = side[:, human, None] * (1.0 if stage == _START else -1.0)
+        return torch.stack([u[..., 0] * w * 0.5 * s, (u[..., 1] - 0.5) * w], -1)
 
+    if not circle:
+        side = torch.where(_uniform(keys, _counter(_SIDE, humans, 0, 0, 0, device)) > 0.5, -1.0, 1.0)
+    first = {_START: proposals(_START, humans, 0)}  # [M, H, K, 2]
+    if not circle:
+        first[_GOAL] = proposals(_GOAL, humans, 0)
 
-def _place(config: CrowdNavConfig, radius: Tensor, first: dict[int, Tensor],
-           proposals: Callable[[int, int, int], Tensor] | None = None) -> tuple[Tensor, Tensor, Tensor]:
-    """Place the humans of ``M`` cases in order, from their attributes and first-round proposals (:class:`_Draws`).
-
-    Returns ``position, goal [M, H, 2]`` and whether every human of a case was placed, ``[M]``.
-    With ``proposals`` (:meth:`_Draws.proposals`), a human none of whose proposals passes draws
-    further rounds, up to ``_MAX_ROUNDS`` (then it raises), so every case is placed. Without, only
-    the first round runs and nothing syncs: it compiles into one graph.
-    """
-    m, h_num, f64 = radius.shape[0], config.human_num, dict(dtype=torch.float64, device=radius.device)
     pos = torch.empty(m, h_num, 2, **f64)
     goal = torch.empty(m, h_num, 2, **f64)
     placed_pos = torch.tensor(config.robot_start, **f64).expand(m, 1, 2)
     placed_goal = torch.tensor(config.robot_goal, **f64).expand(m, 1, 2)
     placed_r = torch.full((m, 1), config.robot_radius, **f64)
-    placed = torch.ones(m, dtype=torch.bool, device=radius.device)
+    rows = torch.arange(m, device=device)
     for h in range(h_num):  # sequential by construction: human h is tested against humans < h
         min_dist = (radius[:, h, None] + placed_r + config.discomfort_dist).unsqueeze(1)  # [M, 1, h + 1]
 
         def clear(p: Tensor, fixed: Tensor) -> Tensor:  # [M, K, 2] against [M, h + 1, 2] -> [M, K]
             return ((p.unsqueeze(2) - fixed.unsqueeze(1)).norm(dim=-1) >= min_dist).all(-1)
 
-        def first_passing(p: Tensor, ok: Tensor) -> Tensor:  # [M, K, 2], [M, K] -> [M, 2] (the first when none)
-            count = ok.shape[-1]
-            index = torch.where(ok, torch.arange(count, device=ok.device), count).amin(-1) % count
-            return p.gather(1, index.view(-1, 1, 1).expand(-1, 1, 2)).squeeze(1)
-
-        def first_clear(stage: int, check) -> tuple[Tensor, Tensor]:
+        def first_clear(stage: int, check) -> Tensor:
             p = first[stage][:, h]
             ok = check(p)
             found = ok.any(-1)
-            out = first_passing(p, ok)
+            out = p[rows, ok.to(torch.int8).argmax(-1)]
             rnd = 1
-            while proposals is not None and not bool(found.all()):
+            while not bool(found.all()):
                 if rnd == _MAX_ROUNDS:
                     raise RuntimeError(
                         f"sample_cases: could not place human {h} clear of the others in "
@@ -188,25 +138,20 @@ def _place(config: CrowdNavConfig, radius: Tensor, first: dict[int, Tensor],
                 p = proposals(stage, h, rnd)
                 ok = check(p)
                 new = ~found & ok.any(-1)
-                out = torch.where(new.unsqueeze(-1), first_passing(p, ok), out)
+                out = torch.where(new.unsqueeze(-1), p[rows, ok.to(torch.int8).argmax(-1)], out)
                 found, rnd = found | new, rnd + 1
-            return out, found
+            return out
 
-        if _GOAL not in first:  # circle crossing: the goal is the start mirrored
-            pos[:, h], found = first_clear(_START, lambda p: clear(p, placed_pos) & clear(p, placed_goal))
+        if circle:
+            pos[:, h] = first_clear(_START, lambda p: clear(p, placed_pos) & clear(p, placed_goal))
             goal[:, h] = -pos[:, h]
         else:
-            pos[:, h], found = first_clear(_START, lambda p: clear(p, placed_pos))
-            goal[:, h], found_goal = first_clear(_GOAL, lambda p: clear(p, placed_goal))
-            found = found & found_goal
-        placed = placed & found
+            pos[:, h] = first_clear(_START, lambda p: clear(p, placed_pos))
+            goal[:, h] = first_clear(_GOAL, lambda p: clear(p, placed_goal))
         placed_pos = torch.cat([placed_pos, pos[:, h, None]], 1)
         placed_goal = torch.cat([placed_goal, goal[:, h, None]], 1)
         placed_r = torch.cat([placed_r, radius[:, h, None]], 1)
-    return pos, goal, placed
-
-
-_first_round = maybe_compile(own_code(_place, "_place_first_round"))  # ``proposals`` left out: one round
+    return dict(position=pos, goal=goal, radius=radius.unsqueeze(-1), v_pref=v_pref.unsqueeze(-1))
 
 
 # ----------------------------------------------------------------------------- CrowdNav's fixed cases

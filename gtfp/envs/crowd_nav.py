@@ -252,10 +252,10 @@ class CrowdNavEnv(EnvBase):
             idx, episodes = at_least_two(idx, episodes)
         if cases is not None:
             case = self._case_rows(cases, idx)
-        with self._hot_path():  # sampled cases compile (or not) as the env does
-            if cases is None:
-                case = sample_cases(cfg, self._seed, idx + self.first_index, episodes)
-            case = {k: v.to(device=self.device, dtype=self.dtype) for k, v in case.items()}
+        else:
+            case = sample_cases(cfg, self._seed, idx + self.first_index, episodes)
+        case = {k: v.to(device=self.device, dtype=self.dtype) for k, v in case.items()}
+        with self._hot_path():
             robot, humans, dmin = start_rows(case, cfg, varying_rows=partial)
             if not partial:
                 zeros = torch.zeros(n, 1, dtype=torch.int64, device=self.device)
