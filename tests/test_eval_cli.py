@@ -145,13 +145,13 @@ def test_cli_evaluates_in_the_env_of_the_run(tmp_path, monkeypatch, capsys):
     cfg = load_config(CrowdNavGameConfig, ROOT / "recipes" / "crowdnav_game.yaml",
                       ["env.human_num=1", "env.scenario=square_crossing", f"out={tmp_path}"], quick=True)
     check_run_folder(cfg, tmp_path, cfg.RUN_LOCAL)
-    seen, evaluate = [], cli.evaluate_scenario
+    seen, setup = [], cli.scenario_setup
 
-    def spy(policy, scenario, *, config, **kwargs):
+    def spy(scenario, *, config, **kwargs):
         seen.append((scenario, config.human_num))
-        return evaluate(policy, scenario, config=config, **kwargs)
+        return setup(scenario, config=config, **kwargs)
 
-    monkeypatch.setattr(cli, "evaluate_scenario", spy)
+    monkeypatch.setattr(cli, "scenario_setup", spy)
     main(["--policy", "orca", "--run", str(tmp_path), "--episodes", "2"])
     main(["--policy", "orca", "--run", str(tmp_path), "--episodes", "2", "--scenario", "circle_crossing"])
     main(["--policy", "orca", "--episodes", "2"])

@@ -14,7 +14,8 @@ from gtfp.envs import CrowdNavConfig
 from gtfp.envs.outcome import COLLISION, SUCCESS, TIMEOUT
 from gtfp.envs.cases import crowdnav_cases
 from gtfp.envs.transforms import PositionHistory
-from gtfp.eval.closed_loop import evaluate_cases
+from gtfp.envs.scenarios import scenario_cases, scenario_config
+from gtfp.eval.closed_loop import evaluate_cases, evaluate_policies
 from gtfp.eval.open_loop import (
     MLE_SIDE,
     evaluate_open_loop,
@@ -422,3 +423,37 @@ def test_binomial_intervals_of_a_deterministic_policy():
     assert binomial_ci(500, 500)[1] == 1.0
     with pytest.raises(ValueError, match="whole numbers"):
         binomial_ci(3, 2)
+
+
+def test_policies_evaluated_together_give_each_policy_its_own_results():
+    """Several planners in one env (one step for all, each policy on its own rows) give, policy by policy, exactly
+    what each gives alone: metrics, per-case outcomes and the recorded steps of its episodes, on CrowdNav's cases
+    (randomized radii) and a scripted stress scenario. The straight planner collides early and the trained-from-
+    nothing ones run on, so policies stop being called while others still run."""
+    torch.manual_seed(0)
+    straight_f, straight_p = _straight_to_goal_modules()
+    policies = {"straight": PlanningPolicy(straight_f, straight_p, time_step=0.25),
+                "refined": PlanningPolicy(ConstantVelocityForecaster(horizon=8), straight_p, time_step=0.25,
+                                          refiner=PlanRefiner(steps=5, step_size=0.05, weight=1.0)),
+                "net": PlanningPolicy(Forecaster(history=8, horizon=8, hidden=16),
+                                      Planner(history=8, horizon=8, hidden=16), time_step=0.25)}
+    base = CrowdNavConfig(randomize_attributes=True)
+    stress = scenario_config("goal_change", base)
+    for config, cases in ((base, crowdnav_cases("circle_crossing", "test", 10, config=base)),
+                          (stress, scenario_cases("goal_change", "test", 6, config=stress))):
+        together = evaluate_policies(policies, cases, config=config, transform=PositionHistory(history=8), record=True)
+        assert list(together) == list(policies)
+        ended = []
+        for name, policy in policies.items():
+            metrics, outcomes, rollout = evaluate_cases(policy, cases, config=config,
+                                                        transform=PositionHistory(history=8), record=True)
+            joint_metrics, joint_outcomes, joint_rollout = together[name]
+            assert json.dumps(joint_metrics.to_json()) == json.dumps(metrics.to_json()), name
+            assert (joint_outcomes == outcomes).all(), name
+            running = torch.arange(rollout.shape[1]) < outcomes["steps"].unsqueeze(1)  # [E, T]
+            assert (joint_rollout[:, :rollout.shape[1]][running] == rollout[running]).all(), name
+            ended.append(rollout.shape[1])
+        assert len(set(ended)) > 1  # the policies' last episodes end at different steps
+    with pytest.raises(ValueError, match="'linear' writes"):
+        evaluate_policies({"straight": policies["straight"], "linear": LinearRobotPolicy()}, cases, config=stress,
+                          transform=PositionHistory(history=8))

@@ -1,6 +1,8 @@
 """Episode animations and static scene plots."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -65,6 +67,41 @@ def test_gif_frames_follow_the_episode(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cut.gif", "full.gif"]  # no temp left
 
 
+def test_an_episode_that_ends_early_renders_as_its_rollout_cut_at_its_end(tmp_path):
+    """Env 1 ends at step 2 while the rollout goes on: its terminal frame has no decision, so it shows no plan
+    made after the end, exactly as a rollout that stops there."""
+    torch.manual_seed(1)
+    td, plans, forecasts = _rollout(2, 6, [None, 2]), torch.randn(6, 4, 2), torch.randn(6, H, 4, 2)
+    early = render_episode(td, tmp_path / "early.gif", batch_index=1, plans=plans, forecasts=forecasts)
+    cut = render_episode(td[:, :3], tmp_path / "cut.gif", batch_index=1, plans=plans[:3], forecasts=forecasts[:3])
+    assert early.read_bytes() == cut.read_bytes()
+
+
+def test_gif_frames_are_full_redraws_of_each_frame(tmp_path):
+    """render_episode redraws only what moves (blitting over the ticks, labels and title); its GIF is byte-equal to
+    one made of full redraws of :func:`draw_frame` on cleared axes, with plans crossing the humans (collision rings,
+    the legend over them) and paths leaving the axes."""
+    td = _rollout(1, 10, [8])
+    torch.manual_seed(0)
+    plans = {"safe": torch.randn(10, 6, 2).cumsum(1), "nom": torch.zeros(10, 6, 2)}
+    forecasts = {"adv": torch.randn(10, H, 6, 2).cumsum(2)}
+    out = render_episode(td, tmp_path / "fast.gif", batch_index=0, plans=plans, forecasts=forecasts, title="case 0")
+    frames = episode_frames(td, batch_index=0)
+    fig = Figure(figsize=(5.0, 5.0), dpi=80)
+    ax = fig.add_subplot()
+    images, collided = [], False
+    for k in range(len(frames)):
+        ax.clear()
+        hits = render.draw_frame(ax, frames, k, plans={n: v[k] for n, v in plans.items() if k < 9},
+                                 forecasts={n: v[k] for n, v in forecasts.items() if k < 9},
+                                 limits=render.scene_limits(frames), title="case 0 - episode: success")
+        collided |= any(bool(h.any()) for h in hits.values())
+        images.append(Image.fromarray(render.figure_rgb(fig)).convert("RGB"))
+    reference = tmp_path / "full.gif"
+    images[0].save(reference, format="GIF", save_all=True, append_images=images[1:], duration=250, loop=0)
+    assert collided and out.read_bytes() == reference.read_bytes()
+
+
 def test_crowdnav_rollout_renders_up_to_its_first_end(tmp_path):
     from gtfp.envs.crowd_nav import CrowdNavEnv
 
@@ -113,14 +150,11 @@ def test_mp4_needs_ffmpeg(tmp_path):
 
 
 def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
-    grab = render.animation.PillowWriter.grab_frame
+    def half_written(self, fp, *args, **kwargs):
+        Path(fp).write_bytes(b"GIF89a")
+        raise OSError("disk full")
 
-    def fail_second(self, **kwargs):
-        if self._frames:
-            raise OSError("disk full")
-        grab(self, **kwargs)
-
-    monkeypatch.setattr(render.animation.PillowWriter, "grab_frame", fail_second)
+    monkeypatch.setattr(render.Image.Image, "save", half_written)
     with pytest.raises(OSError, match="disk full"):
         render_episode(_rollout(1, 3, [None])[0], tmp_path / "x.gif")
     assert list(tmp_path.iterdir()) == []

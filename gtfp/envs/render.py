@@ -31,6 +31,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import EllipseCollection, LineCollection
 from matplotlib.colors import to_rgb
 from matplotlib.figure import Figure
+from PIL import Image
 from tensordict import TensorDictBase
 from torch import Tensor
 
@@ -400,6 +401,35 @@ def recorded_modes(rollout: TensorDictBase, name: str, batch_index: int = 0) -> 
     return {name: (rollout.get(HUMANS_FORECAST_MODES)[batch_index], rollout.get(HUMANS_FORECAST_LOG_PROB)[batch_index])}
 
 
+def _moving(ax: Axes) -> list:
+    """What :func:`plot_panel` and :func:`draw_frame` add to ``ax``: everything a frame redraws."""
+    legend = [] if ax.get_legend() is None else [ax.get_legend()]
+    return [*ax.lines, *ax.collections, *ax.texts, *legend]
+
+
+def _background(canvas: FigureCanvasAgg, ax: Axes):
+    """The figure without the frame's artists and the spines (drawn over them in z-order): ticks, labels, title."""
+    hidden = [*_moving(ax), *ax.spines.values()]
+    for artist in hidden:
+        artist.set_visible(False)
+    canvas.draw()
+    for artist in hidden:
+        artist.set_visible(True)
+    return canvas.copy_from_bbox(canvas.figure.bbox)
+
+
+def _blit(canvas: FigureCanvasAgg, ax: Axes, background) -> np.ndarray:
+    """The frame's pixels ``[height, width, 4]``: ``background`` and the frame's artists drawn over it in the order
+    ``Axes.draw`` draws them (a stable sort by z-order), so equal to a full redraw at a fraction of its cost (the
+    ticks, labels and title, most of a redraw, stay as they are). A view of the canvas buffer."""
+    drawn = {id(a) for a in (*_moving(ax), *ax.spines.values())}
+    canvas.restore_region(background)
+    renderer = canvas.get_renderer()
+    for artist in sorted((a for a in ax.get_children() if id(a) in drawn), key=lambda a: a.zorder):
+        artist.draw(renderer)
+    return np.asarray(canvas.buffer_rgba())
+
+
 def render_episode(
     rollout: TensorDictBase,
     path: str | os.PathLike,
@@ -440,36 +470,40 @@ def render_episode(
         if not animation.writers.is_available("ffmpeg"):
             raise RuntimeError(f"{path}: writing .mp4 needs ffmpeg on PATH; install it or write a .gif")
         writer = animation.FFMpegWriter(fps=fps)
-    else:
-        writer = animation.PillowWriter(fps=fps)
     frames = episode_frames(rollout, batch_index)
     steps = rollout.shape[-1]
+    # the decisions: one per root state shown (none at the terminal "next" state, though the rollout may go on)
+    decided = len(frames) - (("next", "robot", "position") in rollout.keys(include_nested=True))
     n_humans = frames["humans", "position"].shape[-2]
-    forecasts = _per_step(forecasts, "forecasts", "forecast", steps, len(frames), "H,Tf,2")
-    plans = _per_step(plans, "plans", "plan", steps, len(frames), "Tf,2")
+    forecasts = _per_step(forecasts, "forecasts", "forecast", steps, decided, "H,Tf,2")
+    plans = _per_step(plans, "plans", "plan", steps, decided, "Tf,2")
     for k, v in forecasts.items():
         if v.shape[1] != n_humans:
             raise ValueError(f"forecasts[{k!r}]: {v.shape[1]} humans, the rollout has {n_humans}")
     modes = {}
     for k, (m, lp) in (forecast_modes or {}).items():
-        m = _per_step(m, "forecast_modes", k, steps, len(frames), "H,K,Tf,2")[k]
+        m = _per_step(m, "forecast_modes", k, steps, decided, "H,K,Tf,2")[k]
         lp = torch.as_tensor(lp)
         if m.shape[1] != n_humans or lp.shape[0] != steps:
             raise ValueError(f"forecast_modes[{k!r}]: modes {list(m.shape)} and log_probs {list(lp.shape)} must be "
                              f"[{steps}, {n_humans}, K, Tf, 2] and [{steps}, {n_humans}, K]")
-        modes[k] = (m, lp[:len(frames)])
+        modes[k] = (m, lp[:decided])
     limits = scene_limits(frames) if limits is None else limits
     outcome = EVENT_NAMES.get(int(frames["event"][-1].item()), "?") if "event" in frames.keys() else None
     heading = " - ".join(s for s in (title, outcome and f"episode: {outcome}") if s) or None
 
     fig = Figure(figsize=figsize, dpi=dpi)
-    FigureCanvasAgg(fig)
+    canvas = FigureCanvasAgg(fig)
     ax = fig.add_subplot()
+    gif = path.suffix.lower() == ".gif"
+    images, background = [], None
     with atomic_path(path) as tmp:
-        writer.setup(fig, tmp, dpi)
+        if not gif:
+            writer.setup(fig, tmp, dpi)
         try:
             for k in range(len(frames)):
-                ax.clear()
+                for artist in _moving(ax):
+                    artist.remove()
                 draw_frame(
                     ax, frames, k,
                     forecasts={n: v[k] for n, v in forecasts.items() if k < len(v)},
@@ -477,10 +511,19 @@ def render_episode(
                     time_step=time_step, trail=trail, radius_sum=radius_sum, limits=limits, title=heading,
                     forecast_modes={n: (m[k], lp[k]) for n, (m, lp) in modes.items() if k < len(m)},
                 )
-                writer.grab_frame()
+                if gif:
+                    background = _background(canvas, ax) if background is None else background
+                    images.append(Image.fromarray(_blit(canvas, ax, background)).convert("RGB"))
+                else:
+                    writer.grab_frame()
         except BaseException:
-            with contextlib.suppress(Exception):
-                writer.finish()  # releases an ffmpeg pipe; the first error is the one to report
+            if not gif:
+                with contextlib.suppress(Exception):
+                    writer.finish()  # releases an ffmpeg pipe; the first error is the one to report
             raise
-        writer.finish()
+        if gif:  # what matplotlib's PillowWriter writes, from the blitted frames
+            images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps),
+                           loop=0)
+        else:
+            writer.finish()
     return path

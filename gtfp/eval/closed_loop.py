@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Hashable, Mapping
 from typing import Any
 
 import torch
@@ -25,8 +26,8 @@ from gtfp.envs.scenarios import STRESS_SCENARIOS, scenario_cases, scenario_confi
 from gtfp.envs.cases import crowdnav_cases
 from gtfp.threads import torch_threads
 
-__all__ = ["CrowdNavMetrics", "crowdnav_metrics", "evaluate_cases", "evaluate_policy", "evaluate_scenario",
-           "max_episode_steps", "policy_evaluator"]
+__all__ = ["CrowdNavMetrics", "crowdnav_metrics", "evaluate_cases", "evaluate_policies", "evaluate_policy",
+           "evaluate_scenario", "max_episode_steps", "policy_evaluator", "scenario_setup"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,10 +142,42 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
         ``(metrics, outcomes [E], rollout or None)``; the outcomes are :func:`crowdnav_metrics`'s, with
         the robot's path and jerk taken from its positions in float64.
     """
+    return evaluate_policies({"policy": policy}, cases, config=config, gamma=gamma, transform=transform, dtype=dtype,
+                             device=device, record=record, compile_step=compile_step, progress=progress,
+                             policy_threads=policy_threads)["policy"]
+
+
+def evaluate_policies(policies: Mapping[Hashable, TensorDictModuleBase], cases: TensorDictBase, *,
+                      config: CrowdNavConfig | None = None, gamma: float = 0.9, transform: Transform | None = None,
+                      dtype: torch.dtype = torch.float32, device: Any = "cpu", record: bool = False,
+                      compile_step: bool | str = "auto", progress: str | None = None,
+                      policy_threads: int | None = None) -> dict[Hashable, tuple[CrowdNavMetrics, TensorDict, TensorDict | None]]:
+    """:func:`evaluate_cases` of every policy on the same ``cases [E]``, in one env of ``P * E`` sub-envs.
+
+    A step is one env step for all the policies (on few cases, an eager step costs about as much for 16 rows as
+    for 100: per-op overhead) and one call of each policy on its own ``E`` rows, the rows it would see alone, so
+    every policy's results equal its :func:`evaluate_cases` ones, number for number (tested). A policy whose
+    episodes have all ended is no longer called: its rows are stepped with its last outputs, and count no more.
+    The policies must write the same keys (``("robot", "action")`` and, e.g., a planner's plans and forecasts).
+
+    Returns ``{name: (metrics, outcomes [E], rollout [E, T] or None)}``, in the order of ``policies``.
+
+    Example:
+        >>> from gtfp.envs import crowdnav_cases
+        >>> from gtfp.modules import ORCARobotPolicy
+        >>> cases = crowdnav_cases("circle_crossing", "test", 4)
+        >>> both = evaluate_policies({"orca": ORCARobotPolicy(), "wide": ORCARobotPolicy(safety_space=0.15)}, cases)
+        >>> both["wide"][0] == evaluate_cases(ORCARobotPolicy(safety_space=0.15), cases)[0]
+        True
+    """
     config = CrowdNavConfig() if config is None else config
-    n = cases.batch_size[0] if cases.batch_dims == 1 else None
-    if n is None or n < 1:
+    e = cases.batch_size[0] if cases.batch_dims == 1 else None
+    if e is None or e < 1:
         raise ValueError(f"evaluate_cases: cases must have batch [E] with E >= 1, got {list(cases.batch_size)}")
+    if not policies:
+        raise ValueError("evaluate_policies: no policies")
+    names, n = list(policies), len(policies) * e
+    rows = [slice(i * e, (i + 1) * e) for i in range(len(names))]
     scripted = "script" in cases.keys()
     env = CrowdNavEnv(config, num_envs=n, device=device, seed=0, dtype=dtype, compile_step=compile_step, scripted=scripted)
     base = env
@@ -159,15 +192,17 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
     jerk_sum = torch.zeros(n, **f64)
     jerk_steps = torch.zeros(n, dtype=torch.int64, device=env.device)
     frames = []
-    td = env.reset(cases=cases.to(env.device))
+    cases = cases.to(env.device)
+    td = env.reset(cases=torch.cat([cases] * len(names)) if len(names) > 1 else cases)
     p0 = p1 = p2 = td["robot", "position"].double()  # p_t, p_{t-1}, p_{t-2} [E, 2], the reset position at first
     discount = torch.pow(torch.tensor(gamma, **f64), config.time_step * td["robot", "v_pref"].squeeze(-1).double())
     bar = tqdm(total=max_episode_steps(config), desc=progress, unit="step", disable=progress is None, leave=False)
+    last: list[TensorDictBase | None] = [None] * len(names)
     with torch.no_grad(), bar:
         for t in range(max_episode_steps(config)):
-            with compiling(base.compiled):  # the policy compiles when the env does
+            with compiling(base.compiled):  # the policies compile when the env does
                 with torch_threads(policy_threads):
-                    td = policy(td)
+                    td = _act(policies, names, rows, td, event, last)
                 td = env.step(td)
             nxt = td["next"]
             running = event == RUNNING
@@ -199,7 +234,27 @@ def evaluate_cases(policy: TensorDictModuleBase, cases: TensorDictBase, *, confi
                            "danger_dist": danger_dist, "path_length": path_length, "jerk_sum": jerk_sum,
                            "jerk_steps": jerk_steps}, batch_size=[n])
     rollout = torch.stack(frames, dim=1) if record else None
-    return crowdnav_metrics(outcomes, config), outcomes, rollout
+    return {name: (crowdnav_metrics(outcomes[r], config), outcomes[r], None if rollout is None else rollout[r])
+            for name, r in zip(names, rows)}
+
+
+def _act(policies: Mapping[Hashable, TensorDictModuleBase], names: list, rows: list[slice], td: TensorDictBase,
+         event: torch.Tensor, last: list) -> TensorDictBase:
+    """Each policy's outputs on its rows of ``td``, in row order; a policy with no episode running keeps its
+    ``last`` outputs (the env steps those rows, which no longer count) and is not called."""
+    if len(names) == 1:
+        return policies[names[0]](td)
+    outs = []
+    for i, (name, r) in enumerate(zip(names, rows)):
+        if last[i] is None or bool((event[r] == RUNNING).any()):
+            last[i] = policies[name](td[r])
+        outs.append(last[i])
+    keys = [set(o.keys(include_nested=True, leaves_only=True)) for o in outs]
+    if any(k != keys[0] for k in keys):
+        odd = next(name for name, k in zip(names, keys) if k != keys[0])
+        raise ValueError(f"evaluate_policies: policy {odd!r} writes {sorted(map(str, keys[names.index(odd)] ^ keys[0]))} "
+                         f"that {names[0]!r} does not (or the other way round); the policies must write the same keys")
+    return torch.cat(outs)
 
 
 def evaluate_policy(policy: TensorDictModuleBase, *, scenario: str = "circle_crossing", split: str = "test",
@@ -224,17 +279,22 @@ def policy_evaluator(config: CrowdNavConfig | None = None, **kwargs):
     return evaluate
 
 
-def evaluate_scenario(policy: TensorDictModuleBase, scenario: str, *, split: str = "test", episodes: int | None = None,
-                      config: CrowdNavConfig | None = None,
-                      **kwargs) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
-    """:func:`evaluate_cases` on the fixed ``split`` cases of a CrowdNav scenario (``circle_crossing``,
-    ``square_crossing``) or of a stress scenario of :data:`gtfp.envs.scenarios.STRESS_SCENARIOS`, the first
-    ``episodes``; ``config`` is the base (its ``robot_visible`` included), which a stress scenario adapts."""
+def scenario_setup(scenario: str, *, split: str = "test", episodes: int | None = None,
+                   config: CrowdNavConfig | None = None) -> tuple[CrowdNavConfig, TensorDict]:
+    """``(config, cases)`` of a CrowdNav scenario (``circle_crossing``, ``square_crossing``) or of a stress scenario of
+    :data:`gtfp.envs.scenarios.STRESS_SCENARIOS`: its env config from the base ``config`` (its ``robot_visible``
+    included), which a stress scenario adapts, and its first ``episodes`` fixed ``split`` cases."""
     config = config or CrowdNavConfig()
     if scenario in STRESS_SCENARIOS:
         config = scenario_config(scenario, config)
-        cases = scenario_cases(scenario, split, episodes, config=config)
-    else:
-        config = dataclasses.replace(config, scenario=scenario)
-        cases = crowdnav_cases(scenario, split, episodes, config=config)
+        return config, scenario_cases(scenario, split, episodes, config=config)
+    config = dataclasses.replace(config, scenario=scenario)
+    return config, crowdnav_cases(scenario, split, episodes, config=config)
+
+
+def evaluate_scenario(policy: TensorDictModuleBase, scenario: str, *, split: str = "test", episodes: int | None = None,
+                      config: CrowdNavConfig | None = None,
+                      **kwargs) -> tuple[CrowdNavMetrics, TensorDict, TensorDict | None]:
+    """:func:`evaluate_cases` on the cases of :func:`scenario_setup`."""
+    config, cases = scenario_setup(scenario, split=split, episodes=episodes, config=config)
     return evaluate_cases(policy, cases, config=config, **kwargs)

@@ -29,7 +29,7 @@ from gtfp.envs.render import recorded_modes
 from gtfp.envs.scenarios import STRESS_SCENARIOS, scenario_cases, scenario_config
 from gtfp.envs.outcome import SUCCESS
 from gtfp.envs.transforms import PositionHistory
-from gtfp.eval.closed_loop import evaluate_cases
+from gtfp.eval.closed_loop import evaluate_cases, evaluate_policies
 from gtfp.eval.open_loop import OpenLoopResult, evaluate_open_loop
 from gtfp.eval.plots import PANEL_KINDS, pick_contrast_case, plot_panels, select_panels
 from gtfp.model_ids import PLANNERS, RISK_PLANNERS, ModelId
@@ -161,11 +161,11 @@ def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConf
     policies = planning_policies(game.pairs(), env, make_refiner(eval_section.refine, cost))
     closed: dict[str, dict] = {name: {} for name in sets}
     events: dict[str, dict] = {name: {} for name in sets}
-    for name, (config, cases) in sets.items():
-        for planner, policy in policies.items():
-            closed[name][planner], events[name][planner] = closed_loop(
-                policy, cases, config, model.history, f"{planner} closed loop: {name}" if progress_bar else None,
-                threads=threads)
+    for name, (config, cases) in sets.items():  # every planner in one env per set (evaluate_policies)
+        runs = evaluate_policies(policies, cases, config=config, transform=PositionHistory(history=model.history),
+                                 progress=f"closed loop: {name}" if progress_bar else None, policy_threads=threads)
+        for planner, (metrics, outcomes, _) in runs.items():
+            closed[name][planner], events[name][planner] = metrics.to_json(), outcomes["event"]
     return result, per_window, closed, events, policies
 
 
@@ -200,10 +200,10 @@ def closed_loop_gifs(policies: dict, events: dict, sets: Mapping[str, tuple[Crow
     written = []
     for set_name, (config, cases) in tqdm(sets.items(), desc="closed-loop GIFs", unit="set", disable=not progress_bar):
         k = pick_contrast_case(events[set_name]["nom_planner"], events[set_name]["safe_planner"])
+        runs = evaluate_policies({str(p): policies[str(p)] for p in PLANNERS}, cases[k:k + 1], config=config,
+                                 record=True, transform=PositionHistory(history=model.history))
         for planner in PLANNERS:
-            policy = policies[str(planner)]
-            _, _, rollout = evaluate_cases(policy, cases[k:k + 1], config=config, record=True,
-                                           transform=PositionHistory(history=model.history))
+            rollout = runs[str(planner)][2]
             stem = f"closed_loop_{planner.short}" if set_name == "standard" else f"closed_loop_{set_name}_{planner.short}"
             written.append(render_episode(
                 rollout, plots / f"{stem}.gif", batch_index=0, time_step=config.time_step,

@@ -60,7 +60,7 @@ from gtfp.envs.replay import ReplayConfig
 from gtfp.envs.scenarios import STRESS_SCENARIOS
 from gtfp.envs.cases import SPLITS
 from gtfp.envs.transforms import PositionHistory
-from gtfp.eval.closed_loop import evaluate_scenario
+from gtfp.eval.closed_loop import evaluate_cases, evaluate_policies, scenario_setup
 from gtfp.eval.replay import evaluate_replay, replay_baselines, replay_transform
 from gtfp.eval.stats import summarize
 from gtfp.modules.robot_policies import LinearRobotPolicy, ORCARobotPolicy
@@ -146,6 +146,27 @@ def _policies(args, parser, config: CrowdNavConfig) -> dict[str, list[tuple[int 
             parser.error(f"--policy {name}: {err}")
         out[name] = [(seed, policy, cfg.model.history) for seed, (policy, cfg) in zip(seeds, runs)]
     return out
+
+
+def _evaluate(policies: dict[str, list[tuple[int | None, Any, int | None]]], scenario: str, args,
+              base: CrowdNavConfig) -> dict[tuple[str, int | None], tuple]:
+    """``{(name, seed): (metrics, outcomes, rollout)}`` of every policy on ``scenario``'s cases: a run's planners
+    (every seed) in one env per history window (:func:`~gtfp.eval.closed_loop.evaluate_policies`), each built-in
+    policy alone."""
+    config, cases = scenario_setup(scenario, split=args.cases, episodes=args.episodes, config=base)
+    record = args.render is not None
+    groups: dict[int | None, dict] = {}
+    for name, runs in policies.items():
+        for seed, policy, history in runs:
+            groups.setdefault(history, {})[name, seed] = policy
+    done = {}
+    for history, group in groups.items():
+        if history is None:
+            done.update({key: evaluate_cases(policy, cases, config=config, record=record) for key, policy in group.items()})
+        else:
+            done.update(evaluate_policies(group, cases, config=config, transform=PositionHistory(history=history),
+                                          record=record))
+    return done
 
 
 def _emit(result: Any, args) -> None:
@@ -296,14 +317,12 @@ def main(argv: list[str] | None = None) -> dict:
     results: dict[str, dict[str, Any]] = {}
     visibility = "visible" if args.robot_visible else "invisible"
     policies = _policies(args, parser, base)
+    done = {scenario: _evaluate(policies, scenario, args, base) for scenario in names}
     for name, runs in policies.items():
         for scenario in names:
             per_seed = []
-            for seed, policy, history in runs:
-                metrics, _, rollout = evaluate_scenario(
-                    policy, scenario, split=args.cases, episodes=args.episodes, config=base,
-                    transform=PositionHistory(history=history) if history is not None else None,
-                    record=args.render is not None)
+            for seed, _, _ in runs:
+                metrics, _, rollout = done[scenario][name, seed]
                 tag = ("" if seed is None else f", seed {seed}") + (", refined" if args.refine and seed is not None else "")
                 print(f"policy {name}{tag}, {scenario}, {metrics.episodes} {args.cases} cases, robot {visibility}",
                       file=report)
