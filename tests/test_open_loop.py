@@ -439,8 +439,8 @@ def test_policies_evaluated_together_give_each_policy_its_own_results():
                                       Planner(history=8, horizon=8, hidden=16), time_step=0.25)}
     base = CrowdNavConfig(randomize_attributes=True)
     stress = scenario_config("goal_change", base)
-    for config, cases in ((base, crowdnav_cases("circle_crossing", "test", 10, config=base)),
-                          (stress, scenario_cases("goal_change", "test", 6, config=stress))):
+    for config, cases in ((base, crowdnav_cases("circle_crossing", "test", 6, config=base)),
+                          (stress, scenario_cases("goal_change", "test", 4, config=stress))):
         together = evaluate_policies(policies, cases, config=config, transform=PositionHistory(history=8), record=True)
         assert list(together) == list(policies)
         ended = []

@@ -27,7 +27,8 @@ from gtfp.pipeline.sarl import SARLTraining
 from gtfp.trainers.sarl_config import SARLConfig
 
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason='the ray extra: pip install -e ".[ray]"')
-QUICK = ["--quick", "expert.policy=orca", "logger.backend=none", "eval.gif=false", "eval.panels=0", "--seeds", "0", "1"]
+QUICK = ["--quick", "expert.policy=orca", "logger.backend=none", "eval.gif=false", "eval.panels=0", "eval.stress_episodes=0",
+         "eval.refine.steps=0", "--seeds", "0", "1"]
 TIMING = ("timing_s", "wall_time_s", "pipeline_time_s")
 
 

@@ -77,9 +77,9 @@ def test_the_expert_closed_loop_is_recomputed_after_an_upgrade_and_checked_on_re
     sets = case_sets(CrowdNavConfig(), 4, 0)
     calls = []
 
-    def fake_closed_loop_sets(policy, sets, history, progress=None):
-        calls.append(policy)
-        return {name: _row(1.0, 0.0, 0.0, n) for name, n in case_counts(sets).items()}
+    def fake_closed_loop_sets(policies, sets, history, progress=None):
+        calls.append(policies)
+        return {name: {"expert": (_row(1.0, 0.0, 0.0, n), None)} for name, n in case_counts(sets).items()}
 
     monkeypatch.setattr(crowdnav, "closed_loop_sets", fake_closed_loop_sets)
     path = tmp_path / "expert_closed_loop.json"

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from collections.abc import Hashable
 from typing import Any, Mapping
 
 import torch
@@ -29,7 +30,7 @@ from gtfp.envs.render import recorded_modes
 from gtfp.envs.scenarios import STRESS_SCENARIOS, scenario_cases, scenario_config
 from gtfp.envs.outcome import SUCCESS
 from gtfp.envs.transforms import PositionHistory
-from gtfp.eval.closed_loop import evaluate_cases, evaluate_policies
+from gtfp.eval.closed_loop import evaluate_policies
 from gtfp.eval.open_loop import OpenLoopResult, evaluate_open_loop
 from gtfp.eval.plots import PANEL_KINDS, pick_contrast_case, plot_panels, select_panels
 from gtfp.model_ids import PLANNERS, RISK_PLANNERS, ModelId
@@ -44,7 +45,6 @@ from gtfp.pipeline.training import TrainedGame, load_trained_game
 __all__ = [
     "case_counts",
     "case_sets",
-    "closed_loop",
     "closed_loop_gifs",
     "closed_loop_sets",
     "demonstrations",
@@ -83,16 +83,6 @@ def demonstrations(demo: DemoConfig, model: CrowdNavModelSection, env: CrowdNavC
     return data
 
 
-def closed_loop(policy, cases: TensorDictBase, env: CrowdNavConfig, history: int | None,
-                progress: str | None = None, threads: int | None = None) -> tuple[dict, torch.Tensor]:
-    """CrowdNav's metrics of ``policy`` on ``cases`` and each case's event (position histories when ``history``;
-    a progress bar of label ``progress``; the policy's calls on ``threads``, :func:`~gtfp.eval.evaluate_cases`)."""
-    transform = PositionHistory(history=history) if history is not None else None
-    metrics, outcomes, _ = evaluate_cases(policy, cases, config=env, transform=transform, progress=progress,
-                                          policy_threads=threads)
-    return metrics.to_json(), outcomes["event"]
-
-
 def case_sets(env: CrowdNavConfig, episodes: int, stress_episodes: int) -> dict[str, tuple[CrowdNavConfig, TensorDictBase]]:
     """The closed-loop test: ``"standard"`` (CrowdNav's first ``episodes`` test cases under ``env``) and,
     when ``stress_episodes``, every stress scenario's first ``stress_episodes`` test cases (:mod:`gtfp.envs.scenarios`),
@@ -114,12 +104,20 @@ def case_counts(sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
     return counts if online is None else {**counts, "val_rounds": online.val_episodes}
 
 
-def closed_loop_sets(policy, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]], history: int | None,
-                     progress: str | None = None) -> dict:
-    """``policy``'s closed-loop metrics on every case set of :func:`case_sets`, ``{set: metrics}`` (a
-    progress bar per set, ``<progress>: <set>``, when ``progress`` is given)."""
-    return {name: closed_loop(policy, cases, config, history, progress and f"{progress}: {name}")[0]
-            for name, (config, cases) in sets.items()}
+def closed_loop_sets(policies: Mapping[Hashable, Any], sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
+                     history: int | None, progress: str | None = None,
+                     threads: int | None = None) -> dict[str, dict[Hashable, tuple[dict, torch.Tensor]]]:
+    """Every policy's closed-loop metrics and per-case events on every case set of :func:`case_sets`,
+    ``{set: {policy: (metrics, events [E])}}``: all the policies in one env per set
+    (:func:`~gtfp.eval.closed_loop.evaluate_policies`; position histories of ``history`` steps when given; their
+    calls on ``threads``), with a progress bar per set, ``<progress>: <set>``, when ``progress`` is given."""
+    out = {}
+    for name, (config, cases) in sets.items():
+        transform = PositionHistory(history=history) if history is not None else None
+        runs = evaluate_policies(policies, cases, config=config, transform=transform,
+                                 progress=progress and f"{progress}: {name}", policy_threads=threads)
+        out[name] = {key: (metrics.to_json(), outcomes["event"]) for key, (metrics, outcomes, _) in runs.items()}
+    return out
 
 
 def expert_closed_loop(path: str | Path, expert, expert_id: str, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
@@ -136,7 +134,8 @@ def expert_closed_loop(path: str | Path, expert, expert_id: str, sets: Mapping[s
     if saved is not None:
         return saved["metrics"], saved["time_s"]
     start = time.perf_counter()
-    metrics = closed_loop_sets(expert, sets, None, "expert closed loop" if progress_bar else None)
+    runs = closed_loop_sets({"expert": expert}, sets, None, "expert closed loop" if progress_bar else None)
+    metrics = {name: run["expert"][0] for name, run in runs.items()}
     seconds = time.perf_counter() - start
     save_results(path, key, {"metrics": metrics, "time_s": seconds})
     return metrics, seconds
@@ -159,13 +158,9 @@ def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConf
         cost_planner=game.cost, risk_planners=game.risk_by_short(), radius_sum=cost.radius_sum, epsilon=cost.epsilon,
         goal_step=env.robot_v_pref * env.time_step, batch_size=eval_section.batch_size, threads=threads)
     policies = planning_policies(game.pairs(), env, make_refiner(eval_section.refine, cost))
-    closed: dict[str, dict] = {name: {} for name in sets}
-    events: dict[str, dict] = {name: {} for name in sets}
-    for name, (config, cases) in sets.items():  # every planner in one env per set (evaluate_policies)
-        runs = evaluate_policies(policies, cases, config=config, transform=PositionHistory(history=model.history),
-                                 progress=f"closed loop: {name}" if progress_bar else None, policy_threads=threads)
-        for planner, (metrics, outcomes, _) in runs.items():
-            closed[name][planner], events[name][planner] = metrics.to_json(), outcomes["event"]
+    runs = closed_loop_sets(policies, sets, model.history, "closed loop" if progress_bar else None, threads=threads)
+    closed = {name: {planner: run[0] for planner, run in per_set.items()} for name, per_set in runs.items()}
+    events = {name: {planner: run[1] for planner, run in per_set.items()} for name, per_set in runs.items()}
     return result, per_window, closed, events, policies
 
 

@@ -87,20 +87,23 @@ def online_rounds(game: TrainedGame, cfg: CrowdNavGameConfig, data: dict[str, Te
     and the risk-aware planners (K > 1 modes), with the same aggregation: ``{planner: {selected_round, val_rounds, closed_loop[, closed_loop_refined]}}``, each
     planner at its selected round on every case set; each one's round seconds in ``timing[online_<planner>]``."""
     expert, _ = make_expert(cfg.expert, cfg.env)
-    block = {}
+    pairs, records = {}, {}
     for planner in (*reversed(PLANNERS), *game.planners()[len(PLANNERS):]):  # the game, then its controls
         section = cfg.game if planner.section == "game" else cfg.nom
-        forecaster, trained, record = train_online(
+        forecaster, trained, records[str(planner)] = train_online(
             planner, game, cfg.online, section, cfg.cost, data, seed_dir / f"online_{planner}", ctx, expert=expert,
             env=cfg.env, history=cfg.model.history, horizon=cfg.model.horizon)
-        policies = planning_policies({str(planner): (forecaster, trained)}, cfg.env, make_refiner(cfg.eval.refine, cfg.cost))
-        block[str(planner)] = {
+        pairs[str(planner)] = (forecaster, trained)
+        timing[f"online_{planner}"] = sum(r["time_s"] for r in records[str(planner)]["rounds"])
+    policies = planning_policies(pairs, cfg.env, make_refiner(cfg.eval.refine, cfg.cost))
+    runs = closed_loop_sets(policies, sets, cfg.model.history, "online closed loop" if cfg.progress_bar else None)
+    block = {}
+    for planner, record in records.items():
+        block[planner] = {
             "selected_round": record["selected_round"],
             "val_rounds": {str(r["round"]): r["val"] for r in record["rounds"]},
-            **{"closed_loop" + name.removeprefix(str(planner)): closed_loop_sets(
-                policy, sets, cfg.model.history, f"{name} closed loop" if cfg.progress_bar else None)
-               for name, policy in policies.items()}}
-        timing[f"online_{planner}"] = sum(r["time_s"] for r in record["rounds"])
+            **{"closed_loop" + suffix: {s: per_set[planner + suffix][0] for s, per_set in runs.items()}
+               for suffix in ("", "_refined") if planner + suffix in policies}}
     return block
 
 

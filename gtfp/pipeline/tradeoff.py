@@ -16,14 +16,12 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from gtfp.config import load_config
-from gtfp.envs.transforms import PositionHistory
-from gtfp.eval.closed_loop import evaluate_policies
 from gtfp.eval.stats import mean_ci
 from gtfp.model_ids import PLANNERS
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.modules.plan_refiner import PlanRefiner
 from gtfp.pipeline.config import CrowdNavGameConfig
-from gtfp.pipeline.crowdnav import case_sets, trained_seeds
+from gtfp.pipeline.crowdnav import case_sets, closed_loop_sets, trained_seeds
 from gtfp.pipeline.training import load_trained_game
 
 __all__ = ["TRADEOFF_SETS", "pareto_front", "tradeoff_points"]
@@ -65,15 +63,11 @@ def tradeoff_points(runs: Mapping[float, str | Path], margins: Sequence[float], 
             None if margin is None else PlanRefiner(refine.steps, refine.step_size, refine.weight,
                                                     radius_sum=cfg.cost.radius_sum, epsilon=margin)))
                     for planner, margin in grid for seed, game in zip(seeds, games)}
-        metrics = {}  # every planner, margin and seed in one env per set (evaluate_policies)
-        for name, (config, cases) in sets.items():
-            runs = evaluate_policies(policies, cases, config=config, transform=PositionHistory(history=cfg.model.history),
-                                     progress=f"lambda {lam:g}: {name}" if progress else None)
-            metrics[name] = {key: run[0].to_json() for key, run in runs.items()}
+        runs = closed_loop_sets(policies, sets, cfg.model.history, f"lambda {lam:g}" if progress else None)
         for planner, margin in grid:
             point: dict[str, Any] = {"planner": str(planner), "lambda": lam, "margin": margin, "seeds": seeds}
             for name in sets:
-                rows = [metrics[name][planner, margin, seed] for seed in seeds]
+                rows = [runs[name][planner, margin, seed][0] for seed in seeds]
                 point[name] = {"collision_rate": _spread([r["collision_rate"] for r in rows]),
                                "nav_time": _spread([r["nav_time"] for r in rows]), "episodes": rows[0]["episodes"]}
             points.append(point)
