@@ -53,9 +53,10 @@ def pytest_collection_modifyitems(config, items):
 
 
 @pytest.fixture(autouse=True)
-def _every_cpu_for_ray(request):
-    """A Ray test's cluster places its tasks on every CPU, so it starts with all of them."""
-    if request.node.get_closest_marker("ray") is None:
+def _every_cpu(request):
+    """A Ray test's cluster places its tasks on every CPU, and an ``every_cpu`` test runs several torch threads, so
+    each starts with all of them."""
+    if not any(request.node.get_closest_marker(m) for m in ("ray", "every_cpu")):
         yield
         return
     os.sched_setaffinity(0, _CPUS)

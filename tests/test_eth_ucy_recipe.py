@@ -31,6 +31,7 @@ def quick_run(eth_ucy_root, tmp_path_factory):
     return tmp, args, done
 
 
+@pytest.mark.slow
 def test_quick_run_writes_every_output(quick_run):
     tmp, _, _ = quick_run
     out = tmp / "run"
@@ -66,6 +67,7 @@ def test_quick_run_writes_every_output(quick_run):
     assert (out / "config.yaml").is_file()
 
 
+@pytest.mark.slow
 def test_quick_run_drives_every_policy_among_the_replayed_pedestrians(quick_run):
     tmp, _, _ = quick_run
     out = tmp / "run"
@@ -89,6 +91,7 @@ def test_quick_run_drives_every_policy_among_the_replayed_pedestrians(quick_run)
     assert "## Closed loop among replayed pedestrians" in (out / "results.md").read_text()
 
 
+@pytest.mark.slow
 def test_the_eval_command_replays_the_runs_planners(quick_run, capsys):
     from gtfp.pipeline.eval_command import main
 
@@ -102,6 +105,7 @@ def test_the_eval_command_replays_the_runs_planners(quick_run, capsys):
     assert "model.modes > 1" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_second_run_resumes_from_the_saved_results(quick_run):
     tmp, args, _ = quick_run
     before = json.loads((tmp / "run" / "results.json").read_text())
@@ -111,6 +115,7 @@ def test_second_run_resumes_from_the_saved_results(quick_run):
     assert after["ade"] == before["ade"] and after["cost"] == before["cost"]
 
 
+@pytest.mark.slow
 def test_a_copied_run_folder_resumes_from_its_saved_results(quick_run):
     tmp, args, _ = quick_run
     shutil.copytree(tmp / "run", tmp / "copy", symlinks=True)
@@ -121,6 +126,7 @@ def test_a_copied_run_folder_resumes_from_its_saved_results(quick_run):
     assert after["plots"] == before["plots"] and after["ade"] == before["ade"] and after["claims"] == before["claims"]
 
 
+@pytest.mark.slow
 def test_bad_invocations_are_rejected(quick_run, eth_ucy_root):
     tmp, args, _ = quick_run
     mars = run_recipe("eth_ucy_game.py", "--data", str(eth_ucy_root), "--scene", "mars", tmp=tmp)
@@ -151,6 +157,7 @@ def test_augmentation_touches_histories_only_and_forecastable_masks(eth_ucy_root
     assert not torch.allclose(turned["robot", "future"], windows["robot", "future"])
 
 
+@pytest.mark.slow
 def test_a_three_mode_quick_run_reports_the_best_of_its_modes_and_the_risk_aware_planners(eth_ucy_root, tmp_path):
     """``model.modes=3``: the mixture-trained forecasters drive every stage, and the report adds minADE / minFDE
     (each pedestrian's best mode, never worse than the most likely one) beside the usual table; the risk-aware

@@ -266,6 +266,7 @@ def test_planning_policy_with_a_straight_planner_is_crowdnavs_linear_policy():
     assert rollout["robot", "plan"].shape[:2] == rollout.shape and rollout["humans", "forecast"].shape[-2:] == (8, 2)
 
 
+@pytest.mark.every_cpu
 def test_the_models_passes_on_two_threads_give_the_numbers_of_one():
     """The evaluation runs the models' passes on every CPU (``eval_threads``) and its sums on one: CrowdNav's
     sizes, where the LSTMs split their work across threads, give the same matrix, means and closed-loop
