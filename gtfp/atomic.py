@@ -69,8 +69,11 @@ class DamagedArtifact(RuntimeError):
     """
 
     def __init__(self, path: str | os.PathLike, why: str, remedy: str | None = None) -> None:
-        self.path, self.why = Path(path), why
+        self.path, self.why, self.remedy = Path(path), why, remedy
         super().__init__(f"{self.path} is damaged: {why}; {remedy or f'delete {self.path} and re-run to rebuild it'}")
+
+    def __reduce__(self):  # raised in a side process, it reaches this one whole (pickle)
+        return type(self), (self.path, self.why, self.remedy)
 
 
 _KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),

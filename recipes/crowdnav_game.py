@@ -53,6 +53,7 @@ import functools
 import os
 import time
 from pathlib import Path
+from typing import Callable
 
 import torch
 
@@ -62,24 +63,30 @@ from gtfp.eval.plots import plot_matrix
 from gtfp.loggers import run_group
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session, require_ray_for
 from gtfp.pipeline.config import CrowdNavGameConfig
-from gtfp.pipeline.crowdnav import case_counts, case_sets, demonstrations, expert_closed_loop
+from gtfp.pipeline.crowdnav import case_counts, case_sets, demonstrations, start_expert_closed_loop
 from gtfp.pipeline.factories import make_expert, make_forecaster, make_planner
 from gtfp.pipeline.crowdnav_seed import SeedResult, game_figures, online_rounds, online_rounds_figure, test_game
 from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, seed_summary, write_report
 from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key
+from gtfp.pipeline.stage_pool import StagePool, side_workers
 from gtfp.pipeline.sweep import SweepTask, run_sweep
 from gtfp.pipeline.training import StageContext, stage_loggers, trained_games
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 
 
-def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_metrics: dict, out: Path,
-             make_plots: bool) -> dict:
+def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_metrics: Callable[[], dict],
+             out: Path, make_plots: bool, pool: StagePool | None = None) -> dict:
     """Train (or resume) the five models of one seed and test them; reuse a finished test.
 
-    Plot paths are relative to the run folder ``out`` (which may have moved since)."""
+    ``expert_metrics()``: the expert's closed loop, asked for when first needed (it may still be running in
+    ``pool``, where the side stages run). Plot paths are relative to the run folder ``out`` (which may have
+    moved since)."""
     seed_dir = out / f"seed_{seed}"
-    key = results_key(cfg, seed=seed, expert=expert_metrics)
+
+    def key() -> str:  # the expert's metrics are part of it
+        return results_key(cfg, seed=seed, expert=expert_metrics())
+
     saved = load_results(seed_dir / "results.json", key, episodes=case_counts(sets, cfg.online),
                          windows=int(data["test"].shape[0]))
     if saved is not None:
@@ -89,19 +96,20 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
                        cfg.eval.batch_size, cfg.progress_bar)
     result = SeedResult(main=cfg.game.objective)
     for game in trained_games(cfg, functools.partial(make_forecaster, cfg.model),
-                              functools.partial(make_planner, cfg.model), data, seed_dir, ctx, result.timing):
+                              functools.partial(make_planner, cfg.model), data, seed_dir, ctx, result.timing, pool):
         main = game.objective == cfg.game.objective
-        tested = test_game(game, data["test"], sets, expert_metrics, cfg, main=main, timing=result.timing)
+        tested = test_game(game, data["test"], sets, expert_metrics(), cfg, main=main, timing=result.timing,
+                           pool=pool)
         result.entries[game.objective] = tested.entry
         if main:
             offline = game
             if make_plots:
-                result.plots += game_figures(tested, data["test"], sets, cfg, seed_dir / "plots")
+                result.plots += game_figures(tested, data["test"], sets, cfg, seed_dir / "plots", pool)
     if cfg.online.rounds:  # the game on-policy, and its control: the Nom-Planner with the same aggregation
-        result.online = online_rounds(offline, cfg, data, sets, seed_dir, ctx, result.timing)
+        result.online = online_rounds(offline, cfg, data, sets, seed_dir, ctx, result.timing, pool)
         if make_plots:
             result.plots.append(online_rounds_figure(result.online, seed_dir / "plots" / "online_rounds.png", seed))
-    return result.save(seed_dir / "results.json", key, out)
+    return result.save(seed_dir / "results.json", key(), out)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -125,7 +133,8 @@ def main(argv: list[str] | None = None) -> dict:
 def run(cfg: CrowdNavGameConfig, parser: argparse.ArgumentParser, args: argparse.Namespace, out: Path,
         start: float) -> dict:
     """Every stage of every seed into the run folder ``out`` (held by :func:`main`), then the report."""
-    with ray_session(parser, args, needed=args.demo_workers > 0):
+    workers = 0 if args.ray is not None else side_workers(cfg.stage_workers, cfg.num_threads)  # a task's CPUs are its own
+    with ray_session(parser, args, needed=args.demo_workers > 0), StagePool(workers, cfg.num_threads) as pool:
         expert, expert_id = make_expert(cfg.expert, cfg.env, threads=cfg.expert_thread_count())
         collected = {}  # one collection per distinct demo config: one for all seeds, or one each (demo.per_seed)
         for seed in cfg.seeds:
@@ -136,17 +145,22 @@ def run(cfg: CrowdNavGameConfig, parser: argparse.ArgumentParser, args: argparse
         data = {seed: collected[cfg.demo.for_seed(seed).seed] for seed in cfg.seeds}
         run_timing = {"demos": time.perf_counter() - start}
         sets = case_sets(cfg.env, cfg.eval.closed_loop_episodes, cfg.eval.stress_episodes)
-        expert_metrics, run_timing["expert_closed_loop"] = expert_closed_loop(out / "expert_closed_loop.json",
-                                                                              expert, expert_id, sets,
-                                                                              progress_bar=cfg.progress_bar)
+        expert_run = start_expert_closed_loop(pool, out / "expert_closed_loop.json", cfg, expert, expert_id, sets)
+
+        def expert_metrics() -> dict:  # waits for a side process's
+            metrics, run_timing["expert_closed_loop"] = expert_run()
+            return metrics
+
         if args.ray is None:
-            per_seed = [run_seed(cfg, seed, data[seed], sets, expert_metrics, out, make_plots=(i == 0))
+            per_seed = [run_seed(cfg, seed, data[seed], sets, expert_metrics, out, make_plots=(i == 0), pool=pool)
                         for i, seed in enumerate(cfg.seeds)]
+            expert_metrics()
         else:  # the same calls, each a Ray task; what they share goes into the object store once, with the function
             task_cfg = dataclasses.replace(cfg, progress_bar=False, eval_threads=cfg.num_threads)  # a task's own CPUs
-            task_out = out.resolve()
+            task_out, metrics = out.resolve(), expert_metrics()
             per_seed = run_sweep(
-                lambda seed, make_plots: run_seed(task_cfg, seed, data[seed], sets, expert_metrics, task_out, make_plots),
+                lambda seed, make_plots: run_seed(task_cfg, seed, data[seed], sets, lambda: metrics, task_out,
+                                                  make_plots),
                 [SweepTask(f"seed {seed}", out / f"seed_{seed}", {"seed": seed, "make_plots": i == 0})
                  for i, seed in enumerate(cfg.seeds)], num_cpus=cfg.num_threads)
     plots = [out / p for p in per_seed[0].pop("plots", [])]

@@ -1,8 +1,10 @@
-# The paper's CrowdNav pipeline (Kedia, Dan & Choudhury, IROS 2023) at the README's scale: about 24 min on 2 CPU cores alone, 31 with other work (BENCHMARKS.md).
+# The paper's CrowdNav pipeline (Kedia, Dan & Choudhury, IROS 2023) at the README's scale: about 21 min on 2 CPU cores alone (BENCHMARKS.md).
 # Every field can be overridden on the command line: `python recipes/crowdnav_game.py game.cost_coeff=0.2`.
 seeds: [0]                   # one pipeline per seed (model init, minibatch order); --seed / --seeds override
 out: runs/crowdnav_game      # run folder: demos cache, per-seed checkpoints, results, plots, offline wandb
 num_threads: 1               # torch intra-op threads (1 is fastest on a shared 2-core machine)
+stage_workers: -1            # side processes for the stages that wait on nothing running (the Cost-Planner, ablation games
+                             #   beside the game): -1 one per num_threads CPUs left free, 0 none (same values)
 expert_threads: 0            # threads of SARL's look-ahead in the demonstrations and its closed loop (0: every CPU; same values)
 eval_threads: 0              # threads of the evaluation's forecasts and plans, open and closed loop (0: every CPU; same values)
 compile: false               # torch.compile the env's ORCA hot path (eager is faster at this scale)
@@ -85,7 +87,7 @@ selection:                   # one val rule picks the epoch of every planner (No
   nom: shared                # shared (the Nom-Planner by the same rule) or imitation (by its val MSE: the old asymmetric rule)
 
 online:                      # the game played on-policy (DAgger rounds), and the Nom-Planner with the same data
-  rounds: 0                  # 0: off (keeps the README's command at its measured 24-31 min); 3 is the measured setting
+  rounds: 0                  # 0: off (keeps the README's command at its measured 21 min); 3 is the measured setting
   num_envs: 100              # training cases each round's rollout drives (never the val / test cases)
   states: 1500               # visited states labelled by the expert's continuation per round
   epochs: 1                  # epochs over the aggregated buffer (demonstrations + every round) per round

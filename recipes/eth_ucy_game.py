@@ -76,14 +76,16 @@ from gtfp.pipeline.eth_ucy import (REPORTED, SPLITS, batch_hook, combine_scenes,
 from gtfp.pipeline.factories import make_forecaster, make_planner
 from gtfp.pipeline.report import eth_ucy_claims, eth_ucy_markdown, means, seed_summary, write_report
 from gtfp.pipeline.run_folder import CASES_KEY, REPLAY_SET, load_results, open_run_folder, save_results
+from gtfp.pipeline.stage_pool import StagePool, side_workers
 from gtfp.pipeline.sweep import SweepTask, run_sweep
 from gtfp.pipeline.training import StageContext, load_trained_game, risk_planners, stage_loggers, trained_games
 
 DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 
 
-def run_scene(cfg: EthUcyGameConfig, seed: int, scene: str, out: Path) -> dict:
-    """Train (or resume) the five models of one seed with ``scene`` held out and test them; reuse a finished test."""
+def run_scene(cfg: EthUcyGameConfig, seed: int, scene: str, out: Path, pool: StagePool | None = None) -> dict:
+    """Train (or resume) the five models of one seed with ``scene`` held out and test them; reuse a finished test.
+    ``pool``: where the stages beside the main game run (:func:`~gtfp.pipeline.training.trained_games`)."""
     scene_dir = out / f"seed_{seed}" / scene
     key = scene_key(cfg, scene, seed)
     saved = load_results(scene_dir / "results.json", key)
@@ -98,7 +100,7 @@ def run_scene(cfg: EthUcyGameConfig, seed: int, scene: str, out: Path) -> dict:
                        cfg.eval.batch_size, cfg.progress_bar, batch_hook(cfg.windows))
     results: dict = {}
     for game in trained_games(cfg, functools.partial(make_forecaster, cfg.model),
-                              functools.partial(make_planner, cfg.model), data, scene_dir, ctx, timing):
+                              functools.partial(make_planner, cfg.model), data, scene_dir, ctx, timing, pool):
         objective, start = game.objective, time.perf_counter()
         entry = evaluate_scene(data["test"], cfg.cost, cfg.eval, game)
         timing[f"eval_{objective}"] = time.perf_counter() - start
@@ -139,7 +141,8 @@ def run(cfg: EthUcyGameConfig, parser: argparse.ArgumentParser, args: argparse.N
     """Every scene x seed into the run folder ``out`` (held by :func:`main`), then the report."""
     pairs = [(seed, scene) for seed in cfg.seeds for scene in cfg.scenes]
     if args.ray is None:
-        done = {(seed, scene): run_scene(cfg, seed, scene, out) for seed, scene in pairs}
+        with StagePool(side_workers(cfg.stage_workers, cfg.num_threads), cfg.num_threads) as pool:
+            done = {(seed, scene): run_scene(cfg, seed, scene, out, pool) for seed, scene in pairs}
     else:  # the same calls, each a Ray task; paths absolute, as the tasks may start anywhere
         task_cfg = dataclasses.replace(cfg, progress_bar=False, data=str(Path(cfg.data).resolve()))
         with ray_session(parser, args):

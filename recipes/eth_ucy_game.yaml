@@ -5,6 +5,8 @@ scenes: [eth, hotel, univ, zara1, zara2]  # held-out scenes, one pipeline each (
 seeds: [0]                   # one pipeline per seed (model init, minibatch order, augmentation); --seed / --seeds
 out: runs/eth_ucy_game       # run folder: per-seed, per-scene checkpoints and results, plots, logger runs (--out)
 num_threads: 1               # torch intra-op threads (1 is fastest on a shared 2-core machine)
+stage_workers: -1            # side processes for the stages that wait on nothing running (the Cost-Planner, ablation games
+                             #   beside the game): -1 one per num_threads CPUs left free, 0 none (same values)
 progress_bar: true           # tqdm bars for every training stage
 retrain: false               # a stage trained under other settings, data or code: refused naming the field, or (true) retrained
 ablations: []                # extra games from the same Nom/MLE init; "released" = the released code's sign

@@ -56,7 +56,7 @@ def test_scientific_notation_works_on_the_command_line_and_in_yaml(tmp_path):
     ("risk_baselines.risks=[mean,worst]", "risk_baselines.risks"), ("risk_baselines.risks=[max,max]", "risk_baselines.risks"),
     ("risk_baselines.cvar_alphas=[0]", "risk_baselines.cvar_alphas"),
     ("risk_baselines.cvar_alphas=[]", "risk_baselines.cvar_alphas"), ("expert_threads=-1", "expert_threads"),
-    ("eval_threads=-1", "eval_threads"),
+    ("eval_threads=-1", "eval_threads"), ("stage_workers=-2", "stage_workers"),
 ])
 def test_a_bad_override_is_named_by_override_and_field(override, named):
     with pytest.raises(ValueError) as err:

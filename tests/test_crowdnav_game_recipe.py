@@ -99,16 +99,21 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert "Traceback" not in refused.stderr and json.loads((moved / "results.json").read_text()) == report
 
     # Damaged caches are rebuilt into the same results: the demonstrations are collected again, the
-    # game whose best.pt is altered is retrained, the lost expert metrics and seed results recomputed.
+    # games whose best.pt is altered are retrained, the lost expert metrics and seed results recomputed;
+    # with a side process, which retrains the released game, recomputes the expert's closed loop and shares
+    # the evaluation (the first run had none: the test's one CPU).
     (position,) = (out / "demos").glob("demos-*/humans/position.memmap")
     position.write_bytes(position.read_bytes()[:100])
-    best = out / "seed_0" / "game" / "best.pt"
-    best.write_bytes(best.read_bytes()[:-1] + b"x")
+    for stage in ("game", "game_released"):
+        best = out / "seed_0" / stage / "best.pt"
+        best.write_bytes(best.read_bytes()[:-1] + b"x")
     (out / "expert_closed_loop.json").unlink()
     (out / "seed_0" / "results.json").write_text("{")
-    repaired = run_recipe("crowdnav_game.py", *args, tmp=tmp_path)
+    repaired = run_recipe("crowdnav_game.py", *args, "stage_workers=1", tmp=tmp_path)
     assert repaired.returncode == 0, repaired.stderr[-3000:]
     assert "collecting the demonstrations again" in repaired.stdout and "retraining the stage" in repaired.stdout
+    assert "cost_planner, game_released in a side process" in repaired.stdout
+    assert f"game_released: {out / 'seed_0' / 'game_released'}" in repaired.stdout  # found in the side process
     rebuilt = json.loads((out / "results.json").read_text())
     for field in ("cost", "collision_rate", "ade", "fde", "closed_loop", "claims", "ablations"):
         assert rebuilt[field] == saved[field], field

@@ -14,10 +14,14 @@
 * :mod:`~gtfp.pipeline.eval_command`: ``python -m gtfp.eval``, the CLI that reads run folders;
 * :mod:`~gtfp.pipeline.results_diff`: every number two ``results.json`` disagree on (a change's before / after);
 * :mod:`~gtfp.pipeline.cli`: the command line both recipes share;
-* :mod:`~gtfp.pipeline.sweep`: a recipe's seeds (and scenes) as Ray tasks (``--ray``, the ``ray`` extra).
+* :mod:`~gtfp.pipeline.sweep`: a recipe's seeds (and scenes) as Ray tasks (``--ray``, the ``ray`` extra);
+* :mod:`~gtfp.pipeline.stage_pool`: within one run, the stages that wait on nothing still running (the Cost-Planner,
+  the ablation games, the expert's closed loop, the evaluation's case sets) in a side process on the CPUs the
+  chain of stages leaves idle (``stage_workers``; the same values).
 """
 from gtfp.pipeline.config import CrowdNavGameConfig, EthUcyGameConfig
 from gtfp.pipeline.run_folder import load_results, open_run_folder, results_key, save_results
+from gtfp.pipeline.stage_pool import StagePool
 from gtfp.pipeline.training import (StageContext, TrainedGame, load_trained_game, stage_loggers, train_game,
                                     train_mle_forecaster, train_nom_planner)
 
@@ -25,6 +29,7 @@ __all__ = [
     "CrowdNavGameConfig",
     "EthUcyGameConfig",
     "StageContext",
+    "StagePool",
     "TrainedGame",
     "load_results",
     "load_trained_game",

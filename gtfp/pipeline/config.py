@@ -71,9 +71,11 @@ def _check_modes(modes: int, mle_loss: str, game_mle_loss: str) -> None:
             check_field(field, False, f"{rule} (model.modes is {modes})", loss)
 
 
-def _check_run(out: str, num_threads: int) -> None:
+def _check_run(out: str, num_threads: int, stage_workers: int) -> None:
     check_field("out", bool(out), "a non-empty path", out)
     check_field("num_threads", num_threads >= 1, ">= 1", num_threads)
+    check_field("stage_workers", stage_workers >= -1, ">= -1 (-1: one per CPU the main chain leaves free; 0: none)",
+                stage_workers)
 
 
 # ----------------------------------------------------------------------------- shared sections
@@ -339,6 +341,7 @@ class CrowdNavGameConfig:
     seeds: list[int]
     out: str
     num_threads: int
+    stage_workers: int
     expert_threads: int
     eval_threads: int
     compile: bool
@@ -359,10 +362,11 @@ class CrowdNavGameConfig:
     eval: CrowdNavEvalSection
     logger: LoggerSection
 
-    RUN_LOCAL: ClassVar[tuple[str, ...]] = ("seeds", "out", "num_threads", "expert_threads", "eval_threads", "compile",
-                                            "progress_bar", "retrain", "logger")
+    RUN_LOCAL: ClassVar[tuple[str, ...]] = ("seeds", "out", "num_threads", "stage_workers", "expert_threads",
+                                            "eval_threads", "compile", "progress_bar", "retrain", "logger")
     """Fields that change no number (eager and compiled runs are bit-equal, so are SARL's look-ahead and the
-    evaluation's model passes on any number of threads; a seed's results are its own;
+    evaluation's model passes on any number of threads; a stage computes the same in a side process
+    (``stage_workers``, :mod:`gtfp.pipeline.stage_pool`); a seed's results are its own;
     ``retrain`` only decides whether a stage trained under other settings is refused or trained again)."""
     EVALUATION: ClassVar[tuple[str, ...]] = ("ablations", "eval")
     """Fields that change what is evaluated, not what is trained (finished results are keyed on them)."""
@@ -373,7 +377,7 @@ class CrowdNavGameConfig:
     def validate(self) -> None:
         """The checks that span fields (each section has checked its own)."""
         _check_seeds(self.seeds)
-        _check_run(self.out, self.num_threads)
+        _check_run(self.out, self.num_threads, self.stage_workers)
         for name in ("expert_threads", "eval_threads"):
             check_field(name, getattr(self, name) >= 0, ">= 0 (0: every CPU this process may use)", getattr(self, name))
         _check_ablations(self.ablations, self.game)
@@ -466,6 +470,7 @@ class EthUcyGameConfig:
     seeds: list[int]
     out: str
     num_threads: int
+    stage_workers: int
     progress_bar: bool
     retrain: bool
     ablations: list[str]
@@ -480,10 +485,11 @@ class EthUcyGameConfig:
     eval: EthUcyEvalSection
     logger: LoggerSection
 
-    RUN_LOCAL: ClassVar[tuple[str, ...]] = ("data", "scenes", "seeds", "out", "num_threads", "progress_bar",
-                                            "retrain", "logger")
+    RUN_LOCAL: ClassVar[tuple[str, ...]] = ("data", "scenes", "seeds", "out", "num_threads", "stage_workers",
+                                            "progress_bar", "retrain", "logger")
     """Fields that change no number (each scene's results are keyed by its files' names and contents,
-    so ``data`` may move; a scene's and a seed's results are their own; ``retrain`` only decides whether
+    so ``data`` may move; a stage computes the same in a side process (``stage_workers``); a scene's and a
+    seed's results are their own; ``retrain`` only decides whether
     a stage trained under other settings is refused or trained again)."""
     EVALUATION: ClassVar[tuple[str, ...]] = ("ablations", "eval")
     """Fields that change what is evaluated, not what is trained (finished results are keyed on them)."""
@@ -498,6 +504,6 @@ class EthUcyGameConfig:
         check_field("scenes", bool(self.scenes) and not unknown and len(set(self.scenes)) == len(self.scenes),
                     f"a non-empty list of distinct scenes from {ETH_UCY_SCENES}", self.scenes)
         _check_seeds(self.seeds)
-        _check_run(self.out, self.num_threads)
+        _check_run(self.out, self.num_threads, self.stage_workers)
         _check_ablations(self.ablations, self.game)
         _check_modes(self.model.modes, self.mle.loss, self.game.mle_loss)

@@ -14,10 +14,11 @@ each taking the typed sections of :class:`~gtfp.pipeline.config.CrowdNavGameConf
 """
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 from collections.abc import Hashable
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import torch
 from tqdm.auto import tqdm
@@ -36,10 +37,12 @@ from gtfp.eval.plots import PANEL_KINDS, pick_contrast_case, plot_panels, select
 from gtfp.model_ids import PLANNERS, RISK_PLANNERS, ModelId
 from gtfp.modules.plan_policy import PlanningPolicy
 from gtfp.pipeline.config import (CostSection, CrowdNavEvalSection, CrowdNavGameConfig, CrowdNavModelSection,
-                                  OnlineSection)
-from gtfp.pipeline.factories import make_refiner
+                                  ExpertSection, OnlineSection)
+from gtfp.pipeline.factories import make_expert, make_refiner
 from gtfp.pipeline.online import load_selected
 from gtfp.pipeline.run_folder import load_results, results_key, save_results
+from gtfp.pipeline.stage_pool import Deferred, StagePool
+from gtfp.threads import torch_threads
 from gtfp.pipeline.training import TrainedGame, load_trained_game
 
 __all__ = [
@@ -50,6 +53,8 @@ __all__ = [
     "demonstrations",
     "evaluate_game",
     "expert_closed_loop",
+    "expert_closed_loop_stage",
+    "start_expert_closed_loop",
     "planning_policies",
     "panel_figures",
     "TRAINED_POLICIES",
@@ -104,6 +109,14 @@ def case_counts(sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
     return counts if online is None else {**counts, "val_rounds": online.val_episodes}
 
 
+def _closed_loop_set(policies: Mapping[Hashable, Any], name: str, config: CrowdNavConfig, cases: TensorDictBase,
+                     history: int | None, progress: str | None, threads: int | None) -> dict[Hashable, tuple[dict, torch.Tensor]]:
+    transform = PositionHistory(history=history) if history is not None else None
+    runs = evaluate_policies(policies, cases, config=config, transform=transform,
+                             progress=progress and f"{progress}: {name}", policy_threads=threads)
+    return {key: (metrics.to_json(), outcomes["event"]) for key, (metrics, outcomes, _) in runs.items()}
+
+
 def closed_loop_sets(policies: Mapping[Hashable, Any], sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
                      history: int | None, progress: str | None = None,
                      threads: int | None = None) -> dict[str, dict[Hashable, tuple[dict, torch.Tensor]]]:
@@ -111,13 +124,8 @@ def closed_loop_sets(policies: Mapping[Hashable, Any], sets: Mapping[str, tuple[
     ``{set: {policy: (metrics, events [E])}}``: all the policies in one env per set
     (:func:`~gtfp.eval.closed_loop.evaluate_policies`; position histories of ``history`` steps when given; their
     calls on ``threads``), with a progress bar per set, ``<progress>: <set>``, when ``progress`` is given."""
-    out = {}
-    for name, (config, cases) in sets.items():
-        transform = PositionHistory(history=history) if history is not None else None
-        runs = evaluate_policies(policies, cases, config=config, transform=transform,
-                                 progress=progress and f"{progress}: {name}", policy_threads=threads)
-        out[name] = {key: (metrics.to_json(), outcomes["event"]) for key, (metrics, outcomes, _) in runs.items()}
-    return out
+    return {name: _closed_loop_set(policies, name, config, cases, history, progress, threads)
+            for name, (config, cases) in sets.items()}
 
 
 def expert_closed_loop(path: str | Path, expert, expert_id: str, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
@@ -141,24 +149,62 @@ def expert_closed_loop(path: str | Path, expert, expert_id: str, sets: Mapping[s
     return metrics, seconds
 
 
+def expert_closed_loop_stage(path: str | Path, expert: ExpertSection, env: CrowdNavConfig,
+                             sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
+                             threads: int | None = None) -> tuple[dict, float]:
+    """:func:`expert_closed_loop` of the expert ``expert`` describes, built here on ``threads`` threads: the
+    form a side process runs, which gets the expert's config rather than its network."""
+    policy, policy_id = make_expert(expert, env, threads=threads)
+    return expert_closed_loop(path, policy, policy_id, sets)
+
+
+def start_expert_closed_loop(pool: StagePool, path: str | Path, cfg: CrowdNavGameConfig, expert, expert_id: str,
+                             sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]]) -> Callable[[], tuple[dict, float]]:
+    """:func:`expert_closed_loop`, started in ``pool``'s side process when it has one (on ``cfg.num_threads``
+    threads, beside the first seed's training), else run here now (on ``expert``'s threads, with its bars).
+
+    Returns ``() -> (metrics, seconds)``, which waits for a side process's.
+    """
+    if pool.workers:
+        stage = pool.submit(expert_closed_loop_stage, path, cfg.expert, cfg.env, sets, cfg.num_threads)
+        print("expert closed loop: in a side process, beside the training", flush=True)
+    else:
+        stage = Deferred(expert_closed_loop, (path, expert, expert_id, sets), {"progress_bar": cfg.progress_bar})
+        stage.result()
+    return functools.partial(pool.take, stage)
+
+
 def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
                   model: CrowdNavModelSection, cost: CostSection, eval_section: CrowdNavEvalSection, game: TrainedGame,
-                  *, progress_bar: bool = False, threads: int | None = None):
+                  *, progress_bar: bool = False, threads: int | None = None, pool: StagePool | None = None):
     """The test of one game: the open-loop result and per-window values on ``windows``, and every planner
     (the Nom-, Cost- and Safe-Planner) driving the robot on every closed-loop case set of :func:`case_sets`.
-    The models' passes run on ``threads`` (None: the caller's), the env and every sum on the caller's.
+    The models' passes run on ``threads`` (None: the caller's), the env and every sum on the caller's. With a
+    ``pool`` that has workers, the open loop and each set's closed loop are stages shared between it and this
+    process (:meth:`~gtfp.pipeline.stage_pool.StagePool.take_all`), each on one thread: the same values.
 
     Returns ``(result, per_window, closed, events, policies)``: :class:`OpenLoopResult`, the
     per-window TensorDict of :func:`evaluate_open_loop`, ``closed[set][planner]`` metrics,
     ``events[set][planner] [E]`` and the closed-loop policies of :func:`planning_policies` (for the GIFs).
     """
     env = sets["standard"][0]
-    result, per_window = evaluate_open_loop(
-        windows, mle_forecaster=game.mle, adv_forecaster=game.adv, nom_planner=game.nom, safe_planner=game.safe,
-        cost_planner=game.cost, risk_planners=game.risk_by_short(), radius_sum=cost.radius_sum, epsilon=cost.epsilon,
-        goal_step=env.robot_v_pref * env.time_step, batch_size=eval_section.batch_size, threads=threads)
+    open_loop = dict(mle_forecaster=game.mle, adv_forecaster=game.adv, nom_planner=game.nom, safe_planner=game.safe,
+                     cost_planner=game.cost, risk_planners=game.risk_by_short(), radius_sum=cost.radius_sum,
+                     epsilon=cost.epsilon, goal_step=env.robot_v_pref * env.time_step,
+                     batch_size=eval_section.batch_size)
     policies = planning_policies(game.pairs(), env, make_refiner(eval_section.refine, cost))
-    runs = closed_loop_sets(policies, sets, model.history, "closed loop" if progress_bar else None, threads=threads)
+    if pool is not None and pool.workers:  # the open loop and each set's closed loop shared with the side process
+        stages = [pool.submit(evaluate_open_loop, windows, **open_loop, threads=1),
+                  *(pool.submit(_closed_loop_set, policies, name, config, cases, model.history, None, 1)
+                    for name, (config, cases) in sets.items())]
+        if progress_bar:
+            print(f"evaluation: the open loop and {len(sets)} closed-loop sets, shared with a side process", flush=True)
+        with torch_threads(1):
+            (result, per_window), *per_set = pool.take_all(stages)
+        runs = dict(zip(sets, per_set))
+    else:
+        result, per_window = evaluate_open_loop(windows, **open_loop, threads=threads)
+        runs = closed_loop_sets(policies, sets, model.history, "closed loop" if progress_bar else None, threads=threads)
     closed = {name: {planner: run[0] for planner, run in per_set.items()} for name, per_set in runs.items()}
     events = {name: {planner: run[1] for planner, run in per_set.items()} for name, per_set in runs.items()}
     return result, per_window, closed, events, policies
@@ -187,26 +233,45 @@ def planning_policies(pairs: Mapping[str, tuple[Any, Any]], env: CrowdNavConfig,
     return policies
 
 
+def _set_gifs(policies: dict, events: dict, set_name: str, config: CrowdNavConfig, cases: TensorDictBase,
+              history: int, plots: Path) -> list[Path]:
+    """:func:`closed_loop_gifs` of one case set."""
+    k = pick_contrast_case(events["nom_planner"], events["safe_planner"])
+    runs = evaluate_policies({str(p): policies[str(p)] for p in PLANNERS}, cases[k:k + 1], config=config,
+                             record=True, transform=PositionHistory(history=history))
+    written = []
+    for planner in PLANNERS:
+        rollout = runs[str(planner)][2]
+        stem = f"closed_loop_{planner.short}" if set_name == "standard" else f"closed_loop_{set_name}_{planner.short}"
+        written.append(render_episode(
+            rollout, plots / f"{stem}.gif", batch_index=0, time_step=config.time_step,
+            plans={planner.short: rollout["robot", "plan"][0]},
+            forecasts={planner.forecaster.short: rollout["humans", "forecast"][0]},
+            forecast_modes=recorded_modes(rollout, planner.forecaster.short),
+            title=f"{planner}, {set_name.replace('_', ' ')} test case {k}"))
+    return written
+
+
 def closed_loop_gifs(policies: dict, events: dict, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
-                     model: CrowdNavModelSection, plots: Path, *, progress_bar: bool = False) -> list[Path]:
+                     model: CrowdNavModelSection, plots: Path, *, progress_bar: bool = False,
+                     pool: StagePool | None = None) -> Callable[[], list[Path]]:
     """Per case set, one test case where Nom collides and Safe succeeds (when there is one), animated for
     every raw planner with its forecasts (every mode of a K-mode one) and plans: ``closed_loop_<set>_<planner>.gif`` (no set in the
-    name for the standard cases)."""
-    written = []
-    for set_name, (config, cases) in tqdm(sets.items(), desc="closed-loop GIFs", unit="set", disable=not progress_bar):
-        k = pick_contrast_case(events[set_name]["nom_planner"], events[set_name]["safe_planner"])
-        runs = evaluate_policies({str(p): policies[str(p)] for p in PLANNERS}, cases[k:k + 1], config=config,
-                                 record=True, transform=PositionHistory(history=model.history))
-        for planner in PLANNERS:
-            rollout = runs[str(planner)][2]
-            stem = f"closed_loop_{planner.short}" if set_name == "standard" else f"closed_loop_{set_name}_{planner.short}"
-            written.append(render_episode(
-                rollout, plots / f"{stem}.gif", batch_index=0, time_step=config.time_step,
-                plans={planner.short: rollout["robot", "plan"][0]},
-                forecasts={planner.forecaster.short: rollout["humans", "forecast"][0]},
-                forecast_modes=recorded_modes(rollout, planner.forecaster.short),
-                title=f"{planner}, {set_name.replace('_', ' ')} test case {k}"))
-    return written
+    name for the standard cases).
+
+    Returns ``() -> paths``, which draws them: with a ``pool`` that has workers, each set is a stage shared between
+    it and this process, started now (so that the caller can draw something else meanwhile); else they are drawn
+    when it is called, a bar per set with ``progress_bar``.
+    """
+    if pool is None or not pool.workers:
+        def draw() -> list[Path]:
+            return [path for name, (config, cases) in tqdm(sets.items(), desc="closed-loop GIFs", unit="set",
+                                                           disable=not progress_bar)
+                    for path in _set_gifs(policies, events[name], name, config, cases, model.history, plots)]
+        return draw
+    stages = [pool.submit(_set_gifs, {str(p): policies[str(p)] for p in PLANNERS}, events[name], name, config, cases,
+                          model.history, plots) for name, (config, cases) in sets.items()]
+    return lambda: [path for paths in pool.take_all(stages) for path in paths]
 
 
 def trained_policy(out: str | Path, which: str, seed: int, *,

@@ -18,13 +18,14 @@ from gtfp.envs import CrowdNavConfig
 from gtfp.eval.attribution import encode_events
 from gtfp.eval.open_loop import OpenLoopResult
 from gtfp.eval.plots import plot_rounds
-from gtfp.model_ids import PLANNERS
+from gtfp.model_ids import PLANNERS, ModelId
 from gtfp.pipeline.config import CrowdNavGameConfig
 from gtfp.pipeline.crowdnav import (closed_loop_gifs, closed_loop_sets, evaluate_game, panel_figures,
                                     planning_policies)
 from gtfp.pipeline.factories import make_expert, make_refiner
 from gtfp.pipeline.online import train_online
 from gtfp.pipeline.run_folder import CASES_KEY, relative_to, save_results
+from gtfp.pipeline.stage_pool import StagePool
 from gtfp.pipeline.training import StageContext, TrainedGame
 
 __all__ = ["GameTest", "SeedResult", "game_figures", "online_rounds", "online_rounds_figure", "test_game"]
@@ -52,14 +53,16 @@ class GameTest:
 
 
 def test_game(game: TrainedGame, windows: TensorDictBase, sets: CaseSets, expert_metrics: Mapping[str, dict],
-              cfg: CrowdNavGameConfig, *, main: bool, timing: dict[str, float]) -> GameTest:
+              cfg: CrowdNavGameConfig, *, main: bool, timing: dict[str, float],
+              pool: StagePool | None = None) -> GameTest:
     """``game`` on the test windows and in closed loop, next to the expert: every case set for the ``main``
-    game, CrowdNav's standard test cases for an ablation; its seconds go into ``timing[eval_<objective>]``."""
+    game, CrowdNav's standard test cases for an ablation; its seconds go into ``timing[eval_<objective>]``.
+    ``pool``: a side process to share the work with (:func:`~gtfp.pipeline.crowdnav.evaluate_game`)."""
     start = time.perf_counter()
     tested = sets if main else {"standard": sets["standard"]}
     result, per_window, closed, events, policies = evaluate_game(
         windows, tested, cfg.model, cfg.cost, cfg.eval, game, progress_bar=cfg.progress_bar,
-        threads=cfg.eval_thread_count())
+        threads=cfg.eval_thread_count(), pool=pool)
     timing[f"eval_{game.objective}"] = time.perf_counter() - start
     entry = {**result.to_json(), "selected_epoch": game.selected_epoch,
              **({"risk_baselines": game.risk_record} if game.risk_record else {}),
@@ -73,28 +76,41 @@ def test_game(game: TrainedGame, windows: TensorDictBase, sets: CaseSets, expert
 
 
 def game_figures(test: GameTest, windows: TensorDictBase, sets: CaseSets, cfg: CrowdNavGameConfig,
-                 plots: Path) -> list[Path]:
-    """The paper's Fig. 4-6 of a tested game and, with ``eval.gif``, one animated case per set and planner."""
+                 plots: Path, pool: StagePool | None = None) -> list[Path]:
+    """The paper's Fig. 4-6 of a tested game and, with ``eval.gif``, one animated case per set and planner (with a
+    ``pool``, drawn beside the figures)."""
+    gifs = (closed_loop_gifs(test.policies, test.events, sets, cfg.model, plots, progress_bar=cfg.progress_bar,
+                             pool=pool) if cfg.eval.gif else list)
     written = panel_figures(windows, test.per_window, test.result, cfg.eval.panels, cfg.cost, plots)
-    if cfg.eval.gif:
-        written += closed_loop_gifs(test.policies, test.events, sets, cfg.model, plots, progress_bar=cfg.progress_bar)
-    return written
+    return written + gifs()
+
+
+def _online_stage(planner: ModelId, game: TrainedGame, cfg: CrowdNavGameConfig, data: dict[str, TensorDictBase],
+                  run_dir: Path, ctx: StageContext) -> tuple[Any, Any, dict]:
+    """One planner's on-policy rounds (:func:`~gtfp.pipeline.online.train_online`), the expert that labels them
+    built here: a stage of its own, which a side process can run."""
+    expert, _ = make_expert(cfg.expert, cfg.env)
+    section = cfg.game if planner.section == "game" else cfg.nom
+    return train_online(planner, game, cfg.online, section, cfg.cost, data, run_dir, ctx, expert=expert, env=cfg.env,
+                        history=cfg.model.history, horizon=cfg.model.horizon)
 
 
 def online_rounds(game: TrainedGame, cfg: CrowdNavGameConfig, data: dict[str, TensorDictBase], sets: CaseSets,
-                  seed_dir: Path, ctx: StageContext, timing: dict[str, float]) -> dict[str, dict]:
+                  seed_dir: Path, ctx: StageContext, timing: dict[str, float],
+                  pool: StagePool | None = None) -> dict[str, dict]:
     """The offline ``game`` played on-policy (``online.rounds`` rounds) and its controls, the Nom- and Cost-Planner
     and the risk-aware planners (K > 1 modes), with the same aggregation: ``{planner: {selected_round, val_rounds, closed_loop[, closed_loop_refined]}}``, each
-    planner at its selected round on every case set; each one's round seconds in ``timing[online_<planner>]``."""
-    expert, _ = make_expert(cfg.expert, cfg.env)
+    planner at its selected round on every case set; each one's round seconds in ``timing[online_<planner>]``.
+    Each planner's rounds are a stage of their own, shared with ``pool``'s side processes when it has them."""
+    pool = StagePool(0, threads=1) if pool is None else pool
+    side = dataclasses.replace(ctx, progress_bar=False) if pool.workers else ctx
+    planners = (*reversed(PLANNERS), *game.planners()[len(PLANNERS):])  # the game, then its controls
+    stages = [pool.submit(_online_stage, planner, game, cfg, data, seed_dir / f"online_{planner}", side)
+              for planner in planners]
     pairs, records = {}, {}
-    for planner in (*reversed(PLANNERS), *game.planners()[len(PLANNERS):]):  # the game, then its controls
-        section = cfg.game if planner.section == "game" else cfg.nom
-        forecaster, trained, records[str(planner)] = train_online(
-            planner, game, cfg.online, section, cfg.cost, data, seed_dir / f"online_{planner}", ctx, expert=expert,
-            env=cfg.env, history=cfg.model.history, horizon=cfg.model.horizon)
-        pairs[str(planner)] = (forecaster, trained)
-        timing[f"online_{planner}"] = sum(r["time_s"] for r in records[str(planner)]["rounds"])
+    for planner, (forecaster, trained, record) in zip(planners, pool.take_all(stages)):
+        pairs[str(planner)], records[str(planner)] = (forecaster, trained), record
+        timing[f"online_{planner}"] = sum(r["time_s"] for r in record["rounds"])
     policies = planning_policies(pairs, cfg.env, make_refiner(cfg.eval.refine, cfg.cost))
     runs = closed_loop_sets(policies, sets, cfg.model.history, "online closed loop" if cfg.progress_bar else None)
     block = {}

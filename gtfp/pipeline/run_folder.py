@@ -15,7 +15,7 @@ import contextlib
 import math
 import os
 from pathlib import Path
-from typing import Any, Iterator, Mapping
+from typing import Any, Callable, Iterator, Mapping
 
 from gtfp.atomic import DamagedArtifact, load_json, record_path, save_json_atomic
 from gtfp.config import check_run_folder, digest, lock_run_folder, trained_settings
@@ -85,11 +85,12 @@ def results_key(cfg: Any | None, **parts: Any) -> str:
     return digest({"schema": RESULTS_SCHEMA, **config, **parts})
 
 
-def load_results(path: str | os.PathLike, key: str, *, episodes: Mapping[str, int] | None = None,
-                 windows: int | None = None) -> dict | None:
+def load_results(path: str | os.PathLike, key: str | Callable[[], str], *,
+                 episodes: Mapping[str, int] | None = None, windows: int | None = None) -> dict | None:
     """The results saved at ``path`` under ``key``, checked by :func:`check_results` (``episodes``,
     ``windows``: what the run asks for); None when there are none, they belong to another key, or
-    they are damaged (then they are recomputed, and a message names the file).
+    they are damaged (then they are recomputed, and a message names the file). A callable ``key`` is
+    computed only where there are results to check (what it depends on may still be in the making).
 
     Raises :class:`InconsistentResults` when they disagree with themselves or the run.
     """
@@ -101,7 +102,7 @@ def load_results(path: str | os.PathLike, key: str, *, episodes: Mapping[str, in
     except DamagedArtifact as err:
         print(f"{err.path} is damaged ({err.why}); recomputing it", flush=True)
         return None
-    if not (isinstance(saved, dict) and saved.get("key") == key):
+    if not (isinstance(saved, dict) and saved.get("key") == (key() if callable(key) else key)):
         return None
     check_results(saved["results"], path, episodes=episodes, windows=windows)
     return saved["results"]

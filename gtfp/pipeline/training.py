@@ -44,6 +44,7 @@ from gtfp.model_ids import MODELS, PLANNERS, RISK_PLANNERS, ModelId
 from gtfp.modules.network_spec import network_spec
 from gtfp.objectives import AdvForecasterLoss, MLEForecasterLoss, NominalPlannerLoss, SafePlannerLoss
 from gtfp.pipeline.factories import make_scheduler
+from gtfp.pipeline.stage_pool import Deferred, StagePool
 from gtfp.pipeline.config import (CostSection, GameSection, MLESection, RiskBaselinesSection, SelectionSection,
                                   TrainSection)
 from gtfp.trainers import GameTrainer, SupervisedTrainer
@@ -80,14 +81,16 @@ class StageContext:
     batch_hook: Callable[[TensorDictBase], TensorDictBase] | None = None
 
 
+def _stage_logger(section: LoggerSection, group: str, run_name: str, config: dict | None, stage: str, run_dir: Path):
+    return make_logger(section, run_dir, exp_name=f"{stage}-{run_name}", group=group, job_type=stage, config=config)
+
+
 def stage_loggers(section: LoggerSection, group: str, run_name: str,
                   config: dict | None = None) -> Callable[[str, Path], Any]:
     """The ``logger`` of a :class:`StageContext`: stage ``s`` of run ``run_name`` (e.g. ``seed0``) logs to its
-    own run ``<s>-<run_name>`` in its folder, grouped under ``group`` (the run folder's name), ``job_type`` ``s``."""
-    def make(stage: str, run_dir: Path):
-        return make_logger(section, run_dir, exp_name=f"{stage}-{run_name}", group=group, job_type=stage,
-                           config=config)
-    return make
+    own run ``<s>-<run_name>`` in its folder, grouped under ``group`` (the run folder's name), ``job_type`` ``s``.
+    A partial, so that a side stage (:mod:`gtfp.pipeline.stage_pool`) makes its logger in its own process."""
+    return functools.partial(_stage_logger, section, group, run_name, config)
 
 
 def _history(run_dir: Path) -> list[dict]:
@@ -487,36 +490,63 @@ def load_trained_game(seed_dir: str | Path, objective: str, stage: str = "game",
 
 def trained_games(cfg: Any, make_forecaster: Callable[[], TensorDictModuleBase],
                   make_planner: Callable[[], TensorDictModuleBase], data: dict[str, TensorDictBase],
-                  run_dir: str | Path, ctx: StageContext, timing: dict[str, float]) -> Iterator[TrainedGame]:
-    """Every training stage of one seed, in order: the MLE-Forecaster, the Nom-Planner, the Cost-Planner, the
-    risk-aware planners (K > 1 modes, :func:`risk_planners`), then one game per objective (``cfg.game.objective``,
-    then ``cfg.ablations``), each yielded as soon as it is trained.
+                  run_dir: str | Path, ctx: StageContext, timing: dict[str, float],
+                  pool: StagePool | None = None) -> Iterator[TrainedGame]:
+    """Every training stage of one seed: the MLE-Forecaster, the Nom-Planner, the Cost-Planner, the risk-aware
+    planners (K > 1 modes, :func:`risk_planners`), and one game per objective (``cfg.game.objective``, then
+    ``cfg.ablations``), each game yielded as soon as it and the planners it is tested beside are trained.
 
     ``cfg`` is a pipeline config (its ``model.modes``, ``mle``, ``nom``, ``game``, ``risk_baselines``,
     ``selection``, ``cost``, ``ablations`` and ``retrain``); each stage's folder is under ``run_dir`` and its time
-    (the timing rule) goes into ``timing`` (a CVaR planner's: all its alphas).
+    (the timing rule) goes into ``timing`` (a CVaR planner's: all its alphas). ``pool``: where the stages that
+    start from the Nom-Planner run beside the main game (:class:`~gtfp.pipeline.stage_pool.StagePool`; None: all
+    here, in the order above); the models are the same either way.
     """
     run_dir, retrain = Path(run_dir), cfg.retrain
+    pool = StagePool(0, threads=1) if pool is None else pool
+    side = dataclasses.replace(ctx, progress_bar=False) if pool.workers else ctx  # one set of bars on the terminal
     mle, mle_epoch = train_mle_forecaster(make_forecaster, cfg.mle, data, run_dir / "mle_forecaster", ctx,
                                           retrain=retrain)
     nom, nom_epoch = train_nom_planner(make_planner, mle, cfg.nom, data, run_dir / "nom_planner", ctx,
                                        selection=cfg.selection, game=cfg.game, cost=cfg.cost, retrain=retrain)
-    cost, cost_epoch = train_cost_planner(mle, nom, cfg.game, cfg.cost, cfg.selection, data, run_dir / "cost_planner",
-                                          ctx, retrain=retrain)
-    timing.update({stage: train_time(run_dir / stage) for stage in ("mle_forecaster", "nom_planner", "cost_planner")})
+    timing.update({stage: train_time(run_dir / stage) for stage in ("mle_forecaster", "nom_planner")})
+    cost_stage = pool.submit(train_cost_planner, mle, nom, cfg.game, cfg.cost, cfg.selection, data,
+                             run_dir / "cost_planner", side, retrain=retrain)
+    risk_stages = {planner: pool.submit(train_risk_planner, planner, mle, nom, cfg.game, cfg.cost, cfg.risk_baselines,
+                                        cfg.selection, data, run_dir / planner.stage, side, retrain=retrain)
+                   for planner in risk_planners(cfg.model.modes, cfg.risk_baselines)}
+    stages = {objective: "game" if objective == cfg.game.objective else f"game_{objective}"
+              for objective in (cfg.game.objective, *cfg.ablations)}
+    if pool.workers:
+        beside = ["cost_planner", *(p.stage for p in risk_stages), *(stages[o] for o in cfg.ablations)]
+        print(f"{run_dir.name}: {', '.join(beside)} in a side process, beside the game", flush=True)
+    games = {objective: pool.submit(train_game, mle, nom, cfg.game, cfg.cost, cfg.selection, data,
+                                    run_dir / stage, side, objective=objective, retrain=retrain)
+             for objective, stage in stages.items() if objective != cfg.game.objective}
+    games[cfg.game.objective] = Deferred(train_game, (mle, nom, cfg.game, cfg.cost, cfg.selection, data,
+                                                      run_dir / "game", ctx), {"retrain": retrain})
+    games = {objective: games[objective] for objective in stages}  # the main game first
+    planners: dict[str, Any] = {}  # the Cost-Planner and the risk-aware planners, once taken
     risk, risk_epochs, risk_records = {}, {}, {}
-    for planner in risk_planners(cfg.model.modes, cfg.risk_baselines):
-        risk[str(planner)], risk_epochs[str(planner)], risk_records[str(planner)] = train_risk_planner(
-            planner, mle, nom, cfg.game, cfg.cost, cfg.risk_baselines, cfg.selection, data, run_dir / planner.stage,
-            ctx, retrain=retrain)
-        timing[planner.stage] = (sum(train_time(_alpha_dir(run_dir / planner.stage, a))
-                                     for a in cfg.risk_baselines.cvar_alphas) if planner.risk == "cvar"
-                                 else train_time(run_dir / planner.stage))
-    for objective in (cfg.game.objective, *cfg.ablations):
-        stage = "game" if objective == cfg.game.objective else f"game_{objective}"
-        adv, safe, game_epoch = train_game(mle, nom, cfg.game, cfg.cost, cfg.selection, data, run_dir / stage, ctx,
-                                           objective=objective, retrain=retrain)
+
+    def take_planners() -> None:
+        if planners:
+            return
+        planners["cost"] = pool.take(cost_stage)
+        timing["cost_planner"] = train_time(run_dir / "cost_planner")
+        for planner, pending in risk_stages.items():
+            risk[str(planner)], risk_epochs[str(planner)], risk_records[str(planner)] = pool.take(pending)
+            timing[planner.stage] = (sum(train_time(_alpha_dir(run_dir / planner.stage, a))
+                                         for a in cfg.risk_baselines.cvar_alphas) if planner.risk == "cvar"
+                                     else train_time(run_dir / planner.stage))
+
+    if not pool.workers:  # all here, in the order of the docstring: a refused Cost-Planner stops the run first
+        take_planners()
+    for objective, stage in stages.items():
+        adv, safe, game_epoch = pool.take(games[objective])
         timing[stage] = train_time(run_dir / stage)
+        take_planners()
+        cost, cost_epoch = planners["cost"]
         yield TrainedGame(objective, stage, mle, nom, cost, adv, safe,
                           {"mle_forecaster": mle_epoch, "nom_planner": nom_epoch, "cost_planner": cost_epoch,
                            "game": game_epoch, **risk_epochs}, risk, risk_records)

@@ -47,6 +47,7 @@ uninterrupted one, as long as the buffer draws from the global RNG; a buffer bui
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import random
@@ -101,11 +102,16 @@ class TrainingDiverged(RuntimeError):
     def __init__(self, *, loss_key: str, value: float, epoch: int, optim_step: int | None,
                  threshold: float | None, last_good: Path | None, last_epoch: int) -> None:
         self.loss_key, self.value, self.epoch, self.optim_step = loss_key, value, epoch, optim_step
+        self._fields = dict(loss_key=loss_key, value=value, epoch=epoch, optim_step=optim_step, threshold=threshold,
+                            last_good=last_good, last_epoch=last_epoch)
         where = f"optimizer step {optim_step}" if optim_step is not None else "validation"
         why = "is not finite" if not math.isfinite(value) else f"exceeds the divergence threshold {threshold:g}"
         kept = (f"the last good checkpoint (epoch {last_epoch}) is intact at {last_good}"
                 if last_good is not None else "no checkpoint had been written yet")
         super().__init__(f"training diverged: {loss_key} = {value} {why} at epoch {epoch}, {where}; {kept}")
+
+    def __reduce__(self):  # raised in a side process, it reaches this one whole (pickle)
+        return functools.partial(type(self), **self._fields), ()
 
 
 class CheckpointMismatch(ValueError):
@@ -116,8 +122,11 @@ class CheckpointMismatch(ValueError):
 
     def __init__(self, path: Path, changed: Sequence[str],
                  remedy: str = "pass retrain=True to train it again from scratch, or use a new run_dir") -> None:
-        self.path, self.changed = Path(path), list(changed)
+        self.path, self.changed, self.remedy = Path(path), list(changed), remedy
         super().__init__(f"cannot resume or reuse {path}: {'; '.join(self.changed)}; {remedy}")
+
+    def __reduce__(self):  # raised in a side process, it reaches this one whole (pickle)
+        return type(self), (self.path, self.changed, self.remedy)
 
 
 def discard_run(run_dir: str | Path) -> None:

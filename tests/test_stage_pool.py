@@ -1,0 +1,93 @@
+"""Side stages: the stages that wait on nothing still running train in a side process the models they train here,
+and the pool hands back results and errors whole."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from gtfp.loggers import LoggerSection
+from gtfp.modules.forecaster import Forecaster
+from gtfp.modules.planner import Planner
+from gtfp.pipeline.config import MLESection, RiskBaselinesSection
+from gtfp.pipeline.stage_pool import StagePool, side_workers
+from gtfp.pipeline.training import StageContext, stage_loggers, train_cost_planner, trained_games
+from gtfp.trainers.base import CheckpointMismatch
+from test_attribution import COST, DATA, GAME, NOM, SELECTION, TF, TH
+
+CTX = StageContext(seed=3, logger=stage_loggers(LoggerSection("none", "gtfp"), "g", "seed3"), eval_batch_size=64,
+                   progress_bar=False)
+CFG = SimpleNamespace(model=SimpleNamespace(modes=1), nom=NOM, game=GAME, cost=COST, selection=SELECTION,
+                      mle=MLESection(epochs=2, batch_size=16, lr=1e-2, scheduler="none", lr_decay=1.0, loss="mse",
+                                     min_steps=0),
+                      risk_baselines=RiskBaselinesSection(risks=[], cvar_alphas=[0.2]), ablations=["released"],
+                      retrain=False)
+
+
+def _trained(run_dir, pool):
+    timing = {}
+    games = list(trained_games(CFG, lambda: Forecaster(history=TH, horizon=TF, hidden=8),
+                               lambda: Planner(history=TH, horizon=TF, hidden=8), DATA, run_dir, CTX, timing, pool))
+    histories = {stage: [{k: v for k, v in r.items() if not k.startswith("time/")}
+                         for r in json.loads((run_dir / stage / "history.json").read_text())]
+                 for stage in ("mle_forecaster", "nom_planner", "cost_planner", "game", "game_released")}
+    return games, sorted(timing), histories
+
+
+def test_side_stages_in_a_second_process_train_the_models_trained_here(tmp_path):
+    """The Cost-Planner and the released game in the side process (or taken back while still queued), the main
+    game here: every model, selected epoch and val record as with every stage in this process."""
+    here = _trained(tmp_path / "here", None)
+    with StagePool(1, threads=1) as pool:
+        side = _trained(tmp_path / "side", pool)
+    for a, b in zip(here[0], side[0]):
+        assert (a.objective, a.stage, a.selected_epoch) == (b.objective, b.stage, b.selected_epoch)
+        for model in a.models():
+            first, second = a[model].state_dict(), b[model].state_dict()
+            assert all(torch.equal(first[k], second[k]) for k in first), model
+    assert here[1:] == side[1:]
+    assert [g.objective for g in side[0]] == ["paper", "released"]
+
+
+def _networks():
+    torch.manual_seed(0)
+    return Forecaster(history=TH, horizon=TF, hidden=8), Planner(history=TH, horizon=TF, hidden=8)
+
+
+def test_a_queued_stage_runs_here_and_a_side_error_comes_back_whole(tmp_path):
+    forecaster, planner = _networks()
+    train_cost_planner(forecaster, planner, GAME, COST, SELECTION, DATA, tmp_path, CTX)
+    with StagePool(1, threads=1) as pool:
+        busy = pool.submit(time.sleep, 2)
+        queued = pool.submit(os.getpid)
+        assert pool.take(queued) == os.getpid()  # no worker had started it: run here
+        assert pool.take(busy) is None
+        refused = pool.submit(train_cost_planner, forecaster, planner, dataclasses.replace(GAME, cost_coeff=0.7),
+                              COST, SELECTION, DATA, tmp_path, CTX)
+        with pytest.raises(CheckpointMismatch, match="cost_coeff") as err:
+            pool.take(refused)
+    assert any("cost_coeff" in field for field in err.value.changed)
+
+
+def test_a_failed_run_ends_its_side_stages_at_once():
+    start = time.perf_counter()
+    with pytest.raises(RuntimeError, match="the chain failed"):
+        with StagePool(1, threads=1) as pool:
+            running = pool.submit(time.sleep, 120)
+            time.sleep(0.5)
+            raise RuntimeError("the chain failed")
+    assert time.perf_counter() - start < 60 and running.exception(timeout=10) is not None
+
+
+def test_the_side_workers_a_run_gets(monkeypatch):
+    monkeypatch.setattr("gtfp.pipeline.stage_pool.cpu_count", lambda: 2)
+    assert (side_workers(-1, 1), side_workers(-1, 2), side_workers(0, 1), side_workers(3, 1)) == (1, 0, 0, 3)
+    monkeypatch.setattr("gtfp.pipeline.stage_pool.cpu_count", lambda: 1)
+    assert side_workers(-1, 1) == 0
+    with pytest.raises(ValueError, match="workers"):
+        StagePool(-1, threads=1)
