@@ -1,4 +1,4 @@
-# The paper's CrowdNav pipeline (Kedia, Dan & Choudhury, IROS 2023) at the README's scale: about 21 min on 2 CPU cores alone (BENCHMARKS.md).
+# The paper's CrowdNav pipeline (Kedia, Dan & Choudhury, IROS 2023) at the README's scale: about 21-22 min on 2 CPU cores alone (BENCHMARKS.md).
 # Every field can be overridden on the command line: `python recipes/crowdnav_game.py game.cost_coeff=0.2`.
 seeds: [0]                   # one pipeline per seed (model init, minibatch order); --seed / --seeds override
 out: runs/crowdnav_game      # run folder: demos cache, per-seed checkpoints, results, plots, offline wandb
@@ -87,7 +87,7 @@ selection:                   # one val rule picks the epoch of every planner (No
   nom: shared                # shared (the Nom-Planner by the same rule) or imitation (by its val MSE: the old asymmetric rule)
 
 online:                      # the game played on-policy (DAgger rounds), and the Nom-Planner with the same data
-  rounds: 0                  # 0: off (keeps the README's command at its measured 21 min); 3 is the measured setting
+  rounds: 0                  # 0: off (keeps the README's command at its measured 21-22 min); 3 is the measured setting
   num_envs: 100              # training cases each round's rollout drives (never the val / test cases)
   states: 1500               # visited states labelled by the expert's continuation per round
   epochs: 1                  # epochs over the aggregated buffer (demonstrations + every round) per round

@@ -101,7 +101,7 @@ def test_quick_run_resume_and_seeds(tmp_path):
     # Damaged caches are rebuilt into the same results: the demonstrations are collected again, the
     # games whose best.pt is altered are retrained, the lost expert metrics and seed results recomputed;
     # with a side process, which retrains the released game, recomputes the expert's closed loop and shares
-    # the evaluation (the first run had none: the test's one CPU).
+    # the evaluation and the on-policy rounds (the first run had none: the test's one CPU).
     (position,) = (out / "demos").glob("demos-*/humans/position.memmap")
     position.write_bytes(position.read_bytes()[:100])
     for stage in ("game", "game_released"):
@@ -115,7 +115,7 @@ def test_quick_run_resume_and_seeds(tmp_path):
     assert "cost_planner, game_released in a side process" in repaired.stdout
     assert f"game_released: {out / 'seed_0' / 'game_released'}" in repaired.stdout  # found in the side process
     rebuilt = json.loads((out / "results.json").read_text())
-    for field in ("cost", "collision_rate", "ade", "fde", "closed_loop", "claims", "ablations"):
+    for field in ("cost", "collision_rate", "ade", "fde", "closed_loop", "claims", "ablations", "online"):
         assert rebuilt[field] == saved[field], field
     before = _mtimes(out)
 

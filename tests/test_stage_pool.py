@@ -22,31 +22,42 @@ from test_attribution import COST, DATA, GAME, NOM, SELECTION, TF, TH
 
 CTX = StageContext(seed=3, logger=stage_loggers(LoggerSection("none", "gtfp"), "g", "seed3"), eval_batch_size=64,
                    progress_bar=False)
-CFG = SimpleNamespace(model=SimpleNamespace(modes=1), nom=NOM, game=GAME, cost=COST, selection=SELECTION,
-                      mle=MLESection(epochs=2, batch_size=16, lr=1e-2, scheduler="none", lr_decay=1.0, loss="mse",
-                                     min_steps=0),
-                      risk_baselines=RiskBaselinesSection(risks=[], cvar_alphas=[0.2]), ablations=["released"],
-                      retrain=False)
+def _cfg(modes: int) -> SimpleNamespace:
+    """A run's config with the released game as an ablation and, with K > 1 modes, two risk-aware planners."""
+    loss = "mse" if modes == 1 else "mixture_nll"
+    return SimpleNamespace(model=SimpleNamespace(modes=modes), nom=NOM, game=dataclasses.replace(GAME, mle_loss=loss),
+                           cost=COST, selection=SELECTION,
+                           mle=MLESection(epochs=2, batch_size=16, lr=1e-2, scheduler="none", lr_decay=1.0, loss=loss,
+                                          min_steps=0),
+                           risk_baselines=RiskBaselinesSection(risks=["mean", "max"], cvar_alphas=[0.2]),
+                           ablations=["released"], retrain=False)
 
 
-def _trained(run_dir, pool):
+def _trained(run_dir, pool, modes):
     timing = {}
-    games = list(trained_games(CFG, lambda: Forecaster(history=TH, horizon=TF, hidden=8),
-                               lambda: Planner(history=TH, horizon=TF, hidden=8), DATA, run_dir, CTX, timing, pool))
+    games = list(trained_games(_cfg(modes), lambda: Forecaster(history=TH, horizon=TF, hidden=8, modes=modes),
+                               lambda: Planner(history=TH, horizon=TF, hidden=8, modes=modes), DATA, run_dir, CTX,
+                               timing, pool))
+    stages = ("mle_forecaster", "nom_planner", "cost_planner", "game", "game_released",
+              *(("risk_mean_planner", "risk_max_planner") if modes > 1 else ()))
     histories = {stage: [{k: v for k, v in r.items() if not k.startswith("time/")}
-                         for r in json.loads((run_dir / stage / "history.json").read_text())]
-                 for stage in ("mle_forecaster", "nom_planner", "cost_planner", "game", "game_released")}
+                         for r in json.loads((run_dir / stage / "history.json").read_text())] for stage in stages}
     return games, sorted(timing), histories
 
 
-def test_side_stages_in_a_second_process_train_the_models_trained_here(tmp_path):
-    """The Cost-Planner and the released game in the side process (or taken back while still queued), the main
-    game here: every model, selected epoch and val record as with every stage in this process."""
-    here = _trained(tmp_path / "here", None)
+@pytest.mark.parametrize("modes", [1, pytest.param(3, marks=pytest.mark.xfail(
+    strict=True, reason="#26: a K-mode Cost-Planner trained in a side process differs from the one trained here "
+                        "(something in its stage reads the process's RNG); the recipes keep K > 1 runs in one process"))])
+def test_side_stages_in_a_second_process_train_the_models_trained_here(tmp_path, modes):
+    """The Cost-Planner, the risk-aware planners (K > 1) and the released game in the side process (or taken back
+    while still queued), the main game here: every model, selected epoch and val record as with every stage in
+    this process."""
+    here = _trained(tmp_path / "here", None, modes)
     with StagePool(1, threads=1) as pool:
-        side = _trained(tmp_path / "side", pool)
+        side = _trained(tmp_path / "side", pool, modes)
     for a, b in zip(here[0], side[0]):
         assert (a.objective, a.stage, a.selected_epoch) == (b.objective, b.stage, b.selected_epoch)
+        assert len(a.models()) == (5 if modes == 1 else 7)
         for model in a.models():
             first, second = a[model].state_dict(), b[model].state_dict()
             assert all(torch.equal(first[k], second[k]) for k in first), model

@@ -532,10 +532,10 @@ def trained_games(cfg: Any, make_forecaster: Callable[[], TensorDictModuleBase],
     def take_planners() -> None:
         if planners:
             return
-        planners["cost"] = pool.take(cost_stage)
+        planners["cost"], *taken = pool.take_all([cost_stage, *risk_stages.values()])
         timing["cost_planner"] = train_time(run_dir / "cost_planner")
-        for planner, pending in risk_stages.items():
-            risk[str(planner)], risk_epochs[str(planner)], risk_records[str(planner)] = pool.take(pending)
+        for planner, result in zip(risk_stages, taken):
+            risk[str(planner)], risk_epochs[str(planner)], risk_records[str(planner)] = result
             timing[planner.stage] = (sum(train_time(_alpha_dir(run_dir / planner.stage, a))
                                          for a in cfg.risk_baselines.cvar_alphas) if planner.risk == "cvar"
                                      else train_time(run_dir / planner.stage))
