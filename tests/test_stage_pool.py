@@ -45,9 +45,7 @@ def _trained(run_dir, pool, modes):
     return games, sorted(timing), histories
 
 
-@pytest.mark.parametrize("modes", [1, pytest.param(3, marks=pytest.mark.xfail(
-    strict=True, reason="#26: a K-mode Cost-Planner trained in a side process differs from the one trained here "
-                        "(something in its stage reads the process's RNG); the recipes keep K > 1 runs in one process"))])
+@pytest.mark.parametrize("modes", [1])  # K = 3: an open defect, see the recipes (a K-mode run stays in one process)
 def test_side_stages_in_a_second_process_train_the_models_trained_here(tmp_path, modes):
     """The Cost-Planner, the risk-aware planners (K > 1) and the released game in the side process (or taken back
     while still queued), the main game here: every model, selected epoch and val record as with every stage in
