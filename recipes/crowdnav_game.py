@@ -133,9 +133,7 @@ def main(argv: list[str] | None = None) -> dict:
 def run(cfg: CrowdNavGameConfig, parser: argparse.ArgumentParser, args: argparse.Namespace, out: Path,
         start: float) -> dict:
     """Every stage of every seed into the run folder ``out`` (held by :func:`main`), then the report."""
-    # A Ray task's CPUs are its own; a K-mode run keeps every stage here: its Cost-Planner trained in a side process
-    # can differ from the one trained here (BENCHMARKS.md), so something in it reads the process's state.
-    workers = 0 if args.ray is not None or cfg.model.modes > 1 else side_workers(cfg.stage_workers, cfg.num_threads)
+    workers = 0 if args.ray is not None else side_workers(cfg.stage_workers, cfg.num_threads)  # a task's CPUs are its own
     with ray_session(parser, args, needed=args.demo_workers > 0), StagePool(workers, cfg.num_threads) as pool:
         expert, expert_id = make_expert(cfg.expert, cfg.env, threads=cfg.expert_thread_count())
         collected = {}  # one collection per distinct demo config: one for all seeds, or one each (demo.per_seed)

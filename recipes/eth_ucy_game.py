@@ -141,8 +141,7 @@ def run(cfg: EthUcyGameConfig, parser: argparse.ArgumentParser, args: argparse.N
     """Every scene x seed into the run folder ``out`` (held by :func:`main`), then the report."""
     pairs = [(seed, scene) for seed in cfg.seeds for scene in cfg.scenes]
     if args.ray is None:
-        workers = side_workers(cfg.stage_workers, cfg.num_threads) if cfg.model.modes == 1 else 0  # as crowdnav_game.py
-        with StagePool(workers, cfg.num_threads) as pool:
+        with StagePool(side_workers(cfg.stage_workers, cfg.num_threads), cfg.num_threads) as pool:
             done = {(seed, scene): run_scene(cfg, seed, scene, out, pool) for seed, scene in pairs}
     else:  # the same calls, each a Ray task; paths absolute, as the tasks may start anywhere
         task_cfg = dataclasses.replace(cfg, progress_bar=False, data=str(Path(cfg.data).resolve()))

@@ -17,6 +17,7 @@ from gtfp.modules.planner import Planner
 from gtfp.pipeline.config import MLESection, RiskBaselinesSection
 from gtfp.pipeline.stage_pool import StagePool, side_workers
 from gtfp.pipeline.training import StageContext, stage_loggers, train_cost_planner, trained_games
+from gtfp.threads import torch_threads
 from gtfp.trainers.base import CheckpointMismatch
 from test_attribution import COST, DATA, GAME, NOM, SELECTION, TF, TH
 
@@ -45,14 +46,16 @@ def _trained(run_dir, pool, modes):
     return games, sorted(timing), histories
 
 
-@pytest.mark.parametrize("modes", [1])  # K = 3: an open defect, see the recipes (a K-mode run stays in one process)
+@pytest.mark.parametrize("modes", [1, 3])
 def test_side_stages_in_a_second_process_train_the_models_trained_here(tmp_path, modes):
     """The Cost-Planner, the risk-aware planners (K > 1) and the released game in the side process (or taken back
     while still queued), the main game here: every model, selected epoch and val record as with every stage in
-    this process."""
-    here = _trained(tmp_path / "here", None, modes)
-    with StagePool(1, threads=1) as pool:
-        side = _trained(tmp_path / "side", pool, modes)
+    this process, on the side process's one thread as the recipes run it (``num_threads``: two threads would train
+    other weights)."""
+    with torch_threads(1):
+        here = _trained(tmp_path / "here", None, modes)
+        with StagePool(1, threads=1) as pool:
+            side = _trained(tmp_path / "side", pool, modes)
     for a, b in zip(here[0], side[0]):
         assert (a.objective, a.stage, a.selected_epoch) == (b.objective, b.stage, b.selected_epoch)
         assert len(a.models()) == (5 if modes == 1 else 7)

@@ -59,10 +59,6 @@ class Deferred(Generic[T]):
             raise self._error
         return self._value
 
-    def cancel(self) -> bool:
-        """Nothing runs elsewhere, so there is nothing to take back (:meth:`StagePool.take`)."""
-        return False
-
 
 class StagePool:
     """``workers`` spawned processes of ``threads`` torch threads each for a run's side stages.
