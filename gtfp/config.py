@@ -129,7 +129,10 @@ def _build(cls: type[T], cfg: DictConfig, path: Path, sources: dict[str, str]) -
         message = str(err).removeprefix(f"{OmegaConf.get_type(node).__name__}.")  # a class that names itself
         key = f"{section}.{message}" if section else message
         field = key.split(" ", 1)[0]
-        raise ValueError(f"{sources.get(field, str(path))}: {key}") from None
+        parts = field.split(".")  # the field, or the section an override set whole ({eth: [...]})
+        source = next((sources[f] for f in (".".join(parts[:i]) for i in range(len(parts), 0, -1)) if f in sources),
+                      str(path))
+        raise ValueError(f"{source}: {key}") from None
 
 
 def load_config(cls: type[T], path: str | Path, overrides: Sequence[str] = (), *, quick: bool = False) -> T:
@@ -169,15 +172,7 @@ def load_config(cls: type[T], path: str | Path, overrides: Sequence[str] = (), *
     except OmegaConfBaseException as err:
         raise ValueError(f"{path}: {_omegaconf_error(err)}") from None
     items = [(f"{path} (quick: {key})", str(key), value) for key, value in quick_overrides.items()] if quick else []
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"override {item!r}: expected section.field=value")
-        try:
-            value = OmegaConf.from_dotlist([f"value={raw}"]).value if raw else ""
-        except (yaml.YAMLError, OmegaConfBaseException) as err:
-            raise ValueError(f"override {item!r}: malformed value ({_first_line(err)})") from None
-        items.append((f"override {item!r}", key, value))
+    items += [(f"override {item!r}", *_parsed(item)) for item in overrides]
     for where, key, value in items:
         section = _missing_section(cfg, key)
         if section is not None:
@@ -189,6 +184,17 @@ def load_config(cls: type[T], path: str | Path, overrides: Sequence[str] = (), *
         except (OmegaConfBaseException, ValueError) as err:  # ValueError: a list index that is not a number
             raise ValueError(f"{where}: {_omegaconf_error(err)}") from None
     return _build(cls, cfg, path, {key: where for where, key, _ in items})
+
+
+def _parsed(item: str) -> tuple[str, Any]:
+    """``(key, value)`` of a ``section.field=value`` override, its value read as YAML."""
+    key, sep, raw = item.partition("=")
+    if not sep or not key:
+        raise ValueError(f"override {item!r}: expected section.field=value")
+    try:
+        return key, OmegaConf.from_dotlist([f"value={raw}"]).value if raw else ""
+    except (yaml.YAMLError, OmegaConfBaseException) as err:
+        raise ValueError(f"override {item!r}: malformed value ({_first_line(err)})") from None
 
 
 def config_dict(cfg: Any) -> dict:

@@ -24,7 +24,8 @@ training from its last checkpoint and reuses whatever is finished):
 3. **Game** (Algorithm 1, lambda = ``game.cost_coeff``) from the MLE-Forecaster and Nom-Planner:
    Adv-Forecaster and Safe-Planner, among the epochs whose Adv-Forecaster ADE stays within
    ``game.constraint_tolerance`` of the MLE one. Every planner's epoch is picked by the one val rule
-   ``selection``. With ``--ablation released`` a second game uses the released code's forecaster sign.
+   ``selection``. With ``--ablation released`` a second game uses the released code's forecaster sign; its
+   Safe-Planner is tested on every case set too, beside the same Nom- and Cost-Planner outcomes.
 4. **Evaluation** on the test windows (the plan x forecast matrix, ADE / FDE with baselines) and in
    closed loop, where the Nom-, Cost- and Safe-Planner drive the robot on CrowdNav's fixed test cases and
    on the stress suite's (``eval.stress_episodes`` each), replanning every step, next to the expert;
@@ -36,8 +37,8 @@ Outputs in ``--out``: ``results.json`` (``cost[plan][forecast]``, ``collision_ra
 several seeds every number is ``{mean, ci95, std, n, values}``; paths relative to ``--out``),
 ``results.md``, ``plots/`` (Fig. 3), ``seed_<n>/`` (checkpoints, histories, per-seed results,
 logger runs and, for the first seed of an invocation, ``plots/`` with Fig. 4-6 and a GIF per
-planner) and ``config.yaml``. Seeds may run as separate processes into one ``--out`` once the
-demonstrations are cached; ``--seeds ...`` then only gathers them. The stages are library
+planner) and ``config.yaml``. Seeds may run one after the other as separate commands into one ``--out``
+(one process holds it at a time; ``--ray`` runs several at once); ``--seeds ...`` then only gathers them. The stages are library
 functions of :mod:`gtfp.pipeline`; this script wires config -> factories -> stages -> report.
 
 Scale-out (the ``ray`` extra): ``--ray [ADDRESS]`` runs each seed's :func:`run_seed` as a Ray task
@@ -94,15 +95,15 @@ def run_seed(cfg: CrowdNavGameConfig, seed: int, data: dict, sets: dict, expert_
         return saved
     ctx = StageContext(seed, stage_loggers(cfg.logger, run_group(out), f"seed{seed}", config_dict(cfg)),
                        cfg.eval.batch_size, cfg.progress_bar)
-    result = SeedResult(main=cfg.game.objective)
+    result, main_test = SeedResult(main=cfg.game.objective), None
     for game in trained_games(cfg, functools.partial(make_forecaster, cfg.model),
                               functools.partial(make_planner, cfg.model), data, seed_dir, ctx, result.timing, pool):
-        main = game.objective == cfg.game.objective
-        tested = test_game(game, data["test"], sets, expert_metrics(), cfg, main=main, timing=result.timing,
-                           pool=pool)
+        main = game.objective == cfg.game.objective  # the main game comes first; an ablation shares its test
+        tested = test_game(game, data["test"], sets, expert_metrics(), cfg, timing=result.timing, pool=pool,
+                           shared=None if main else main_test)
         result.entries[game.objective] = tested.entry
         if main:
-            offline = game
+            offline, main_test = game, tested
             if make_plots:
                 result.plots += game_figures(tested, data["test"], sets, cfg, seed_dir / "plots", pool)
     if cfg.online.rounds:  # the game on-policy, and its control: the Nom-Planner with the same aggregation

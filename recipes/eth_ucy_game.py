@@ -69,7 +69,7 @@ from gtfp.config import config_dict
 from gtfp.data.eth_ucy import eth_ucy_files
 from gtfp.eval.plots import plot_matrix
 from gtfp.loggers import run_group
-from gtfp.pipeline.cli import config_from_args, game_parser, ray_session
+from gtfp.pipeline.cli import config_from_args, game_parser, ray_session, scene_configs
 from gtfp.pipeline.config import ETH_UCY_SCENES, EthUcyGameConfig
 from gtfp.pipeline.eth_ucy import (REPORTED, SPLITS, batch_hook, combine_scenes, evaluate_scene, load_scene,
                                    replay_gifs, replay_paired, replay_scene, scene_key)
@@ -85,7 +85,8 @@ DEFAULT_CONFIG = Path(__file__).with_suffix(".yaml")
 
 def run_scene(cfg: EthUcyGameConfig, seed: int, scene: str, out: Path, pool: StagePool | None = None) -> dict:
     """Train (or resume) the five models of one seed with ``scene`` held out and test them; reuse a finished test.
-    ``pool``: where the stages beside the main game run (:func:`~gtfp.pipeline.training.trained_games`)."""
+    ``cfg``: the scene's config (:func:`~gtfp.pipeline.cli.scene_configs`); ``pool``: where the stages beside the
+    main game run (:func:`~gtfp.pipeline.training.trained_games`)."""
     scene_dir = out / f"seed_{seed}" / scene
     key = scene_key(cfg, scene, seed)
     saved = load_results(scene_dir / "results.json", key)
@@ -128,25 +129,28 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_intermixed_args(argv)
     extra = [f"data={json.dumps(args.data)}"] + ([f"scenes=[{args.scene}]"] if args.scene != "all" else [])
     cfg = config_from_args(parser, args, EthUcyGameConfig, extra)
+    scenes = scene_configs(parser, args, cfg, extra)
     for scene in cfg.scenes:
         for split in SPLITS:
             eth_ucy_files(cfg.data, scene, split)  # a missing folder fails now, not after hours of training
     torch.set_num_threads(cfg.num_threads)
     with open_run_folder(cfg) as out:
-        return run(cfg, parser, args, out, start)
+        return run(cfg, scenes, parser, args, out, start)
 
 
-def run(cfg: EthUcyGameConfig, parser: argparse.ArgumentParser, args: argparse.Namespace, out: Path,
-        start: float) -> dict:
-    """Every scene x seed into the run folder ``out`` (held by :func:`main`), then the report."""
+def run(cfg: EthUcyGameConfig, scenes: dict[str, EthUcyGameConfig], parser: argparse.ArgumentParser,
+        args: argparse.Namespace, out: Path, start: float) -> dict:
+    """Every scene x seed (each under its config of ``scenes``) into the run folder ``out`` (held by :func:`main`),
+    then the report."""
     pairs = [(seed, scene) for seed in cfg.seeds for scene in cfg.scenes]
     if args.ray is None:
         with StagePool(side_workers(cfg.stage_workers, cfg.num_threads), cfg.num_threads) as pool:
-            done = {(seed, scene): run_scene(cfg, seed, scene, out, pool) for seed, scene in pairs}
+            done = {(seed, scene): run_scene(scenes[scene], seed, scene, out, pool) for seed, scene in pairs}
     else:  # the same calls, each a Ray task; paths absolute, as the tasks may start anywhere
-        task_cfg = dataclasses.replace(cfg, progress_bar=False, data=str(Path(cfg.data).resolve()))
+        task_cfgs = {scene: dataclasses.replace(c, progress_bar=False, data=str(Path(c.data).resolve()))
+                     for scene, c in scenes.items()}
         with ray_session(parser, args):
-            results = run_sweep(functools.partial(run_scene, task_cfg, out=out.resolve()),
+            results = run_sweep(lambda seed, scene: run_scene(task_cfgs[scene], seed, scene, out.resolve()),
                                 [SweepTask(f"{scene}, seed {seed}", out / f"seed_{seed}" / scene,
                                            {"seed": seed, "scene": scene}) for seed, scene in pairs],
                                 num_cpus=cfg.num_threads)
@@ -166,11 +170,12 @@ def run(cfg: EthUcyGameConfig, parser: argparse.ArgumentParser, args: argparse.N
                          title=f"ETH-UCY {s} (held out), test windows, seeds {cfg.seeds}") for s in cfg.scenes]
     if cfg.eval.replay.episodes:  # the first seed's GIFs, drawn from its checkpoints (seconds a scene)
         for scene in tqdm(cfg.scenes, desc="replay GIFs", unit="scene", disable=not cfg.progress_bar):
-            game = load_trained_game(out / f"seed_{cfg.seeds[0]}" / scene, cfg.game.objective, cfg=cfg)
-            plots += replay_gifs(cfg.data, scene, cfg.eval, cfg.model, cfg.cost, cfg.windows, game,
+            game = load_trained_game(out / f"seed_{cfg.seeds[0]}" / scene, cfg.game.objective, cfg=scenes[scene])
+            plots += replay_gifs(cfg.data, scene, cfg.eval, cfg.model, cfg.cost, scenes[scene].windows, game,
                                  done[cfg.seeds[0], scene][CASES_KEY][REPLAY_SET], out / "plots")
     paired = replay_paired(per_seed, cfg.scenes)
-    report = {"seeds": cfg.seeds, **({"modes": cfg.model.modes} if cfg.model.modes > 1 else {}), **summary, **({"closed_loop_replay_paired": paired} if paired else {}),
+    report = {"seeds": cfg.seeds, **({"modes": cfg.model.modes} if cfg.model.modes > 1 else {}),
+              **({"scene_overrides": cfg.scene_overrides} if cfg.scene_overrides else {}), **summary, **({"closed_loop_replay_paired": paired} if paired else {}),
               "claims": eth_ucy_claims(per_seed, cfg.game.objective, cfg.ablations, cfg.scenes),
               "plots": plots, "timing_s": timing,
               "pipeline_time_s": sum(sum(t.values()) for scenes in timing.values() for t in scenes.values()),

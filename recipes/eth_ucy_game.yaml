@@ -10,6 +10,8 @@ stage_workers: -1            # side processes for the stages that wait on nothin
 progress_bar: true           # tqdm bars for every training stage
 retrain: false               # a stage trained under other settings, data or code: refused naming the field, or (true) retrained
 ablations: []                # extra games from the same Nom/MLE init; "released" = the released code's sign
+scene_overrides: {}          # held-out scene -> [section.field=value, ...] its pipeline trains under instead, e.g. the
+                             #   choice of recipes/eth_ucy_select.py: {eth: [mle.loss=mse, windows.jitter=0.05]}
 
 windows:
   max_neighbors: 16          # humans per val / test window, nearest to the robot first

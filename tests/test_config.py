@@ -7,7 +7,9 @@ import pytest
 
 from conftest import ROOT
 from gtfp.config import check_run_folder, digest, load_config
+from gtfp.pipeline.cli import config_from_args, game_parser, scene_configs
 from gtfp.pipeline.config import CrowdNavGameConfig, EthUcyGameConfig
+from gtfp.pipeline.eth_ucy import scene_key
 from gtfp.trainers.sarl_config import SARLConfig
 
 CROWDNAV = ROOT / "recipes" / "crowdnav_game.yaml"
@@ -200,3 +202,36 @@ def test_a_k_mode_forecaster_trains_by_its_mixture_and_only_it_does(overrides, n
     assert cfg.game.mle_loss == "mixture_nll" and cfg.model.modes == 3
     eth = load_config(EthUcyGameConfig, ETH_UCY, ["data=x", "model.modes=20", "mle.loss=mixture_nll"])
     assert eth.model.trajectron().modes == 20
+
+
+def _eth_ucy_cli(*argv: str) -> tuple[EthUcyGameConfig, dict[str, EthUcyGameConfig]]:
+    parser = game_parser("eth_ucy_game.py", "", ETH_UCY)
+    args = parser.parse_intermixed_args(list(argv))
+    cfg = config_from_args(parser, args, EthUcyGameConfig)
+    return cfg, scene_configs(parser, args, cfg)
+
+
+def test_scene_overrides_train_one_scene_as_the_same_settings_given_to_all(eth_ucy_root):
+    given = ["mle.loss=mse", "windows.jitter=0.05"]
+    _, scenes = _eth_ucy_cli(f"data={eth_ucy_root}", f"scene_overrides={{hotel: [{', '.join(given)}]}}", "mle.lr=0.003")
+    _, everywhere = _eth_ucy_cli(f"data={eth_ucy_root}", *given, "mle.lr=0.003")
+    _, plain = _eth_ucy_cli(f"data={eth_ucy_root}", "mle.lr=0.003")
+    # the YAML's interpolations follow a scene's override as they follow the command line's
+    assert scenes["hotel"] == everywhere["hotel"] and scenes["hotel"].game.mle_loss == "mse"
+    assert scenes["eth"] == plain["eth"] != everywhere["eth"]
+    # so a scene's results are keyed as those of a run given its settings for every scene
+    assert scene_key(scenes["hotel"], "hotel", 0) == scene_key(everywhere["hotel"], "hotel", 0)
+    assert scene_key(scenes["eth"], "eth", 0) == scene_key(plain["eth"], "eth", 0) != scene_key(everywhere["eth"], "eth", 0)
+
+
+@pytest.mark.parametrize("value, named", [
+    ("{hotle: [mle.loss=mse]}", "scene_overrides must be held-out scenes"),
+    ("{hotel: [mle.lr=-1]}", "scene_overrides.hotel 'mle.lr=-1': mle.lr must be a finite number > 0"),
+    ("{hotel: [mle.los=mse]}", "scene_overrides.hotel 'mle.los=mse': mle.los: Key 'los' not in"),
+    ("{hotel: [model.modes=3]}", "scene_overrides.hotel must be fields of the sections"),
+    ("{hotel: [game.objective=released]}", "scene_overrides.hotel must be fields of the sections"),
+])
+def test_a_bad_scene_override_is_refused_naming_the_scene(value, named, capsys):
+    with pytest.raises(SystemExit):
+        _eth_ucy_cli("data=x", f"scene_overrides={value}")
+    assert named in capsys.readouterr().err

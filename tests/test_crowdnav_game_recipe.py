@@ -60,10 +60,15 @@ def test_quick_run_resume_and_seeds(tmp_path):
         "value (one seed)"
     gains = {claim: saved["claims"]["paper"][claim] for claim in ("adversary_gain", "cost_gain")}
     assert all(set(g) == {"standard", *stress} and set(g["standard"]) == {"raw", "refined"} for g in gains.values())
-    assert set(saved["claims"]["released"]["adversary_gain"]) == {"standard"}  # an ablation runs the standard cases
+    assert set(saved["claims"]["released"]["adversary_gain"]) == {"standard", *stress}  # both signs on every set
+    assert set(saved["ablations"]["released"]["closed_loop_stress"]) == set(stress)
     assert gains["adversary_gain"]["standard"]["raw"]["verdict"] in ("holds", "fails", "not shown")
     seed = json.loads((out / "seed_0" / "results.json").read_text())["results"]
     assert len(seed["closed_loop_cases"]["dense"]["cost_planner_refined"]) == 4 and "closed_loop_cases" not in saved
+    released = seed["ablations"]["released"]["closed_loop_cases"]  # its shared planners' cases are the main test's
+    assert released.keys() == seed["closed_loop_cases"].keys() and all(
+        released[s][p] == seed["closed_loop_cases"][s][p] for s in released for p in released[s] if "safe" not in p)
+    assert released["standard"].keys() == seed["closed_loop_cases"]["standard"].keys()
     assert all((out / p).stat().st_size > 5000 for p in saved["plots"])
     md = (out / "results.md").read_text()
     assert "| nom | " in md and "| mle_forecaster | " in md and "0.268" in md and "Ablation: released" in md

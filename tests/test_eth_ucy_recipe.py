@@ -12,6 +12,7 @@ from PIL import Image
 from conftest import run_recipe
 from gtfp.data.augment import augment
 from gtfp.data.eth_ucy import forecastable, load_eth_ucy
+from gtfp.trainers.checkpoint import load_checkpoint
 
 MODELS = ("mle_forecaster", "adv_forecaster", "nom_planner", "cost_planner", "safe_planner", "constant_velocity")
 PLANS, FORECASTS = ("demo", "nom", "cost", "safe"), ("gt", "mle", "adv")
@@ -25,7 +26,7 @@ REPLAY_POLICIES = ("recorded", "straight", "orca", "cv_refined", "nom_planner", 
 def quick_run(eth_ucy_root, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("eth_ucy_quick")
     args = ["--data", str(eth_ucy_root), "--scene", "zara1", "--quick", "--out", str(tmp / "run"),
-            "progress_bar=false"]
+            "progress_bar=false", "scene_overrides={zara1: [nom.lr_decay=0.5], eth: [nom.lr_decay=0.1]}"]
     done = run_recipe("eth_ucy_game.py", *args, tmp=tmp)
     assert done.returncode == 0, done.stderr[-3000:]
     return tmp, args, done
@@ -58,6 +59,9 @@ def test_quick_run_writes_every_output(quick_run):
         assert list((out / "seed_0" / "zara1" / stage / "wandb").glob("offline-run-*")), stage
     md = (out / "results.md").read_text()
     assert all(model in md for model in MODELS) and "| zara1 | average |" in md
+    # the held-out scene trained under its own scene_overrides (the YAML's nom.lr_decay is 0.7), and says so
+    assert load_checkpoint(out / "seed_0" / "zara1" / "nom_planner" / "last.pt")["record"]["nom"]["lr_decay"] == 0.5
+    assert results["scene_overrides"]["zara1"] == ["nom.lr_decay=0.5"]
     gifs = [f"plots/zara1_replay_{p}.gif" for p in ("nom", "cost", "safe")]
     assert results["plots"] == ["plots/zara1_matrix.png", *gifs]
     assert all((out / p).stat().st_size > 0 for p in results["plots"])

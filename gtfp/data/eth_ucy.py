@@ -49,6 +49,7 @@ import warnings
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -287,13 +288,15 @@ def load_eth_ucy(
     augment_rotation: bool = False,
     frame_step: int = 10,
     generator: torch.Generator | None = None,
+    keep: Callable[[Path], bool] | None = None,
 ) -> TensorDict:
     """All robot windows of ``root/scene/split/*.txt`` as one TensorDict of batch ``[B]``.
 
     ``H`` is the largest number of other pedestrians in any window (up to 92 in the standard
     splits) or exactly ``max_neighbors`` if given. ``dt`` only scales velocities (m/s);
     ``frame_step`` is the frame-id spacing of consecutive observations of a track.
-    ``augment_rotation`` applies :func:`random_rotation` once at load (with ``generator``); for a
+    ``keep``: which of the split's files to load (all when None; ``"scene_id"`` then indexes the kept ones,
+    so the same files give the same windows from any folder). ``augment_rotation`` applies :func:`random_rotation` once at load (with ``generator``); for a
     fresh angle per epoch, call it on each training batch instead.
 
     >>> import shutil, tempfile
@@ -319,7 +322,9 @@ def load_eth_ucy(
     if max_neighbors is not None and max_neighbors < 0:
         raise ValueError(f"max_neighbors must be >= 0 or None, got {max_neighbors}")
     length = history + horizon
-    files = eth_ucy_files(root, scene, split)
+    files = [f for f in eth_ucy_files(root, scene, split) if keep is None or keep(f)]
+    if not files:
+        raise FileNotFoundError(f"no file of {Path(root) / scene / split} is kept")
     grids = [_grid(path, frame_step) for path in files]
     found = [(i, g, _windows(g, length)) for i, g in enumerate(grids) if g is not None]
     found = [(i, g, win) for i, g, win in found if len(win.start)]

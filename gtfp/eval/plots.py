@@ -34,7 +34,7 @@ from gtfp.keys import (
     ROBOT_HISTORY,
 )
 
-__all__ = ["PANEL_KINDS", "pick_contrast_case", "plot_matrix", "plot_rounds", "plot_panels", "plot_tradeoff", "save_figure",
+__all__ = ["PANEL_KINDS", "pick_contrast_case", "plot_matrix", "plot_rounds", "plot_panels", "plot_selection", "plot_tradeoff", "save_figure",
            "panel_title", "select_panels"]
 
 FORECAST_COLORS = {"gt": "tab:blue", "mle": "tab:purple", "adv": "tab:pink"}
@@ -304,5 +304,36 @@ def plot_tradeoff(points: Sequence[Mapping], sets: Sequence[str], path: str | os
     fig.legend(fontsize="x-small", loc="upper center", bbox_to_anchor=(0.5, 0.0), ncol=max(1, len(margins) + 1))
     if title:
         fig.suptitle(title)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def plot_selection(choice: Mapping[str, Mapping], path: str | os.PathLike, *, title: str | None = None) -> Path:
+    """Inner ADE of each candidate per held-out scene (:func:`gtfp.pipeline.eth_ucy_selection.choose`) as
+    grouped bars with their 95 % intervals over seeds, constant velocity as a black tick, the chosen bar
+    outlined: a candidate's margin over constant velocity and over the others, scene by scene."""
+    scenes = list(choice)
+    names = list(next(iter(choice.values()))["candidates"])
+    width = 0.8 / len(names)
+    fig = Figure(figsize=(max(5.0, 1.2 * len(scenes) * max(1, len(names)) ** 0.5 + 2), 4.2))
+    ax = fig.add_subplot(1, 1, 1)
+    for j, name in enumerate(names):
+        x = [i - 0.4 + width * (j + 0.5) for i in range(len(scenes))]
+        rows = [choice[t]["candidates"][name] for t in scenes]
+        bars = ax.bar(x, [r["ade"] for r in rows], width, yerr=[r.get("ade_ci95", 0.0) for r in rows], capsize=2,
+                      label=name, alpha=0.85)
+        for bar, t in zip(bars, scenes):
+            if choice[t]["chosen"] == name:
+                bar.set_edgecolor("black")
+                bar.set_linewidth(1.6)
+    for i, t in enumerate(scenes):
+        ax.hlines(choice[t]["constant_velocity"]["ade"], i - 0.42, i + 0.42, color="black", lw=1.5,
+                  label="constant velocity" if i == 0 else None)
+    ax.set_xticks(range(len(scenes)), [f"{t} held out" for t in scenes])
+    ax.set_ylabel("inner ADE (m), mean over the four other scenes")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize="x-small", loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=min(3, len(names) + 1))
+    if title:
+        ax.set_title(title, fontsize="medium")
     fig.tight_layout()
     return save_figure(fig, path)

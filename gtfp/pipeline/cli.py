@@ -4,16 +4,18 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import re
 from pathlib import Path
-from typing import Sequence, TypeVar
+from typing import Mapping, Sequence, TypeVar
 
 from gtfp.cluster import ray_cluster, require_ray
 from gtfp.config import load_config
-from gtfp.pipeline.config import OBJECTIVES
+from gtfp.pipeline.config import OBJECTIVES, EthUcyGameConfig
 
-__all__ = ["LOCAL_CLUSTER", "config_from_args", "game_parser", "ray_address", "ray_session", "require_ray_for"]
+__all__ = ["LOCAL_CLUSTER", "config_from_args", "game_parser", "ray_address", "ray_session", "require_ray_for",
+           "scene_configs"]
 
 LOCAL_CLUSTER = "local"
 """``--ray`` alone: start a Ray cluster on this machine for the run."""
@@ -71,9 +73,10 @@ def ray_session(parser: argparse.ArgumentParser, args: argparse.Namespace, neede
 
 
 def config_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace, cls: type[T],
-                     extra: Sequence[str] = ()) -> T:
-    """The ``cls`` config of ``args`` (the flags become overrides after ``extra`` and the positional ones);
-    a bad value exits through ``parser.error`` naming the file, override and field."""
+                     extra: Sequence[str] = (), last: Mapping[str, str] | None = None) -> T:
+    """The ``cls`` config of ``args`` (the flags become overrides after ``extra`` and the positional ones; the
+    overrides ``last``, ``{override: how errors name it}``, come after every other); a bad value exits through
+    ``parser.error`` naming the file, override and field."""
     if args.ray is not None:
         require_ray_for(parser, "--ray")
         ray_address(parser, args)
@@ -93,6 +96,8 @@ def config_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace, 
     if args.out is not None:
         flags[f"out={json.dumps(args.out)}"] = f"--out {args.out}"
     overrides.extend(flags)
+    flags.update(last or {})
+    overrides.extend(last or {})
     try:
         cfg = load_config(cls, args.config, overrides, quick=args.quick)
         if args.ablation:
@@ -104,3 +109,13 @@ def config_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace, 
             message = message.replace(f"override {item!r}", flag)
         parser.error(message)
     return cfg
+
+
+def scene_configs(parser: argparse.ArgumentParser, args: argparse.Namespace, cfg: EthUcyGameConfig,
+                  extra: Sequence[str] = ()) -> dict[str, EthUcyGameConfig]:
+    """Each held-out scene's config (of ``cfg.scenes``): the command's, with the scene's ``scene_overrides`` after
+    every other override, as if given on the command line (so the YAML's interpolations, ``game.mle_loss:
+    ${mle.loss}``, follow them), and none left to apply. A bad one exits naming the scene and the override."""
+    return {scene: dataclasses.replace(config_from_args(parser, args, EthUcyGameConfig, extra, {
+        item: f"scene_overrides.{scene} {item!r}" for item in cfg.scene_overrides.get(scene, [])}), scene_overrides={})
+        for scene in cfg.scenes}

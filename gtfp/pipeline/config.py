@@ -26,6 +26,7 @@ from gtfp.threads import cpu_count
 
 __all__ = [
     "OBJECTIVES",
+    "SCENE_TUNABLE",
     "SCHEDULERS",
     "CostSection",
     "CrowdNavEvalSection",
@@ -461,6 +462,11 @@ class EthUcyEvalSection:
         check_field("batch_size", self.batch_size >= 1, ">= 1", self.batch_size)
 
 
+SCENE_TUNABLE = ("windows", "mle", "nom", "game")
+"""The sections ``EthUcyGameConfig.scene_overrides`` may set per held-out scene: how the models train, not
+which models there are or how they are scored (so the scenes' results still combine into one report)."""
+
+
 @dataclasses.dataclass
 class EthUcyGameConfig:
     """``recipes/eth_ucy_game.yaml``: the paper's ETH-UCY experiment, leave one scene out."""
@@ -484,6 +490,7 @@ class EthUcyGameConfig:
     selection: SelectionSection
     eval: EthUcyEvalSection
     logger: LoggerSection
+    scene_overrides: dict[str, list[str]]
 
     RUN_LOCAL: ClassVar[tuple[str, ...]] = ("data", "scenes", "seeds", "out", "num_threads", "stage_workers",
                                             "progress_bar", "retrain", "logger")
@@ -507,3 +514,11 @@ class EthUcyGameConfig:
         _check_run(self.out, self.num_threads, self.stage_workers)
         _check_ablations(self.ablations, self.game)
         _check_modes(self.model.modes, self.mle.loss, self.game.mle_loss)
+        unknown = sorted(set(self.scene_overrides) - set(ETH_UCY_SCENES))
+        check_field("scene_overrides", not unknown, f"held-out scenes of {ETH_UCY_SCENES} -> [section.field=value, ...]",
+                    unknown)
+        for scene, items in self.scene_overrides.items():
+            keys = [item.partition("=")[0] for item in items]
+            bad = [k for k in keys if k.split(".")[0] not in SCENE_TUNABLE or k == "game.objective"]
+            check_field(f"scene_overrides.{scene}", not bad, f"fields of the sections {SCENE_TUNABLE} (not "
+                        "game.objective: every scene's report must hold the same models)", bad)

@@ -18,7 +18,7 @@ import functools
 import time
 from pathlib import Path
 from collections.abc import Hashable
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from tqdm.auto import tqdm
@@ -176,9 +176,11 @@ def start_expert_closed_loop(pool: StagePool, path: str | Path, cfg: CrowdNavGam
 
 def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConfig, TensorDictBase]],
                   model: CrowdNavModelSection, cost: CostSection, eval_section: CrowdNavEvalSection, game: TrainedGame,
-                  *, progress_bar: bool = False, threads: int | None = None, pool: StagePool | None = None):
+                  *, progress_bar: bool = False, threads: int | None = None, pool: StagePool | None = None,
+                  planners: Sequence[str] | None = None):
     """The test of one game: the open-loop result and per-window values on ``windows``, and every planner
-    (the Nom-, Cost- and Safe-Planner) driving the robot on every closed-loop case set of :func:`case_sets`.
+    (the Nom-, Cost- and Safe-Planner; only those named in ``planners`` when given) driving the robot on every
+    closed-loop case set of :func:`case_sets`.
     The models' passes run on ``threads`` (None: the caller's), the env and every sum on the caller's. With a
     ``pool`` that has workers, the open loop and each set's closed loop are stages shared between it and this
     process (:meth:`~gtfp.pipeline.stage_pool.StagePool.take_all`), each on one thread: the same values.
@@ -192,7 +194,8 @@ def evaluate_game(windows: TensorDictBase, sets: Mapping[str, tuple[CrowdNavConf
                      cost_planner=game.cost, risk_planners=game.risk_by_short(), radius_sum=cost.radius_sum,
                      epsilon=cost.epsilon, goal_step=env.robot_v_pref * env.time_step,
                      batch_size=eval_section.batch_size)
-    policies = planning_policies(game.pairs(), env, make_refiner(eval_section.refine, cost))
+    pairs = {name: pair for name, pair in game.pairs().items() if planners is None or name in planners}
+    policies = planning_policies(pairs, env, make_refiner(eval_section.refine, cost))
     if pool is not None and pool.workers:  # the open loop and each set's closed loop shared with the side process
         stages = [pool.submit(evaluate_open_loop, windows, **open_loop, threads=1),
                   *(pool.submit(_closed_loop_set, policies, name, config, cases, model.history, None, 1)

@@ -39,40 +39,46 @@ class GameTest:
 
     Attributes:
         entry: the open-loop result, ``selected_epoch``, ``closed_loop`` (the expert beside the planners),
-            for the main game ``closed_loop_stress``, and ``closed_loop_cases`` (each planner's outcome on each
+            ``closed_loop_stress`` (with stress sets), and ``closed_loop_cases`` (each planner's outcome on each
             case of each set tested, :func:`~gtfp.eval.attribution.encode_events`: what the paired claims read).
         result, per_window: :func:`~gtfp.eval.open_loop.evaluate_open_loop`'s.
-        events, policies: each case set's closed-loop events ``[set][planner]`` and the policies (the GIFs).
+        closed, events: each case set's closed-loop metrics and events, ``[set][planner]``.
+        policies: the closed-loop policies driven here (the GIFs).
     """
 
     entry: dict[str, Any]
     result: OpenLoopResult
     per_window: TensorDictBase
+    closed: dict
     events: dict
     policies: dict
 
 
 def test_game(game: TrainedGame, windows: TensorDictBase, sets: CaseSets, expert_metrics: Mapping[str, dict],
-              cfg: CrowdNavGameConfig, *, main: bool, timing: dict[str, float],
-              pool: StagePool | None = None) -> GameTest:
-    """``game`` on the test windows and in closed loop, next to the expert: every case set for the ``main``
-    game, CrowdNav's standard test cases for an ablation; its seconds go into ``timing[eval_<objective>]``.
+              cfg: CrowdNavGameConfig, *, timing: dict[str, float], pool: StagePool | None = None,
+              shared: GameTest | None = None) -> GameTest:
+    """``game`` on the test windows and in closed loop on every case set, next to the expert; its seconds go into
+    ``timing[eval_<objective>]``. An ablation's game (``shared``: the main game's test) drives only its own
+    planner, the Safe-Planner: its Nom- and Cost-Planner (and risk-aware planners) are the main game's, so their
+    outcomes are ``shared``'s, case for case, and the paired claims of both signs read the same cases.
     ``pool``: a side process to share the work with (:func:`~gtfp.pipeline.crowdnav.evaluate_game`)."""
     start = time.perf_counter()
-    tested = sets if main else {"standard": sets["standard"]}
     result, per_window, closed, events, policies = evaluate_game(
-        windows, tested, cfg.model, cfg.cost, cfg.eval, game, progress_bar=cfg.progress_bar,
-        threads=cfg.eval_thread_count(), pool=pool)
+        windows, sets, cfg.model, cfg.cost, cfg.eval, game, progress_bar=cfg.progress_bar,
+        threads=cfg.eval_thread_count(), pool=pool, planners=None if shared is None else [str(ModelId.SAFE_PLANNER)])
+    if shared is not None:  # in the main test's order, its Safe-Planner's outcomes replaced by this game's
+        closed = {name: {k: closed[name].get(k, v) for k, v in shared.closed[name].items()} for name in sets}
+        events = {name: {k: events[name].get(k, v) for k, v in shared.events[name].items()} for name in sets}
     timing[f"eval_{game.objective}"] = time.perf_counter() - start
     entry = {**result.to_json(), "selected_epoch": game.selected_epoch,
              **({"risk_baselines": game.risk_record} if game.risk_record else {}),
              "closed_loop": {"expert": expert_metrics["standard"], **closed["standard"]},
              CASES_KEY: {name: {policy: encode_events(e) for policy, e in by_policy.items()}
                          for name, by_policy in events.items()}}
-    if len(tested) > 1:
+    if len(sets) > 1:
         entry["closed_loop_stress"] = {name: {"expert": expert_metrics[name], **closed[name]}
-                                       for name in tested if name != "standard"}
-    return GameTest(entry, result, per_window, events, policies)
+                                       for name in sets if name != "standard"}
+    return GameTest(entry, result, per_window, closed, events, policies)
 
 
 def game_figures(test: GameTest, windows: TensorDictBase, sets: CaseSets, cfg: CrowdNavGameConfig,

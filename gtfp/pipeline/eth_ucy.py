@@ -34,7 +34,7 @@ from gtfp.pipeline.run_folder import CASES_KEY, REPLAY_SET, results_key
 from gtfp.pipeline.training import TrainedGame
 
 __all__ = ["REPLAY_PAIRS", "REPORTED", "SPLITS", "batch_hook", "combine_scenes", "evaluate_scene", "load_scene",
-           "replay_gifs", "replay_paired", "replay_policies", "replay_scene", "scene_key"]
+           "random_windows", "replay_gifs", "replay_paired", "replay_policies", "replay_scene", "scene_key"]
 
 SPLITS = ("train", "val", "test")
 REPORTED = (*(str(m) for m in MODELS), "constant_velocity")
@@ -62,11 +62,16 @@ def load_scene(root: str | Path, scene: str, windows: WindowsSection, model: Eth
                                           dt=model.DT, max_neighbors=neighbors))
         if found.shape[0] == 0:
             raise RuntimeError(f"{root}/{scene}/{split} has no window of {model.HISTORY} + {model.HORIZON} steps")
-        if 0 < windows.max_windows < found.shape[0]:
-            g = torch.Generator().manual_seed(0)
-            found = found[torch.randperm(found.shape[0], generator=g)[: windows.max_windows]]
-        data[split] = found
+        data[split] = random_windows(found, windows.max_windows)
     return data
+
+
+def random_windows(windows: TensorDictBase, count: int) -> TensorDictBase:
+    """``count`` random windows (``windows.max_windows``: the same for every seed), or all when 0 or more."""
+    if 0 < count < windows.shape[0]:
+        g = torch.Generator().manual_seed(0)
+        return windows[torch.randperm(windows.shape[0], generator=g)[:count]]
+    return windows
 
 
 def batch_hook(windows: WindowsSection):

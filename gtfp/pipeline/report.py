@@ -16,7 +16,7 @@ from gtfp.atomic import save_json_atomic, save_text_atomic
 from gtfp.eval.attribution import PAIRED_CLAIMS, paired_claims
 from gtfp.eval.claims import CLAIMS, claim_values, claims_block
 from gtfp.eval.stats import binomial_ci, summarize
-from gtfp.model_ids import FORECASTS, MODELS
+from gtfp.model_ids import FORECASTS, MODELS, ModelId
 from gtfp.loggers import LoggerSection, close_logger, log_media, make_logger, run_group, summary_scalars
 from gtfp.pipeline.run_folder import CASES_KEY, relative_to
 
@@ -298,6 +298,12 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
         lines += _matrix_md("collision rate", entry["collision_rate"])
         lines += _table(["model", "ADE", "FDE"], [[m, fmt(entry["ade"][m]), fmt(entry["fde"][m])] for m in MODELS])
         lines += _closed_md({k: v for k, v in entry["closed_loop"].items() if k != "expert"}, expert)
+        if "closed_loop_stress" in entry:  # its own planner's; the others are the main game's, above
+            rows = [[scenario, name, *(rate_cell(m, k, 3) for k in ("success_rate", "collision_rate", "timeout_rate"))]
+                    for scenario, policies in entry["closed_loop_stress"].items() for name, m in policies.items()
+                    if name.startswith(str(ModelId.SAFE_PLANNER))]
+            lines += ["Its Safe-Planner on the stress suite:", ""]
+            lines += _table(["scenario", "policy", "success", "collision", "timeout"], rows)
     return "\n".join(lines)
 
 

@@ -25,13 +25,14 @@ from gtfp.model_ids import FORECASTS, MODELS, PLANS
 __all__ = ["CASES_KEY", "REPLAY_SET", "RESULTS_SCHEMA", "InconsistentResults", "check_results", "load_results",
            "open_run_folder", "relative_to", "results_key", "save_results"]
 
-RESULTS_SCHEMA = 3
+RESULTS_SCHEMA = 4
 """The version of what finished results hold and how they are computed; part of every result key.
 
 Bump it with every change that would change a saved result (a number, a field, how a path is
 stored): results saved by older code then match no key and are recomputed instead of reused.
 2: plot paths relative to the run folder, the schema in the keys. 3: the Cost-Planner, per-case
-closed-loop outcomes (:data:`CASES_KEY`), path length and jerk.
+closed-loop outcomes (:data:`CASES_KEY`), path length and jerk. 4: an ablation's game on every closed-loop
+case set (the stress suite too), its shared planners' outcomes the main game's.
 """
 CASES_KEY = "closed_loop_cases"
 """A seed entry's ``{set: {policy: letters}}``: each closed-loop case's outcome
