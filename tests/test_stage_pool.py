@@ -86,6 +86,26 @@ def test_a_queued_stage_runs_here_and_a_side_error_comes_back_whole(tmp_path):
     assert any("cost_coeff" in field for field in err.value.changed)
 
 
+@dataclasses.dataclass
+class _Holder:
+    weights: torch.Tensor
+
+
+def test_a_stage_s_tensors_are_in_shared_memory_when_submit_returns():
+    # The executor pickles a call in its own thread, and torch's pickler moves each tensor into shared memory
+    # there, freeing the buffer a reader in this thread may be hashing (a segfault); submit moves them first.
+    forecaster, _ = _networks()
+    data, held = {"train": DATA["train"].clone(), "extra": [torch.randn(100)]}, _Holder(torch.randn(50))
+    assert not data["train"].is_shared()
+    with StagePool(1, threads=1) as pool:
+        busy = pool.submit(time.sleep, 1)
+        queued = pool.submit(len, [data, forecaster, held])  # queued behind busy: nothing has pickled it yet
+        assert data["train"].is_shared() and data["extra"][0].is_shared() and held.weights.is_shared()
+        assert all(p.is_shared() for p in forecaster.parameters())
+        pool.take(busy)
+        assert pool.take(queued) == 3
+
+
 def test_a_failed_run_ends_its_side_stages_at_once():
     start = time.perf_counter()
     with pytest.raises(RuntimeError, match="the chain failed"):

@@ -16,16 +16,18 @@ from __future__ import annotations
 
 import collections
 import concurrent.futures
+import dataclasses
 import functools
 import multiprocessing
 import threading
 from typing import Any, Callable, Generic, TypeVar
 
 import torch
+from tensordict import TensorDictBase
 
 from gtfp.threads import cpu_count
 
-__all__ = ["Deferred", "StagePool", "side_workers"]
+__all__ = ["Deferred", "StagePool", "shared", "side_workers"]
 
 T = TypeVar("T")
 
@@ -60,6 +62,32 @@ class Deferred(Generic[T]):
         return self._value
 
 
+def shared(value: Any) -> None:
+    """Move every CPU tensor of a stage's arguments into shared memory now, in the caller's thread.
+
+    The executor pickles a call in a thread of its own, and torch's pickler moves each tensor it sends into
+    shared memory there, in place, freeing the old buffer while this thread may still be reading it (a hash
+    that released the GIL read freed memory: a segmentation fault). A tensor already shared is sent as a
+    handle and not moved. Walks tensors, TensorDicts, modules, dataclasses, dicts, lists and tuples."""
+    if isinstance(value, TensorDictBase):
+        if not (value.is_memmap() or value.is_shared()):
+            value.share_memory_()
+    elif isinstance(value, torch.Tensor):
+        if value.device.type == "cpu":
+            value.share_memory_()
+    elif isinstance(value, torch.nn.Module):
+        value.share_memory()
+    elif isinstance(value, dict):
+        for item in value.values():
+            shared(item)
+    elif isinstance(value, (list, tuple)):
+        for item in value:
+            shared(item)
+    elif dataclasses.is_dataclass(value) and not isinstance(value, type):
+        for field in dataclasses.fields(value):
+            shared(getattr(value, field.name))
+
+
 class StagePool:
     """``workers`` spawned processes of ``threads`` torch threads each for a run's side stages.
 
@@ -88,9 +116,12 @@ class StagePool:
         self._running = 0
 
     def submit(self, fn: Callable[..., T], /, *args: Any, **kwargs: Any) -> concurrent.futures.Future | Deferred:
-        """Queue ``fn(*args, **kwargs)`` for the next free worker (with none: defer it to :meth:`take`)."""
+        """Queue ``fn(*args, **kwargs)`` for the next free worker (with none: defer it to :meth:`take`).
+
+        Every tensor of the arguments moves into shared memory here, before this returns (:func:`shared`)."""
         if self._executor is None:
             return Deferred(fn, args, kwargs)
+        shared((args, kwargs))
         stage: concurrent.futures.Future = concurrent.futures.Future()
         with self._lock:
             self._queued[stage] = (fn, args, kwargs)
