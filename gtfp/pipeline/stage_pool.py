@@ -73,10 +73,11 @@ def shared(value: Any) -> None:
         if not (value.is_memmap() or value.is_shared()):
             value.share_memory_()
     elif isinstance(value, torch.Tensor):
-        if value.device.type == "cpu":
+        if value.device.type == "cpu" and not value.is_shared():
             value.share_memory_()
-    elif isinstance(value, torch.nn.Module):
-        value.share_memory()
+    elif isinstance(value, torch.nn.Module):  # tensor by tensor: Module.share_memory() rebuilds an LSTM's
+        for tensor in (*value.parameters(), *value.buffers()):  # weight lists under a feeder pickling it
+            shared(tensor)
     elif isinstance(value, dict):
         for item in value.values():
             shared(item)
