@@ -172,7 +172,15 @@ def load_config(cls: type[T], path: str | Path, overrides: Sequence[str] = (), *
     except OmegaConfBaseException as err:
         raise ValueError(f"{path}: {_omegaconf_error(err)}") from None
     items = [(f"{path} (quick: {key})", str(key), value) for key, value in quick_overrides.items()] if quick else []
-    items += [(f"override {item!r}", *_parsed(item)) for item in overrides]
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"override {item!r}: expected section.field=value")
+        try:
+            value = OmegaConf.from_dotlist([f"value={raw}"]).value if raw else ""
+        except (yaml.YAMLError, OmegaConfBaseException) as err:
+            raise ValueError(f"override {item!r}: malformed value ({_first_line(err)})") from None
+        items.append((f"override {item!r}", key, value))
     for where, key, value in items:
         section = _missing_section(cfg, key)
         if section is not None:
@@ -184,17 +192,6 @@ def load_config(cls: type[T], path: str | Path, overrides: Sequence[str] = (), *
         except (OmegaConfBaseException, ValueError) as err:  # ValueError: a list index that is not a number
             raise ValueError(f"{where}: {_omegaconf_error(err)}") from None
     return _build(cls, cfg, path, {key: where for where, key, _ in items})
-
-
-def _parsed(item: str) -> tuple[str, Any]:
-    """``(key, value)`` of a ``section.field=value`` override, its value read as YAML."""
-    key, sep, raw = item.partition("=")
-    if not sep or not key:
-        raise ValueError(f"override {item!r}: expected section.field=value")
-    try:
-        return key, OmegaConf.from_dotlist([f"value={raw}"]).value if raw else ""
-    except (yaml.YAMLError, OmegaConfBaseException) as err:
-        raise ValueError(f"override {item!r}: malformed value ({_first_line(err)})") from None
 
 
 def config_dict(cfg: Any) -> dict:

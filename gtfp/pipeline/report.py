@@ -279,10 +279,7 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
               + ", ".join(f"{k} {v / 60:.1f}" for k, v in stages.items()) + ".", ""]
     if "closed_loop_stress" in report:
         lines += [f"## Closed loop on the stress suite ({report['closed_loop_stress_episodes']} test cases each)", ""]
-        rows = [[scenario, name, *(rate_cell(m, k, 3, interval=name == "expert")
-                                   for k in ("success_rate", "collision_rate", "timeout_rate"))]
-                for scenario, policies in report["closed_loop_stress"].items() for name, m in policies.items()]
-        lines += _table(["scenario", "policy", "success", "collision", "timeout"], rows)
+        lines += _stress_table(report["closed_loop_stress"])
     if "online" in report:
         lines += ["## The game on-policy, and its control (the Nom-Planner with the same aggregation)", ""]
         sets = list(next(iter(report["online"].values()))["closed_loop"])
@@ -299,12 +296,17 @@ def crowdnav_markdown(report: Mapping[str, Any], *, expert: str, episodes: int, 
         lines += _table(["model", "ADE", "FDE"], [[m, fmt(entry["ade"][m]), fmt(entry["fde"][m])] for m in MODELS])
         lines += _closed_md({k: v for k, v in entry["closed_loop"].items() if k != "expert"}, expert)
         if "closed_loop_stress" in entry:  # its own planner's; the others are the main game's, above
-            rows = [[scenario, name, *(rate_cell(m, k, 3) for k in ("success_rate", "collision_rate", "timeout_rate"))]
-                    for scenario, policies in entry["closed_loop_stress"].items() for name, m in policies.items()
-                    if name.startswith(str(ModelId.SAFE_PLANNER))]
             lines += ["Its Safe-Planner on the stress suite:", ""]
-            lines += _table(["scenario", "policy", "success", "collision", "timeout"], rows)
+            lines += _stress_table(entry["closed_loop_stress"], only=str(ModelId.SAFE_PLANNER))
     return "\n".join(lines)
+
+
+def _stress_table(stress: Mapping[str, Mapping[str, Any]], only: str = "") -> list[str]:
+    """The stress suite's rates per scenario and policy (those whose name starts with ``only``), as table lines."""
+    rows = [[scenario, name, *(rate_cell(m, k, 3, interval=name == "expert")
+                               for k in ("success_rate", "collision_rate", "timeout_rate"))]
+            for scenario, policies in stress.items() for name, m in policies.items() if name.startswith(only)]
+    return _table(["scenario", "policy", "success", "collision", "timeout"], rows)
 
 
 _REPLAY_COLUMNS = {"success_rate": ("success", 3), "collision_rate": ("collision", 3), "timeout_rate": ("timeout", 3),
