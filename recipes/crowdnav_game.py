@@ -43,8 +43,9 @@ functions of :mod:`gtfp.pipeline`; this script wires config -> factories -> stag
 
 Scale-out (the ``ray`` extra): ``--ray [ADDRESS]`` runs each seed's :func:`run_seed` as a Ray task
 of ``num_threads`` CPUs (:mod:`gtfp.pipeline.sweep`), the demonstration windows shared through
-Ray's object store, and gathers the same report; ``--demo-workers N`` collects the demonstrations
-through a ``RayCollector`` of N workers, into the same episodes.
+Ray's object store, and gathers the same report; with ``demo.per_seed`` the seeds' demonstrations are collected
+side by side first, one Ray task each. ``--demo-workers N`` collects each set of demonstrations through a
+``RayCollector`` of N workers instead, into the same episodes.
 """
 from __future__ import annotations
 
@@ -64,7 +65,7 @@ from gtfp.eval.plots import plot_matrix
 from gtfp.loggers import run_group
 from gtfp.pipeline.cli import config_from_args, game_parser, ray_session, require_ray_for
 from gtfp.pipeline.config import CrowdNavGameConfig
-from gtfp.pipeline.crowdnav import case_counts, case_sets, demonstrations, start_expert_closed_loop
+from gtfp.pipeline.crowdnav import case_counts, case_sets, seed_demonstrations, start_expert_closed_loop
 from gtfp.pipeline.factories import make_expert, make_forecaster, make_planner
 from gtfp.pipeline.crowdnav_seed import SeedResult, game_figures, online_rounds, online_rounds_figure, test_game
 from gtfp.pipeline.report import crowdnav_claims, crowdnav_markdown, means, seed_summary, write_report
@@ -137,13 +138,8 @@ def run(cfg: CrowdNavGameConfig, parser: argparse.ArgumentParser, args: argparse
     workers = 0 if args.ray is not None else side_workers(cfg.stage_workers, cfg.num_threads)  # a task's CPUs are its own
     with ray_session(parser, args, needed=args.demo_workers > 0), StagePool(workers, cfg.num_threads) as pool:
         expert, expert_id = make_expert(cfg.expert, cfg.env, threads=cfg.expert_thread_count())
-        collected = {}  # one collection per distinct demo config: one for all seeds, or one each (demo.per_seed)
-        for seed in cfg.seeds:
-            demo = cfg.demo.for_seed(seed)
-            if demo.seed not in collected:
-                collected[demo.seed] = demonstrations(demo, cfg.model, cfg.env, expert, expert_id, out / "demos",
-                                                      progress_bar=cfg.progress_bar, workers=args.demo_workers)
-        data = {seed: collected[cfg.demo.for_seed(seed).seed] for seed in cfg.seeds}
+        data = seed_demonstrations(cfg, expert, expert_id, out / "demos", workers=args.demo_workers,
+                                   tasks=args.ray is not None)
         run_timing = {"demos": time.perf_counter() - start}
         sets = case_sets(cfg.env, cfg.eval.closed_loop_episodes, cfg.eval.stress_episodes)
         expert_run = start_expert_closed_loop(pool, out / "expert_closed_loop.json", cfg, expert, expert_id, sets)

@@ -1,5 +1,6 @@
 """Scale-out on Ray: a ``--ray`` sweep gathers the sequential results through a killed worker, a
-``RayCollector`` gives the local collector's demonstrations, SARL collects on Ray, and every Ray
+``RayCollector`` gives the local collector's demonstrations, per-seed demonstrations collect side by side as
+Ray tasks, SARL collects on Ray, and every Ray
 flag fails at once without the extra. Each test with Ray starts a local cluster over this machine's CPUs."""
 from __future__ import annotations
 
@@ -23,6 +24,9 @@ from gtfp.data import DemoConfig, collect_episodes, make_windows
 from gtfp.envs import CrowdNavEnv
 from gtfp.eval.closed_loop import policy_evaluator
 from gtfp.modules.sarl import EXPERT_WEIGHTS, SARLPolicy
+from gtfp.pipeline.config import CrowdNavGameConfig
+from gtfp.pipeline.crowdnav import seed_demonstrations
+from gtfp.pipeline.factories import make_expert
 from gtfp.pipeline.sarl import SARLTraining
 from gtfp.trainers.sarl_config import SARLConfig
 
@@ -145,6 +149,31 @@ def test_ray_collector_gives_the_local_collectors_demonstrations():
     assert set(ray.keys(True, True)) == set(local.keys(True, True)) and (ray == local).all()
     windows, ray_windows = make_windows(local), make_windows(ray)
     assert windows.shape[0] > 500 and (ray_windows == windows).all()
+
+
+@pytest.mark.slow
+@pytest.mark.ray
+@needs_ray
+def test_per_seed_demonstrations_collect_side_by_side_in_ray_tasks_into_this_process_s_episodes(tmp_path, monkeypatch):
+    from gtfp.cluster import ray_cluster
+
+    cfg = load_config(CrowdNavGameConfig, ROOT / "recipes" / "crowdnav_game.yaml",
+                      ["expert.policy=orca", "demo.per_seed=true", "demo.episodes=16", "demo.num_envs=16",
+                       "seeds=[0,1,2]", "progress_bar=false"], quick=True)
+    expert, expert_id = make_expert(cfg.expert, cfg.env)
+    local = seed_demonstrations(cfg, expert, expert_id, tmp_path / "local")
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the driver collected a seed's demonstrations itself")
+
+    monkeypatch.setattr("gtfp.data.demonstrations.collect_episodes", refuse)  # the Ray workers are other processes
+    with ray_cluster():
+        swept = seed_demonstrations(cfg, expert, expert_id, tmp_path / "ray", tasks=True)
+    assert len(list((tmp_path / "ray").glob("demos-*"))) == 3
+    for seed in (0, 1, 2):
+        assert set(swept[seed]) == {"train", "val", "test"}
+        assert all((swept[seed][split] == local[seed][split]).all() for split in local[seed])
+    assert swept[0]["test"].shape != swept[1]["test"].shape or not (swept[0]["test"] == swept[1]["test"]).all()
 
 
 @pytest.mark.slow

@@ -5,7 +5,8 @@ each taking the typed sections of :class:`~gtfp.pipeline.config.CrowdNavGameConf
 
 1. :func:`demonstrations`: the demonstrator's episodes (cached in the run folder) cut into train /
    val / test windows, split by episode (the expert and the networks are
-   :mod:`gtfp.pipeline.factories`');
+   :mod:`gtfp.pipeline.factories`'); :func:`seed_demonstrations` gives every seed its own, with ``--ray``
+   collecting them side by side;
 2. :func:`case_sets`, :func:`expert_closed_loop` and :func:`evaluate_game`: the plan x forecast
    matrix on the test windows, and the planners driving the robot on CrowdNav's fixed test cases
    and on the stress suite's, next to the expert (and, by :func:`planning_policies`, the same
@@ -26,6 +27,7 @@ from tensordict import TensorDictBase
 
 from gtfp.config import load_config
 from gtfp.data import DemoConfig, load_demonstrations, make_windows, split_episodes
+from gtfp.data.demonstrations import demonstrations_entry
 from gtfp.envs import CrowdNavConfig, crowdnav_cases, render_episode
 from gtfp.envs.render import recorded_modes
 from gtfp.envs.scenarios import STRESS_SCENARIOS, scenario_cases, scenario_config
@@ -42,6 +44,7 @@ from gtfp.pipeline.factories import make_expert, make_refiner
 from gtfp.pipeline.online import load_selected
 from gtfp.pipeline.run_folder import load_results, results_key, save_results
 from gtfp.pipeline.stage_pool import Deferred, StagePool
+from gtfp.pipeline.sweep import SweepTask, run_sweep
 from gtfp.threads import torch_threads
 from gtfp.pipeline.training import TrainedGame, load_trained_game
 
@@ -56,6 +59,7 @@ __all__ = [
     "expert_closed_loop_stage",
     "start_expert_closed_loop",
     "planning_policies",
+    "seed_demonstrations",
     "panel_figures",
     "TRAINED_POLICIES",
     "trained_policy",
@@ -86,6 +90,31 @@ def demonstrations(demo: DemoConfig, model: CrowdNavModelSection, env: CrowdNavC
         raise RuntimeError(f"no windows in split(s) {empty}: too few successful demonstration episodes "
                            f"({int((episodes['event'] == SUCCESS).sum())} of {episodes.batch_size[0]})")
     return data
+
+
+def seed_demonstrations(cfg: CrowdNavGameConfig, expert, expert_id: str, cache_dir: str | Path, *,
+                        workers: int = 0, tasks: bool = False) -> dict[int, dict[str, TensorDictBase]]:
+    """Each seed of ``cfg.seeds``'s windows (:func:`demonstrations`): one collection per distinct demo config, one
+    for all seeds or, with ``demo.per_seed``, one each.
+
+    With ``tasks`` (``--ray``: a connected cluster), the collections missing from ``cache_dir`` first run side by
+    side, each a Ray task of ``cfg.num_threads`` CPUs that writes its cache entry, instead of one after another in
+    this process; the entries are those this process would write (SARL's values do not depend on its thread
+    count), and are then read as any cached ones. ``workers``: a ``RayCollector`` per collection instead.
+    """
+    demos = {demo.seed: demo for demo in (cfg.demo.for_seed(seed) for seed in cfg.seeds)}
+    missing = [demo for demo in demos.values()
+               if not demonstrations_entry(cache_dir, expert_id, demo, cfg.env).exists()]
+    if tasks and not workers and len(missing) > 1:
+        def collect(demo: DemoConfig) -> None:
+            policy, policy_id = make_expert(cfg.expert, cfg.env, threads=cfg.num_threads)
+            load_demonstrations(policy, policy_id, demo, cfg.env, cache_dir=cache_dir, progress=False)
+
+        run_sweep(collect, [SweepTask(f"demonstrations {demo.seed}", Path(cache_dir), {"demo": demo})
+                            for demo in missing], num_cpus=cfg.num_threads)
+    collected = {key: demonstrations(demo, cfg.model, cfg.env, expert, expert_id, cache_dir,
+                                     progress_bar=cfg.progress_bar, workers=workers) for key, demo in demos.items()}
+    return {seed: collected[cfg.demo.for_seed(seed).seed] for seed in cfg.seeds}
 
 
 def case_sets(env: CrowdNavConfig, episodes: int, stress_episodes: int) -> dict[str, tuple[CrowdNavConfig, TensorDictBase]]:
