@@ -8,7 +8,8 @@ Usage::
 
 One pipeline run of ``recipes/crowdnav_game.py`` per lambda (``game.cost_coeff``; every other option and
 override, ``--config``, ``--quick``, ``--seeds`` and ``--ray`` included, goes to it as given), each in
-``<out>/lambda_<lambda>`` with the demonstrations collected once (``<out>/demos``), resumable like any run.
+``<out>/lambda_<lambda>`` with the demonstrations collected once (``<out>/demos``) and each seed's MLE-Forecaster
+trained once (the first lambda's; lambda does not reach it), resumable like any run.
 Its own stress suite and pictures are off: the sweep then drives the Nom-, Cost- and Safe-Planner of every
 seed, raw and refined at each ``--margins`` (the refiner's CHOMP margin, m), on CrowdNav's test cases and on
 ``goal_change`` and ``distracted`` (``--stress-episodes`` cases each), and writes ``<out>/tradeoff.json``
@@ -29,7 +30,7 @@ from gtfp.eval.plots import plot_tradeoff
 from gtfp.loggers import close_logger, log_media, make_logger, run_group
 from gtfp.pipeline.cli import config_from_args, game_parser
 from gtfp.pipeline.config import CrowdNavGameConfig
-from gtfp.pipeline.tradeoff import TRADEOFF_SETS, pareto_front, tradeoff_points
+from gtfp.pipeline.tradeoff import TRADEOFF_SETS, pareto_front, share_lambda_free_stages, tradeoff_points
 
 LAMBDAS = (0.05, 0.1, 0.2, 0.4)
 MARGINS = (0.1, 0.2, 0.4)
@@ -67,6 +68,7 @@ def main(argv: list[str] | None = None) -> dict:
                                                                   "--out", str(run)]), CrowdNavGameConfig)
                for lam, run in runs.items()]  # every run's config is checked before any trains
     (out / "demos").mkdir(parents=True, exist_ok=True)
+    share_lambda_free_stages(runs[args.lambdas[0]], [runs[lam] for lam in args.lambdas[1:]], configs[0].seeds)
     for lam, run in runs.items():
         run.mkdir(parents=True, exist_ok=True)
         if not (run / "demos").exists():

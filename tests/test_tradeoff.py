@@ -28,6 +28,12 @@ def test_the_quick_sweep_writes_every_point_and_the_figure(tmp_path):
     assert set(report["pareto_front"]) == set(TRADEOFF_SETS) and all(report["pareto_front"].values())
     assert (out / "plots" / "tradeoff.png").stat().st_size > 5000
     assert len(list((out / "demos").iterdir())) == 1  # collected once, for both lambdas
+    shared = out / "lambda_0.4" / "seed_0" / "mle_forecaster"  # trained once, for both lambdas
+    assert shared.is_symlink() and shared.resolve() == (out / "lambda_0.1" / "seed_0" / "mle_forecaster").resolve()
+    first, second = (json.loads((out / f"lambda_{lam}" / "seed_0" / "results.json").read_text())["results"]
+                     for lam in ("0.1", "0.4"))
+    assert first["ade"]["mle_forecaster"] == second["ade"]["mle_forecaster"]
+    assert first["cost"]["safe"] != second["cost"]["safe"]  # the lambda-dependent stages are each run's own
     lam = json.loads((out / "lambda_0.4" / "results.json").read_text())
     assert "closed_loop_stress" not in lam and json.loads((out / "lambda_0.4" / "seed_0" / "results.json").read_text())
     refused = run_recipe("crowdnav_tradeoff.py", *args[:-2], "--margins", "0", "--out", str(out), tmp=tmp_path)

@@ -24,10 +24,32 @@ from gtfp.pipeline.config import CrowdNavGameConfig
 from gtfp.pipeline.crowdnav import case_sets, closed_loop_sets, trained_seeds
 from gtfp.pipeline.training import load_trained_game
 
-__all__ = ["TRADEOFF_SETS", "pareto_front", "tradeoff_points"]
+__all__ = ["LAMBDA_FREE_STAGES", "TRADEOFF_SETS", "pareto_front", "share_lambda_free_stages", "tradeoff_points"]
 
 TRADEOFF_SETS = ("standard", "goal_change", "distracted")
 """The case sets of the trade-off: CrowdNav's test cases and the two stress scenarios where the planners part most."""
+
+
+LAMBDA_FREE_STAGES = ("mle_forecaster",)
+"""The stages lambda does not reach: the MLE-Forecaster trains and is selected by likelihood alone (the Nom-Planner
+is selected with the game's lambda, so each run trains its own)."""
+
+
+def share_lambda_free_stages(first: Path, others: Sequence[Path], seeds: Sequence[int]) -> None:
+    """Point every run of ``others`` at ``first``'s :data:`LAMBDA_FREE_STAGES`, seed by seed (relative symlinks):
+    the runs go one after another, so ``first`` has trained them when the next loads them, as any finished stage.
+
+    A stage checks what it was trained under before it is reused (:mod:`gtfp.pipeline.training`), so a link never
+    hands a run a stage of other settings; a run folder that has the stage itself keeps it.
+    """
+    for run in others:
+        for seed in seeds:
+            for stage in LAMBDA_FREE_STAGES:
+                link = Path(run) / f"seed_{seed}" / stage
+                if not link.exists() and not link.is_symlink():
+                    link.parent.mkdir(parents=True, exist_ok=True)
+                    link.symlink_to(Path("..") / ".." / Path(first).name / f"seed_{seed}" / stage,
+                                    target_is_directory=True)
 
 
 def _spread(values: Sequence[float]) -> dict[str, Any]:
