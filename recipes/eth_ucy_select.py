@@ -12,9 +12,9 @@ of ``--grid``; only its MLE-Forecaster trains. For every held-out scene ``T`` an
 forecaster trained on the scenes other than ``T`` and ``V`` forecasts ``V``'s windows of ``T``'s training and
 val folders; ``T`` gets the candidate of the lowest mean ADE over its four ``V``, without a look at ``T``
 (:mod:`gtfp.pipeline.eth_ucy_selection`). The ten inner training sets serve the twenty folds, so a
-candidate costs ten MLE runs per seed: the default grid (12 candidates) is 120 runs, an estimated 2 min each
-on one core of this repo's 2-core machines (not yet measured); ``--ray`` runs them as tasks of ``num_threads``
-CPUs each.
+candidate costs ten MLE runs per seed: the default grid (12 candidates) is 120 runs, a median 2.7 min each on
+one core of this repo's 2-core machines (measured on eth's 48: 144 core-min, RESULTS.md section 4); ``--ray``
+runs them as tasks of ``num_threads`` CPUs each.
 
 Outputs in ``--out``: ``selection.json`` (per held-out scene each candidate's inner ADE / FDE and per inner
 scene, constant velocity's, the chosen candidate and its overrides), ``selection.md``,
