@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import tempfile
 import time
@@ -21,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from gtfp.atomic import save_json_atomic
 from gtfp.cluster import ray_cluster
 from gtfp.config import load_config
 from gtfp.pipeline.config import CrowdNavGameConfig
@@ -61,8 +61,7 @@ def main(argv=None) -> None:
           f"| 1.00 |")
     print(f"| side by side, one Ray task each | {times['tasks']:.1f} | {times['serial'] / times['tasks']:.2f} |")
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"args": vars(args), "equal": equal, "times_s": times}, f, indent=1)
+        save_json_atomic({"args": vars(args), "equal": equal, "times_s": times}, args.json)
     if not equal:
         raise SystemExit("the two collections differ")
 
